@@ -1,0 +1,339 @@
+"""The batched CTS2 simulator: reset scenes, step decisions, detect events, perceive.
+
+One :class:`Simulator` steps ``B`` scenes at once. A decision (0.25 s) is integrated in
+substeps (0.05 s); kinematics, collision and near-miss checks run for all substeps in one
+vectorised pass, and the decision is cut at the first terminal substep (crash, off-road or
+goal). Events and reward components follow REFERENCE.md section 1-2 and DESIGN.md.
+The planner's scenario model reuses :meth:`Simulator.step` with ``B = K`` particles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from envs.actions import NUM_ACTIONS, Action
+from envs.config import DEFAULT_CONFIG, SimConfig
+from envs.geometry import boxes_overlap_pruned, grown_boxes, points_in_boxes, segments_hit_boxes
+from envs.kinematics import bicycle_substeps, exo_substeps
+from envs.scenarios import (
+    CAR_LENGTH_M,
+    CAR_WIDTH_M,
+    FAMILIES,
+    FAR_SIDEWALK_LATERAL_M,
+    LAYOUT_IDS,
+    PEDESTRIAN_SIZE_M,
+    Scene,
+    get_family,
+    layout,
+)
+from envs.state import AgentKind, Box, Ego, Exo, Phase, WorldState
+
+EVENT_NAMES: tuple[str, ...] = ("crash", "near_miss", "goal", "timeout", "off_road")
+REWARD_NAMES: tuple[str, ...] = ("goal", "crash", "near_miss", "speed", "action_change", "off_road")
+
+
+class InvalidActionError(ValueError):
+    """An action of the wrong shape, dtype or range; raised before the state changes."""
+
+
+@dataclass
+class StepResult:
+    """Outcome of one decision for ``B`` scenes (all arrays ``[B]``)."""
+
+    state: WorldState
+    reward: np.ndarray
+    components: dict[str, np.ndarray]
+    events: dict[str, np.ndarray]
+    terminated: np.ndarray  # crash, off-road or goal
+    truncated: np.ndarray  # timeout
+    ego_substeps: np.ndarray  # [B, S, len(Ego)] ego states at the substeps actually run
+    exo_substeps: np.ndarray  # [B, N, S, len(Exo)]
+
+
+@dataclass
+class Observation:
+    """What the ego perceives at the end of a decision.
+
+    Attributes:
+        visible: ``[B, N]`` bool: present, ahead, within range and in line of sight.
+        exo_pos: ``[B, N, 2]`` m, zero where not visible.
+    """
+
+    visible: np.ndarray
+    exo_pos: np.ndarray
+
+
+def validate_action(acc: np.ndarray, steer: np.ndarray, batch: int, max_steer: float) -> None:
+    """Raise :class:`InvalidActionError` naming the field unless the action is well-formed."""
+    acc = np.asarray(acc)
+    steer = np.asarray(steer)
+    if acc.shape != (batch,):
+        raise InvalidActionError(f"acc must have shape ({batch},), got {acc.shape}")
+    if steer.shape != (batch,):
+        raise InvalidActionError(f"steer must have shape ({batch},), got {steer.shape}")
+    if acc.dtype.kind not in "iub":
+        raise InvalidActionError(
+            f"acc must be an integer action index, got dtype {acc.dtype}; allowed: "
+            + ", ".join(f"{a.value}={a.name}" for a in Action)
+        )
+    if ((acc < 0) | (acc >= NUM_ACTIONS)).any():
+        raise InvalidActionError(
+            f"acc out of range: {acc.tolist()}; allowed: "
+            + ", ".join(f"{a.value}={a.name}" for a in Action)
+        )
+    if steer.dtype.kind not in "fiu":
+        raise InvalidActionError(f"steer must be a float in rad, got dtype {steer.dtype}")
+    if not np.isfinite(steer).all():
+        raise InvalidActionError(f"steer must be finite, got {steer.tolist()}")
+    if (np.abs(steer) > max_steer + 1e-6).any():
+        raise InvalidActionError(
+            f"steer out of range: {steer.tolist()} rad; allowed: [-{max_steer:.4f}, {max_steer:.4f}]"
+        )
+
+
+class Simulator:
+    """Batched, deterministic 2D rebuild of the CARLA-CTS2 scenes."""
+
+    def __init__(self, config: SimConfig = DEFAULT_CONFIG) -> None:
+        self.config = config
+
+    # -- reset -------------------------------------------------------------------------
+    def reset(self, scenes: list[Scene]) -> WorldState:
+        """Initial world state ``[B = len(scenes)]`` of the given scenes."""
+        if not scenes:
+            raise ValueError("reset needs at least one scene")
+        cfg = self.config
+        b, n, m = len(scenes), cfg.max_exo, cfg.max_obstacles
+        lays = [layout(s.family) for s in scenes]
+        # Pad to the largest layout of all families, so that states of different scenes
+        # can be mixed slot by slot (partial resets of a batched env).
+        r_max, p_max = _max_roads_and_route()
+        ego = np.zeros((b, len(Ego)))
+        exo = np.zeros((b, n, len(Exo)))
+        obstacles = np.zeros((b, m, len(Box)))
+        obstacle_present = np.zeros((b, m), bool)
+        roads = np.zeros((b, r_max, len(Box)))
+        road_present = np.zeros((b, r_max), bool)
+        route = np.zeros((b, p_max, 2))
+        goal = np.zeros((b, 2))
+        for i, (sc, lay) in enumerate(zip(scenes, lays, strict=True)):
+            fam = get_family(sc.family)
+            ego[i, Ego.YAW] = lay.route_yaw[0]
+            ego[i, [Ego.X, Ego.Y]] = lay.route[0]
+            obs = lay.obstacles
+            if len(obs) > m:
+                raise ValueError(f"{sc.family} has {len(obs)} obstacles; config allows {m}")
+            obstacles[i, : len(obs)] = obs
+            obstacle_present[i, : len(obs)] = True
+            roads[i, : len(lay.roads)] = lay.roads
+            road_present[i, : len(lay.roads)] = True
+            route[i, : len(lay.route)] = lay.route
+            route[i, len(lay.route) :] = lay.route[-1]
+            goal[i] = lay.goal
+            exo[i, 0] = self._pedestrian(fam.name, sc)
+            if fam.oncoming_speed_mps is not None:
+                exo[i, 1] = self._oncoming_car(fam.name, fam.oncoming_speed_mps)
+        return WorldState(
+            ego=ego,
+            exo=exo,
+            obstacles=obstacles,
+            obstacle_present=obstacle_present,
+            roads=roads,
+            road_present=road_present,
+            goal=goal,
+            route=route,
+            time_s=np.zeros(b),
+            done=np.zeros(b, bool),
+            layout_id=np.array([LAYOUT_IDS[s.family] for s in scenes]),
+        )
+
+    @staticmethod
+    def _pedestrian(family: str, sc: Scene) -> np.ndarray:
+        fam = get_family(family)
+        lay = layout(family)
+        pos, yaw = lay.to_world(fam.ped_along_m, fam.ped_lateral_m)
+        left = np.array([-math.sin(yaw), math.cos(yaw)])
+        # Cross towards the far side: a pedestrian on the right (lateral > 0) walks left.
+        cross = left if fam.ped_lateral_m > 0 else -left
+        row = np.zeros(len(Exo))
+        row[[Exo.X, Exo.Y]] = pos
+        row[Exo.LENGTH] = row[Exo.WIDTH] = PEDESTRIAN_SIZE_M
+        row[Exo.KIND] = AgentKind.PEDESTRIAN
+        row[Exo.PRESENT] = 1.0
+        row[Exo.PHASE] = Phase.PRE
+        row[Exo.ALONG] = fam.ped_along_m
+        row[Exo.TRIGGER_GAP] = sc.crossing_distance_m
+        row[[Exo.CROSS_DX, Exo.CROSS_DY]] = cross
+        row[Exo.CROSS_SPEED] = sc.ped_speed_mps
+        row[Exo.CROSS_LEFT] = abs(fam.ped_lateral_m) + FAR_SIDEWALK_LATERAL_M
+        if abs(fam.ped_lateral_m) > FAR_SIDEWALK_LATERAL_M:  # on the curb: stop at the far sidewalk
+            row[Exo.CROSS_LEFT] = 2 * FAR_SIDEWALK_LATERAL_M
+        if fam.ped_walks_towards_ego:
+            row[[Exo.PRE_DX, Exo.PRE_DY]] = [-math.cos(yaw), -math.sin(yaw)]
+            row[Exo.PRE_SPEED] = sc.ped_speed_mps
+            row[Exo.YAW] = yaw + math.pi
+        else:
+            row[Exo.YAW] = math.atan2(cross[1], cross[0])
+        return row
+
+    @staticmethod
+    def _oncoming_car(family: str, speed_mps: float) -> np.ndarray:
+        lay = layout(family)
+        fam = get_family(family)
+        pos, yaw = lay.to_world(fam.route_length_m, -3.5)
+        row = np.zeros(len(Exo))
+        row[[Exo.X, Exo.Y]] = pos
+        row[Exo.YAW] = yaw + math.pi
+        row[Exo.LENGTH], row[Exo.WIDTH] = CAR_LENGTH_M, CAR_WIDTH_M
+        row[Exo.KIND] = AgentKind.CAR
+        row[Exo.PRESENT] = 1.0
+        row[Exo.PHASE] = Phase.PRE
+        row[Exo.ALONG] = fam.route_length_m
+        row[Exo.TRIGGER_GAP] = -np.inf  # drives on, never crosses
+        row[[Exo.PRE_DX, Exo.PRE_DY]] = [-math.cos(yaw), -math.sin(yaw)]
+        row[Exo.PRE_SPEED] = row[Exo.SPEED] = speed_mps
+        row[[Exo.VX, Exo.VY]] = speed_mps * row[[Exo.PRE_DX, Exo.PRE_DY]]
+        return row
+
+    # -- step --------------------------------------------------------------------------
+    def ego_boxes(self, ego: np.ndarray) -> np.ndarray:
+        """Footprints ``[..., len(Box)]`` of ego states ``[..., len(Ego)]``."""
+        e = self.config.ego
+        out = np.empty((*ego.shape[:-1], len(Box)))
+        out[..., Box.X] = ego[..., Ego.X]
+        out[..., Box.Y] = ego[..., Ego.Y]
+        out[..., Box.YAW] = ego[..., Ego.YAW]
+        out[..., Box.LENGTH] = e.length_m
+        out[..., Box.WIDTH] = e.width_m
+        return out
+
+    def step(
+        self, state: WorldState, acc: np.ndarray, steer: np.ndarray, validate: bool = True
+    ) -> StepResult:
+        """Advance every scene by one decision. Scenes already done stay as they are.
+
+        Args:
+            acc: ``[B]`` int :class:`Action` indices.
+            steer: ``[B]`` rad within the steering bound.
+            validate: check the action first (the planner's own calls skip it).
+        """
+        cfg = self.config
+        b = state.batch_size
+        if validate:
+            validate_action(acc, steer, b, cfg.ego.max_steer_rad)
+        acc = np.asarray(acc, dtype=np.int64)
+        steer = np.asarray(steer, dtype=np.float64)
+        ns, dt = cfg.timing.substeps, cfg.timing.substep_dt_s
+        accel = np.asarray(cfg.ego.accel_mps2)[acc]
+        ego_k = bicycle_substeps(state.ego, accel, steer, dt, ns, cfg.ego)  # [B, S, E]
+        s_start = np.concatenate([state.ego[:, None, Ego.S], ego_k[:, :-1, Ego.S]], axis=1)
+        exo_k = exo_substeps(state.exo, s_start, dt, ns)  # [B, N, S, X]
+
+        # Events at every substep.
+        ebox = self.ego_boxes(ego_k)  # [B, S, 5]
+        xbox = _exo_boxes(np.moveaxis(exo_k, 1, 2))  # [B, S, N, 5]
+        present = np.moveaxis(exo_k[..., Exo.PRESENT] > 0.5, 1, 2)  # [B, S, N]
+        hit_exo = boxes_overlap_pruned(ebox[:, :, None, :], xbox, present)
+        hit_obs = boxes_overlap_pruned(
+            ebox[:, :, None, :], state.obstacles[:, None], state.obstacle_present[:, None, :]
+        )
+        crash_k = hit_exo.any(-1) | hit_obs.any(-1)  # [B, S]
+        ev = cfg.events
+        grown = grown_boxes(ebox, ev.near_miss_front_m, ev.near_miss_back_m, ev.near_miss_side_m)
+        near_k = boxes_overlap_pruned(grown[:, :, None, :], xbox, present).any(-1)
+        on_road = points_in_boxes(
+            ego_k[:, :, None, [Ego.X, Ego.Y]], state.roads[:, None]
+        ) & state.road_present[:, None, :]
+        off_k = ~on_road.any(-1)
+        goal_k = np.hypot(
+            ego_k[..., Ego.X] - state.goal[:, None, 0], ego_k[..., Ego.Y] - state.goal[:, None, 1]
+        ) <= ev.goal_radius_m
+        term_k = crash_k | off_k | goal_k
+        any_term = term_k.any(axis=1)
+        last = np.where(any_term, term_k.argmax(axis=1), ns - 1)  # last substep that runs
+        ran = np.arange(ns)[None, :] <= last[:, None]  # [B, S]
+        rows = np.arange(b)
+        crash = crash_k[rows, last]
+        off_road = off_k[rows, last] & ~crash
+        goal = goal_k[rows, last] & ~crash & ~off_road
+        near_miss = (near_k & ran).any(axis=1) & ~crash
+
+        active = ~state.done
+        new = state.copy()
+        new.ego[active] = ego_k[rows, last][active]
+        new.exo[active] = exo_k[rows, :, last][active]
+        new.time_s[active] = state.time_s[active] + (last[active] + 1) * dt
+        terminated = (crash | off_road | goal) & active
+        truncated = ~terminated & active & (new.time_s >= cfg.timing.timeout_s - 1e-9)
+        new.done = state.done | terminated | truncated
+
+        rw = cfg.reward
+        v_max = cfg.ego.max_speed_mps
+        impact = ego_k[rows, last, Ego.SPEED]
+        components = {
+            "goal": rw.goal * goal,
+            "crash": -rw.crash
+            * crash
+            * (rw.crash_base + (rw.crash_offset + impact / v_max) ** rw.crash_exponent),
+            "near_miss": -rw.near_miss * near_miss,
+            "speed": rw.speed * (new.ego[:, Ego.SPEED] - v_max) / v_max,
+            "action_change": -rw.action_change * (acc != Action.MAINTAIN),
+            "off_road": -rw.off_road * off_road,
+        }
+        components = {k: np.where(active, v, 0.0).astype(np.float64) for k, v in components.items()}
+        reward = sum(components.values())
+        events = {
+            "crash": crash & active,
+            "near_miss": near_miss & active,
+            "goal": goal & active,
+            "timeout": truncated,
+            "off_road": off_road & active,
+        }
+        return StepResult(new, reward, components, events, terminated, truncated, ego_k, exo_k)
+
+    # -- perception --------------------------------------------------------------------
+    def observe(self, state: WorldState) -> Observation:
+        """Exo agents the ego sees: ahead, within range, line of sight not blocked.
+
+        Occluders are the static obstacles and the other cars; the line of sight runs from
+        the sensor to the agent's centre. The test is geometric for every scenario.
+        """
+        pc = self.config.perception
+        ego = state.ego
+        c, s = np.cos(ego[:, Ego.YAW]), np.sin(ego[:, Ego.YAW])
+        sensor = ego[:, [Ego.X, Ego.Y]] + pc.sensor_offset_m * np.stack([c, s], axis=1)
+        pos = state.exo[..., [Exo.X, Exo.Y]]  # [B, N, 2]
+        rel = pos - sensor[:, None, :]
+        ahead = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None] > 0.0
+        near = np.hypot(rel[..., 0], rel[..., 1]) <= pc.range_m
+        present = state.exo[..., Exo.PRESENT] > 0.5
+        # Occluders: obstacles [B, M] and exo cars [B, N] (never the target itself).
+        blocked_obs = (
+            segments_hit_boxes(sensor[:, None, None, :], pos[:, :, None, :], state.obstacles[:, None])
+            & state.obstacle_present[:, None, :]
+        ).any(-1)
+        n = pos.shape[1]
+        is_car = present & (state.exo[..., Exo.KIND] == AgentKind.CAR)
+        cars = _exo_boxes(state.exo)
+        blocked_car = (
+            segments_hit_boxes(sensor[:, None, None, :], pos[:, :, None, :], cars[:, None])
+            & is_car[:, None, :]
+            & ~np.eye(n, dtype=bool)[None]
+        ).any(-1)
+        visible = present & ahead & near & ~blocked_obs & ~blocked_car
+        return Observation(visible=visible, exo_pos=np.where(visible[..., None], pos, 0.0))
+
+
+@cache
+def _max_roads_and_route() -> tuple[int, int]:
+    lays = [layout(name) for name in FAMILIES]
+    return max(len(lay.roads) for lay in lays), max(len(lay.route) for lay in lays)
+
+
+def _exo_boxes(exo: np.ndarray) -> np.ndarray:
+    """Boxes ``[..., len(Box)]`` of exo states ``[..., len(Exo)]``."""
+    return exo[..., [Exo.X, Exo.Y, Exo.YAW, Exo.LENGTH, Exo.WIDTH]]
