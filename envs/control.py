@@ -77,31 +77,43 @@ class ReactiveAgent:
     def act(
         self, state: WorldState, obs: Observation, prev_pos: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """``(acc [B] int, steer [B] rad)`` from the route and the visible pedestrians.
+        """``(acc [B] int, steer [B] rad)`` for the scenes of ``state``."""
+        return self.act_arrays(state.ego, state.route, obs.exo_pos, obs.visible, prev_pos)
+
+    def act_arrays(
+        self,
+        ego: np.ndarray,
+        route: np.ndarray,
+        exo_pos: np.ndarray,
+        visible: np.ndarray,
+        prev_pos: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(acc [B] int, steer [B] rad)`` from observations only.
 
         Args:
+            ego: ``[B, len(Ego)]``; route ``[B, P, 2]``; exo_pos ``[B, N, 2]``;
+                visible ``[B, N]``.
             prev_pos: ``[B, N, 2]`` observed positions one decision ago (NaN if unseen),
                 to estimate the pedestrians' lateral velocity.
         """
         cfg, ego_cfg = self.config, self.sim.config.ego
-        ego = state.ego
-        steer = pure_pursuit(ego, state.route, ego_cfg)
+        steer = pure_pursuit(ego, route, ego_cfg)
         yaw = ego[:, Ego.YAW]
         c, s = np.cos(yaw), np.sin(yaw)
-        rel = obs.exo_pos - ego[:, None, [Ego.X, Ego.Y]]
+        rel = exo_pos - ego[:, None, [Ego.X, Ego.Y]]
         fwd = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None]
         lat = -rel[..., 0] * s[:, None] + rel[..., 1] * c[:, None]
         v = ego[:, Ego.SPEED]
         in_way = np.abs(lat) < cfg.corridor_half_width_m
         if prev_pos is not None:
             dt = self.sim.config.timing.decision_dt_s
-            vel = (obs.exo_pos - prev_pos) / dt
+            vel = (exo_pos - prev_pos) / dt
             v_lat = -vel[..., 0] * s[:, None] + vel[..., 1] * c[:, None]
             towards = -np.sign(lat) * v_lat  # > 0 when closing in on the ego's line
             t_reach = (fwd - 0.5 * ego_cfg.length_m) / np.maximum(v[:, None], 1.0)
             closing = np.nan_to_num(towards) > 0.2
             in_way |= closing & (np.abs(lat) - cfg.corridor_half_width_m < towards * t_reach)
-        danger = obs.visible & in_way & (fwd > 0.0)
+        danger = visible & in_way & (fwd > 0.0)
         gap = np.where(danger, fwd - 0.5 * ego_cfg.length_m, np.inf).min(axis=1)
         stop = v**2 / (2.0 * cfg.brake_mps2) + v * self.sim.config.timing.decision_dt_s
         acc = np.where(
@@ -150,7 +162,9 @@ class OracleAgent:
             if roll.done.all():
                 break
             a = self._first if t == 0 else self._cont
-            res = sim.step(roll, a, pure_pursuit(roll.ego, roll.route, sim.config.ego), validate=False)
+            res = sim.step(
+                roll, a, pure_pursuit(roll.ego, roll.route, sim.config.ego), validate=False
+            )
             crash |= res.events["crash"] | res.events["off_road"]
             near |= res.events["near_miss"]
             roll = res.state

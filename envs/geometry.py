@@ -95,16 +95,18 @@ def segments_hit_boxes(p0: np.ndarray, p1: np.ndarray, boxes: np.ndarray) -> np.
         safe = np.where(parallel, 1.0, delta)
         t1 = (-half - start) / safe
         t2 = (half - start) / safe
-        lo = np.where(parallel, np.where(np.abs(start) <= half, -np.inf, np.inf), np.minimum(t1, t2))
-        hi = np.where(parallel, np.where(np.abs(start) <= half, np.inf, -np.inf), np.maximum(t1, t2))
+        lo = np.where(
+            parallel, np.where(np.abs(start) <= half, -np.inf, np.inf), np.minimum(t1, t2)
+        )
+        hi = np.where(
+            parallel, np.where(np.abs(start) <= half, np.inf, -np.inf), np.maximum(t1, t2)
+        )
         t_lo = np.maximum(t_lo, lo)
         t_hi = np.minimum(t_hi, hi)
     return t_lo <= t_hi
 
 
-def grown_boxes(
-    boxes: np.ndarray, front_m: float, back_m: float, side_m: float
-) -> np.ndarray:
+def grown_boxes(boxes: np.ndarray, front_m: float, back_m: float, side_m: float) -> np.ndarray:
     """``boxes`` grown by ``front_m`` ahead, ``back_m`` behind and ``side_m`` on each side."""
     out = boxes.copy()
     shift = 0.5 * (front_m - back_m)
@@ -120,7 +122,9 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def boxes_overlap_pruned(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+def boxes_overlap_pruned(
+    a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None
+) -> np.ndarray:
     """:func:`boxes_overlap` that runs the separating-axis test only on nearby pairs.
 
     Boxes whose circumscribed circles are apart cannot overlap; in a typical decision almost

@@ -50,8 +50,10 @@ def bicycle_substeps(
     t_sat = np.maximum(t_sat, 0.0)
     t = k[None, :] * dt_s
     t_ramp = np.minimum(t, t_sat)
-    dist = v0 * t_ramp + 0.5 * a * t_ramp**2 + np.maximum(t - t_sat, 0.0) * np.where(
-        np.isfinite(t_sat), v_lim, 0.0
+    dist = (
+        v0 * t_ramp
+        + 0.5 * a * t_ramp**2
+        + np.maximum(t - t_sat, 0.0) * np.where(np.isfinite(t_sat), v_lim, 0.0)
     )
     speed = np.clip(v0 + a * t, 0.0, cfg.max_speed_mps)
     dist_prev = np.concatenate([np.zeros((b, 1)), dist[:, :-1]], axis=1)
@@ -108,7 +110,9 @@ def exo_substeps(
     crossing = (phase == Phase.CROSS)[..., None] | (pre[..., None] & (n_cross > 0))
     walked = np.where(
         crossing,
-        np.minimum(exo[..., Exo.CROSS_SPEED, None] * dt_s * n_cross, exo[..., Exo.CROSS_LEFT, None]),
+        np.minimum(
+            exo[..., Exo.CROSS_SPEED, None] * dt_s * n_cross, exo[..., Exo.CROSS_LEFT, None]
+        ),
         0.0,
     )
     out = np.repeat(exo[..., None, :], substeps, axis=-2)

@@ -83,9 +83,7 @@ class IntentionRenderer:
         cy, sy = np.cos(yaw), np.sin(yaw)
         # forward f = (p - e) . (c, s); left l = (p - e) . (-s, c);
         # col = centre - l k, row = ego_row - f k.
-        a = np.array(
-            [[sy * k, -cy * k, 0.0], [-cy * k, -sy * k, 0.0]]
-        )
+        a = np.array([[sy * k, -cy * k, 0.0], [-cy * k, -sy * k, 0.0]])
         a[:, 2] = np.array([c.size_px / 2.0, float(c.ego_row_px)]) - a[:, :2] @ np.array([x, y])
         return a
 
@@ -135,9 +133,13 @@ class IntentionRenderer:
         img[..., 1] = exo
         ego = np.zeros(size, np.uint8)
         if ego_past is not None and len(ego_past) > 1:
-            cv2.polylines(ego, [self._to_px(a, ego_past)], False, EGO_PAST_VALUE, c.path_thickness_px)
+            cv2.polylines(
+                ego, [self._to_px(a, ego_past)], False, EGO_PAST_VALUE, c.path_thickness_px
+            )
         if ego_plan is not None and len(ego_plan) > 1:
-            cv2.polylines(ego, [self._to_px(a, ego_plan)], False, EGO_PLAN_VALUE, c.path_thickness_px)
+            cv2.polylines(
+                ego, [self._to_px(a, ego_plan)], False, EGO_PLAN_VALUE, c.path_thickness_px
+            )
         box = np.array([[ego_pose[0], ego_pose[1], ego_pose[2], ego_size[0], ego_size[1]]])
         cv2.fillPoly(ego, [self._to_px(a, box_corners(box)[0])], EGO_BOX_VALUE)
         img[..., 2] = ego

@@ -120,38 +120,76 @@ FAMILIES: dict[str, ScenarioFamily] = {
     for f in (
         ScenarioFamily("S1", "pedestrian crosses the ego lane from the left", 120.0, 70.0, -6.0),
         ScenarioFamily(
-            "S2", "as S1 on a longer, narrower street", 158.0, 70.0, -5.5,
-            road_left_m=5.0, road_right_m=5.0,
+            "S2",
+            "as S1 on a longer, narrower street",
+            158.0,
+            70.0,
+            -5.5,
+            road_left_m=5.0,
+            road_right_m=5.0,
         ),
         ScenarioFamily(
-            "S3", "as S1, hidden by a parked car on the left until the line of sight clears",
-            120.0, 67.0, -6.0, parked=((64.0, -4.0),),
+            "S3",
+            "as S1, hidden by a parked car on the left until the line of sight clears",
+            120.0,
+            67.0,
+            -6.0,
+            parked=((64.0, -4.0),),
         ),
         ScenarioFamily("S4", "pedestrian crosses from the right", 120.0, 70.0, 6.0),
         ScenarioFamily(
-            "S5", "as S4 on another, narrower street", 120.0, 70.0, 6.0,
-            road_left_m=4.75, road_right_m=4.75,
+            "S5",
+            "as S4 on another, narrower street",
+            120.0,
+            70.0,
+            6.0,
+            road_left_m=4.75,
+            road_right_m=4.75,
         ),
         ScenarioFamily(
-            "S6", "pedestrian walks towards the ego on the sidewalk, then crosses from the right",
-            118.0, 70.0, 4.0, road_right_m=3.5, ped_walks_towards_ego=True,
+            "S6",
+            "pedestrian walks towards the ego on the sidewalk, then crosses from the right",
+            118.0,
+            70.0,
+            4.0,
+            road_right_m=3.5,
+            ped_walks_towards_ego=True,
         ),
         ScenarioFamily(
-            "S7", "as S4, hidden by a parked car on the right", 120.0, 70.0, 6.0,
+            "S7",
+            "as S4, hidden by a parked car on the right",
+            120.0,
+            70.0,
+            6.0,
             parked=((64.0, 4.0),),
         ),
         ScenarioFamily(
-            "S8", "as S4 from the curb, behind a car parked on the curb", 120.0, 70.0, 7.2,
+            "S8",
+            "as S4 from the curb, behind a car parked on the curb",
+            120.0,
+            70.0,
+            7.2,
             parked=((64.0, 6.8),),
         ),
         ScenarioFamily(
-            "S9", "right turn at an intersection; the pedestrian crosses the new road",
-            12.0, 12.0 + 0.5 * math.pi * 6.0 + 17.0, 4.25, turn_radius_m=6.0, after_turn_m=30.0,
-            road_right_m=3.5, building_at_corner=True,
+            "S9",
+            "right turn at an intersection; the pedestrian crosses the new road",
+            12.0,
+            12.0 + 0.5 * math.pi * 6.0 + 17.0,
+            4.25,
+            turn_radius_m=6.0,
+            after_turn_m=30.0,
+            road_right_m=3.5,
+            building_at_corner=True,
         ),
         ScenarioFamily(
-            "S1C", "S1 with an incoming car at 9 m/s in the opposite lane", 120.0, 70.0, -6.0,
-            oncoming_speed_mps=9.0, in_benchmark=False,
+            "S1C",
+            "S1 with an incoming car at 9 m/s in the opposite lane",
+            120.0,
+            70.0,
+            -6.0,
+            oncoming_speed_mps=9.0,
+            in_benchmark=False,
         ),
     )
 }
@@ -236,7 +274,7 @@ def scenes(
     for name in names:
         n = get_family(name).split_size(split)
         idx = np.arange(n) if limit is None or limit >= n else np.linspace(0, n - 1, limit)
-        out.extend(scene(name, split, int(round(i))) for i in idx)
+        out.extend(scene(name, split, round(float(i))) for i in idx)
     return out
 
 
@@ -287,7 +325,7 @@ def _rect(x0: float, x1: float, y0: float, y1: float) -> list[float]:
 
 
 def _route(fam: ScenarioFamily) -> tuple[np.ndarray, np.ndarray]:
-    n = int(round(fam.route_length_m / ROUTE_SPACING_M)) + 1
+    n = round(fam.route_length_m / ROUTE_SPACING_M) + 1
     s = np.linspace(0.0, fam.route_length_m, n)
     if fam.turn_radius_m is None:
         return np.stack([s, np.zeros_like(s)], axis=1), np.zeros_like(s)
@@ -330,7 +368,10 @@ def layout(name: str) -> Layout:
         # First road (along +x) up to the far edge of the new road, and the new road
         # (along -y): their union holds the turn. The ego's right is -y on the first road
         # and -x on the new one, so the corner's inside is at (xc - right, -right).
-        rects += [_rect(-margin, xc + left, -right, left), _rect(xc - right, xc + left, y_end, left)]
+        rects += [
+            _rect(-margin, xc + left, -right, left),
+            _rect(xc - right, xc + left, y_end, left),
+        ]
         kinds += [SurfaceKind.ROAD] * 2
         rects += [
             _rect(-margin, xc + left + sw, left, left + sw),  # far side of the first road

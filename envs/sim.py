@@ -91,7 +91,8 @@ def validate_action(acc: np.ndarray, steer: np.ndarray, batch: int, max_steer: f
         raise InvalidActionError(f"steer must be finite, got {steer.tolist()}")
     if (np.abs(steer) > max_steer + 1e-6).any():
         raise InvalidActionError(
-            f"steer out of range: {steer.tolist()} rad; allowed: [-{max_steer:.4f}, {max_steer:.4f}]"
+            f"steer out of range: {steer.tolist()} rad; "
+            f"allowed: [-{max_steer:.4f}, {max_steer:.4f}]"
         )
 
 
@@ -245,13 +246,18 @@ class Simulator:
         ev = cfg.events
         grown = grown_boxes(ebox, ev.near_miss_front_m, ev.near_miss_back_m, ev.near_miss_side_m)
         near_k = boxes_overlap_pruned(grown[:, :, None, :], xbox, present).any(-1)
-        on_road = points_in_boxes(
-            ego_k[:, :, None, [Ego.X, Ego.Y]], state.roads[:, None]
-        ) & state.road_present[:, None, :]
+        on_road = (
+            points_in_boxes(ego_k[:, :, None, [Ego.X, Ego.Y]], state.roads[:, None])
+            & state.road_present[:, None, :]
+        )
         off_k = ~on_road.any(-1)
-        goal_k = np.hypot(
-            ego_k[..., Ego.X] - state.goal[:, None, 0], ego_k[..., Ego.Y] - state.goal[:, None, 1]
-        ) <= ev.goal_radius_m
+        goal_k = (
+            np.hypot(
+                ego_k[..., Ego.X] - state.goal[:, None, 0],
+                ego_k[..., Ego.Y] - state.goal[:, None, 1],
+            )
+            <= ev.goal_radius_m
+        )
         term_k = crash_k | off_k | goal_k
         any_term = term_k.any(axis=1)
         last = np.where(any_term, term_k.argmax(axis=1), ns - 1)  # last substep that runs
@@ -313,7 +319,9 @@ class Simulator:
         present = state.exo[..., Exo.PRESENT] > 0.5
         # Occluders: obstacles [B, M] and exo cars [B, N] (never the target itself).
         blocked_obs = (
-            segments_hit_boxes(sensor[:, None, None, :], pos[:, :, None, :], state.obstacles[:, None])
+            segments_hit_boxes(
+                sensor[:, None, None, :], pos[:, :, None, :], state.obstacles[:, None]
+            )
             & state.obstacle_present[:, None, :]
         ).any(-1)
         n = pos.shape[1]

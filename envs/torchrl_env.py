@@ -113,8 +113,10 @@ class CTS2Env(EnvBase):
         )
         self.reward_spec = Unbounded(shape=(*bs, 1), dtype=f32)
         self.done_spec = Composite(
-            {k: Categorical(2, shape=(*bs, 1), dtype=torch.bool) for k in
-             ("done", "terminated", "truncated")},
+            {
+                k: Categorical(2, shape=(*bs, 1), dtype=torch.bool)
+                for k in ("done", "terminated", "truncated")
+            },
             shape=bs,
         )
 
@@ -132,20 +134,18 @@ class CTS2Env(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = np.ones(self._b, bool)
-        if tensordict is not None and "_reset" in tensordict.keys() and self._world is not None:
+        if tensordict is not None and "_reset" in tensordict and self._world is not None:
             mask = tensordict["_reset"].reshape(self._b).cpu().numpy().astype(bool)
         chosen = None
-        if tensordict is not None and "scene_index" in tensordict.keys():
+        if tensordict is not None and "scene_index" in tensordict:
             chosen = tensordict["scene_index"].reshape(self._b).cpu().numpy()
             if ((chosen < 0) | (chosen >= len(self.scene_pool))).any():
-                raise ValueError(
-                    f"scene_index out of range: allowed 0..{len(self.scene_pool) - 1}"
-                )
+                raise ValueError(f"scene_index out of range: allowed 0..{len(self.scene_pool) - 1}")
         slots = np.flatnonzero(mask)
         idx = chosen[slots] if chosen is not None else self._next_scenes(len(slots))
         fresh = self.sim.reset([self.scene_pool[int(i)] for i in idx])
         if self._world is None or mask.all():
-            self._world = fresh if mask.all() else fresh  # first reset resets every slot
+            self._world = fresh  # the first reset resets every slot
         else:
             w = self._world
             for name in w.__dataclass_fields__:
@@ -168,7 +168,9 @@ class CTS2Env(EnvBase):
             acc_t = tensordict["acc"]
             steer_t = tensordict["steer"]
         except KeyError as e:
-            raise InvalidActionError(f"missing action key {e}; expected 'acc' and 'steer'") from None
+            raise InvalidActionError(
+                f"missing action key {e}; expected 'acc' and 'steer'"
+            ) from None
         if acc_t.is_floating_point():
             raise InvalidActionError(
                 f"acc must be an integer action index, got dtype {acc_t.dtype}; allowed: "
@@ -187,10 +189,12 @@ class CTS2Env(EnvBase):
         self._world = res.state
         obs = self.sim.observe(self._world)
         self._push_history(obs, np.arange(self._b))
-        out = self._pack(obs, res.components, res.events, res.reward, res.terminated, res.truncated)
+        # The next decision's "previous" reward and action are the ones of this step.
         self._prev_reward = res.reward
         self._prev_acc = acc.astype(np.int64)
-        return out
+        return self._pack(
+            obs, res.components, res.events, res.reward, res.terminated, res.truncated
+        )
 
     # -- helpers -----------------------------------------------------------------------
     @property
@@ -222,7 +226,8 @@ class CTS2Env(EnvBase):
         bs = self.batch_size
 
         def t(x: np.ndarray, dtype: torch.dtype, tail: tuple[int, ...] = ()) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(x)).to(dtype).reshape((*bs, *tail))
+            # Copy: the env mutates its arrays in place, earlier tensordicts must not change.
+            return torch.tensor(np.asarray(x)).to(dtype).reshape((*bs, *tail))
 
         f32 = torch.float32
         n, h = self.config.max_exo, self.config.perception.history_len
@@ -246,8 +251,11 @@ class CTS2Env(EnvBase):
         }
         if reward is None:
             done = np.zeros(self._b, bool)
-            data.update(done=t(done, torch.bool, (1,)), terminated=t(done, torch.bool, (1,)),
-                        truncated=t(done, torch.bool, (1,)))
+            data.update(
+                done=t(done, torch.bool, (1,)),
+                terminated=t(done, torch.bool, (1,)),
+                truncated=t(done, torch.bool, (1,)),
+            )
         else:
             assert terminated is not None and truncated is not None
             data.update(

@@ -1,0 +1,1000 @@
+"""IS-DESPOT*: the generic belief-tree search of HyPlan (paper Sec. III-B, III-C; Alg. 2, 4).
+
+A DESPOT (Somani et al. 2013; Ye et al. 2017) is a sparse belief tree over K sampled
+scenarios. Each *trial* descends from the root: at a belief node it takes the action with
+the highest Q upper bound and then the observation child with the highest weighted excess
+uncertainty (WEU, :func:`weu`); it stops at the depth cap D, when the WEU of the reached
+node is not positive, or when the node's bound gap has closed; then the lower and upper
+bounds are backed up to the root. Trials repeat until a trial cap, a wall-clock budget, a
+target root gap, or until a trial can change nothing more. The chosen action is the argmax
+of the root's Q lower bounds; the planner policy pi (the PPO ratio's denominator in the
+paper, Sec. III-B) is a tempered softmax of the same Q lower bounds.
+
+IS-DESPOT (Luo et al. 2018): scenarios carry importance weights; every transition
+multiplies a scenario's weight by the model's p/q factor, and the children of one
+(node, action) are renormalised to the parent's weight (:func:`propagate_weights`).
+
+IS-DESPOT* (HyPlan): the search takes both bounds from callbacks that see all new nodes
+of an expansion at once (one network batch). In deployment the caller passes the
+confidence-blended lower bound L(b) = (1 - phi_b) L_tr(b) + phi_b U(b)
+(:func:`vertical_pruning_lower`), so a confident node has a small gap and the trial ends
+there (vertical pruning); in training it passes L_tr. Regularisation lambda (R-DESPOT) with
+blocking of nodes that cannot beat their default value is supported (:func:`is_blocked`).
+
+Value scale. All node values stored here are *local*: the average, over the node's
+scenario weight, of the discounted return from the node's depth on, as a bound callback
+returns it. DESPOT's papers and C++ code store *global* values, multiplied by the node's
+weight fraction w(b)/w(root) and by gamma**depth; the conversion is applied where DESPOT's
+rules need it (WEU, the lambda penalty), so the search is the same algorithm.
+
+Storage. The tree is a set of preallocated numpy arrays (node = row, no node objects):
+parent, action, observation key, depth, weight, bounds, counts, flags, per-(node, action)
+Q arrays ``[N, A]``; the scenarios of a node are a contiguous slice of a scenario buffer
+(states, weights, root scenario ids). The children of one expansion are contiguous rows,
+sorted by (action, observation key). Arrays double when full.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from planners.model import BoundFn, BoundQuery, DespotModel, StepBatch
+
+__all__ = [
+    "DespotConfig",
+    "SearchResult",
+    "SearchStats",
+    "StopReason",
+    "TreeArrays",
+    "is_blocked",
+    "planner_policy",
+    "propagate_weights",
+    "search",
+    "vertical_pruning_lower",
+    "weu",
+]
+
+# U < L by less than this (relative) is floating-point noise of the backup, not a bound error.
+_CLIP_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class DespotConfig:
+    """Parameters of one IS-DESPOT* search (defaults: the HyPlan reference, REFERENCE.md §3).
+
+    Attributes:
+        num_scenarios: K, scenarios sampled from the root belief.
+        max_depth: D, depth cap of the tree (nodes at depth D are never expanded).
+        xi: WEU rate in (0, 1]: a trial stops where the node's gap is below xi times its
+            share of the root gap.
+        regularization: lambda >= 0, R-DESPOT's penalty per policy-tree node, in global
+            (root-weighted, discounted) value units; 0 switches regularisation off.
+        discount: gamma in (0, 1], per decision step (0.25 s).
+        time_budget_s: wall-clock budget of one search [s] (``time.perf_counter``).
+        max_trials: trial cap (``None`` = unlimited; set it with a large budget for
+            deterministic runs).
+        target_gap: stop once the root's U - L is at most this (value units).
+        prune_gap: epsilon of vertical pruning: a trial ends at a node with U - L <= epsilon.
+        pi_temperature: temperature of the softmax over root Q lower bounds that forms pi.
+        pi_floor: floor mixed into pi so that every entry is strictly positive.
+        normalize_importance: renormalise the children of each (node, action) to the
+            parent's weight after the p/q factors (self-normalised IS-DESPOT).
+        max_nodes: initial node capacity of the tree (doubled when full).
+    """
+
+    num_scenarios: int = 500
+    max_depth: int = 20
+    xi: float = 0.95
+    regularization: float = 0.0
+    discount: float = 0.98
+    time_budget_s: float = 0.25
+    max_trials: int | None = None
+    target_gap: float = 1e-6
+    prune_gap: float = 1e-9
+    pi_temperature: float = 0.1
+    pi_floor: float = 1e-6
+    normalize_importance: bool = True
+    max_nodes: int = 1024
+
+    def __post_init__(self) -> None:
+        checks = {
+            "num_scenarios >= 1": self.num_scenarios >= 1,
+            "max_depth >= 1": self.max_depth >= 1,
+            "0 < xi <= 1": 0.0 < self.xi <= 1.0,
+            "regularization >= 0": self.regularization >= 0.0,
+            "0 < discount <= 1": 0.0 < self.discount <= 1.0,
+            "time_budget_s >= 0": self.time_budget_s >= 0.0,
+            "max_trials is None or >= 1": self.max_trials is None or self.max_trials >= 1,
+            "target_gap >= 0": self.target_gap >= 0.0,
+            "prune_gap >= 0": self.prune_gap >= 0.0,
+            "pi_temperature > 0": self.pi_temperature > 0.0,
+            "pi_floor >= 0": self.pi_floor >= 0.0,
+            "max_nodes >= 1": self.max_nodes >= 1,
+        }
+        failed = [name for name, ok in checks.items() if not ok]
+        if failed:
+            raise ValueError(f"invalid DespotConfig: {', '.join(failed)}")
+
+
+class StopReason(StrEnum):
+    """Why the search stopped (the first condition met after a trial)."""
+
+    TARGET_GAP = "target_gap"
+    MAX_TRIALS = "max_trials"
+    TIME_BUDGET = "time_budget"
+    # The last trial expanded and blocked nothing, so every further trial would repeat it.
+    STALLED = "stalled"
+
+
+@dataclass(frozen=True)
+class TreeArrays:
+    """The belief tree of one search, trimmed to its n used nodes (row 0 = root).
+
+    Values are local (see the module docstring). Children of an expanded node are the
+    contiguous rows ``child_start[b]:child_end[b]``, sorted by (action, observation key).
+
+    Attributes:
+        parent: ``[n]`` int64 parent row (-1 for the root).
+        action: ``[n]`` int64 action from the parent (-1 for the root).
+        obs_key: ``[n]`` int64 observation key from the parent (-1 for the root).
+        depth: ``[n]`` int64 depth (root = 0).
+        weight: ``[n]`` float total scenario weight (root = 1).
+        num_scenarios: ``[n]`` int64 scenarios that reach the node.
+        lower: ``[n]`` float backed-up lower bound L(b).
+        upper: ``[n]`` float backed-up upper bound U(b) (>= lower).
+        default_lower: ``[n]`` float lower bound given by the callback at creation (the
+            default value of R-DESPOT).
+        initial_upper: ``[n]`` float upper bound at creation (after repair and clipping).
+        visits: ``[n]`` int64 trials that passed through the node.
+        blocked: ``[n]`` bool, pruned by regularisation (bounds set to the default value).
+        expanded: ``[n]`` bool, the node has been expanded.
+        child_start: ``[n]`` int64 first child row (-1 if not expanded).
+        child_end: ``[n]`` int64 one past the last child row (-1 if not expanded).
+        q_lower: ``[n, A]`` float Q lower bounds (meaningful where ``expanded``).
+        q_upper: ``[n, A]`` float Q upper bounds.
+        q_reward: ``[n, A]`` float weighted mean immediate reward of each action.
+        q_num_children: ``[n, A]`` int64 observation children of each action node.
+    """
+
+    parent: np.ndarray
+    action: np.ndarray
+    obs_key: np.ndarray
+    depth: np.ndarray
+    weight: np.ndarray
+    num_scenarios: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    default_lower: np.ndarray
+    initial_upper: np.ndarray
+    visits: np.ndarray
+    blocked: np.ndarray
+    expanded: np.ndarray
+    child_start: np.ndarray
+    child_end: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    q_reward: np.ndarray
+    q_num_children: np.ndarray
+
+    @property
+    def num_nodes(self) -> int:
+        """Number n of belief nodes."""
+        return int(self.parent.shape[0])
+
+
+@dataclass(frozen=True)
+class SearchStats:
+    """Planning-effort statistics of one search (the paper's Table II) and diagnostics.
+
+    Attributes:
+        pt_ms: PT, wall time of the whole search [ms].
+        ptn: PTN, number of trials.
+        ptd: PTD, mean over trials of the depth of the node where the trial ended.
+        bnn: BNN, number of belief nodes in the tree (root included).
+        obf: OBF, observation branching factor: the number of non-root belief nodes divided
+            by the number of action nodes of expanded belief nodes (expansions x A), i.e.
+            the mean number of observation children per expanded action node; an action
+            node whose scenarios all terminate counts with 0 children, so OBF can be < 1.
+            0 when nothing was expanded.
+        nnet_ms: NNET, wall time spent inside the bound callbacks [ms].
+        num_expansions: belief nodes expanded.
+        num_bound_calls: calls of each bound callback (root included).
+        lower_fallbacks: nodes whose lower bound was non-finite (set to the model's
+            ``fallback_lower``).
+        upper_fallbacks: nodes whose upper bound was non-finite (set to their lower bound).
+        bound_clips: times U < L was found (at creation or after a backup) and U raised to L.
+        blocked_nodes: nodes blocked by regularisation.
+        capacity_growths: times the preallocated storage was doubled.
+        timed_out_in_trial: the budget ran out inside a trial (it was cut short).
+        stop_reason: why the search stopped.
+    """
+
+    pt_ms: float
+    ptn: int
+    ptd: float
+    bnn: int
+    obf: float
+    nnet_ms: float
+    num_expansions: int
+    num_bound_calls: int
+    lower_fallbacks: int
+    upper_fallbacks: int
+    bound_clips: int
+    blocked_nodes: int
+    capacity_growths: int
+    timed_out_in_trial: bool
+    stop_reason: StopReason
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Outcome of one IS-DESPOT* search.
+
+    Attributes:
+        action: chosen action, argmax of the root Q lower bounds (ties: lowest index).
+        pi: ``[A]`` planner policy, tempered softmax of the root Q lower bounds with a
+            floor; sums to 1, every entry > 0.
+        q_lower: ``[A]`` root Q lower bounds.
+        q_upper: ``[A]`` root Q upper bounds.
+        root_lower: L(root) after the search.
+        root_upper: U(root) after the search.
+        path_nodes: ``[P]`` int64 rows of the greedy path: from the root, the argmax-Q-lower
+            action and then its heaviest observation child, down to an unexpanded node.
+        path_actions: int64 action taken at each node of the path (``path_actions[0] ==
+            action``); ``P - 1`` entries, or ``P`` when the last action ends every scenario.
+        tree: the tree arrays, trimmed to the used nodes.
+        stats: planning statistics and diagnostics.
+    """
+
+    action: int
+    pi: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    root_lower: float
+    root_upper: float
+    path_nodes: np.ndarray
+    path_actions: np.ndarray
+    tree: TreeArrays
+    stats: SearchStats
+
+
+# --------------------------------------------------------------------------- pure functions
+
+
+def weu(
+    gap: np.ndarray,
+    weight: np.ndarray,
+    depth: np.ndarray,
+    root_gap: float,
+    root_weight: float,
+    xi: float,
+    discount: float,
+) -> np.ndarray:
+    """Weighted excess uncertainty of belief nodes (DESPOT, Ye et al. 2017, Sec. 5.2).
+
+    DESPOT defines WEU(b) = eps(b) - xi * w(b)/w(root) * eps(root), with eps the gap of
+    *global* bounds (multiplied by w(b)/w(root) and gamma**depth). In the local values of
+    this module that is ``w/w_root * (gamma**depth * gap - xi * root_gap)``.
+
+    Args:
+        gap: ``[m]`` local bound gaps U(b) - L(b).
+        weight: ``[m]`` scenario weights w(b).
+        depth: ``[m]`` depths of the nodes.
+        root_gap: U(root) - L(root).
+        root_weight: w(root).
+        xi: WEU rate.
+        discount: gamma.
+
+    Returns:
+        ``[m]`` WEU values in global value units; a trial continues only into a positive one.
+    """
+    frac = np.asarray(weight, dtype=np.float64) / root_weight
+    scaled_gap = np.power(discount, np.asarray(depth, dtype=np.float64)) * gap
+    return frac * (scaled_gap - xi * root_gap)
+
+
+def is_blocked(
+    util_upper: np.ndarray,
+    default_lower: np.ndarray,
+    penalty: np.ndarray,
+    count: int | np.ndarray = 1,
+) -> np.ndarray:
+    """R-DESPOT blocking test: True where expanding further cannot beat the default value.
+
+    A policy subtree that improves on the default policy at b contains at least ``count``
+    policy nodes, each costing lambda (the node's local ``penalty`` = lambda / (w(b)/w(root)
+    * gamma**depth)). If even the unregularised upper bound minus that cost does not exceed
+    the default (lower) value, b is blocked: its value is its default value.
+
+    Args:
+        util_upper: ``[m]`` unregularised local upper bounds.
+        default_lower: ``[m]`` default (initial lower bound) values.
+        penalty: ``[m]`` local lambda penalties per policy node.
+        count: policy nodes an improvement needs (>= 1).
+    """
+    return np.asarray(util_upper) - np.asarray(count) * np.asarray(penalty) <= np.asarray(
+        default_lower
+    )
+
+
+def propagate_weights(
+    weights: np.ndarray, importance: np.ndarray, normalize: bool = True
+) -> np.ndarray:
+    """IS-DESPOT weight update of one expansion.
+
+    Every scenario's weight is multiplied by its transition's p/q factor; with
+    ``normalize`` the weights of each action are rescaled to sum to the parent's weight
+    (self-normalised importance sampling: the children of one (node, action) together
+    weigh as much as the node). An action whose factors are all 0 keeps weight 0.
+
+    Args:
+        weights: ``[n]`` scenario weights at the parent (sum = w(parent)).
+        importance: ``[A, n]`` p/q factors of each scenario under each action.
+        normalize: renormalise per action.
+
+    Returns:
+        ``[A, n]`` weights after the transition.
+    """
+    raw = weights[None, :] * importance
+    if not normalize:
+        return raw
+    sums = raw.sum(axis=1, keepdims=True)
+    scale = np.divide(weights.sum(), sums, out=np.zeros_like(sums), where=sums > 0)
+    return raw * scale
+
+
+def planner_policy(q_lower: np.ndarray, temperature: float, floor: float = 1e-6) -> np.ndarray:
+    """Planner policy pi over the A actions: softmax(Q_L / temperature), floored.
+
+    The floor keeps every entry strictly positive, since pi is the denominator of the
+    planner-ratio PPO loss (paper Sec. III-B).
+
+    Args:
+        q_lower: ``[A]`` root Q lower bounds (finite).
+        temperature: softmax temperature > 0 (0.1 in the reference).
+        floor: probability mass added to every action before renormalising.
+
+    Returns:
+        ``[A]`` probabilities summing to 1, each > 0 (for floor > 0).
+    """
+    logits = np.asarray(q_lower, dtype=np.float64) / temperature
+    logits = logits - logits.max()
+    p = np.exp(logits)
+    p /= p.sum()
+    p = (p + floor) / (1.0 + floor * p.shape[0])
+    return p
+
+
+def vertical_pruning_lower(
+    lower_tr: np.ndarray, upper: np.ndarray, confidence: np.ndarray
+) -> np.ndarray:
+    """Confidence-blended lower bound of HyPlan's deployment (paper Sec. III-C).
+
+    L(b) = (1 - phi_b) L_tr(b) + phi_b U(b), phi clipped to [0, 1]: a confident learner
+    shrinks the bound gap, so trials end early at familiar nodes.
+
+    Args:
+        lower_tr: ``[m]`` training lower bounds L_tr.
+        upper: ``[m]`` upper bounds U (calibrated NavPPO mean).
+        confidence: ``[m]`` confidences phi.
+    """
+    phi = np.clip(confidence, 0.0, 1.0)
+    return (1.0 - phi) * lower_tr + phi * upper
+
+
+# --------------------------------------------------------------------------- the tree
+
+
+# Node arrays: name -> (dtype, fill value). Per-action arrays are listed separately.
+_NODE_FIELDS: dict[str, tuple[type, float]] = {
+    "parent": (np.int64, -1),
+    "action": (np.int64, -1),
+    "obs_key": (np.int64, -1),
+    "depth": (np.int64, 0),
+    "weight": (np.float64, 0.0),
+    "lower": (np.float64, 0.0),
+    "upper": (np.float64, 0.0),
+    "util_upper": (np.float64, 0.0),
+    "default_lower": (np.float64, 0.0),
+    "initial_upper": (np.float64, 0.0),
+    "penalty": (np.float64, 0.0),
+    "visits": (np.int64, 0),
+    "blocked": (np.bool_, False),
+    "expanded": (np.bool_, False),
+    "scen_start": (np.int64, 0),
+    "scen_len": (np.int64, 0),
+    "child_start": (np.int64, -1),
+    "child_end": (np.int64, -1),
+}
+_ACTION_FIELDS: dict[str, tuple[type, float]] = {
+    "q_lower": (np.float64, 0.0),
+    "q_upper": (np.float64, 0.0),
+    "q_reward": (np.float64, 0.0),
+    "q_cstart": (np.int64, 0),
+    "q_cend": (np.int64, 0),
+}
+
+
+class _Tree:
+    """Preallocated storage: node arrays, per-(node, action) arrays, scenario buffer."""
+
+    def __init__(
+        self, capacity: int, num_actions: int, root_states: np.ndarray, entry_capacity: int
+    ) -> None:
+        self.num_actions = num_actions
+        self.size = 0
+        self.growths = 0
+        self.arrays: dict[str, np.ndarray] = {}
+        for name, (dtype, fill) in _NODE_FIELDS.items():
+            self.arrays[name] = np.full(capacity, fill, dtype=dtype)
+        for name, (dtype, fill) in _ACTION_FIELDS.items():
+            self.arrays[name] = np.full((capacity, num_actions), fill, dtype=dtype)
+        self._bind()
+        # Scenario buffer: a node's scenarios are the rows scen_start:scen_start+scen_len.
+        self.entries = 0
+        self.state_buf = np.empty((entry_capacity, *root_states.shape[1:]), root_states.dtype)
+        self.weight_buf = np.empty(entry_capacity, dtype=np.float64)
+        self.sid_buf = np.empty(entry_capacity, dtype=np.int64)
+
+    def _bind(self) -> None:
+        # Attributes, not dict look-ups, in the hot path.
+        for name, arr in self.arrays.items():
+            setattr(self, name, arr)
+
+    @property
+    def capacity(self) -> int:
+        return int(self.arrays["parent"].shape[0])
+
+    def reserve(self, nodes: int, entries: int) -> None:
+        """Make room for ``nodes`` more nodes and ``entries`` more scenario rows."""
+        need = self.size + nodes
+        if need > self.capacity:
+            new_cap = self.capacity
+            while new_cap < need:
+                new_cap *= 2
+            for name, arr in self.arrays.items():
+                fields = _NODE_FIELDS if arr.ndim == 1 else _ACTION_FIELDS
+                dtype, fill = fields[name]
+                grown = np.full((new_cap, *arr.shape[1:]), fill, dtype=dtype)
+                grown[: self.size] = arr[: self.size]
+                self.arrays[name] = grown
+            self._bind()
+            self.growths += 1
+        need = self.entries + entries
+        if need > self.weight_buf.shape[0]:
+            new_cap = self.weight_buf.shape[0]
+            while new_cap < need:
+                new_cap *= 2
+            for name in ("state_buf", "weight_buf", "sid_buf"):
+                old = getattr(self, name)
+                grown = np.empty((new_cap, *old.shape[1:]), dtype=old.dtype)
+                grown[: self.entries] = old[: self.entries]
+                setattr(self, name, grown)
+            self.growths += 1
+
+    def trimmed(self) -> TreeArrays:
+        n = self.size
+        a = self.arrays
+        return TreeArrays(
+            parent=a["parent"][:n].copy(),
+            action=a["action"][:n].copy(),
+            obs_key=a["obs_key"][:n].copy(),
+            depth=a["depth"][:n].copy(),
+            weight=a["weight"][:n].copy(),
+            num_scenarios=a["scen_len"][:n].copy(),
+            lower=a["lower"][:n].copy(),
+            upper=a["upper"][:n].copy(),
+            default_lower=a["default_lower"][:n].copy(),
+            initial_upper=a["initial_upper"][:n].copy(),
+            visits=a["visits"][:n].copy(),
+            blocked=a["blocked"][:n].copy(),
+            expanded=a["expanded"][:n].copy(),
+            child_start=a["child_start"][:n].copy(),
+            child_end=a["child_end"][:n].copy(),
+            q_lower=a["q_lower"][:n].copy(),
+            q_upper=a["q_upper"][:n].copy(),
+            q_reward=a["q_reward"][:n].copy(),
+            q_num_children=(a["q_cend"][:n] - a["q_cstart"][:n]).copy(),
+        )
+
+    # Typed views bound by _bind (declared for readers and type checkers).
+    parent: np.ndarray
+    action: np.ndarray
+    obs_key: np.ndarray
+    depth: np.ndarray
+    weight: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    util_upper: np.ndarray
+    default_lower: np.ndarray
+    initial_upper: np.ndarray
+    penalty: np.ndarray
+    visits: np.ndarray
+    blocked: np.ndarray
+    expanded: np.ndarray
+    scen_start: np.ndarray
+    scen_len: np.ndarray
+    child_start: np.ndarray
+    child_end: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    q_reward: np.ndarray
+    q_cstart: np.ndarray
+    q_cend: np.ndarray
+
+
+def _read_only(arr: np.ndarray) -> np.ndarray:
+    view = arr.view()
+    view.flags.writeable = False
+    return view
+
+
+# --------------------------------------------------------------------------- the search
+
+
+class _Search:
+    """State of one search run; a private helper of :func:`search`."""
+
+    def __init__(
+        self,
+        model: DespotModel,
+        lower_bound: BoundFn,
+        upper_bound: BoundFn,
+        config: DespotConfig,
+        rng: np.random.Generator,
+        t_start: float,
+    ) -> None:
+        self.model = model
+        self.lower_fn = lower_bound
+        self.upper_fn = upper_bound
+        self.cfg = config
+        self.t_start = t_start
+        self.num_actions = int(model.num_actions)
+        if self.num_actions < 1:
+            raise ValueError(f"model.num_actions must be >= 1, got {self.num_actions}")
+        self.fallback_lower = float(model.fallback_lower)
+        if not np.isfinite(self.fallback_lower):
+            raise ValueError("model.fallback_lower must be finite")
+        self.lam = config.regularization
+        self.gamma = config.discount
+
+        batch = model.sample_scenarios(config.num_scenarios, rng)
+        states = np.asarray(batch.states)
+        weights = np.asarray(batch.weights, dtype=np.float64)
+        self._check_root(states, weights)
+        k = states.shape[0]
+        weights = weights / weights.sum()
+        # One random stream per scenario: the same numbers at a depth for every action.
+        num_random = int(model.num_random)
+        self.uniforms = rng.random((k, config.max_depth, num_random))
+
+        entry_cap = max(k * (1 + 4 * self.num_actions), 16)
+        self.tree = _Tree(config.max_nodes, self.num_actions, states, entry_cap)
+        t = self.tree
+        t.state_buf[:k] = states
+        t.weight_buf[:k] = weights
+        t.sid_buf[:k] = np.arange(k)
+        t.entries = k
+        t.size = 1
+        t.weight[0] = 1.0
+        t.scen_start[0] = 0
+        t.scen_len[0] = k
+        t.penalty[0] = self.lam
+
+        self.nnet_s = 0.0
+        self.bound_calls = 0
+        self.lower_fallbacks = 0
+        self.upper_fallbacks = 0
+        self.clips = 0
+        self.blocked_nodes = 0
+        self.expansions = 0
+        self.timed_out_in_trial = False
+        self._evaluate(first_row=0, num_nodes=1, first_entry=0, offsets=np.array([0, k]))
+
+    @staticmethod
+    def _check_root(states: np.ndarray, weights: np.ndarray) -> None:
+        if states.ndim == 0 or states.shape[0] == 0:
+            raise ValueError("the belief produced 0 scenarios; re-seed the belief")
+        if weights.shape != (states.shape[0],):
+            raise ValueError(
+                f"scenario weights have shape {weights.shape}, expected ({states.shape[0]},)"
+            )
+        if not np.all(np.isfinite(weights)) or np.any(weights < 0):
+            raise ValueError("scenario weights must be finite and non-negative")
+        if not weights.sum() > 0:
+            raise ValueError("all scenario weights are zero; re-seed the belief")
+
+    def over_budget(self) -> bool:
+        return time.perf_counter() - self.t_start >= self.cfg.time_budget_s
+
+    # ---------------------------------------------------------------- bounds
+
+    def _evaluate(
+        self, first_row: int, num_nodes: int, first_entry: int, offsets: np.ndarray
+    ) -> None:
+        """Call both bound callbacks once for nodes first_row..first_row+num_nodes-1."""
+        t = self.tree
+        rows = slice(first_row, first_row + num_nodes)
+        ents = slice(first_entry, first_entry + int(offsets[-1]))
+        fields: dict[str, np.ndarray] = {
+            "states": _read_only(t.state_buf[ents]),
+            "weights": _read_only(t.weight_buf[ents]),
+            "scenario_ids": _read_only(t.sid_buf[ents]),
+            "node_of_scenario": np.repeat(np.arange(num_nodes), offsets[1:] - offsets[:-1]),
+            "scenario_offsets": offsets,
+            "node_ids": np.arange(first_row, first_row + num_nodes),
+            "parent_ids": t.parent[rows].copy(),
+            "actions": t.action[rows].copy(),
+            "obs_keys": t.obs_key[rows].copy(),
+            "depth": t.depth[rows].copy(),
+            "node_weights": t.weight[rows].copy(),
+        }
+        t0 = time.perf_counter()
+        # Upper first: a pruning lower bound L = (1 - phi) L_tr + phi U reuses it.
+        upper_raw = self._as_values(self.upper_fn(BoundQuery(**fields)), num_nodes, "upper_bound")
+        lower_query = BoundQuery(**fields, upper=upper_raw.copy())
+        lower_raw = self._as_values(self.lower_fn(lower_query), num_nodes, "lower_bound")
+        self.nnet_s += time.perf_counter() - t0
+        self.bound_calls += 1
+
+        lower = lower_raw.copy()
+        bad = ~np.isfinite(lower)
+        if bad.any():
+            lower[bad] = self.fallback_lower
+            self.lower_fallbacks += int(bad.sum())
+        upper = upper_raw.copy()
+        bad = ~np.isfinite(upper)
+        if bad.any():
+            upper[bad] = lower[bad]
+            self.upper_fallbacks += int(bad.sum())
+        self.clips += int(np.count_nonzero(self._real_violation(lower, upper)))
+        upper = np.maximum(upper, lower)
+
+        t.lower[rows] = lower
+        t.default_lower[rows] = lower
+        t.upper[rows] = upper
+        t.util_upper[rows] = upper
+        t.initial_upper[rows] = upper
+        if self.lam > 0 and first_row > 0:
+            # A new node that cannot pay for even one policy node is blocked at birth.
+            block = is_blocked(upper, lower, t.penalty[rows])
+            if block.any():
+                idx = np.flatnonzero(block) + first_row
+                t.upper[idx] = t.lower[idx]
+                t.util_upper[idx] = t.lower[idx]
+                t.blocked[idx] = True
+                self.blocked_nodes += int(block.sum())
+
+    @staticmethod
+    def _as_values(values: object, num_nodes: int, name: str) -> np.ndarray:
+        arr = np.asarray(values, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = np.full(num_nodes, float(arr))
+        if arr.shape != (num_nodes,):
+            raise ValueError(f"{name} returned shape {arr.shape}, expected ({num_nodes},)")
+        return arr
+
+    @staticmethod
+    def _real_violation(lower: np.ndarray | float, upper: np.ndarray | float) -> np.ndarray:
+        scale = np.maximum(1.0, np.abs(lower))
+        return np.asarray(lower - upper > _CLIP_TOLERANCE * scale)
+
+    # ---------------------------------------------------------------- expansion
+
+    def _step(
+        self, states: np.ndarray, actions: np.ndarray, uniforms: np.ndarray, depth: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Call the model's step and check its arrays (a wrong shape is a model bug).
+
+        Returns (next_states, rewards [n], terminal [n], obs_keys [n], p/q factors [n]).
+        """
+        out: StepBatch = self.model.step(states, actions, uniforms, depth)
+        n = actions.shape[0]
+        next_states = np.asarray(out.next_states)
+        rewards = np.asarray(out.rewards, dtype=np.float64)
+        terminal = np.asarray(out.terminal, dtype=bool)
+        obs = np.asarray(out.obs_keys, dtype=np.int64)
+        if next_states.shape != states.shape:
+            raise ValueError(f"step: next_states shape {next_states.shape} != {states.shape}")
+        for name, arr in (("rewards", rewards), ("terminal", terminal), ("obs_keys", obs)):
+            if arr.shape != (n,):
+                raise ValueError(f"step: {name} has shape {arr.shape}, expected ({n},)")
+        if not np.all(np.isfinite(rewards)):
+            raise ValueError("step: rewards must be finite")
+        if out.importance is None:
+            ratio = np.ones(n)
+        else:
+            ratio = np.asarray(out.importance, dtype=np.float64)
+            if ratio.shape != (n,) or not np.all(np.isfinite(ratio)) or np.any(ratio < 0):
+                raise ValueError("step: importance must be [n], finite and non-negative")
+        return next_states, rewards, terminal, obs, ratio
+
+    def expand(self, b: int) -> None:
+        """Step all scenarios of node b under all A actions; create and bound the children."""
+        t = self.tree
+        na = self.num_actions
+        s0 = int(t.scen_start[b])
+        n = int(t.scen_len[b])
+        depth = int(t.depth[b])
+        w_b = float(t.weight[b])
+        local = np.tile(np.arange(n), na)  # [A*n], action-major
+        acts = np.repeat(np.arange(na, dtype=np.int64), n)
+        sids = t.sid_buf[s0 : s0 + n][local]
+        next_states, rewards, terminal, obs, ratio = self._step(
+            t.state_buf[s0 : s0 + n][local], acts, self.uniforms[sids, depth], depth
+        )
+        w_new = propagate_weights(
+            t.weight_buf[s0 : s0 + n], ratio.reshape(na, n), self.cfg.normalize_importance
+        ).ravel()
+        # Rewards carry the post-transition weight, so a reward that depends on the sampled
+        # transition (a crash) is importance-corrected too.
+        t.q_reward[b] = (w_new * rewards).reshape(na, n).sum(axis=1) / w_b
+
+        keep = (~terminal & (w_new > 0)).nonzero()[0]
+        t.expanded[b] = True
+        self.expansions += 1
+        first_row = t.size
+        t.child_start[b] = first_row
+        if keep.size == 0:
+            t.child_end[b] = first_row
+            t.q_cstart[b] = first_row
+            t.q_cend[b] = first_row
+            self.update_node(b)
+            return
+
+        order = keep[np.lexsort((obs[keep], acts[keep]))]  # sorted by (action, obs key)
+        s_act = acts[order]
+        s_obs = obs[order]
+        is_start = np.empty(order.size, dtype=bool)
+        is_start[0] = True
+        is_start[1:] = (s_act[1:] != s_act[:-1]) | (s_obs[1:] != s_obs[:-1])
+        starts = is_start.nonzero()[0]
+        m = starts.size
+        total = order.size
+        t.reserve(m, total)
+
+        e0 = t.entries
+        t.state_buf[e0 : e0 + total] = next_states[order]
+        s_w = w_new[order]
+        t.weight_buf[e0 : e0 + total] = s_w
+        t.sid_buf[e0 : e0 + total] = sids[order]
+        t.entries = e0 + total
+
+        rows = slice(first_row, first_row + m)
+        child_w = np.add.reduceat(s_w, starts)
+        child_depth = depth + 1
+        t.parent[rows] = b
+        t.action[rows] = s_act[starts]
+        t.obs_key[rows] = s_obs[starts]
+        t.depth[rows] = child_depth
+        t.weight[rows] = child_w
+        t.scen_start[rows] = e0 + starts
+        offsets = np.append(starts, total)
+        t.scen_len[rows] = offsets[1:] - offsets[:-1]
+        # lambda in local units: DESPOT charges lambda per node in global units.
+        t.penalty[rows] = self.lam / (child_w * self.gamma**child_depth)
+        t.size = first_row + m
+        t.child_end[b] = first_row + m
+        child_acts = s_act[starts]
+        t.q_cstart[b] = first_row + np.searchsorted(child_acts, np.arange(na), side="left")
+        t.q_cend[b] = first_row + np.searchsorted(child_acts, np.arange(na), side="right")
+
+        self._evaluate(first_row, m, e0, offsets)
+        self.update_node(b)
+
+    # ---------------------------------------------------------------- backup
+
+    def _child_sum(self, b: int, values: np.ndarray) -> np.ndarray:
+        """``[A]``: gamma * sum over the children c of (b, a) of w(c)/w(b) * values[c]."""
+        t = self.tree
+        cs, ce = int(t.child_start[b]), int(t.child_end[b])
+        if ce == cs:
+            return np.zeros(self.num_actions)
+        frac = t.weight[cs:ce] / t.weight[b]
+        sums = np.bincount(
+            t.action[cs:ce], weights=frac * values[cs:ce], minlength=self.num_actions
+        )
+        return self.gamma * sums
+
+    def update_node(self, b: int) -> None:
+        """Recompute the Q bounds of expanded node b from its children and tighten L, U.
+
+        Bounds only tighten (L never falls, U never rises), as in DESPOT's backup, so a
+        loose heuristic at a deep node cannot undo what shallower expansions proved.
+        """
+        t = self.tree
+        reward = t.q_reward[b]
+        base = reward - t.penalty[b]
+        q_lo = base + self._child_sum(b, t.lower)
+        q_up = base + self._child_sum(b, t.upper)
+        t.q_lower[b] = q_lo
+        t.q_upper[b] = q_up
+        lower = max(float(t.lower[b]), float(q_lo.max()))
+        backed_up = float(q_up.max())
+        if self.lam > 0:
+            # The regularised policy may stop at b and use the default policy.
+            backed_up = max(backed_up, float(t.default_lower[b]))
+            q_util = reward + self._child_sum(b, t.util_upper)
+            t.util_upper[b] = min(float(t.util_upper[b]), float(q_util.max()))
+        upper = min(float(t.upper[b]), backed_up)
+        if upper < lower:
+            if self._real_violation(lower, upper):
+                self.clips += 1
+            upper = lower
+        t.lower[b] = lower
+        t.upper[b] = upper
+
+    def _block(self, b: int) -> None:
+        t = self.tree
+        t.lower[b] = t.default_lower[b]
+        t.upper[b] = t.default_lower[b]
+        t.util_upper[b] = t.default_lower[b]
+        t.blocked[b] = True
+        self.blocked_nodes += 1
+
+    def backup(self, path: list[int]) -> bool:
+        """Back the bounds up along a trial path (leaf to root); True if a node got blocked."""
+        t = self.tree
+        any_blocked = False
+        for b in reversed(path):
+            if t.expanded[b] and not t.blocked[b]:
+                self.update_node(b)
+            if (
+                self.lam > 0
+                and b != 0
+                and not t.blocked[b]
+                and bool(is_blocked(t.util_upper[b], t.default_lower[b], t.penalty[b]))
+            ):
+                self._block(b)
+                any_blocked = True
+        return any_blocked
+
+    # ---------------------------------------------------------------- trials
+
+    def trial(self) -> tuple[int, bool]:
+        """Run one trial; return (depth where it ended, whether it changed the tree)."""
+        t = self.tree
+        cfg = self.cfg
+        cur = 0
+        path = [0]
+        changed = False
+        while True:
+            if t.expanded[cur] or cur != 0:
+                gap = t.upper[cur] - t.lower[cur]
+                if t.depth[cur] >= cfg.max_depth or t.blocked[cur] or gap <= cfg.prune_gap:
+                    break
+            if not t.expanded[cur]:
+                # The root is always expanded, so every search has Q values to act on.
+                if cur != 0 and self.over_budget():
+                    self.timed_out_in_trial = True
+                    break
+                self.expand(cur)
+                changed = True
+            a = int(t.q_upper[cur].argmax())
+            r0, r1 = int(t.q_cstart[cur, a]), int(t.q_cend[cur, a])
+            if r1 == r0:
+                break  # every scenario terminated under the best action
+            values = weu(
+                t.upper[r0:r1] - t.lower[r0:r1],
+                t.weight[r0:r1],
+                t.depth[r0:r1],
+                float(t.upper[0] - t.lower[0]),
+                1.0,
+                cfg.xi,
+                self.gamma,
+            )
+            j = int(values.argmax())
+            cur = r0 + j
+            path.append(cur)
+            if values[j] <= 0.0:
+                break
+        changed = self.backup(path) or changed
+        t.visits[path] += 1
+        return int(t.depth[cur]), changed
+
+    def stop_reason(self, trials: int, last_changed: bool) -> StopReason | None:
+        t = self.tree
+        if t.upper[0] - t.lower[0] <= self.cfg.target_gap:
+            return StopReason.TARGET_GAP
+        if self.cfg.max_trials is not None and trials >= self.cfg.max_trials:
+            return StopReason.MAX_TRIALS
+        if self.over_budget():
+            return StopReason.TIME_BUDGET
+        if not last_changed:
+            return StopReason.STALLED
+        return None
+
+    def greedy_path(self) -> tuple[np.ndarray, np.ndarray]:
+        t = self.tree
+        nodes = [0]
+        actions: list[int] = []
+        cur = 0
+        while t.expanded[cur]:
+            a = int(np.argmax(t.q_lower[cur]))
+            actions.append(a)
+            r0, r1 = int(t.q_cstart[cur, a]), int(t.q_cend[cur, a])
+            if r1 == r0:
+                break
+            cur = r0 + int(np.argmax(t.weight[r0:r1]))
+            nodes.append(cur)
+        return np.asarray(nodes, dtype=np.int64), np.asarray(actions, dtype=np.int64)
+
+
+def search(
+    model: DespotModel,
+    lower_bound: BoundFn,
+    upper_bound: BoundFn,
+    config: DespotConfig,
+    rng: np.random.Generator,
+) -> SearchResult:
+    """Run one IS-DESPOT* search from the model's current belief.
+
+    Args:
+        model: the POMDP (scenario sampling and batched steps).
+        lower_bound: callback ``lower_bound(query) -> [m]`` for the m new nodes of one
+            expansion; ``query.upper`` holds the upper callback's raw values for the same
+            nodes. Pass L_tr in training, :func:`vertical_pruning_lower` of it in deployment.
+        upper_bound: callback ``upper_bound(query) -> [m]`` (called first; ``query.upper``
+            is None).
+        config: search parameters.
+        rng: generator for the scenarios and their random streams; the same seed,
+            model and ``max_trials`` (with a budget that does not bind) give the same tree.
+
+    Returns:
+        The chosen action, pi, root bounds, greedy path, the tree and the statistics.
+
+    Raises:
+        ValueError: the belief gives 0 scenarios or only zero weights, or the model or a
+            callback returns arrays of the wrong shape, or non-finite rewards/importance.
+    """
+    t_start = time.perf_counter()
+    run = _Search(model, lower_bound, upper_bound, config, rng, t_start)
+    trials = 0
+    depths: list[int] = []
+    reason: StopReason | None = None
+    while reason is None:
+        depth, changed = run.trial()
+        trials += 1
+        depths.append(depth)
+        reason = run.stop_reason(trials, changed)
+    elapsed_ms = (time.perf_counter() - t_start) * 1e3
+
+    t = run.tree
+    q_lower = t.q_lower[0].copy()
+    q_upper = t.q_upper[0].copy()
+    path_nodes, path_actions = run.greedy_path()
+    bnn = t.size
+    action_nodes = run.expansions * run.num_actions
+    stats = SearchStats(
+        pt_ms=elapsed_ms,
+        ptn=trials,
+        ptd=float(np.mean(depths)),
+        bnn=bnn,
+        obf=(bnn - 1) / action_nodes if action_nodes else 0.0,
+        nnet_ms=run.nnet_s * 1e3,
+        num_expansions=run.expansions,
+        num_bound_calls=run.bound_calls,
+        lower_fallbacks=run.lower_fallbacks,
+        upper_fallbacks=run.upper_fallbacks,
+        bound_clips=run.clips,
+        blocked_nodes=run.blocked_nodes,
+        capacity_growths=t.growths,
+        timed_out_in_trial=run.timed_out_in_trial,
+        stop_reason=reason,
+    )
+    return SearchResult(
+        action=int(np.argmax(q_lower)),
+        pi=planner_policy(q_lower, config.pi_temperature, config.pi_floor),
+        q_lower=q_lower,
+        q_upper=q_upper,
+        root_lower=float(t.lower[0]),
+        root_upper=float(t.upper[0]),
+        path_nodes=path_nodes,
+        path_actions=path_actions,
+        tree=t.trimmed(),
+        stats=stats,
+    )

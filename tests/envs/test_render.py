@@ -1,0 +1,55 @@
+"""The 84x84x3 intention image: channels, geometry and the cached static layer."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from envs import IntentionRenderer
+from envs.render import EGO_BOX_VALUE, EGO_PAST_VALUE, EGO_PLAN_VALUE, OUTSIDE_VALUE
+
+
+def test_channels_and_geometry() -> None:
+    r = IntentionRenderer()
+    ego = np.array([50.0, 0.0, 0.0])
+    plan = np.stack([np.linspace(52, 75, 30), np.zeros(30)], axis=1)
+    past = np.stack([np.linspace(40, 48, 10), np.zeros(10)], axis=1)
+    ped = np.array([[60.0, -3.0, 0.0, 0.6, 0.6]])
+    paths = np.array([[[60.0, -3.0], [60.0, -1.0], [60.0, 1.0]]])
+    img = r.render("S3", ego, exo_boxes=ped, exo_paths=paths, ego_past=past, ego_plan=plan)
+    assert img.shape == (84, 84, 3) and img.dtype == np.uint8
+    # 0.5 m per pixel, ego at row 63 column 42, heading up:
+    # world (x, y) -> (row 63 - 2 (x - 50), col 42 - 2 y)
+    assert img[63, 42, 2] == EGO_BOX_VALUE
+    assert img[63, 42, 0] == 0  # road under the ego
+    assert img[63 - 2 * 20, 42, 2] == EGO_PLAN_VALUE  # 20 m ahead on the plan
+    assert img[63 + 2 * 7, 42, 2] == EGO_PAST_VALUE  # 7 m behind on the past path
+    assert img[63 - 20, 42 + 6, 1] == 255  # the pedestrian 10 m ahead, 3 m right
+    # S3's parked car at (64, 4): 14 m ahead, 4 m left
+    assert img[63 - 28, 42 - 8, 0] == 255
+    # sidewalk on the right starts at y = -5.25, outside beyond -8.25
+    assert img[63, 42 + 13, 0] == 120
+    assert img[63, 42 + 20, 0] == OUTSIDE_VALUE
+
+
+def test_rotated_ego_sees_the_road_ahead() -> None:
+    r = IntentionRenderer()
+    # S9 after the turn the ego heads -y; the road continues up in the image.
+    img = r.render("S9", np.array([18.0, -15.0, -np.pi / 2]))
+    assert (img[5:60, 42, 0] == 0).all()
+    # Heading -y, the ego's right is -x: 7 m to the right (x = 11) is the corner building,
+    # 7 m to the left (x = 25) the far sidewalk of the new road.
+    assert img[63, 42 + 14, 0] == 255
+    assert img[63, 42 - 14, 0] == 120
+
+
+def test_static_layer_is_cached() -> None:
+    r = IntentionRenderer()
+    r.render("S1", np.array([10.0, 0.0, 0.0]))
+    s = r.static("S1")
+    r.render("S1", np.array([20.0, 0.0, 0.0]))
+    assert r.static("S1") is s
+    t0 = time.perf_counter()
+    r.render("S1", np.array([20.0, 0.0, 0.0]))
+    assert time.perf_counter() - t0 < 0.5  # generous; the benchmark measures the real figure

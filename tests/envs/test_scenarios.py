@@ -1,0 +1,73 @@
+"""Scene grids: sizes, the 25:25:50 split, disjointness, ids and errors."""
+
+from __future__ import annotations
+
+import pytest
+
+from envs import (
+    BENCHMARK_FAMILIES,
+    FAMILIES,
+    SPLITS,
+    UnknownSceneError,
+    parse_scene_id,
+    scene,
+    scenes,
+)
+from envs.scenarios import GRIDS, layout
+
+
+def test_benchmark_size_and_split_ratio() -> None:
+    sizes = {s: sum(FAMILIES[f].split_size(s) for f in BENCHMARK_FAMILIES) for s in SPLITS}
+    total = sum(sizes.values())
+    assert len(BENCHMARK_FAMILIES) == 9
+    assert 22_500 <= total <= 23_500  # "about 23,000 scenes"
+    assert total == 23_148
+    assert sizes["train"] / total == pytest.approx(0.25, abs=0.005)
+    assert sizes["calibration"] / total == pytest.approx(0.25, abs=0.005)
+    assert sizes["test"] / total == pytest.approx(0.50, abs=0.005)
+
+
+def test_splits_are_disjoint_and_cover_the_reference_ranges() -> None:
+    pairs = {s: {(v, d) for v in GRIDS[s].speeds_mps for d in GRIDS[s].distances_m} for s in SPLITS}
+    assert not pairs["train"] & pairs["calibration"]
+    assert not pairs["train"] & pairs["test"]
+    assert not pairs["calibration"] & pairs["test"]
+    assert min(GRIDS["train"].speeds_mps) == 0.6 and 2.0 in GRIDS["train"].speeds_mps
+    assert GRIDS["test"].distances_m[0] == 4.75 and GRIDS["test"].distances_m[-1] == 49.75
+    assert GRIDS["calibration"].speeds_mps[:4] == (0.2, 0.3, 0.4, 0.5)
+
+
+def test_scene_ids_round_trip_and_are_deterministic() -> None:
+    sc = parse_scene_id("S3/test/0412")
+    assert sc.scene_id == "S3/test/0412"
+    assert sc == scene("S3", "test", 412)
+    # speed-major: 412 = 8 * 46 + 44 -> speed 0.25 + 0.8, distance 4.75 + 44
+    assert sc.ped_speed_mps == pytest.approx(1.05)
+    assert sc.crossing_distance_m == pytest.approx(48.75)
+    a = [s.scene_id for s in scenes(split="test", limit=5)]
+    assert a == [s.scene_id for s in scenes(split="test", limit=5)]
+    assert len(a) == 45 and len(set(a)) == 45
+
+
+@pytest.mark.parametrize(
+    ("sid", "needle"),
+    [
+        ("S10/test/0001", "allowed: S1, S2"),
+        ("S3/dev/0001", "allowed: train, calibration, test"),
+        ("S3/test/9999", "allowed 0..1287"),
+        ("S3-test-1", "expected FAMILY/SPLIT/INDEX"),
+    ],
+)
+def test_unknown_scene_errors_name_the_allowed_values(sid: str, needle: str) -> None:
+    with pytest.raises(UnknownSceneError, match=needle):
+        parse_scene_id(sid)
+
+
+def test_layouts() -> None:
+    s9 = layout("S9")
+    # 12 m straight, a quarter circle of 6 m, 30 m: the route ends at (18, -36)
+    assert s9.goal.tolist() == pytest.approx([18.0, -36.0])
+    assert s9.route_yaw[-1] == pytest.approx(-1.5707963)
+    s3 = layout("S3")
+    assert s3.obstacles.tolist() == [[64.0, 4.0, 0.0, 4.5, 1.8]]  # lateral -4 is left: y = +4
+    assert layout("S7").obstacles[0, 1] == -4.0
