@@ -1,0 +1,711 @@
+"""Write one MCAP file per episode, and a run folder of them (DESIGN.md, "Recording").
+
+Contract with the simulator and the agents (topics and fields: ``schemas.py``):
+
+``EpisodeWriter(path, meta)``
+    ``meta = {"method": str, "scene_id": "S3/test/0412", "scenario": "S3", "split": "test",
+    "seed": int, "config": dict, "code_version": str}`` (``dt_s`` optional, default 0.25 s).
+``write_scene(layout)`` once
+    ``{"rects": [M,5] (cx, cy [m], yaw [rad], length, width [m]), "kinds": [M] int or str,
+    "kind_names": [str] (optional, name of each int kind), "route": [P,2] m, "goal": (x, y) m}``;
+    any other key is kept under ``extra`` (``ego_size`` = (length, width) m sizes the ego box).
+``write_step(t_s, step)`` once per decision
+    ``t_s``: simulation time of the decision [s]. ``step``:
+    ``ego {x, y, yaw, speed, steer}``; ``exo {x, y, yaw, speed, kind, present, visible}`` as
+    [N] arrays; ``action {acc: 0/1/2, steer: rad}``; ``reward {name: value, ..., total}``
+    (total = sum of the others when absent); ``events {crash, near_miss, goal, timeout,
+    off_road}`` (what happened during this step); ``exec_ms``; optional ``t_end_s`` (when the
+    step ended, default ``t_s + dt_s``: a crash may end it at a substep); optional
+    ``ped_visible`` (default: any exo agent present, visible and of a pedestrian kind);
+    optional ``image`` uint8 [84,84,3] RGB; optional ``paths {exo: [N,T,2], ego: [P,2]}``;
+    optional ``planner {stats: {PT, PTN, PTD, BNN, OBF, NNET}, pi: [3], tree: {name: [n]}}``.
+``close(extra)``
+    Writes ``/episode/summary``, computed here from the steps seen (outcome flags with the
+    no-crash rule for near misses, ttg, return, mean exec ms over steps with a pedestrian
+    visible, planner means); the caller's dict only adds ``extra`` fields.
+
+Durability: chunks are small (256 KiB) and the file object is flushed after every write
+that the MCAP writer makes, which it does once per finished chunk, so a process that dies
+mid-episode leaves a file that the reader can read up to its last complete chunk.
+``flush_every`` steps (optional) forces a chunk boundary more often.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import json
+import math
+import os
+import shlex
+import sys
+import tempfile
+import time
+import urllib.parse
+import warnings
+from collections.abc import Collection, Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
+
+import cv2
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from hyplan.recording import schemas as sc
+
+DEFAULT_CHUNK_BYTES = 256 * 1024
+"""Small enough that a crash loses little, large enough that zstd still compresses well."""
+
+_EGO_SIZE_M = (4.5, 2.0)  # drawing only: default ego box when the layout gives none [m]
+_EXO_SIZE_M = 0.6  # drawing only: pedestrian box side [m]
+_MAX_LINE_POINTS = 16  # drawing only: points per Foxglove line strip (formatting costs ~1 µs each)
+
+# Drawing styles for the Foxglove 3D panel: (r, g, b, a) and box height [m], by kind name.
+_KIND_STYLE: dict[str, tuple[tuple[float, float, float, float], float]] = {
+    "ROAD": ((0.35, 0.35, 0.38, 1.0), 0.02),
+    "SIDEWALK": ((0.70, 0.70, 0.65, 1.0), 0.15),
+    "CURB": ((0.80, 0.80, 0.75, 1.0), 0.20),
+    "PARKED_CAR": ((0.20, 0.35, 0.80, 1.0), 1.50),
+    "BUILDING": ((0.55, 0.45, 0.40, 1.0), 4.00),
+}
+_DEFAULT_STYLE: tuple[tuple[float, float, float, float], float] = ((0.6, 0.3, 0.6, 1.0), 0.5)
+
+
+class _FlushingFile:
+    """File wrapper that flushes after every write, so finished chunks reach the OS.
+
+    The MCAP writer writes once per finished chunk (and per metadata record), so this costs
+    one syscall per chunk, not per message. Not an ``io.RawIOBase`` on purpose: the MCAP
+    writer would wrap that in a BufferedWriter and hold the bytes back again.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._f = open(path, "wb")  # noqa: SIM115 - closed by EpisodeWriter
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        n = self._f.write(data)
+        self._f.flush()
+        return n
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _finite(value: Any) -> float | None:
+    """float, or None for NaN/inf: JSON has no NaN, and Foxglove's parser rejects it."""
+    v = float(value)
+    return v if math.isfinite(v) else None
+
+
+def _float_list(values: Any) -> list[float | None]:
+    flat = np.asarray(values, dtype=float).ravel().tolist()
+    return [v if math.isfinite(v) else None for v in flat]
+
+
+def _jsonable(obj: Any) -> Any:
+    """Make config and extras JSON-safe (numpy scalars and arrays, tuples, paths)."""
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    return str(obj)
+
+
+# One encoder for the whole process: json.dumps with options builds a new one per call.
+_ENCODER = json.JSONEncoder(separators=(",", ":"), check_circular=False)
+
+
+def _dumps(obj: Any) -> bytes:
+    return _ENCODER.encode(obj).encode()
+
+
+def _stamp(log_ns: int) -> dict[str, int]:
+    return {"sec": log_ns // 1_000_000_000, "nsec": log_ns % 1_000_000_000}
+
+
+def _pose(x: float, y: float, z: float, yaw: float) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": z},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
+
+
+def _color(rgba: tuple[float, float, float, float]) -> dict[str, float]:
+    return {"r": rgba[0], "g": rgba[1], "b": rgba[2], "a": rgba[3]}
+
+
+_LINE = ('{{"type":0,"pose":{{"position":{{"x":0,"y":0,"z":0}},"orientation":{{"x":0,"y":0,'
+         '"z":0,"w":1}}}},"thickness":{:g},"scale_invariant":false,"points":[{}],'
+         '"color":{{"r":{:g},"g":{:g},"b":{:g},"a":{:g}}},"colors":[],"indices":[]}}').format
+
+
+def _line_json(points: Any, rgba: tuple[float, float, float, float], z: float,
+               thickness: float = 0.15) -> str:
+    """A Foxglove LinePrimitive (line strip) as JSON text.
+
+    Formatted by hand because paths are the bulk of a step's scene message, and formatting
+    [P,2] points to mm is ~4x faster than JSON-encoding a list of point dicts.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) > _MAX_LINE_POINTS:
+        # Display only: the full path is on /predictions; keep both ends exactly.
+        keep = np.unique(np.linspace(0, len(pts) - 1, _MAX_LINE_POINTS).round().astype(int))
+        pts = pts[keep]
+    body = _points_template(len(pts), f"{z:.3f}") % tuple(pts.ravel().tolist())
+    return _LINE(thickness, body, *rgba)
+
+
+@functools.lru_cache(maxsize=256)
+def _points_template(n: int, z: str) -> str:
+    # One printf-style pass over all points runs in C: ~3x faster than a format per point.
+    return ",".join(['{"x":%.3f,"y":%.3f,"z":' + z + "}"] * n)
+
+
+def _scene_update_json(entity: dict[str, Any], lines: list[str]) -> bytes:
+    """SceneUpdate with one entity whose ``lines`` are JSON text already.
+
+    The entity is encoded without ``lines`` and the lines are spliced in before its closing
+    brace, so no string search in user data is needed.
+    """
+    head = _ENCODER.encode(entity)
+    return f'{{"deletions":[],"entities":[{head[:-1]},"lines":[{",".join(lines)}]}}]}}'.encode()
+
+
+def _entity(log_ns: int, entity_id: str, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+    """A Foxglove SceneEntity without ``lines`` (see :func:`_scene_update_json`)."""
+    out: dict[str, Any] = {
+        "timestamp": _stamp(log_ns), "frame_id": sc.FRAME_ID, "id": entity_id,
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
+    }
+    for key in ("arrows", "cubes", "spheres", "cylinders", "triangles", "texts", "models"):
+        out[key] = primitives.get(key, [])
+    return out
+
+
+def _validate_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
+    missing = [k for k in sc.META_REQUIRED if k not in meta]
+    if missing:
+        raise ValueError(f"episode meta lacks {missing}")
+    scenario, split, _ = split_scene_id(str(meta["scene_id"]))
+    if scenario != meta["scenario"] or split != meta["split"]:
+        raise ValueError(f"scene_id {meta['scene_id']!r} disagrees with scenario "
+                         f"{meta['scenario']!r} / split {meta['split']!r}")
+    out = _jsonable(dict(meta))
+    out["seed"] = int(meta["seed"])
+    out.setdefault("config", {})
+    out.setdefault("code_version", "unknown")
+    out["dt_s"] = float(meta.get("dt_s", sc.DEFAULT_DT_S))
+    out["schema_version"] = sc.SCHEMA_VERSION
+    return out
+
+
+class EpisodeWriter:
+    """Writes one episode to one MCAP file; see the module docstring for the contract.
+
+    Args:
+        path: the ``.mcap`` file to create (parent folders are created).
+        meta: episode identity (method, scene_id, scenario, split, seed, config, code_version).
+        chunk_bytes: uncompressed chunk size; a crash loses at most the last chunk.
+        compression: ``"zstd"``, ``"lz4"`` or ``"none"``.
+        pedestrian_kinds: exo ``kind`` values that count as pedestrians when a step does not
+            say ``ped_visible`` itself; None counts every exo agent.
+        foxglove: also write the Foxglove scene topics (``/scene/static``, ``/scene/dynamic``).
+        flush_every: force a chunk boundary every this many steps (0: only by size).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        meta: Mapping[str, Any],
+        *,
+        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        compression: str = "zstd",
+        pedestrian_kinds: Collection[int | str] | None = None,
+        foxglove: bool = True,
+        flush_every: int = 0,
+    ) -> None:
+        self.path = Path(path)
+        self.meta = _validate_meta(meta)
+        self._dt_s: float = self.meta["dt_s"]
+        self._ped_kinds = None if pedestrian_kinds is None else set(pedestrian_kinds)
+        self._foxglove = foxglove
+        self._flush_every = int(flush_every)
+        self._closed = False
+        self._ego_size = _EGO_SIZE_M
+        # Running summary (so close() needs no second pass and can't disagree with the steps).
+        self._n_steps = 0
+        self._last_t_end = 0.0
+        self._any = dict.fromkeys(sc.EVENT_NAMES, False)
+        self._ttg_s: float | None = None
+        self._return = 0.0
+        self._reward_sums: dict[str, float] = {}
+        self._exec_sum = 0.0
+        self._n_exec = 0
+        self._exec_visible_sum = 0.0
+        self._n_visible = 0
+        self._planner_sums: dict[str, float] = {}
+        self._planner_counts: dict[str, int] = {}
+        self._n_planner = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = _FlushingFile(self.path)
+        self._mcap = Writer(
+            self._file,  # type: ignore[arg-type]
+            chunk_size=chunk_bytes,
+            compression={"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                         "none": CompressionType.NONE}[compression],
+        )
+        self._mcap.start(profile="", library=f"hyplan ({sc.SCHEMA_VERSION})")
+        # Metadata records are written at once, outside chunks: a file cut before its
+        # first chunk still says which episode it was.
+        self._mcap.add_metadata(sc.METADATA_EPISODE, {
+            k: (v if isinstance(v, str) else json.dumps(v)) for k, v in self.meta.items()})
+        self._channels: dict[str, int] = {}
+        for spec in sc.TOPICS.values():
+            schema_id = self._mcap.register_schema(spec.schema_name, sc.SCHEMA_ENCODING,
+                                                   spec.schema_bytes())
+            self._channels[spec.topic] = self._mcap.register_channel(
+                spec.topic, sc.MESSAGE_ENCODING, schema_id)
+        self._emit(sc.TOPIC_META, 0, self.meta)
+    # --- plumbing ---
+
+    def _emit(self, topic: str, log_ns: int, payload: Any) -> None:
+        self._emit_raw(topic, log_ns, _dumps(payload))
+
+    def _emit_raw(self, topic: str, log_ns: int, data: bytes) -> None:
+        self._mcap.add_message(self._channels[topic], log_time=log_ns, publish_time=log_ns,
+                               data=data, sequence=self._n_steps)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if self._closed:
+            return
+        if exc is not None:
+            self.abort(f"{exc_type.__name__ if exc_type else 'error'}: {exc}")
+        else:
+            self.close()
+
+    @property
+    def n_steps(self) -> int:
+        return self._n_steps
+
+    # --- scene ---
+
+    def write_scene(self, layout: Mapping[str, Any]) -> None:
+        """Write the static layout (``/scene/layout``) and its Foxglove view (``/scene/static``)."""
+        rects = np.asarray(layout["rects"], dtype=float).reshape(-1, 5)
+        kinds = np.asarray(layout["kinds"]).reshape(-1).tolist()
+        if len(kinds) != len(rects):
+            raise ValueError(f"{len(rects)} rects but {len(kinds)} kinds")
+        kind_names = [str(k) for k in layout.get("kind_names", [])]
+        route = np.asarray(layout["route"], dtype=float).reshape(-1, 2)
+        goal = np.asarray(layout["goal"], dtype=float).reshape(2)
+        known = {"rects", "kinds", "kind_names", "route", "goal"}
+        extra = _jsonable({k: v for k, v in layout.items() if k not in known})
+        if "ego_size" in layout:
+            self._ego_size = tuple(float(v) for v in layout["ego_size"])[:2]  # type: ignore[assignment]
+        self._emit(sc.TOPIC_LAYOUT, 0, {
+            "rects": rects.tolist(), "kinds": kinds, "kind_names": kind_names,
+            "route": route.tolist(), "goal": goal.tolist(), "extra": extra})
+        if not self._foxglove:
+            return
+        cubes = []
+        for (cx, cy, yaw, length, width), kind in zip(rects.tolist(), kinds):
+            name = kind if isinstance(kind, str) else (
+                kind_names[kind] if 0 <= kind < len(kind_names) else str(kind))
+            rgba, height = _KIND_STYLE.get(name.upper(), _DEFAULT_STYLE)
+            cubes.append({"pose": _pose(cx, cy, height / 2, yaw),
+                          "size": {"x": length, "y": width, "z": height},
+                          "color": _color(rgba)})
+        goal_sphere = {"pose": _pose(float(goal[0]), float(goal[1]), 0.5, 0.0),
+                       "size": {"x": 6.0, "y": 6.0, "z": 0.2},  # the 3 m goal radius
+                       "color": _color((0.1, 0.8, 0.2, 0.5))}
+        self._emit_raw(sc.TOPIC_STATIC, 0, _scene_update_json(
+            _entity(0, "layout", cubes=cubes, spheres=[goal_sphere]),
+            [_line_json(route, (1.0, 0.85, 0.1, 1.0), 0.05)]))
+
+    # --- steps ---
+
+    def write_step(self, t_s: float, step: Mapping[str, Any]) -> None:
+        """Record one decision; see the module docstring for the fields of ``step``."""
+        if self._closed:
+            raise RuntimeError(f"{self.path.name}: write_step after close")
+        index = self._n_steps
+        t_s = float(t_s)
+        log_ns = round(t_s * 1e9)
+        t_end = float(step.get("t_end_s", t_s + self._dt_s))
+        ego_in = step["ego"]
+        ego = {f: _finite(ego_in[f]) for f in sc.EGO_FIELDS}
+        exo = self._exo_record(step.get("exo"))
+        action = {"acc": int(step["action"]["acc"]), "steer": _finite(step["action"]["steer"])}
+        if action["acc"] not in (0, 1, 2):
+            raise ValueError(f"action acc must be 0, 1 or 2, got {action['acc']}")
+        reward = {str(k): float(v) for k, v in step.get("reward", {}).items()}
+        if "total" not in reward:
+            reward["total"] = float(sum(reward.values()))
+        events_in = step.get("events", {})
+        events = {str(k): bool(v) for k, v in events_in.items()}
+        for name in sc.EVENT_NAMES:
+            events.setdefault(name, False)
+        exec_ms = float(step.get("exec_ms", float("nan")))
+        ped_visible = bool(step["ped_visible"]) if "ped_visible" in step else self._ped_seen(exo)
+
+        # Auxiliary messages first, /step last (its presence commits the step; schemas.py).
+        planner = step.get("planner")
+        if planner is not None:
+            self._write_planner(index, t_s, log_ns, planner)
+        paths = step.get("paths")
+        if paths is not None:
+            self._emit(sc.TOPIC_PATHS, log_ns, {
+                "index": index, "t_s": t_s,
+                **({"exo_paths": sc.encode_ndarray(paths["exo"], "<f4")} if "exo" in paths
+                   else {}),
+                **({"ego_path": sc.encode_ndarray(paths["ego"], "<f4")} if "ego" in paths
+                   else {})})
+        if self._foxglove:
+            self._write_dynamic(log_ns, ego, exo, paths)
+        image = step.get("image")
+        if image is not None:
+            self._write_image(log_ns, image)
+        self._emit(sc.TOPIC_STEP, log_ns, {
+            "index": index, "t_s": t_s, "t_end_s": t_end, "ego": ego, "exo": exo,
+            "action": action, "reward": reward, "events": events,
+            "exec_ms": _finite(exec_ms), "ped_visible": ped_visible})
+
+        self._accumulate(t_end, reward, events, exec_ms, ped_visible)
+        self._n_steps += 1
+        if self._flush_every and self._n_steps % self._flush_every == 0:
+            self._mcap.flush()
+
+    def _exo_record(self, exo_in: Mapping[str, Any] | None) -> dict[str, list[Any]]:
+        if exo_in is None:
+            return {f: [] for f in (*sc.EXO_FLOAT_FIELDS, "kind", *sc.EXO_BOOL_FIELDS)}
+        out: dict[str, list[Any]] = {f: _float_list(exo_in[f]) for f in sc.EXO_FLOAT_FIELDS}
+        n = len(out["x"])
+        out["kind"] = np.asarray(exo_in.get("kind", np.zeros(n, int))).reshape(-1).tolist()
+        for f in sc.EXO_BOOL_FIELDS:
+            out[f] = np.asarray(exo_in.get(f, np.ones(n, bool)), dtype=bool).reshape(-1).tolist()
+        return out
+
+    def _ped_seen(self, exo: Mapping[str, list[Any]]) -> bool:
+        for present, visible, kind in zip(exo["present"], exo["visible"], exo["kind"]):
+            if present and visible and (self._ped_kinds is None or kind in self._ped_kinds):
+                return True
+        return False
+
+    def _write_planner(self, index: int, t_s: float, log_ns: int,
+                       planner: Mapping[str, Any]) -> None:
+        stats = {str(k): _finite(v) for k, v in planner.get("stats", {}).items()}
+        msg: dict[str, Any] = {"index": index, "t_s": t_s, "stats": stats}
+        if planner.get("pi") is not None:
+            msg["pi"] = _float_list(planner["pi"])
+        self._emit(sc.TOPIC_PLANNER, log_ns, msg)
+        tree = planner.get("tree")
+        if tree:
+            arrays = {str(k): sc.encode_ndarray(v) for k, v in tree.items()}
+            n_nodes = max((int(np.size(v)) for v in tree.values()), default=0)
+            self._emit(sc.TOPIC_TREE, log_ns,
+                       {"index": index, "t_s": t_s, "n_nodes": n_nodes, "arrays": arrays})
+        if stats:
+            self._n_planner += 1
+            for k, v in stats.items():
+                if v is not None:
+                    self._planner_sums[k] = self._planner_sums.get(k, 0.0) + v
+                    self._planner_counts[k] = self._planner_counts.get(k, 0) + 1
+
+    def _write_dynamic(self, log_ns: int, ego: Mapping[str, float | None],
+                       exo: Mapping[str, list[Any]], paths: Mapping[str, Any] | None) -> None:
+        ex, ey, eyaw = (ego["x"] or 0.0), (ego["y"] or 0.0), (ego["yaw"] or 0.0)
+        length, width = self._ego_size
+        cubes = [{"pose": _pose(ex, ey, 0.75, eyaw), "size": {"x": length, "y": width, "z": 1.5},
+                  "color": _color((0.9, 0.2, 0.2, 1.0))}]
+        for x, y, yaw, present, visible in zip(exo["x"], exo["y"], exo["yaw"], exo["present"],
+                                               exo["visible"]):
+            if not present or x is None or y is None:
+                continue
+            # Hidden agents are drawn faint so occlusions are visible in replay.
+            cubes.append({"pose": _pose(x, y, 0.9, yaw or 0.0),
+                          "size": {"x": _EXO_SIZE_M, "y": _EXO_SIZE_M, "z": 1.8},
+                          "color": _color((1.0, 0.6, 0.0, 1.0 if visible else 0.3))})
+        lines = []
+        if paths is not None:
+            if "ego" in paths:
+                lines.append(_line_json(paths["ego"], (0.2, 0.9, 0.9, 1.0), 0.1))
+            if "exo" in paths:
+                for path in np.asarray(paths["exo"], dtype=float).reshape(-1, *np.shape(
+                        paths["exo"])[-2:]):
+                    lines.append(_line_json(path, (1.0, 0.4, 0.0, 0.8), 0.1, 0.1))
+        self._emit_raw(sc.TOPIC_DYNAMIC, log_ns,
+                       _scene_update_json(_entity(log_ns, "dynamic", cubes=cubes), lines))
+
+    def _write_image(self, log_ns: int, image: Any) -> None:
+        img = np.asarray(image)
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"image must be uint8 [H,W,3], got {img.dtype} {img.shape}")
+        # cv2 encodes BGR; swap so the PNG (and Foxglove) shows the RGB image as drawn.
+        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise ValueError("PNG encoding failed")
+        self._emit(sc.TOPIC_IMAGE, log_ns, {
+            "timestamp": _stamp(log_ns), "frame_id": "intention", "format": "png",
+            "data": base64.b64encode(png.tobytes()).decode("ascii")})
+
+    def _accumulate(self, t_end: float, reward: Mapping[str, float],
+                    events: Mapping[str, bool], exec_ms: float, ped_visible: bool) -> None:
+        self._last_t_end = t_end
+        for name in sc.EVENT_NAMES:
+            if events[name]:
+                self._any[name] = True
+        if events["goal"] and self._ttg_s is None:
+            self._ttg_s = t_end
+        self._return += reward["total"]
+        for k, v in reward.items():
+            if k != "total":
+                self._reward_sums[k] = self._reward_sums.get(k, 0.0) + v
+        if math.isfinite(exec_ms):
+            self._exec_sum += exec_ms
+            self._n_exec += 1
+            if ped_visible:
+                self._exec_visible_sum += exec_ms
+                self._n_visible += 1
+
+    # --- end ---
+
+    def summary(self) -> dict[str, Any]:
+        """The summary that ``close`` would write now (without the caller's extras)."""
+        crash = self._any["crash"]
+        # CTS02 log processing: a near miss only counts in an episode without a crash,
+        # and a crash is never a success even if the goal was touched in the same step.
+        near_miss = self._any["near_miss"] and not crash
+        goal = self._any["goal"] and not crash
+        timeout = self._any["timeout"] and not crash and not goal
+        off_road = self._any["off_road"]
+        outcome = ("crash" if crash else "goal" if goal else "timeout" if timeout
+                   else "off_road" if off_road else "other")
+        n = self._n_steps
+        return {
+            "schema_version": sc.SCHEMA_VERSION,
+            "outcome": outcome, "crash": crash, "near_miss": near_miss, "goal": goal,
+            "timeout": timeout, "off_road": off_road,
+            "steps": n,
+            "ttg_s": self._ttg_s if goal else None,
+            "end_s": self._last_t_end,
+            "return": self._return,
+            "reward_sums": dict(self._reward_sums),
+            "exec_ms_mean": self._exec_sum / self._n_exec if self._n_exec else None,
+            "exec_ms_visible": (self._exec_visible_sum / self._n_visible
+                                if self._n_visible else None),
+            "n_visible_steps": self._n_visible,
+            "planner_means": ({k: self._planner_sums[k] / self._planner_counts[k]
+                               for k in self._planner_sums} if self._n_planner else None),
+            "n_planner_steps": self._n_planner,
+        }
+
+    def close(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Write ``/episode/summary`` and finish the file; returns the summary written.
+
+        ``extra`` adds fields under ``summary["extra"]``. A key that repeats a computed field
+        with a different value is not trusted: it is kept under ``caller_conflicts`` and
+        warned about, and the computed value stands.
+        """
+        if self._closed:
+            raise RuntimeError(f"{self.path.name}: closed twice")
+        summary = self.summary()
+        extra_in = _jsonable(dict(extra or {}))
+        conflicts = {k: v for k, v in extra_in.items()
+                     if k in summary and _jsonable(summary[k]) != v}
+        summary["extra"] = {k: v for k, v in extra_in.items() if k not in summary}
+        if conflicts:
+            summary["caller_conflicts"] = conflicts
+            warnings.warn(f"{self.path.name}: caller summary disagrees with the recorded steps "
+                          f"on {sorted(conflicts)}; kept the recorded values", stacklevel=2)
+        summary = _jsonable(summary)
+        self._emit(sc.TOPIC_SUMMARY, round(self._last_t_end * 1e9), summary)
+        # Finish the last chunk first: metadata records go straight to the file, and a
+        # summary record placed before the last steps would survive a cut that loses them.
+        self._mcap.flush()
+        self._mcap.add_metadata(sc.METADATA_SUMMARY, {"json": json.dumps(summary)})
+        self._finish()
+        return summary
+
+    def abort(self, reason: str) -> None:
+        """Finish the file without a summary (the episode did not end); the reader reports it."""
+        if self._closed:
+            return
+        self._mcap.add_metadata("hyplan.aborted", {"reason": reason})
+        self._finish()
+
+    def _finish(self) -> None:
+        self._closed = True
+        try:
+            self._mcap.finish()
+        finally:
+            self._file.close()
+
+
+# --- run folders ---
+
+_SAFE = "-.+_"  # characters besides alphanumerics that stay as they are in file names
+
+
+def split_scene_id(scene_id: str) -> tuple[str, str, int]:
+    """``"S3/test/0412"`` -> ``("S3", "test", 412)``; ValueError for another shape."""
+    parts = scene_id.split("/")
+    if len(parts) != 3 or not parts[2].isdigit() or not parts[0] or not parts[1]:
+        raise ValueError(f"scene_id must be 'scenario/split/index', got {scene_id!r}")
+    return parts[0], parts[1], int(parts[2])
+
+
+def episode_filename(method: str, scene_id: str, seed: int) -> str:
+    """``{method}__{scenario}-{split}-{index:04d}__seed{seed}.mcap``, reversible.
+
+    Characters outside ``[A-Za-z0-9-.+_]`` are percent-encoded (and ``_`` outside the
+    method, ``-`` inside the split), so :func:`parse_episode_filename` can always split the
+    name back.
+    """
+    scenario, split, index = split_scene_id(scene_id)
+    q = urllib.parse.quote
+    # "_" is escaped right of the method so that the last two "__" always separate fields,
+    # and "-" inside the split so that the last two "-" of the scene part do.
+    # (quote never escapes "_" itself, hence the replace.)
+    scen = q(scenario, safe="-.+").replace("_", "%5F")
+    spl = q(split, safe=".+").replace("_", "%5F").replace("-", "%2D")
+    return f"{q(method, safe=_SAFE)}__{scen}-{spl}-{index:04d}__seed{int(seed)}.mcap"
+
+
+def parse_episode_filename(name: str) -> tuple[str, str, int]:
+    """Inverse of :func:`episode_filename`: ``(method, scene_id, seed)``; ValueError if foreign."""
+    base = os.path.basename(name)
+    if not base.endswith(".mcap"):
+        raise ValueError(f"not an episode file name: {name!r}")
+    try:
+        method_q, scene_q, seed_q = base[: -len(".mcap")].rsplit("__", 2)
+        scenario_q, split_q, index_q = scene_q.rsplit("-", 2)
+        if not seed_q.startswith("seed") or not index_q.isdigit():
+            raise ValueError
+        seed = int(seed_q[len("seed"):])
+    except ValueError:
+        raise ValueError(f"not an episode file name: {name!r}") from None
+    uq = urllib.parse.unquote
+    return uq(method_q), f"{uq(scenario_q)}/{uq(split_q)}/{index_q}", seed
+
+
+class RunWriter:
+    """A run folder: ``manifest.json`` plus one MCAP file per episode.
+
+    Args:
+        run_dir: folder to create.
+        manifest: what made the run (config, code_version, methods, split, ...; optional
+            ``training_days`` {method: days}); ``created`` (UTC, ISO 8601), ``command`` and
+            ``schema_version`` are added when absent.
+        exist_ok: allow a folder that exists (to add episodes to a run); the manifest is
+            then updated, not replaced.
+    """
+
+    MANIFEST = "manifest.json"
+
+    def __init__(self, run_dir: str | os.PathLike[str], manifest: Mapping[str, Any], *,
+                 exist_ok: bool = False, **writer_options: Any) -> None:
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=exist_ok)
+        old: dict[str, Any] = {}
+        if (self.run_dir / self.MANIFEST).exists():
+            old = json.loads((self.run_dir / self.MANIFEST).read_text())
+        self.manifest: dict[str, Any] = {
+            "schema_version": sc.SCHEMA_VERSION,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "command": shlex.join(sys.argv),
+            **old, **_jsonable(dict(manifest)),
+        }
+        self._writer_options = writer_options
+        self._write_manifest()
+
+    def _write_manifest(self) -> None:
+        # Write then rename, so a reader never sees half a manifest.
+        tmp = self.run_dir / (self.MANIFEST + ".tmp")
+        tmp.write_text(json.dumps(self.manifest, indent=2, sort_keys=True))
+        os.replace(tmp, self.run_dir / self.MANIFEST)
+
+    def update_manifest(self, updates: Mapping[str, Any]) -> None:
+        """Add or replace manifest keys (e.g. ``training_days`` once known)."""
+        self.manifest.update(_jsonable(dict(updates)))
+        self._write_manifest()
+
+    def path_for(self, method: str, scene_id: str, seed: int) -> Path:
+        return self.run_dir / episode_filename(method, scene_id, seed)
+
+    def episode(self, meta: Mapping[str, Any], *, overwrite: bool = False) -> EpisodeWriter:
+        """An :class:`EpisodeWriter` for ``meta`` in this run; the file name comes from meta.
+
+        ``code_version`` and ``config`` default to the manifest's.
+        """
+        full = {"code_version": self.manifest.get("code_version", "unknown"),
+                "config": self.manifest.get("config", {}), **meta}
+        path = self.path_for(str(full["method"]), str(full["scene_id"]), int(full["seed"]))
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists")
+        return EpisodeWriter(path, full, **self._writer_options)
+
+
+# --- cost of recording ---
+
+def bench_recording(n_steps: int = 200, *, image: bool = True, planner: bool = True,
+                    n_exo: int = 2, n_nodes: int = 200, directory: str | None = None) -> float:
+    """Mean wall time of recording one step [µs], open and close amortised over the steps.
+
+    Synthetic steps shaped like the real ones (``n_exo`` agents, an 84x84 image, a planner
+    tree of ``n_nodes`` rows, predicted paths) go to a temporary file that is then removed.
+    """
+    rng = np.random.default_rng(0)
+    # Intention images are flat regions and thin lines; noise would make PNG look slow.
+    img = np.zeros((84, 84, 3), dtype=np.uint8)
+    img[:, :30] = 90
+    cv2.line(img, (0, 80), (83, 10), (0, 255, 0), 2)
+    cv2.circle(img, (50, 40), 4, (255, 0, 0), -1)
+    tree = {f: rng.random(n_nodes).astype(np.float32) for f in sc.TREE_FIELDS}
+    meta = {"method": "bench", "scene_id": "S1/test/0000", "scenario": "S1", "split": "test",
+            "seed": 0, "config": {}, "code_version": "bench"}
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        t0 = time.perf_counter()
+        with EpisodeWriter(Path(tmp) / "bench.mcap", meta) as w:
+            w.write_scene({"rects": rng.random((12, 5)), "kinds": np.arange(12) % 3,
+                           "route": rng.random((50, 2)), "goal": (100.0, 0.0)})
+            for i in range(n_steps):
+                step: dict[str, Any] = {
+                    "ego": {"x": i * 1.0, "y": 0.0, "yaw": 0.0, "speed": 5.0, "steer": 0.01},
+                    "exo": {"x": rng.random(n_exo), "y": rng.random(n_exo),
+                            "yaw": rng.random(n_exo), "speed": rng.random(n_exo),
+                            "kind": np.zeros(n_exo, int), "present": np.ones(n_exo, bool),
+                            "visible": np.ones(n_exo, bool)},
+                    "action": {"acc": i % 3, "steer": 0.01},
+                    "reward": {"goal": 0.0, "crash": 0.0, "speed": -0.01, "total": -0.01},
+                    "events": {"crash": False, "near_miss": False, "goal": False},
+                    "exec_ms": 10.0,
+                    "paths": {"exo": rng.random((n_exo, 20, 2)), "ego": rng.random((30, 2))},
+                }
+                if image:
+                    step["image"] = img
+                if planner:
+                    step["planner"] = {"stats": dict.fromkeys(sc.PLANNER_STAT_NAMES, 1.0),
+                                       "pi": [0.2, 0.3, 0.5], "tree": tree}
+                w.write_step(i * sc.DEFAULT_DT_S, step)
+        elapsed = time.perf_counter() - t0
+    return elapsed / max(n_steps, 1) * 1e6
