@@ -298,6 +298,7 @@ class Layout:
     route: np.ndarray
     route_yaw: np.ndarray
     goal: np.ndarray
+    names: tuple[str, ...] = ()  # what each rect is: road, sidewalk, parked_car, building
 
     @property
     def roads(self) -> np.ndarray:
@@ -362,6 +363,7 @@ def layout(name: str) -> Layout:
         kinds += [SurfaceKind.ROAD]
         rects += [_rect(x0, x1, left, left + sw), _rect(x0, x1, -right - sw, -right)]
         kinds += [SurfaceKind.SIDEWALK] * 2
+        names = ["road", "sidewalk", "sidewalk"]
     else:
         xc = fam.straight_m + fam.turn_radius_m  # centre line of the new road
         y_end = -fam.turn_radius_m - fam.after_turn_m - margin
@@ -380,17 +382,20 @@ def layout(name: str) -> Layout:
             _rect(xc - right - sw, xc - right, y_end, -right),  # inside corner, new road
         ]
         kinds += [SurfaceKind.SIDEWALK] * 4
+        names = ["road", "road"] + ["sidewalk"] * 4
         if fam.building_at_corner:
             rects.append(_rect(-margin, xc - right - sw, y_end, -right - sw))
             kinds.append(SurfaceKind.OBSTACLE)
+            names.append("building")
     lay = Layout(name, np.zeros((0, 5)), np.zeros(0, int), route, route_yaw, route[-1].copy())
     for along, lateral in fam.parked:
         p, yaw = lay.to_world(along, lateral)
         rects.append([p[0], p[1], yaw, CAR_LENGTH_M, CAR_WIDTH_M])
         kinds.append(SurfaceKind.OBSTACLE)
+        names.append("parked_car")
     arr = np.asarray(rects, dtype=np.float64).reshape(-1, len(Box))
     arr.setflags(write=False)
     k = np.asarray(kinds, dtype=np.int64)
     k.setflags(write=False)
     route.setflags(write=False)
-    return Layout(name, arr, k, route, route_yaw, route[-1].copy())
+    return Layout(name, arr, k, route, route_yaw, route[-1].copy(), tuple(names))

@@ -10,7 +10,7 @@ The planner's scenario model reuses :meth:`Simulator.step` with ``B = K`` partic
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 
 import numpy as np
@@ -99,8 +99,24 @@ def validate_action(acc: np.ndarray, steer: np.ndarray, batch: int, max_steer: f
 class Simulator:
     """Batched, deterministic 2D rebuild of the CARLA-CTS2 scenes."""
 
-    def __init__(self, config: SimConfig = DEFAULT_CONFIG) -> None:
+    def __init__(self, config: SimConfig = DEFAULT_CONFIG, backend: str = "numba") -> None:
+        if backend not in ("numba", "numpy"):
+            raise ValueError(f"unknown backend {backend!r}; allowed: numba, numpy")
         self.config = config
+        self.backend = backend
+        self._accel = np.asarray(config.ego.accel_mps2, dtype=np.float64)
+        e, ev = config.ego, config.events
+        self._params = np.array([
+            config.timing.substep_dt_s, config.timing.substeps, e.max_speed_mps,
+            e.rear_to_cg_m, e.wheelbase_m, e.length_m, e.width_m, ev.goal_radius_m,
+            ev.near_miss_front_m, ev.near_miss_back_m, ev.near_miss_side_m,
+        ])  # fmt: skip
+        rw = config.reward
+        self._rparams = np.array([
+            config.timing.timeout_s, rw.goal, rw.crash, rw.crash_base, rw.crash_offset,
+            rw.crash_exponent, rw.near_miss, rw.speed, rw.action_change, rw.off_road,
+            int(Action.MAINTAIN),
+        ])  # fmt: skip
 
     # -- reset -------------------------------------------------------------------------
     def reset(self, scenes: list[Scene]) -> WorldState:
@@ -213,7 +229,12 @@ class Simulator:
         return out
 
     def step(
-        self, state: WorldState, acc: np.ndarray, steer: np.ndarray, validate: bool = True
+        self,
+        state: WorldState,
+        acc: np.ndarray,
+        steer: np.ndarray,
+        validate: bool = True,
+        backend: str | None = None,
     ) -> StepResult:
         """Advance every scene by one decision. Scenes already done stay as they are.
 
@@ -221,6 +242,8 @@ class Simulator:
             acc: ``[B]`` int :class:`Action` indices.
             steer: ``[B]`` rad within the steering bound.
             validate: check the action first (the planner's own calls skip it).
+            backend: "numba" (compiled kernel) or "numpy" (the vectorised reference);
+                default: the simulator's ``backend``.
         """
         cfg = self.config
         b = state.batch_size
@@ -228,8 +251,88 @@ class Simulator:
             validate_action(acc, steer, b, cfg.ego.max_steer_rad)
         acc = np.asarray(acc, dtype=np.int64)
         steer = np.asarray(steer, dtype=np.float64)
+        dt = cfg.timing.substep_dt_s
+        accel = self._accel[acc]
+        backend = backend or self.backend
+        if backend == "numba":
+            return self._kernel_step(state, acc, accel, steer)
+        if backend == "numpy":
+            ego_k, exo_k, last, crash, near_miss, goal, off_road, impact = self._numpy_events(
+                state, accel, steer
+            )
+        else:
+            raise ValueError(f"unknown backend {backend!r}; allowed: numba, numpy")
+        rows = np.arange(b)
+        active = ~state.done
+        new = state.advance()
+        new.ego[active] = ego_k[rows, last][active]
+        new.exo[active] = exo_k[rows, :, last][active]
+        new.time_s[active] = state.time_s[active] + (last[active] + 1) * dt
+        terminated = (crash | off_road | goal) & active
+        truncated = ~terminated & active & (new.time_s >= cfg.timing.timeout_s - 1e-9)
+        new.done = state.done | terminated | truncated
+
+        rw = cfg.reward
+        v_max = cfg.ego.max_speed_mps
+        components = {
+            "goal": rw.goal * goal,
+            "crash": -rw.crash
+            * crash
+            * (rw.crash_base + (rw.crash_offset + impact / v_max) ** rw.crash_exponent),
+            "near_miss": -rw.near_miss * near_miss,
+            "speed": rw.speed * (new.ego[:, Ego.SPEED] - v_max) / v_max,
+            "action_change": -rw.action_change * (acc != Action.MAINTAIN),
+            "off_road": -rw.off_road * off_road,
+        }
+        components = {k: np.where(active, v, 0.0).astype(np.float64) for k, v in components.items()}
+        reward = sum(components.values())
+        events = {
+            "crash": crash & active,
+            "near_miss": near_miss & active,
+            "goal": goal & active,
+            "timeout": truncated,
+            "off_road": off_road & active,
+        }
+        return StepResult(new, reward, components, events, terminated, truncated, ego_k, exo_k)
+
+    def _kernel_step(
+        self, state: WorldState, acc: np.ndarray, accel: np.ndarray, steer: np.ndarray
+    ) -> StepResult:
+        from envs._kernels import step_kernel
+
+        b, n, x = state.exo.shape
+        ns = self.config.timing.substeps
+        ego_k = np.empty((b, ns, len(Ego)))
+        exo_k = np.empty((b, n, ns, x))
+        last = np.empty(b, np.int64)
+        crash, near, goal, off, term, trunc, done = (np.empty(b, bool) for _ in range(7))
+        impact, time_s, reward = np.empty(b), np.empty(b), np.empty(b)
+        ego, exo = np.empty_like(state.ego), np.empty_like(state.exo)
+        comps = np.empty((b, len(REWARD_NAMES)))
+        step_kernel(
+            state.ego, state.exo, state.obstacles, state.obstacle_present, state.roads,
+            state.road_present, state.goal, state.done, accel, steer, self._params,
+            ego_k, exo_k, last, crash, near, goal, off, impact,
+            state.time_s, acc, self._rparams, ego, exo, time_s, done, term, trunc, comps,
+        )  # fmt: skip
+        new = replace(state, ego=ego, exo=exo, time_s=time_s, done=done)
+        np.sum(comps, axis=1, out=reward)
+        components = {name: comps[:, i] for i, name in enumerate(REWARD_NAMES)}
+        events = {
+            "crash": crash,
+            "near_miss": near,
+            "goal": goal,
+            "timeout": trunc,
+            "off_road": off,
+        }
+        return StepResult(new, reward, components, events, term, trunc, ego_k, exo_k)
+
+    def _numpy_events(
+        self, state: WorldState, accel: np.ndarray, steer: np.ndarray
+    ) -> tuple[np.ndarray, ...]:
+        cfg = self.config
+        b = state.batch_size
         ns, dt = cfg.timing.substeps, cfg.timing.substep_dt_s
-        accel = np.asarray(cfg.ego.accel_mps2)[acc]
         ego_k = bicycle_substeps(state.ego, accel, steer, dt, ns, cfg.ego)  # [B, S, E]
         s_start = np.concatenate([state.ego[:, None, Ego.S], ego_k[:, :-1, Ego.S]], axis=1)
         exo_k = exo_substeps(state.exo, s_start, dt, ns)  # [B, N, S, X]
@@ -267,39 +370,8 @@ class Simulator:
         off_road = off_k[rows, last] & ~crash
         goal = goal_k[rows, last] & ~crash & ~off_road
         near_miss = (near_k & ran).any(axis=1) & ~crash
-
-        active = ~state.done
-        new = state.copy()
-        new.ego[active] = ego_k[rows, last][active]
-        new.exo[active] = exo_k[rows, :, last][active]
-        new.time_s[active] = state.time_s[active] + (last[active] + 1) * dt
-        terminated = (crash | off_road | goal) & active
-        truncated = ~terminated & active & (new.time_s >= cfg.timing.timeout_s - 1e-9)
-        new.done = state.done | terminated | truncated
-
-        rw = cfg.reward
-        v_max = cfg.ego.max_speed_mps
         impact = ego_k[rows, last, Ego.SPEED]
-        components = {
-            "goal": rw.goal * goal,
-            "crash": -rw.crash
-            * crash
-            * (rw.crash_base + (rw.crash_offset + impact / v_max) ** rw.crash_exponent),
-            "near_miss": -rw.near_miss * near_miss,
-            "speed": rw.speed * (new.ego[:, Ego.SPEED] - v_max) / v_max,
-            "action_change": -rw.action_change * (acc != Action.MAINTAIN),
-            "off_road": -rw.off_road * off_road,
-        }
-        components = {k: np.where(active, v, 0.0).astype(np.float64) for k, v in components.items()}
-        reward = sum(components.values())
-        events = {
-            "crash": crash & active,
-            "near_miss": near_miss & active,
-            "goal": goal & active,
-            "timeout": truncated,
-            "off_road": off_road & active,
-        }
-        return StepResult(new, reward, components, events, terminated, truncated, ego_k, exo_k)
+        return ego_k, exo_k, last, crash, near_miss, goal, off_road, impact
 
     # -- perception --------------------------------------------------------------------
     def observe(self, state: WorldState) -> Observation:

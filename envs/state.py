@@ -77,6 +77,18 @@ class Phase(IntEnum):
     DONE = 2  # reached the far sidewalk; stands still
 
 
+DYNAMIC_FIELDS: tuple[str, ...] = ("ego", "exo", "time_s", "done")
+STATIC_FIELDS: tuple[str, ...] = (
+    "obstacles",
+    "obstacle_present",
+    "roads",
+    "road_present",
+    "goal",
+    "route",
+    "layout_id",
+)
+
+
 @dataclass
 class WorldState:
     """Everything the simulator needs to step ``B`` scenes.
@@ -93,6 +105,9 @@ class WorldState:
         time_s: ``[B]``.
         done: ``[B]`` bool; a done scene is frozen by ``step``.
         layout_id: ``[B]`` int, the index of the scene's static layout (scenario family).
+
+    Static fields may have batch dimension 1 and are then shared by all ``B`` scenes (the
+    planner's particles of one scene); ``take``/``repeat`` keep such fields as they are.
     """
 
     ego: np.ndarray
@@ -114,17 +129,49 @@ class WorldState:
     def copy(self) -> WorldState:
         return replace(self, **{f.name: getattr(self, f.name).copy() for f in fields(self)})
 
+    def advance(self) -> WorldState:
+        """A successor sharing the static fields (``STATIC_FIELDS``) with this state.
+
+        The simulator changes only the dynamic fields in a step, so they alone are copied;
+        static arrays are never written in place once a state exists.
+        """
+        return replace(self, **{n: getattr(self, n).copy() for n in DYNAMIC_FIELDS})
+
+    def particles(self, k: int) -> WorldState:
+        """Scene 0 as ``k`` scenario particles: dynamic fields repeated, static ones shared
+        with batch dimension 1 (the kernels broadcast them)."""
+        one = self.take(0)
+        return replace(one, **{n: np.repeat(getattr(one, n), k, axis=0) for n in DYNAMIC_FIELDS})
+
     def take(self, index: np.ndarray | slice | int) -> WorldState:
         """Scenes ``index`` of the batch (fancy indexing copies; the batch axis is kept)."""
         if isinstance(index, int | np.integer):
             index = np.array([index])
-        return replace(self, **{f.name: getattr(self, f.name)[index] for f in fields(self)})
+        return replace(
+            self,
+            **{
+                f.name: getattr(self, f.name)
+                if self._shared(f.name)
+                else getattr(self, f.name)[index]
+                for f in fields(self)
+            },
+        )
 
     def repeat(self, n: int) -> WorldState:
         """Each scene repeated ``n`` times along the batch axis (``[B*n]``, scene-major)."""
         return replace(
-            self, **{f.name: np.repeat(getattr(self, f.name), n, axis=0) for f in fields(self)}
+            self,
+            **{
+                f.name: getattr(self, f.name)
+                if self._shared(f.name)
+                else np.repeat(getattr(self, f.name), n, axis=0)
+                for f in fields(self)
+            },
         )
+
+    def _shared(self, name: str) -> bool:
+        """Whether static field ``name`` is shared by all scenes (batch dimension 1)."""
+        return name in STATIC_FIELDS and self.batch_size > 1 and getattr(self, name).shape[0] == 1
 
     @staticmethod
     def concatenate(states: list[WorldState]) -> WorldState:

@@ -149,7 +149,10 @@ class CTS2Env(EnvBase):
         else:
             w = self._world
             for name in w.__dataclass_fields__:
-                getattr(w, name)[slots] = getattr(fresh, name)
+                # New arrays: earlier states share their static arrays with this one.
+                arr = getattr(w, name).copy()
+                arr[slots] = getattr(fresh, name)
+                setattr(w, name, arr)
         self._slot_scene[slots] = idx
         obs = self.sim.observe(self._world)
         self._hist[slots] = 0.0
