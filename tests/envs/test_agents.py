@@ -1,0 +1,47 @@
+"""The reference agents: route following, reactive braking, and the oracle's floor."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from envs import DEFAULT_CONFIG, Ego, Simulator, parse_scene_id, pure_pursuit, scenes
+from envs.runner import run_episode
+
+
+def test_pure_pursuit_steers_towards_the_path_and_wraps_angles() -> None:
+    ego = np.zeros((3, len(Ego)))
+    ego[:, Ego.YAW] = [0.0, 0.0, np.pi - 0.01]  # the last one faces almost -x
+    path = np.stack([np.linspace(0, 50, 101), np.full(101, 2.0)], axis=1)
+    steer = pure_pursuit(ego, path, DEFAULT_CONFIG.ego)
+    assert steer[0] > 0  # path on the left: steer left
+    ego[1, Ego.Y] = 4.0
+    assert pure_pursuit(ego[1:2], path, DEFAULT_CONFIG.ego)[0] < 0
+    # Facing away from the path: a bounded turn, no wrap-around blow-up.
+    assert abs(steer[2]) <= DEFAULT_CONFIG.ego.max_steer_rad + 1e-12
+
+
+def test_reactive_follows_the_s9_turn_to_the_goal() -> None:
+    sim = Simulator()
+    out = run_episode(sim, parse_scene_id("S9/test/0000"), "reactive")
+    assert out.goal and not out.off_road
+
+
+@pytest.mark.parametrize("sid", ["S3/test/0594", "S3/test/1122", "S7/test/0726"])
+def test_oracle_avoids_what_the_reactive_agent_hits(sid: str) -> None:
+    # Occluded pedestrians that step out from behind the parked car: the reactive rule
+    # sees them too late, the oracle knows they will come.
+    sim = Simulator()
+    reactive = run_episode(sim, parse_scene_id(sid), "reactive")
+    oracle = run_episode(sim, parse_scene_id(sid), "oracle")
+    assert reactive.crash
+    assert not oracle.crash and oracle.goal
+
+
+def test_oracle_is_at_least_as_safe_on_a_sample() -> None:
+    sim = Simulator()
+    sample = scenes(["S1", "S3", "S6"], "test", limit=4)
+    r = [run_episode(sim, s, "reactive") for s in sample]
+    o = [run_episode(sim, s, "oracle") for s in sample]
+    assert sum(x.crash for x in o) <= sum(x.crash for x in r)
+    assert all(x.goal for x in o if not x.crash)
