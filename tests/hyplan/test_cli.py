@@ -21,7 +21,7 @@ def test_scenes_lists_counts(capsys: pytest.CaptureFixture[str]) -> None:
     assert "building" in capsys.readouterr().out
 
 
-def test_simulate_records_and_metrics_reads(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+def test_simulate_records_and_metrics_reads(tmp_path: Path, capsys) -> None:
     run = tmp_path / "run"
     assert main(["simulate", "--agent", "reactive", "--scenario", "S4", "--scenario", "S9",
                  "--limit", "2", "--out", str(run)]) == 0  # fmt: skip
@@ -36,7 +36,7 @@ def test_simulate_records_and_metrics_reads(tmp_path: Path, capsys) -> None:  # 
     assert "SI90" in capsys.readouterr().out
 
 
-def test_unknown_scenario_is_a_clear_error(capsys) -> None:  # noqa: ANN001
+def test_unknown_scenario_is_a_clear_error(capsys) -> None:
     assert main(["simulate", "--scenario", "S42", "--no-record"]) == 2
     err = capsys.readouterr().err
     assert "unknown scenario 'S42'" in err and "allowed: S1" in err
@@ -51,10 +51,10 @@ class _Broken:
         self.inner = ReactiveDriver(sim)
         self.calls = 0
 
-    def reset(self, scene) -> None:  # noqa: ANN001
+    def reset(self, scene) -> None:
         self.inner.reset(scene)
 
-    def act(self, state, obs) -> Decision:  # noqa: ANN001
+    def act(self, state, obs) -> Decision:
         self.calls += 1
         if self.calls == 3:
             return Decision(int(Action.MAINTAIN), float("nan"))
@@ -86,7 +86,7 @@ def test_episode_result_matches_the_recorded_summary(tmp_path: Path) -> None:
     assert direct.steps == res.steps and direct.ret == pytest.approx(res.ret)
 
 
-def test_demo_runs(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+def test_demo_runs(tmp_path: Path, capsys) -> None:
     assert main(["demo", "--agents", "reactive", "--limit", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "hyplan view" in out and "Table I" in out
