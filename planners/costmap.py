@@ -33,6 +33,8 @@ from enum import IntEnum
 import cv2
 import numpy as np
 
+from envs.scenarios import SurfaceKind
+
 __all__ = [
     "CellClass",
     "Costmap",
@@ -44,12 +46,8 @@ __all__ = [
 ]
 
 
-class LayoutKind(IntEnum):
-    """Kind of a static layout rectangle as the simulator describes a scene."""
-
-    ROAD = 0
-    SIDEWALK = 1
-    OBSTACLE = 2
+# The kind of a static layout rectangle is the simulator's (one fact, one place).
+LayoutKind = SurfaceKind
 
 
 class CellClass(IntEnum):

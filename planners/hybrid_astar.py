@@ -37,6 +37,7 @@ from enum import Enum
 
 import numpy as np
 
+from envs.config import DEFAULT_CONFIG, EgoConfig
 from planners.costmap import Costmap
 
 __all__ = [
@@ -71,12 +72,18 @@ class VehicleGeometry:
         n_circles: circles that cover the footprint in the collision check.
     """
 
-    length_m: float = 4.5
-    width_m: float = 1.8
-    wheelbase_m: float = 2.7
-    rear_to_center_m: float = 1.35
-    max_steer_rad: float = math.radians(50.0)
+    length_m: float = DEFAULT_CONFIG.ego.length_m
+    width_m: float = DEFAULT_CONFIG.ego.width_m
+    wheelbase_m: float = DEFAULT_CONFIG.ego.wheelbase_m
+    rear_to_center_m: float = DEFAULT_CONFIG.ego.rear_to_cg_m
+    max_steer_rad: float = DEFAULT_CONFIG.ego.max_steer_rad
     n_circles: int = 4
+
+    @classmethod
+    def from_ego(cls, ego: EgoConfig, n_circles: int = 4) -> VehicleGeometry:
+        """The geometry of the simulator's ego configuration."""
+        return cls(ego.length_m, ego.width_m, ego.wheelbase_m, ego.rear_to_cg_m,
+                   ego.max_steer_rad, n_circles)  # fmt: skip
 
     @property
     def circle_offsets_m(self) -> np.ndarray:

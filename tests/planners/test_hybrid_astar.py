@@ -23,6 +23,9 @@ ROAD, SIDEWALK, OBSTACLE = LayoutKind.ROAD, LayoutKind.SIDEWALK, LayoutKind.OBST
 CAR = VehicleGeometry()
 PARKED_CAR = np.array([30.0, -2.4, 0.0, 4.5, 1.8])  # half of it in the ego's (right) lane
 
+# Tests are bounded by expansion caps, not wall time (which depends on the machine's load).
+UNTIMED = HybridAStarConfig(max_time_ms=1e6)
+
 
 def straight_road(*obstacles: np.ndarray, length_m: float = 100.0) -> Costmap:
     """Two 3.5 m lanes along +x (y in [-3.5, 3.5]) with 3 m sidewalks, x in [0, length]."""
@@ -121,7 +124,7 @@ def test_dubins_reaches_the_goal_and_is_no_longer_than_a_hand_path() -> None:
 
 def test_open_road_gives_a_straight_path_of_euclidean_length() -> None:
     cm = straight_road()
-    result = HybridAStarPlanner().plan(
+    result = HybridAStarPlanner(UNTIMED).plan(
         np.array([5.0, -1.75, 0.0]), np.array([60.0, -1.75, 0.0]), cm
     )
     assert result.success and result.status is PlanStatus.SUCCESS
@@ -137,7 +140,7 @@ def test_open_road_gives_a_straight_path_of_euclidean_length() -> None:
 
 def test_path_around_a_parked_car_keeps_the_footprint_clear() -> None:
     cm = straight_road(PARKED_CAR)
-    planner = HybridAStarPlanner()
+    planner = HybridAStarPlanner(UNTIMED)
     result = planner.plan(np.array([5.0, -1.75, 0.0]), np.array([60.0, -1.75, 0.0]), cm)
     assert result.success
     grown = PARKED_CAR + np.array([0.0, 0.0, 0.0, 0.2, 0.2])  # 0.1 m margin all around
@@ -155,7 +158,7 @@ def test_path_around_a_parked_car_keeps_the_footprint_clear() -> None:
 
 def test_wall_across_the_road_reports_no_path() -> None:
     cm = straight_road(np.array([40.0, 0.0, 0.0, 1.0, 7.0]))
-    result = HybridAStarPlanner().plan(
+    result = HybridAStarPlanner(UNTIMED).plan(
         np.array([5.0, -1.75, 0.0]), np.array([60.0, -1.75, 0.0]), cm
     )
     assert not result.success
@@ -166,7 +169,7 @@ def test_wall_across_the_road_reports_no_path() -> None:
 
 def test_goal_and_start_in_collision_are_reported() -> None:
     cm = straight_road(PARKED_CAR)
-    planner = HybridAStarPlanner()
+    planner = HybridAStarPlanner(UNTIMED)
     bad_goal = planner.plan(np.array([5.0, -1.75, 0.0]), PARKED_CAR[:3], cm)
     assert bad_goal.status is PlanStatus.GOAL_IN_COLLISION and not bad_goal.success
     bad_start = planner.plan(np.array([5.0, 6.0, 0.0]), np.array([60.0, -1.75, 0.0]), cm)
@@ -176,7 +179,7 @@ def test_goal_and_start_in_collision_are_reported() -> None:
 def test_right_angle_turn_at_an_intersection() -> None:
     cm = intersection()
     goal = np.array([14.75, -30.0, -math.pi / 2])
-    result = HybridAStarPlanner().plan(np.array([0.0, -1.75, 0.0]), goal, cm)
+    result = HybridAStarPlanner(UNTIMED).plan(np.array([0.0, -1.75, 0.0]), goal, cm)
     assert result.success
     np.testing.assert_allclose(result.path[-1, :2], goal[:2], atol=1.0)
     assert abs(math.remainder(result.path[-1, 2] - goal[2], 2 * math.pi)) < math.radians(10.5)
@@ -194,7 +197,7 @@ def test_swerve_uses_left_and_right_steering(side: float) -> None:
     rects = np.array([[25.0, 0.0, 0.0, 60.0, 14.0], [25.0, 2.0 * side, 0.0, 3.0, 4.0]])
     cm = build_static_costmap(rects, np.array([ROAD, OBSTACLE]), origin_xy=(-5.0, -7.0),
                               size_m=(60.0, 14.0))  # fmt: skip
-    config = HybridAStarConfig(shot_interval=10**9, shot_always_within_m=0.0)
+    config = HybridAStarConfig(max_time_ms=1e6, shot_interval=10**9, shot_always_within_m=0.0)
     result = HybridAStarPlanner(config).plan(np.array([5.0, 0.0, 0.0]), np.array([45.0, 0.0, 0.0]),
                                              cm)  # fmt: skip
     assert result.success
@@ -214,7 +217,7 @@ def test_heuristic_is_admissible_in_open_space(seed: int) -> None:
     rects = np.array([[40.0, 0.0, 0.0, 100.0, 60.0]])
     cm = build_static_costmap(rects, np.array([ROAD]), origin_xy=(-10.0, -30.0),
                               size_m=(100.0, 60.0))  # fmt: skip
-    planner = HybridAStarPlanner(HybridAStarConfig(heuristic_weight=1.0))
+    planner = HybridAStarPlanner(HybridAStarConfig(max_time_ms=1e6, heuristic_weight=1.0))
     start = np.array([0.0, 0.0, 0.0])
     for _ in range(2):
         goal = np.array([rng.uniform(25.0, 60.0), rng.uniform(-15.0, 15.0), rng.uniform(-0.5, 0.5)])
@@ -238,7 +241,7 @@ def test_grid_heuristic_sees_around_the_corner() -> None:
     # holonomic-with-obstacles term follows the roads, so it exceeds the Euclidean distance,
     # yet stays below the cost of the path the car really drives (w = 1).
     cm = intersection()
-    planner = HybridAStarPlanner(HybridAStarConfig(heuristic_weight=1.0))
+    planner = HybridAStarPlanner(HybridAStarConfig(max_time_ms=1e6, heuristic_weight=1.0))
     start = np.array([0.0, -1.75, 0.0])
     goal = np.array([14.75, -30.0, -math.pi / 2])
     rear = start[:2] - np.array([CAR.rear_to_center_m, 0.0])
@@ -281,7 +284,7 @@ def test_parked_car_replan_time_budget() -> None:
     # The performance target is 30 ms on 2 cores; assert a loose bound so a loaded CI
     # machine does not flake, and report the real numbers in the benchmark script.
     cm = straight_road(PARKED_CAR)
-    planner = HybridAStarPlanner()
+    planner = HybridAStarPlanner(UNTIMED)
     times = []
     for x0 in (2.0, 5.0, 8.0):
         result = planner.plan(np.array([x0, -1.75, 0.0]), np.array([x0 + 55.0, -1.75, 0.0]), cm)
@@ -292,7 +295,7 @@ def test_parked_car_replan_time_budget() -> None:
 
 def test_predicted_paths_are_soft_costs() -> None:
     static = straight_road()
-    planner = HybridAStarPlanner()
+    planner = HybridAStarPlanner(UNTIMED)
     start, goal = np.array([5.0, -1.75, 0.0]), np.array([60.0, -1.75, 0.0])
     # A pedestrian predicted to cross the whole road at x = 30 does not block the road...
     crossing = np.stack([np.full(20, 30.0), np.linspace(6.0, -6.0, 20)], axis=1)[None]
@@ -315,7 +318,7 @@ def test_predicted_paths_are_soft_costs() -> None:
 def test_start_slightly_too_close_to_an_obstacle_still_plans() -> None:
     # Beside the parked car with a 0.15 m gap: inside the circles' margin, yet not touching.
     cm = straight_road(PARKED_CAR)
-    planner = HybridAStarPlanner()
+    planner = HybridAStarPlanner(UNTIMED)
     y = PARKED_CAR[1] + 0.5 * PARKED_CAR[4] + 0.15 + 0.5 * CAR.width_m
     start = np.array([PARKED_CAR[0], y, 0.0])
     assert not planner.centers_clear(cm, start[None])[0]
@@ -334,7 +337,7 @@ def test_pedestrian_predicted_across_the_whole_road_stays_within_budget() -> Non
     cm = straight_road(PARKED_CAR).with_predictions(
         np.stack([np.full(20, 40.0), np.linspace(-4.0, 9.5, 20)], axis=1)[None]
     )
-    result = HybridAStarPlanner().plan(
+    result = HybridAStarPlanner(UNTIMED).plan(
         np.array([5.0, -1.75, 0.0]), np.array([63.0, -1.75, 0.0]), cm
     )
     assert result.success

@@ -1,0 +1,226 @@
+"""Server-side tests of the replay viewer: loading, timeline, filters, tree, playback."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import viewer
+from tests.viewer.conftest import (
+    DT_S,
+    EGO_SPEED_MPS,
+    N_TREE_NODES,
+    TREE_PARENT,
+    step_image,
+    tree_for,
+)
+from viewer import geometry as geo
+from viewer.app import COLOR_MODES, NO_EPISODE, ViewerApp
+from viewer.catalog import Catalog
+
+
+@pytest.fixture()
+def app(goal_file: Path, free_port: int) -> Iterator[ViewerApp]:
+    a = viewer.serve(goal_file, port=free_port)
+    yield a
+    a.stop()
+
+
+@pytest.fixture()
+def run_app(run_dir: Path, free_port: int) -> Iterator[ViewerApp]:
+    a = viewer.serve(run_dir, port=free_port)
+    yield a
+    a.stop()
+
+
+def _shown_image(app: ViewerApp) -> np.ndarray:
+    return app.image_handle.image[::3, ::3]  # undo the 3x nearest-neighbour upscale
+
+
+def test_loads_100_step_episode_under_2_s(app: ViewerApp) -> None:
+    assert app.n_steps == 100
+    first_load_s = app.last_load_s
+    assert first_load_s < 2.0
+    entry = app.entry
+    assert entry is not None
+    t0 = time.perf_counter()
+    assert app.load(entry.path)
+    elapsed = time.perf_counter() - t0
+    print(f"100-step load: {elapsed * 1e3:.1f} ms (first load {first_load_s * 1e3:.1f} ms)")
+    assert elapsed < 2.0
+    assert app.step == 0
+
+
+def test_serve_binds_localhost_and_reports_the_port_it_got(goal_file: Path,
+                                                           free_port: int) -> None:
+    first = viewer.serve(goal_file, port=free_port)
+    try:
+        second = viewer.serve(goal_file, port=first.port)  # taken: viser moves on
+        try:
+            assert first.host == second.host == "127.0.0.1"
+            assert second.port != first.port
+            assert second.port == second.server.get_port()
+            assert second.url == f"http://127.0.0.1:{second.port}/"
+        finally:
+            second.stop()
+    finally:
+        first.stop()
+
+
+def test_slider_moves_ego_and_changes_image(app: ViewerApp) -> None:
+    ego = app.ego_handle
+    assert ego is not None
+    np.testing.assert_allclose(ego.position[:2], (0.0, -1.75), atol=1e-6)
+    np.testing.assert_array_equal(_shown_image(app), step_image(0))
+    app.slider.value = 30  # what the browser's slider does
+    assert app.step == 30
+    np.testing.assert_allclose(ego.position[:2], (EGO_SPEED_MPS * DT_S * 30, -1.75), atol=1e-5)
+    np.testing.assert_allclose(ego.wxyz, (1.0, 0.0, 0.0, 0.0), atol=1e-6)
+    np.testing.assert_array_equal(_shown_image(app), step_image(30))
+    assert "**Step 30 / 99**" in app.step_markdown.content
+    # The visibility fan rides on the ego node; the pedestrian is drawn faded when hidden.
+    assert app.scene_handle("fan") is not None
+    ped = app.exo_handles[0]
+    assert ped.visible and ped.opacity == pytest.approx(1.0)  # step 30: visible
+    app.slider.value = 45
+    assert ped.opacity < 1.0  # step 45: occluded
+    assert app.scene_handle("sight") is None
+    assert app.scene_handle("plan") is not None and app.scene_handle("pred") is not None
+
+
+def test_step_buttons_and_events_text(app: ViewerApp) -> None:
+    app.next_button.value = True  # a click, as viser delivers it
+    app.next_button.value = True
+    assert app.step == 2
+    app.back_button.value = True
+    assert app.step == 1
+    app.set_step(50)
+    assert "**near_miss**" in app.step_markdown.content
+    app.set_step(99)
+    assert "**goal**" in app.step_markdown.content
+    app.set_step(1000)  # clamped
+    assert app.step == 99
+
+
+def test_tree_node_selection_shows_bounds_weight_and_count(app: ViewerApp) -> None:
+    app.set_step(7)
+    assert app.tree is not None and app.tree_layout is not None
+    assert app.tree_layout.n == N_TREE_NODES
+    app.node_input.value = 13  # what the browser's number input does
+    expected = tree_for(7)
+    text = app.node_markdown.content
+    assert "**Node 13**" in text
+    for field in ("L", "U", "weight", "n_scenarios"):
+        value = float(np.float32(expected[field][13]))
+        assert f"| {field} | {value:.3g} |" in text
+    fields = app.select_node(6)
+    assert fields is not None
+    assert fields["pruned"] is True and fields["n_scenarios"] == 16
+    assert fields["gap U-L"] == pytest.approx(1 / 3, abs=1e-5)
+    # A click ray straight down onto node 9 selects node 9.
+    target = app.tree_positions[9]
+    node = app.node_at_ray(np.array([target[0], target[1], 50.0]), np.array([0.0, 0.0, -1.0]))
+    assert node == 9
+    # The selection survives a step change when the new tree has the node.
+    app.set_step(8)
+    assert app.selected_node == 6
+    assert app.scene_handle("tree_chosen") is not None
+    assert app.scene_handle("tree_pruned") is not None
+    assert app.scene_handle("tree_blocked") is not None
+    app.tree_color.value = COLOR_MODES[1]  # colour by value instead of the bound gap
+    assert app.scene_handle("tree_nodes") is not None and app.selected_node == 6
+
+
+def test_play_advances_in_background_and_pause_stops(app: ViewerApp) -> None:
+    app.speed.value = 8.0  # 32 steps/s
+    app.play_button.value = True
+    deadline = time.monotonic() + 3.0
+    while app.step < 5 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert app.playing and app.step >= 5
+    app.pause_button.value = True
+    time.sleep(0.1)  # let a tick in flight finish
+    stopped_at = app.step
+    time.sleep(0.3)
+    assert not app.playing and app.step == stopped_at
+
+
+def test_filters_narrow_the_episode_list(run_app: ViewerApp) -> None:
+    labels = run_app.episode_dropdown.options
+    assert len(labels) == 3  # two complete episodes and the truncated one
+    run_app.filter_method.value = "IS-DESPOTp"
+    assert len(run_app.episode_dropdown.options) == 1
+    assert run_app.entry is not None and run_app.entry.outcome == "crash"
+    assert run_app.n_steps == 40  # the filtered-in episode was loaded
+    run_app.filter_method.value = "all"
+    run_app.filter_outcome.value = "near miss"
+    (label,) = run_app.episode_dropdown.options
+    assert "S1/test/0000" in label
+    run_app.filter_outcome.value = "incomplete"
+    (label,) = run_app.episode_dropdown.options
+    assert "HyPlan__S1-test-0002__seed2.mcap" in label  # a byte copy: its meta says 0000
+    run_app.filter_outcome.value = "timeout"
+    assert run_app.episode_dropdown.options == (NO_EPISODE,)
+    run_app.filter_outcome.value = "all"
+    run_app.filter_scenario.value = "S3"
+    assert len(run_app.episode_dropdown.options) == 1
+
+
+def test_bad_files_are_listed_as_problems_not_fatal(run_app: ViewerApp) -> None:
+    text = run_app.problems_markdown.content
+    assert "`garbage.mcap` (corrupt)" in text
+    assert "`foreign.mcap` (foreign)" in text
+    assert "(incomplete)" in text
+    # The truncated episode still replays what it recovered.
+    run_app.filter_outcome.value = "incomplete"
+    assert 0 < run_app.n_steps < 100
+    run_app.set_step(run_app.n_steps - 1)
+    assert "episode incomplete" in run_app.step_markdown.content
+    # Loading a file that is not an episode reports it and keeps the app alive.
+    assert not run_app.load(run_app.source / "garbage.mcap")
+    assert "Cannot load" in run_app.step_markdown.content
+
+
+def test_catalog_of_a_missing_path_is_a_problem(tmp_path: Path) -> None:
+    cat = Catalog.scan(tmp_path / "nope.mcap")
+    assert cat.entries == [] and cat.problems[0].kind == "unreadable"
+
+
+# --- geometry ---
+
+def test_tree_layout_orders_leaves_depth_first() -> None:
+    lay = geo.layout_tree(TREE_PARENT)
+    np.testing.assert_array_equal(lay.depth, [0, 1, 1, 1, 2, 2, 2, 2, 2, 2, 3, 3, 3, 4, 4])
+    # Leaves in depth-first order: 13, 14, 11, 12, 5, 6, 7, 8, 9.
+    leaves = [13, 14, 11, 12, 5, 6, 7, 8, 9]
+    np.testing.assert_array_equal(lay.order[leaves], np.arange(9))
+    assert lay.order[10] == pytest.approx(0.5)  # between its children 13 and 14
+    assert lay.order[0] == pytest.approx(0.5 * (lay.order[1] + lay.order[3]))
+
+
+def test_tree_layout_survives_damaged_parents() -> None:
+    lay = geo.layout_tree(np.array([-1, 0, 5, 2, 99, 2]))  # 2 <-> 5 cycle, 4 out of range
+    assert lay.n == 6 and np.isfinite(lay.order).all()
+    assert lay.parent[4] == -1
+
+
+def test_rect_corners_and_meshes() -> None:
+    corners = geo.rect_corners(np.array([[1.0, 2.0, np.pi / 2, 4.0, 2.0]]))
+    np.testing.assert_allclose(corners[0], [[0, 4], [0, 0], [2, 0], [2, 4]], atol=1e-12)
+    v, f = geo.box_mesh(np.tile([0.0, 0.0, 0.0, 1.0, 1.0], (3, 1)), 1.5)
+    assert v.shape == (24, 3) and f.shape == (36, 3) and f.max() == 23
+    v, f = geo.sector_mesh(50.0, np.pi / 2, 0.0, n_segments=8)
+    assert np.linalg.norm(v[1:, :2], axis=1) == pytest.approx(50.0)
+    assert (v[1:, 0] >= -1e-9).all()  # only ahead of the ego
+
+
+def test_colormap_and_normalise() -> None:
+    rgb = geo.colormap(geo.normalise(np.array([0.0, 1.0, 2.0, np.nan])))
+    np.testing.assert_array_equal(rgb, [[40, 90, 230], [240, 220, 40], [220, 40, 40],
+                                        [128, 128, 128]])
+    assert geo.kind_name(2, geo.KIND_NAMES_DEFAULT) == "OBSTACLE"
+    assert geo.kind_name("parked_car", ()) == "PARKED_CAR"

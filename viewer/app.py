@@ -1,0 +1,718 @@
+"""The viser web app that replays recorded HyPlan episodes (DESIGN.md, "viewer/").
+
+It reads MCAP files only (through :mod:`hyplan.recording`) and shows, per decision: a
+top-down 3D scene (road, sidewalks, parked cars, the ego, pedestrians, their predicted
+paths, the planned ego path and the sensor's visibility fan with lines of sight), the
+intention image (paper Sec. III, step 3), the reward components and events, and the
+IS-DESPOT* belief tree of the decision (paper Sec. IV) laid out by depth and branch order,
+coloured by bound gap U - L or value, with the chosen action path highlighted and pruned /
+blocked nodes marked; a node's bounds, weight and scenario count show on selection.
+
+Responsiveness: the static scene is built once per episode; a step only touches the
+handles that change (ego and agent poses, paths, image, text, tree); playback runs in a
+background thread that moves the timeline slider, so the browser's slider and the player
+drive the same code path. All server-side handles are attributes of :class:`ViewerApp`
+so tests can drive the app without a browser.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+from hyplan.recording import Episode, read_episode
+from viewer import geometry as geo
+from viewer.catalog import ALL, OUTCOME_FILTERS, Catalog, EpisodeEntry
+
+log = logging.getLogger(__name__)
+
+NO_EPISODE = "(no episode matches)"
+ACTION_NAMES: tuple[str, ...] = ("DECELERATE", "MAINTAIN", "ACCELERATE")  # envs' Action order
+COLOR_MODES: tuple[str, ...] = ("bound gap U-L", "value (L+U)/2")
+
+# Drawing sizes and colours (display only; the physics sizes live in envs).
+_EGO_SIZE_M = (4.5, 1.8)
+_PED_SIZE_M = (0.6, 0.6, 1.8)
+_CAR_SIZE_M = (4.5, 1.8, 1.5)
+_EGO_RGB = (230, 50, 50)
+_EXO_RGB = (255, 150, 0)
+_EXO_HIDDEN_RGB = (150, 120, 90)
+_ROUTE_RGB = (255, 215, 25)
+_PLAN_RGB = (50, 230, 230)
+_PRED_RGB = (255, 100, 0)
+_SIGHT_RGB = (120, 255, 120)
+_FAN_RGB = (120, 255, 120)
+_CHOSEN_RGB = (255, 240, 0)
+_PRUNED_RGB = (90, 0, 0)
+_BLOCKED_RGB = (230, 0, 230)
+_SELECTED_RGB = (0, 255, 255)
+_DEFAULT_RANGE_M = 50.0  # perception range when the recorded config does not say
+_FAN_HALF_ANGLE_RAD = math.pi / 2  # the sensor sees agents ahead of the ego
+_TREE_GAP_M = 8.0  # between the road layout and the tree region
+_TREE_HEIGHT_M = 30.0
+_TREE_Z_M = 0.3  # above the translucent sensor fan, which may reach the region
+_LIFT = np.array([0.0, 0.0, 0.01])  # draws the chosen path over the plain edges
+_IMAGE_UPSCALE = 3  # nearest-neighbour: the 84 px image stays crisp in the panel
+
+
+def _perception_range(meta: dict[str, Any]) -> float:
+    """The recorded ``config``'s perception range, or the default when it has none."""
+    cfg = meta.get("config")
+    if isinstance(cfg, dict):
+        per = cfg.get("perception")
+        if isinstance(per, dict) and isinstance(per.get("range_m"), int | float):
+            return float(per["range_m"])
+        sim = cfg.get("sim")
+        if isinstance(sim, dict):
+            return _perception_range({"config": sim})
+    return _DEFAULT_RANGE_M
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if isinstance(value, bool | np.bool_):
+        return str(bool(value))
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return "—" if not math.isfinite(v) else f"{v:.{digits}g}"
+
+
+class ViewerApp:
+    """A running replay server; see the module docstring.
+
+    Args:
+        source: a ``.mcap`` episode file or a run folder of them.
+        host: interface to bind (127.0.0.1: local only, by default).
+        port: first port to try; viser moves on to the next free one (see :attr:`port`).
+    """
+
+    def __init__(self, source: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
+        self.source = Path(source)
+        self._lock = threading.RLock()  # one load / render at a time, from any thread
+        self._playing = threading.Event()
+        self._stopped = threading.Event()
+        self.episode: Episode | None = None
+        self.entry: EpisodeEntry | None = None
+        self.step = 0
+        self.tree: dict[str, np.ndarray] | None = None
+        self.tree_layout: geo.TreeLayout | None = None
+        self.tree_positions: np.ndarray = np.zeros((0, 3))
+        self.selected_node: int | None = None
+        self.current_image: np.ndarray | None = None
+        self.last_load_s = float("nan")
+        self.n_clients_seen = 0
+        self._exo_handles: list[viser.BoxHandle] = []
+        self._scene_handles: dict[str, Any] = {}
+        self._tree_box = (0.0, 0.0, 40.0, _TREE_HEIGHT_M)  # x0, y0, width, height [m]
+        self._view = ((0.0, 0.0, 0.0), 50.0)  # look-at point, span [m]
+
+        self.server = viser.ViserServer(host=host, port=port, label="HyPlan replay",
+                                        verbose=False)
+        self.host = self.server.get_host()
+        self.port = self.server.get_port()
+        self.server.on_client_connect(self._on_connect)
+        # Flat, even light: the benchmark is 2D, and unlit colours keep the map legible
+        # (the default environment map washes the road and the tree's colour scale out).
+        self.server.scene.configure_environment_map(None)
+        self.server.scene.configure_default_lights(enabled=False)
+        self.server.scene.add_light_ambient("/light", intensity=3.0)
+        self.catalog = Catalog.scan(self.source)
+        self._build_gui()
+        self._refresh_episode_list()
+        self._player = threading.Thread(target=self._play_loop, name="hyplan-viewer-player",
+                                        daemon=True)
+        self._player.start()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    @property
+    def ego_handle(self) -> viser.BoxHandle | None:
+        """The ego's box (pose = the current step's ego pose); None before a load."""
+        return self._scene_handles.get("ego")
+
+    @property
+    def exo_handles(self) -> list[viser.BoxHandle]:
+        """One box per exo agent slot of the loaded episode."""
+        return list(self._exo_handles)
+
+    def scene_handle(self, key: str) -> Any:
+        """A scene handle by key ("fan", "pred", "plan", "sight", "tree_nodes", ...)."""
+        return self._scene_handles.get(key)
+
+    # --- GUI ---
+
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        # A single file needs no list: fold it away so the image fits on the first screen.
+        single = len(self.catalog.entries) <= 1 and not self.catalog.problems
+        with gui.add_folder("Episodes", expand_by_default=not single):
+            methods = [ALL, *self.catalog.methods]
+            scenarios = [ALL, *self.catalog.scenarios]
+            self.filter_method = gui.add_dropdown("Method", methods, initial_value=ALL)
+            self.filter_scenario = gui.add_dropdown("Scenario", scenarios, initial_value=ALL)
+            self.filter_outcome = gui.add_dropdown("Outcome", OUTCOME_FILTERS,
+                                                   initial_value=ALL)
+            self.episode_dropdown = gui.add_dropdown("Episode", [NO_EPISODE])
+            self.list_markdown = gui.add_markdown("")
+            self.rescan_button = gui.add_button("Rescan folder")
+            self.problems_markdown = gui.add_markdown("")
+        with gui.add_folder("Playback"):
+            self.slider = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0)
+            self.play_button = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+            self.pause_button = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+            self.back_button = gui.add_button("Step back", icon=viser.Icon.PLAYER_TRACK_PREV)
+            self.next_button = gui.add_button("Step forward",
+                                              icon=viser.Icon.PLAYER_TRACK_NEXT)
+            self.speed = gui.add_slider("Speed (x)", min=0.25, max=8.0, step=0.25,
+                                        initial_value=1.0)
+            self.follow = gui.add_checkbox("Camera follows ego", initial_value=False)
+        with gui.add_folder("Intention image"):
+            self.image_handle = gui.add_image(
+                np.zeros((84 * _IMAGE_UPSCALE, 84 * _IMAGE_UPSCALE, 3), np.uint8),
+                label="intention image", format="png")
+        with gui.add_folder("Step"):
+            self.step_markdown = gui.add_markdown("No episode loaded.")
+        with gui.add_folder("Belief tree"):
+            self.tree_color = gui.add_dropdown("Colour", COLOR_MODES,
+                                               initial_value=COLOR_MODES[0])
+            self.node_input = gui.add_number("Node", 0, min=0, max=0, step=1)
+            self.node_markdown = gui.add_markdown("No tree at this step.")
+
+        for handle in (self.filter_method, self.filter_scenario, self.filter_outcome):
+            handle.on_update(lambda _e: self._refresh_episode_list())
+        self.episode_dropdown.on_update(lambda _e: self._on_episode_chosen())
+        self.rescan_button.on_click(lambda _e: self.rescan())
+        self.slider.on_update(lambda _e: self._render(int(self.slider.value)))
+        self.play_button.on_click(lambda _e: self.play())
+        self.pause_button.on_click(lambda _e: self.pause())
+        self.back_button.on_click(lambda _e: self.step_by(-1))
+        self.next_button.on_click(lambda _e: self.step_by(1))
+        self.tree_color.on_update(lambda _e: self._render_tree())
+        self.node_input.on_update(lambda _e: self.select_node(int(self.node_input.value)))
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        self.n_clients_seen += 1
+        self._aim_camera(client)
+
+    # --- episode list ---
+
+    def visible_entries(self) -> list[EpisodeEntry]:
+        """Entries that pass the current filters."""
+        return self.catalog.filter(str(self.filter_method.value),
+                                   str(self.filter_scenario.value),
+                                   str(self.filter_outcome.value))
+
+    def _refresh_episode_list(self) -> None:
+        entries = self.visible_entries()
+        self.list_markdown.content = (
+            f"{len(entries)} of {len(self.catalog.entries)} episodes in `{self.source.name}`")
+        self.problems_markdown.content = self._problems_text()
+        labels = [e.label for e in entries] or [NO_EPISODE]
+        # Assigning options picks the first one when the current episode is filtered out,
+        # which loads it through the dropdown's callback.
+        self.episode_dropdown.options = labels
+        if self.episode is None and labels[0] != NO_EPISODE:
+            self._on_episode_chosen()
+
+    def _problems_text(self) -> str:
+        probs = self.catalog.problems
+        if not probs:
+            return "No problem files."
+        lines = [f"**{len(probs)} problem file(s):**"]
+        lines += [f"- `{p.file}` ({p.kind}): {p.reason}" for p in probs]
+        return "\n".join(lines)
+
+    def rescan(self) -> None:
+        """Read the source again (a run that is still writing adds files)."""
+        with self._lock:
+            self.catalog = Catalog.scan(self.source)
+            self.filter_method.options = [ALL, *self.catalog.methods]
+            self.filter_scenario.options = [ALL, *self.catalog.scenarios]
+            self._refresh_episode_list()
+
+    def _on_episode_chosen(self) -> None:
+        entry = self.catalog.by_label(str(self.episode_dropdown.value))
+        if entry is not None and entry != self.entry:
+            self.load(entry)
+
+    # --- loading ---
+
+    def load(self, entry: EpisodeEntry | str | Path) -> bool:
+        """Read an episode and build its scene; False (and a message) when it fails."""
+        path = entry.path if isinstance(entry, EpisodeEntry) else Path(entry)
+        t0 = time.perf_counter()
+        with self._lock:
+            self.pause()
+            try:
+                ep = read_episode(path)
+            except Exception as err:  # a file changed since the scan must not kill the app
+                log.warning("cannot load %s: %s", path, err)
+                self.step_markdown.content = f"**Cannot load `{path.name}`:** {err}"
+                return False
+            self.episode = ep
+            self.entry = entry if isinstance(entry, EpisodeEntry) else None
+            self.tree = None
+            self.selected_node = None
+            self._build_static(ep)
+            n = len(ep.steps)
+            self.step = -1
+            self.slider.max = max(n - 1, 1)
+            self.slider.disabled = n <= 1
+            if int(self.slider.value) == 0:
+                self._render(0)
+            else:
+                self.slider.value = 0  # renders step 0 through the callback
+            if self.entry is not None and self.episode_dropdown.value != self.entry.label:
+                self.episode_dropdown.value = self.entry.label
+        self.last_load_s = time.perf_counter() - t0
+        log.info("loaded %s (%d steps) in %.2f s", path.name, len(ep.steps), self.last_load_s)
+        return True
+
+    def _build_static(self, ep: Episode) -> None:
+        """Layout meshes, route, goal, ego, agent boxes and the tree region: once per episode."""
+        scene = self.server.scene
+        # Children (the fan under the ego) before parents: removing a parent removes them.
+        for handle in reversed(list(self._scene_handles.values())):
+            handle.remove()
+        self._scene_handles.clear()
+        for handle in self._exo_handles:
+            handle.remove()
+        self._exo_handles = []
+
+        steps = ep.steps
+        pts = [np.stack([steps.ego["x"], steps.ego["y"]], axis=1)]
+        layout = ep.layout
+        ego_size = _EGO_SIZE_M
+        if layout is not None:
+            self._add_layout(layout)
+            pts += [geo.rect_corners(layout["rects"]).reshape(-1, 2), layout["route"]]
+            extra = layout.get("extra") or {}
+            if isinstance(extra, dict) and isinstance(extra.get("ego_size"), list | tuple):
+                ego_size = (float(extra["ego_size"][0]), float(extra["ego_size"][1]))
+        allpts = np.concatenate([p.reshape(-1, 2) for p in pts])
+        allpts = allpts[np.isfinite(allpts).all(axis=1)]
+        if len(allpts) == 0:
+            allpts = np.zeros((1, 2))
+        (xmin, ymin), (xmax, ymax) = allpts.min(axis=0), allpts.max(axis=0)
+
+        h = self._scene_handles
+        h["ego"] = scene.add_box("/ego", color=_EGO_RGB,
+                                 dimensions=(ego_size[0], ego_size[1], 1.5),
+                                 position=(0.0, 0.0, 0.75))
+        rng = _perception_range(ep.meta)
+        fv, ff = geo.sector_mesh(rng, _FAN_HALF_ANGLE_RAD, -0.7)
+        h["fan"] = scene.add_mesh_simple("/ego/fan", fv, ff, color=_FAN_RGB, opacity=0.12,
+                                         side="double", cast_shadow=False,
+                                         receive_shadow=False)
+        n_exo = steps.exo["x"].shape[1]
+        for j in range(n_exo):
+            kinds = [k for k in steps.exo_kind[:, j] if k is not None]
+            is_car = bool(kinds) and str(kinds[0]).upper() in ("1", "CAR")
+            size = _CAR_SIZE_M if is_car else _PED_SIZE_M
+            self._exo_handles.append(scene.add_box(
+                f"/exo/{j}", color=_EXO_RGB, dimensions=size, visible=False,
+                position=(0.0, 0.0, size[2] / 2)))
+
+        # The tree gets its own region below the road so it never hides the traffic;
+        # it scales with the layout so it stays readable in the same view.
+        width = float(np.clip(0.6 * (xmax - xmin), 30.0, 150.0))
+        height = float(np.clip(0.3 * (xmax - xmin), 20.0, 60.0))
+        y_top = ymin - _TREE_GAP_M
+        self._tree_box = (float(xmin), y_top - height, width, height)
+        h["tree_label"] = scene.add_label(
+            "/tree/label", "belief tree: depth →, branch order ↓",
+            position=(float(xmin), y_top + 1.5, _TREE_Z_M))
+        cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymax + y_top - height)
+        span = float(max(xmax - xmin, ymax - (y_top - height), 20.0))
+        self._view = ((float(cx), float(cy), 0.0), span)
+        self.server.initial_camera.position = self._camera_position()
+        self.server.initial_camera.look_at = self._view[0]
+        for client in self.server.get_clients().values():
+            self._aim_camera(client)
+
+    def _add_layout(self, layout: dict[str, Any]) -> None:
+        scene = self.server.scene
+        rects = np.asarray(layout["rects"], dtype=float).reshape(-1, 5)
+        names = list(layout.get("kind_names") or geo.KIND_NAMES_DEFAULT)
+        kinds = np.array([geo.kind_name(k, names) for k in np.asarray(layout["kinds"]).tolist()])
+        for name in dict.fromkeys(kinds.tolist()):
+            rgb, height, solid = geo.KIND_STYLE.get(name, geo.FALLBACK_STYLE)
+            sel = rects[kinds == name]
+            verts, faces = geo.box_mesh(sel, height) if solid else geo.slab_mesh(sel, height)
+            self._scene_handles[f"layout/{name}"] = scene.add_mesh_simple(
+                f"/layout/{name.lower()}", verts, faces, color=rgb, flat_shading=True,
+                side="double" if not solid else "front")
+        route = geo.polyline_segments(layout["route"], 0.2)
+        if len(route):
+            self._scene_handles["route"] = scene.add_line_segments(
+                "/layout/route", route, _ROUTE_RGB, thickness=2.0, thickness_units="screen")
+        goal = np.asarray(layout["goal"], dtype=float).reshape(-1)
+        if goal.size >= 2 and np.isfinite(goal[:2]).all():
+            self._scene_handles["goal"] = scene.add_icosphere(
+                "/layout/goal", radius=1.0, color=(40, 200, 60),
+                position=(float(goal[0]), float(goal[1]), 0.5))
+
+    def _camera_position(self) -> tuple[float, float, float]:
+        (cx, cy, _), span = self._view
+        # Nearly top-down; a little tilt keeps viser's +z-up orbit camera well defined.
+        return (cx, cy - 0.1 * span, 0.45 * span)
+
+    def _aim_camera(self, client: viser.ClientHandle) -> None:
+        with client.atomic():
+            client.camera.position = self._camera_position()
+            client.camera.look_at = self._view[0]
+
+    # --- playback ---
+
+    @property
+    def n_steps(self) -> int:
+        return 0 if self.episode is None else len(self.episode.steps)
+
+    def set_step(self, i: int) -> None:
+        """Show decision ``i`` (clamped to the episode)."""
+        if self.n_steps == 0:
+            return
+        i = int(np.clip(i, 0, self.n_steps - 1))
+        if int(self.slider.value) != i:
+            self.slider.value = i  # renders through the slider's callback
+        elif i != self.step:
+            self._render(i)
+
+    def step_by(self, delta: int) -> None:
+        self.pause()
+        self.set_step(self.step + delta)
+
+    def play(self) -> None:
+        """Start playback from the current step (from the start when at the end)."""
+        if self.n_steps == 0:
+            return
+        if self.step >= self.n_steps - 1:
+            self.set_step(0)
+        self._playing.set()
+
+    def pause(self) -> None:
+        self._playing.clear()
+
+    @property
+    def playing(self) -> bool:
+        return self._playing.is_set()
+
+    def _play_loop(self) -> None:
+        while not self._stopped.is_set():
+            if not self._playing.wait(timeout=0.2):
+                continue
+            t0 = time.perf_counter()
+            ep = self.episode
+            dt_s = float(ep.meta.get("dt_s", 0.25)) if ep is not None else 0.25
+            period = dt_s / max(float(self.speed.value), 1e-3)
+            with self._lock:
+                if not self._playing.is_set():
+                    continue
+                if self.step >= self.n_steps - 1:
+                    self._playing.clear()
+                    continue
+                self.set_step(self.step + 1)
+            # Sleep the rest of the period; a slow render just plays slower, never queues.
+            self._stopped.wait(max(period - (time.perf_counter() - t0), 0.0))
+
+    # --- rendering a step ---
+
+    def _render(self, i: int) -> None:
+        with self._lock:
+            ep = self.episode
+            if ep is None or not 0 <= i < len(ep.steps) or i == self.step:
+                return
+            self.step = i
+            try:
+                index = int(ep.steps.index[i])
+                self._render_agents(ep, i, index)
+                self._render_image(ep, index)
+                self.step_markdown.content = self._step_text(ep, i)
+                self._render_tree()
+            except Exception as err:  # one damaged step must not stop the replay
+                log.exception("rendering step %d of %s failed", i, ep.path.name)
+                self.step_markdown.content = f"**Step {i} could not be drawn:** {err}"
+            if self.follow.value:
+                for client in self.server.get_clients().values():
+                    x, y = float(ep.steps.ego["x"][i]), float(ep.steps.ego["y"][i])
+                    with client.atomic():
+                        client.camera.look_at = (x, y, 0.0)
+                        client.camera.position = (x, y - 10.0, 40.0)
+
+    def _render_agents(self, ep: Episode, i: int, index: int) -> None:
+        steps, h = ep.steps, self._scene_handles
+        ex, ey = float(steps.ego["x"][i]), float(steps.ego["y"][i])
+        eyaw = float(np.nan_to_num(steps.ego["yaw"][i]))
+        with self.server.atomic():
+            h["ego"].position = (ex, ey, 0.75)
+            h["ego"].wxyz = geo.yaw_to_wxyz(eyaw)
+            sight = []
+            for j, box in enumerate(self._exo_handles):
+                x, y = steps.exo["x"][i, j], steps.exo["y"][i, j]
+                present = bool(steps.exo["present"][i, j]) and np.isfinite([x, y]).all()
+                box.visible = present
+                if not present:
+                    continue
+                visible = bool(steps.exo["visible"][i, j])
+                box.position = (float(x), float(y), float(box.dimensions[2]) / 2)
+                box.wxyz = geo.yaw_to_wxyz(float(np.nan_to_num(steps.exo["yaw"][i, j])))
+                # Hidden agents stay drawn, faded: the occlusion is the point of the scene.
+                box.color = _EXO_RGB if visible else _EXO_HIDDEN_RGB
+                box.opacity = 1.0 if visible else 0.35
+                if visible:
+                    sight.append([[ex, ey, 1.0], [float(x), float(y), 1.0]])
+            self._set_lines("sight", "/sight", np.array(sight, dtype=np.float32).reshape(-1, 2, 3),
+                            _SIGHT_RGB, 1.5)
+            paths = ep.paths(index) or {}
+            exo_paths = np.asarray(paths.get("exo", np.zeros((0, 0, 2))), dtype=float)
+            segs = [geo.polyline_segments(p, 0.3) for p in exo_paths.reshape(
+                -1, *exo_paths.shape[-2:])] if exo_paths.size else []
+            self._set_lines("pred", "/paths/predicted",
+                            np.concatenate(segs) if segs else np.zeros((0, 2, 3)), _PRED_RGB, 3.0)
+            plan = paths.get("ego")
+            self._set_lines("plan", "/paths/planned",
+                            geo.polyline_segments(plan, 0.35) if plan is not None
+                            else np.zeros((0, 2, 3)), _PLAN_RGB, 4.0)
+
+    def _set_lines(self, key: str, name: str, segments: np.ndarray,
+                   rgb: tuple[int, int, int], thickness: float) -> None:
+        """Replace a line-segment node (its size changes from step to step), or drop it.
+
+        ``thickness`` is in screen pixels, so thin paths stay visible when zoomed out.
+        """
+        old = self._scene_handles.pop(key, None)
+        if len(segments) == 0:
+            if old is not None:
+                old.remove()
+            return
+        # Adding under the same name replaces the node in place on the client.
+        self._scene_handles[key] = self.server.scene.add_line_segments(
+            name, segments.astype(np.float32), rgb, thickness=thickness,
+            thickness_units="screen")
+
+    def _render_image(self, ep: Episode, index: int) -> None:
+        img = ep.image(index)
+        self.current_image = img
+        if img is None:
+            img = np.full((84, 84, 3), 40, np.uint8)
+        big = np.repeat(np.repeat(img, _IMAGE_UPSCALE, axis=0), _IMAGE_UPSCALE, axis=1)
+        self.image_handle.image = big
+
+    def _step_text(self, ep: Episode, i: int) -> str:
+        s = ep.steps
+        acc = int(s.acc[i])
+        act = ACTION_NAMES[acc] if 0 <= acc < len(ACTION_NAMES) else str(acc)
+        events = [name for name, col in s.events.items() if bool(col[i])]
+        lines = [
+            f"**Step {i} / {len(s) - 1}** · t = {_fmt(s.t_s[i])} s · "
+            f"`{ep.method}` `{ep.scene_id}`",
+            "",
+            f"ego speed {_fmt(s.ego['speed'][i])} m/s · steer {_fmt(s.ego['steer'][i])} rad",
+            f"action **{act}** · steer {_fmt(s.steer[i])} rad · exec {_fmt(s.exec_ms[i])} ms",
+            "",
+            "events: " + (", ".join(f"**{e}**" for e in events) if events else "none"),
+            "",
+            "| reward | value |", "|---|---|",
+        ]
+        lines += [f"| {name} | {_fmt(col[i])} |" for name, col in s.reward.items()
+                  if name != "total"]
+        lines.append(f"| **total** | **{_fmt(s.reward['total'][i])}** |")
+        if bool(s.has_planner[i]):
+            stats = " · ".join(f"{k} {_fmt(v[i])}" for k, v in s.planner.items()
+                               if np.isfinite(v[i]))
+            pi = ", ".join(_fmt(p, 2) for p in s.pi[i])
+            lines += ["", f"planner: {stats}", f"pi (dec, keep, acc) = [{pi}]"]
+        if ep.summary is not None:
+            lines += ["", f"episode outcome: **{ep.summary.get('outcome')}**"
+                      + (" (near miss)" if ep.summary.get("near_miss") else "")]
+        else:
+            lines += ["", f"episode incomplete: {ep.recovery.reason}"]
+        return "\n".join(lines)
+
+    # --- belief tree ---
+
+    def _render_tree(self) -> None:
+        """Draw the current step's tree (decoded afresh: trees differ at every decision)."""
+        with self._lock:
+            ep = self.episode
+            tree = None
+            if ep is not None and 0 <= self.step < len(ep.steps):
+                tree = ep.tree(int(ep.steps.index[self.step]))
+            if tree is not None and "parent" not in tree:
+                tree = None
+            self.tree = tree
+            for key in ("tree_nodes", "tree_edges", "tree_chosen", "tree_pruned",
+                        "tree_blocked", "tree_selected"):
+                old = self._scene_handles.pop(key, None)
+                if old is not None:
+                    old.remove()
+            if tree is None:
+                self.tree_layout = None
+                self.tree_positions = np.zeros((0, 3))
+                self.selected_node = None
+                self.node_markdown.content = "No tree at this step."
+                return
+            self._draw_tree(tree)
+            n = self.tree_layout.n if self.tree_layout is not None else 0
+            keep = self.selected_node if self.selected_node is not None else 0
+            self.selected_node = None
+            self.node_input.max = max(n - 1, 0)
+            self.select_node(min(keep, n - 1))
+
+    def _draw_tree(self, tree: dict[str, np.ndarray]) -> None:
+        lay = geo.layout_tree(tree["parent"], tree.get("depth"))
+        self.tree_layout = lay
+        x0, y0, _, height = self._tree_box
+        n = lay.n
+        dx, dy, side = self._tree_spacing(lay)
+        pos = np.stack([x0 + lay.depth * dx, y0 + height - lay.order * dy,
+                        np.full(n, _TREE_Z_M)], axis=1)
+        self.tree_positions = pos
+        lo = np.asarray(tree.get("L", np.full(n, np.nan)), dtype=float).reshape(-1)[:n]
+        up = np.asarray(tree.get("U", np.full(n, np.nan)), dtype=float).reshape(-1)[:n]
+        if self.tree_color.value == COLOR_MODES[0]:
+            colors = geo.colormap(geo.normalise(up - lo))
+        else:
+            colors = geo.colormap(geo.normalise(0.5 * (lo + up)))
+        quad = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32) * side / 2
+        faces = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+        scene, h = self.server.scene, self._scene_handles
+        h["tree_nodes"] = nodes = scene.add_batched_meshes_simple(
+            "/tree/nodes", quad, faces,
+            batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+            batched_positions=pos.astype(np.float32), batched_colors=_srgb_to_linear(colors),
+            side="double", cast_shadow=False, receive_shadow=False, lod="off")
+        nodes.on_click(self._on_tree_click)
+        child = np.flatnonzero(lay.parent >= 0)
+        edge_z = np.array([0.0, 0.0, -0.01])
+        edges = np.stack([pos[lay.parent[child]] + edge_z, pos[child] + edge_z], axis=1)
+        self._set_lines("tree_edges", "/tree/edges", edges, (150, 150, 150), 1.5)
+        chosen = np.asarray(tree.get("on_chosen_path", np.zeros(n)), dtype=bool).reshape(-1)[:n]
+        on = child[chosen[child] & chosen[lay.parent[child]]]
+        self._set_lines("tree_chosen", "/tree/chosen",
+                        np.stack([pos[lay.parent[on]], pos[on]], axis=1) + _LIFT,
+                        _CHOSEN_RGB, 4.0)
+        r = side * 0.8
+        pruned = np.flatnonzero(np.asarray(tree.get("pruned", np.zeros(n)),
+                                           dtype=bool).reshape(-1)[:n])
+        cross = np.array([[[-r, -r, 0.02], [r, r, 0.02]], [[-r, r, 0.02], [r, -r, 0.02]]])
+        self._set_lines("tree_pruned", "/tree/pruned",
+                        (pos[pruned][:, None, None] + cross[None]).reshape(-1, 2, 3),
+                        _PRUNED_RGB, 2.0)
+        blocked = np.flatnonzero(np.asarray(tree.get("blocked", np.zeros(n)),
+                                            dtype=bool).reshape(-1)[:n])
+        self._set_lines("tree_blocked", "/tree/blocked",
+                        (pos[blocked][:, None, None] + _square(r)[None]).reshape(-1, 2, 3),
+                        _BLOCKED_RGB, 2.0)
+
+    def _tree_spacing(self, lay: geo.TreeLayout) -> tuple[float, float, float]:
+        """Level spacing, branch spacing and node marker side [m] in the tree region."""
+        _, _, width, height = self._tree_box
+        dx = width / max(int(lay.depth.max(initial=0)), 1)
+        dy = height / max(float(lay.order.max(initial=0)), 1.0)
+        return dx, dy, float(np.clip(0.6 * min(dx, dy), 0.15, 3.0))
+
+    def _on_tree_click(self, event: viser.SceneNodePointerEvent[Any]) -> None:
+        node = event.instance_index
+        if node is None:
+            node = self.node_at_ray(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+        if node is not None:
+            self.node_input.value = int(node)  # selects through the input's callback
+
+    def node_at_ray(self, origin: np.ndarray, direction: np.ndarray) -> int | None:
+        """Node nearest to where a click ray meets the tree's plane (None if it misses)."""
+        if len(self.tree_positions) == 0 or abs(float(direction[2])) < 1e-9:
+            return None
+        t = (_TREE_Z_M - float(origin[2])) / float(direction[2])
+        hit = origin[:2] + t * direction[:2]
+        return int(np.argmin(np.linalg.norm(self.tree_positions[:, :2] - hit, axis=1)))
+
+    def select_node(self, node: int) -> dict[str, Any] | None:
+        """Show node ``node``'s fields (L, U, weight, scenario count, ...); returns them."""
+        with self._lock:
+            tree, lay = self.tree, self.tree_layout
+            if tree is None or lay is None or not 0 <= node < lay.n:
+                return None
+            if node == self.selected_node:
+                return self.node_fields(node)
+            self.selected_node = node
+            if int(self.node_input.value) != node:
+                self.node_input.value = node
+            fields = self.node_fields(node)
+            lines = [f"**Node {node}** of {lay.n} (depth {int(lay.depth[node])})", "",
+                     "| field | value |", "|---|---|"]
+            lines += [f"| {k} | {_fmt(v)} |" for k, v in fields.items()]
+            self.node_markdown.content = "\n".join(lines)
+            r = self._tree_spacing(lay)[2]
+            self._set_lines("tree_selected", "/tree/selected",
+                            self.tree_positions[node] + _square(r), _SELECTED_RGB, 3.0)
+            return fields
+
+    def node_fields(self, node: int) -> dict[str, Any]:
+        """All recorded fields of a tree node, plus the bound gap."""
+        tree = self.tree or {}
+        out: dict[str, Any] = {}
+        for name, arr in tree.items():
+            flat = np.asarray(arr).reshape(-1)
+            if node < len(flat):
+                out[name] = flat[node].item()
+        if "action" in out:
+            a = int(out["action"])
+            out["action"] = ACTION_NAMES[a] if 0 <= a < len(ACTION_NAMES) else a
+        if "L" in out and "U" in out:
+            out["gap U-L"] = float(out["U"]) - float(out["L"])
+        return out
+
+    # --- lifecycle ---
+
+    def stop(self) -> None:
+        """Stop playback and the server."""
+        self._stopped.set()
+        self._playing.clear()
+        self._player.join(timeout=2.0)
+        self.server.stop()
+
+
+def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
+    """uint8 sRGB -> uint8 linear: viser's client takes per-instance colours as linear,
+    unlike a mesh's single colour, so without this the tree's colour scale washes out."""
+    c = rgb.astype(float) / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return (lin * 255.0).round().astype(np.uint8)
+
+
+def _square(r: float) -> np.ndarray:
+    """Outline of a square of half side ``r`` as ``[4, 2, 3]`` segments (a node marker)."""
+    c = np.array([[-r, -r], [r, -r], [r, r], [-r, r]])
+    c3 = np.concatenate([c, np.full((4, 1), 0.03)], axis=1)
+    return np.stack([c3, np.roll(c3, -1, axis=0)], axis=1)
+
+
+def serve(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> ViewerApp:
+    """Start the viewer on a file or run folder without blocking; returns the running app."""
+    return ViewerApp(path, host=host, port=port)
+
+
+def main(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
+    """Serve until interrupted (the ``hyplan view`` command)."""
+    app = serve(path, host=host, port=port)
+    log.info("HyPlan viewer on %s (Ctrl-C to stop)", app.url)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()

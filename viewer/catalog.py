@@ -1,0 +1,138 @@
+"""The episodes a viewer session can replay: one file or a run folder, with filters.
+
+A run folder is scanned with :func:`hyplan.recording.iter_run`, so the viewer skips exactly
+the files that the metrics skip and lists each with its reason; truncated episodes (no
+summary) are still replayable and are listed both as episodes (outcome ``incomplete``) and
+as problems. Only the small facts needed for the list are kept; an episode is read again
+in full when it is selected, so a long run does not hold every image in memory.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hyplan.recording import Episode, Problem, RecordingError, iter_run, read_episode
+
+log = logging.getLogger(__name__)
+
+ALL = "all"
+OUTCOME_FILTERS: tuple[str, ...] = (
+    ALL, "crash", "near miss", "goal", "timeout", "off road", "other", "incomplete")
+"""Outcome filter choices; "near miss" is a flag beside the outcome (no-crash episodes)."""
+
+
+@dataclass(frozen=True)
+class EpisodeEntry:
+    """What the episode list shows of one file."""
+
+    path: Path
+    method: str
+    scenario: str
+    scene_id: str
+    seed: int
+    outcome: str  # crash | goal | timeout | off_road | other | incomplete
+    near_miss: bool
+    n_steps: int
+
+    @property
+    def label(self) -> str:
+        """Unique, human-readable name (the file name breaks ties between equal labels)."""
+        flag = " + near miss" if self.near_miss else ""
+        return (f"{self.method} | {self.scene_id} | seed {self.seed} | "
+                f"{self.outcome}{flag} | {self.path.name}")
+
+    def matches(self, method: str, scenario: str, outcome: str) -> bool:
+        """Whether the entry passes the three filters (``ALL`` passes everything)."""
+        if method != ALL and self.method != method:
+            return False
+        if scenario != ALL and self.scenario != scenario:
+            return False
+        if outcome == ALL:
+            return True
+        if outcome == "near miss":
+            return self.near_miss
+        return self.outcome == outcome.replace(" ", "_")
+
+
+def entry_of(ep: Episode) -> EpisodeEntry:
+    """The list entry of a read episode."""
+    summary = ep.summary
+    if summary is None:
+        outcome, near_miss = "incomplete", bool(ep.steps.events["near_miss"].any())
+    else:
+        outcome, near_miss = str(summary.get("outcome", "other")), bool(summary.get("near_miss"))
+    return EpisodeEntry(path=ep.path, method=ep.method, scenario=ep.scenario,
+                        scene_id=ep.scene_id, seed=ep.seed, outcome=outcome,
+                        near_miss=near_miss, n_steps=len(ep.steps))
+
+
+@dataclass
+class Catalog:
+    """Episodes and problem files found under ``source`` (a ``.mcap`` file or a folder)."""
+
+    source: Path
+    entries: list[EpisodeEntry] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+
+    @classmethod
+    def scan(cls, source: str | Path) -> Catalog:
+        """Read every episode of ``source``; never raises for a bad file, lists it instead."""
+        src = Path(source)
+        cat = cls(src)
+        if src.is_dir():
+            cat._scan_dir(src)
+        elif src.exists():
+            cat._scan_file(src)
+        else:
+            cat.problems.append(Problem(src.name, "unreadable", f"{src} does not exist"))
+        log.info("%s: %d episodes, %d problems", src, len(cat.entries), len(cat.problems))
+        return cat
+
+    def _scan_dir(self, src: Path) -> None:
+        episodes = iter_run(src, self.problems, include_incomplete=True)
+        while True:
+            try:
+                ep = next(episodes)
+            except StopIteration:
+                break
+            except Exception as err:  # a reader bug on odd bytes must not kill the viewer
+                # The generator is finished after raising; the file it was on is unknown,
+                # so name the folder and keep what was listed so far.
+                log.exception("scanning %s failed", src)
+                self.problems.append(Problem(src.name, "error", f"{type(err).__name__}: {err}"))
+                break
+            self.entries.append(entry_of(ep))
+
+    def _scan_file(self, src: Path) -> None:
+        try:
+            ep = read_episode(src)
+        except RecordingError as err:
+            self.problems.append(Problem(src.name, err.kind, err.reason))
+            return
+        except Exception as err:  # same reason as in _scan_dir
+            log.exception("reading %s failed", src)
+            self.problems.append(Problem(src.name, "error", f"{type(err).__name__}: {err}"))
+            return
+        if not ep.complete:
+            self.problems.append(Problem(src.name, "incomplete", ep.recovery.reason))
+        self.entries.append(entry_of(ep))
+
+    # --- filters ---
+
+    @property
+    def methods(self) -> list[str]:
+        return sorted({e.method for e in self.entries})
+
+    @property
+    def scenarios(self) -> list[str]:
+        return sorted({e.scenario for e in self.entries})
+
+    def filter(self, method: str = ALL, scenario: str = ALL,
+               outcome: str = ALL) -> list[EpisodeEntry]:
+        """Entries passing all three filters, in file-name order."""
+        return [e for e in self.entries if e.matches(method, scenario, outcome)]
+
+    def by_label(self, label: str) -> EpisodeEntry | None:
+        return next((e for e in self.entries if e.label == label), None)
