@@ -1,0 +1,124 @@
+"""Planning-effort benchmark of IS-DESPOTp (paper Table II; REFERENCE.md section 1).
+
+:func:`bench_planner` drives IS-DESPOTp episodes on a few test scenes and reports, over the
+decisions in which a pedestrian is observed (the benchmark's definition of execution time):
+planning time PT p50/p95, BNN, PTN, PTD, hybrid A* replanning time, belief-update time and
+the share of the decision time spent in each phase. It returns numbers; the CLI prints them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from envs.scenarios import parse_scene_id
+from planners.despot import DespotConfig
+from planners.isdespotp import IsDespotPAgent, IsDespotPConfig, run_episode
+
+__all__ = ["DEFAULT_BENCH_SCENES", "bench_planner"]
+
+PAPER_BNN = 543  # IS-DESPOTp belief nodes per decision in the paper's Table II
+DEFAULT_BENCH_SCENES: tuple[str, ...] = ("S1/test/0400", "S3/test/0400", "S4/test/0700")
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def bench_planner(
+    n_decisions: int = 60,
+    scenes: tuple[str, ...] = DEFAULT_BENCH_SCENES,
+    num_scenarios: int = 500,
+    time_budget_s: float = 0.1,
+    max_trials: int | None = None,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Benchmark IS-DESPOTp decisions.
+
+    Episodes of ``scenes`` are run in turn until ``n_decisions`` decisions with an observed
+    pedestrian have been collected (the last episode still runs to its end).
+
+    Args:
+        n_decisions: decisions with an observed pedestrian to collect.
+        scenes: scene ids to drive.
+        num_scenarios: K.
+        time_budget_s: search budget per decision.
+        max_trials: trial cap (with a large budget: a fixed tree size per decision).
+        seed: the agent's seed.
+
+    Returns:
+        A flat dict: ``pt_ms_p50``, ``pt_ms_p95``, ``decision_ms_p50``, ``decision_ms_p95``,
+        ``bnn_mean``, ``bnn_p50``, ``ptn_mean``, ``ptd_mean``, ``obf_mean``,
+        ``astar_replan_ms_p50``, ``astar_replan_ms_p95``, ``astar_replans``,
+        ``belief_ms_p50``, ``belief_ms_p95``, ``share_search``, ``share_bounds``,
+        ``share_belief``, ``share_path``, ``share_other``, ``decisions``,
+        ``big_tree_decisions`` (BNN >= 543) and ``pt_ms_per_paper_tree_p50`` (their PT
+        scaled to 543 nodes).
+    """
+    base = IsDespotPConfig()
+    cfg = replace(
+        base,
+        search=DespotConfig(
+            num_scenarios=num_scenarios, time_budget_s=time_budget_s, max_trials=max_trials
+        ),
+        seed=seed,
+    )
+    agent = IsDespotPAgent(cfg)
+    pt, dec, bnn, ptn, ptd, obf, astar, bel = [], [], [], [], [], [], [], []
+    t_search = t_bounds = t_belief = t_path = t_total = 0.0
+    for sid in scenes * max(1, n_decisions):
+        if len(pt) >= n_decisions:
+            break
+        run = run_episode(parse_scene_id(sid), agent)
+        for rec in run.records:
+            stats = rec.get("stats")
+            timings = rec.get("perception_ms") or {}
+            assert isinstance(timings, dict)
+            if rec.get("replanned"):
+                astar.append(float(timings.get("path", 0.0)))
+            if not isinstance(stats, dict) or len(pt) >= n_decisions:
+                continue
+            paths = rec.get("exo_paths")
+            if paths is None or not np.isfinite(np.asarray(paths)).any():
+                continue  # no pedestrian observed
+            pt.append(float(stats["pt_ms"]))
+            dec.append(float(rec["decision_ms"]))  # type: ignore[arg-type]
+            bnn.append(float(stats["bnn"]))
+            ptn.append(float(stats["ptn"]))
+            ptd.append(float(stats["ptd"]))
+            obf.append(float(stats["obf"]))
+            bel.append(float(rec["belief_ms"]))  # type: ignore[arg-type]
+            t_bounds += float(stats["nnet_ms"])
+            t_search += float(stats["pt_ms"]) - float(stats["nnet_ms"])
+            t_belief += float(rec["belief_ms"])  # type: ignore[arg-type]
+            t_path += float(timings.get("path", 0.0))
+            t_total += float(rec["decision_ms"])  # type: ignore[arg-type]
+    total = max(t_total, 1e-12)
+    # Time a paper-sized tree takes: PT scaled to 543 nodes over the decisions whose tree
+    # grew at least that large (the rest closed their bound gap earlier).
+    big = [p * PAPER_BNN / n for p, n in zip(pt, bnn, strict=True) if n >= PAPER_BNN]
+    return {
+        "big_tree_decisions": float(len(big)),
+        "pt_ms_per_paper_tree_p50": _pct(big, 50),
+        "decisions": float(len(pt)),
+        "pt_ms_p50": _pct(pt, 50),
+        "pt_ms_p95": _pct(pt, 95),
+        "decision_ms_p50": _pct(dec, 50),
+        "decision_ms_p95": _pct(dec, 95),
+        "bnn_mean": float(np.mean(bnn)) if bnn else float("nan"),
+        "bnn_p50": _pct(bnn, 50),
+        "ptn_mean": float(np.mean(ptn)) if ptn else float("nan"),
+        "ptd_mean": float(np.mean(ptd)) if ptd else float("nan"),
+        "obf_mean": float(np.mean(obf)) if obf else float("nan"),
+        "astar_replans": float(len(astar)),
+        "astar_replan_ms_p50": _pct(astar, 50),
+        "astar_replan_ms_p95": _pct(astar, 95),
+        "belief_ms_p50": _pct(bel, 50),
+        "belief_ms_p95": _pct(bel, 95),
+        "share_search": t_search / total,
+        "share_bounds": t_bounds / total,
+        "share_belief": t_belief / total,
+        "share_path": t_path / total,
+        "share_other": max(0.0, 1.0 - (t_search + t_bounds + t_belief + t_path) / total),
+    }

@@ -1,0 +1,190 @@
+"""Driving POMDP: the step against the simulator, proposals by hand, bounds by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from envs import Action, Ego, Exo, Phase, ReactiveAgent, Simulator, layout, parse_scene_id
+from envs.control import pure_pursuit
+from planners.belief import IntentionBelief
+from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld, obs_keys
+from planners.model import DespotModel
+from tests.envs.helpers import open_road_state, place_pedestrian
+
+GAMMA = 0.98
+
+
+def _model(family: str = "S1", ego: np.ndarray | None = None, **cfg: object) -> DrivingModel:
+    sim = Simulator()
+    if ego is None:
+        ego = sim.reset([parse_scene_id(f"{family}/test/0000")]).ego[0]
+    world = DrivingWorld.from_layout(family, ego, 0.0)
+    return DrivingModel(world, None, DrivingModelConfig(**cfg), sim)  # type: ignore[arg-type]
+
+
+def test_protocol() -> None:
+    m = _model()
+    assert isinstance(m, DespotModel)
+    assert m.num_actions == 3 and m.num_random == 5
+    assert math.isfinite(m.fallback_lower) and m.fallback_lower < -2.0
+
+
+def test_step_matches_simulator() -> None:
+    sim = Simulator()
+    st = sim.reset([parse_scene_id("S4/test/0500")]).repeat(3)
+    st.ego[:, Ego.SPEED] = 9.0
+    st.exo[:, 0, Exo.PHASE] = Phase.CROSS  # walking already, so the exo moves too
+    m = _model("S4", st.ego[0], speed_fail_prob=0.0, heading_noise_rad=0.0, use_proposals=False)
+    acts = np.array([Action.DECELERATE, Action.MAINTAIN, Action.ACCELERATE])
+    packed = m.pack(st)
+    out = m.step(packed, acts, np.full((3, m.num_random), 0.5), depth=0)
+    ref = sim.step(st, acts, pure_pursuit(st.ego, layout("S4").route, sim.config.ego))
+    lay = m.layout
+    np.testing.assert_allclose(out.next_states[:, lay.ego], ref.state.ego, atol=1e-12)
+    np.testing.assert_allclose(lay.exo_view(out.next_states), ref.state.exo, atol=1e-12)
+    np.testing.assert_allclose(out.rewards, ref.reward, atol=1e-12)
+    np.testing.assert_array_equal(out.terminal, ref.terminated | ref.truncated)
+    np.testing.assert_allclose(out.importance, 1.0)
+
+
+def test_speed_proposal_weights_by_hand() -> None:
+    m = _model()
+    st = np.repeat(m.pack(open_road_state(Simulator(), speed=5.0)), 4, axis=0)
+    u = np.full((4, m.num_random), 0.5)
+    u[:, 0] = [0.1, 0.5, 0.1, 0.1]  # below q = 0.2: the change fails
+    acts = np.array([Action.ACCELERATE, Action.ACCELERATE, Action.MAINTAIN, Action.DECELERATE])
+    out = m.step(st, acts, u, depth=0)
+    np.testing.assert_allclose(out.importance, [0.05 / 0.2, 0.95 / 0.8, 1.0, 0.05 / 0.2])
+    v = out.next_states[:, Ego.SPEED]
+    # A failed change keeps the speed; the successful one accelerates by 1.389 m/s.
+    np.testing.assert_allclose(v, [5.0, 5.0 + 5.556 * 0.25, 5.0, 5.0], atol=1e-9)
+    # The action cost is paid for the command even when it fails.
+    assert out.rewards[0] < out.rewards[2] - 0.009
+
+
+def test_heading_proposal_weight_by_hand() -> None:
+    sim = Simulator()
+    st = place_pedestrian(open_road_state(sim, speed=0.0), 3.0, 2.0)  # 3.6 m... set closer
+    st.exo[0, 0, [Exo.X, Exo.Y]] = [2.0, 2.0]  # 2.83 m from the ego centre: inside 3.5 m
+    goal = 0.0  # walking along +x, the car is at bearing -135 degrees from it
+    st.exo[0, 0, Exo.PHASE] = Phase.CROSS
+    st.exo[0, 0, [Exo.CROSS_DX, Exo.CROSS_DY, Exo.CROSS_SPEED, Exo.CROSS_LEFT]] = [1, 0, 1, 50]
+    m = _model(ego=st.ego[0])
+    packed = m.pack(st, goal_heading=np.array([[goal, 0.0]]))
+    u = np.zeros((1, m.num_random))
+    u[0, 0] = 0.9
+    u[0, 1] = 0.3  # z = sqrt(-2 ln(1 - 0.3)) cos(0)
+    out = m.step(packed, np.array([Action.MAINTAIN]), u, depth=0)
+    s = 0.05 * math.pi
+    bias = -7 * math.pi / 64  # towards the car (clockwise), at most 7 pi / 64
+    z = math.sqrt(-2.0 * math.log(0.7))
+    theta = goal + bias + s * z
+
+    def pdf(x: float, mu: float) -> float:
+        return math.exp(-0.5 * ((x - mu) / s) ** 2) / (s * math.sqrt(2 * math.pi))
+
+    assert out.importance[0] == pytest.approx(pdf(theta, goal) / pdf(theta, goal + bias))
+    ex = m.layout.exo_view(out.next_states)[0, 0]
+    assert ex[Exo.CROSS_DX] == pytest.approx(math.cos(theta))
+    assert ex[Exo.CROSS_DY] == pytest.approx(math.sin(theta))
+
+
+def test_lower_tr_head_on_by_hand() -> None:
+    sim = Simulator()
+    st = place_pedestrian(open_road_state(sim, speed=10.0), 30.0, 0.0)
+    st.exo[0, 0, [Exo.VX, Exo.VY, Exo.SPEED]] = [-1.0, 0.0, 1.0]
+    m = _model(ego=st.ego[0])
+    v, vmax = 10.0, 13.89
+    # Contact when the gap is half the car plus half the pedestrian: (30 - 2.55) / 11 s.
+    t_hit = (30.0 - 2.25 - 0.3) / 11.0
+    k = math.ceil(t_hit / 0.25)
+    assert k == 10
+    r_speed = 0.005 * (v - vmax) / vmax
+    crash = -(0.2 + (0.5 + v / vmax) ** 1.4)
+    expect = r_speed * (1 - GAMMA ** (k - 1)) / (1 - GAMMA) + GAMMA ** (k - 1) * crash
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+    # A pedestrian walking away across the road is not on a collision course.
+    st.exo[0, 0, [Exo.X, Exo.Y, Exo.VX, Exo.VY]] = [30.0, -3.0, 0.0, -1.0]
+    away = m.lower_tr_states(m.pack(st))[0]
+    assert away > -0.1
+
+
+def test_lower_without_collision_is_keep_speed_value() -> None:
+    sim = Simulator()
+    st = open_road_state(sim, speed=10.0)
+    m = _model(ego=st.ego[0])
+    rem = m.world.remaining_m - 3.0
+    k = math.ceil(rem / 2.5)
+    r_speed = 0.005 * (10.0 - 13.89) / 13.89
+    expect = r_speed * (1 - GAMMA**k) / (1 - GAMMA) + GAMMA ** (k - 1)
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+
+
+@pytest.mark.parametrize("scene_id", ["S1/test/0100", "S4/test/0900", "S9/test/0300"])
+def test_upper_bound_dominates_realised_returns(scene_id: str) -> None:
+    sim = Simulator()
+    st = sim.reset([parse_scene_id(scene_id)])
+    agent = ReactiveAgent(sim)
+    m = _model(scene_id.split("/")[0], st.ego[0])
+    uppers, rewards = [], []
+    obs = sim.observe(st)
+    while not st.done[0]:
+        uppers.append(m.upper_heuristic_states(m.pack(st))[0])
+        acc, steer = agent.act(st, obs)
+        res = sim.step(st, acc, steer)
+        rewards.append(float(res.reward[0]))
+        st = res.state
+        obs = sim.observe(st)
+    returns = np.zeros(len(rewards) + 1)
+    for t in range(len(rewards) - 1, -1, -1):
+        returns[t] = rewards[t] + GAMMA * returns[t + 1]
+    assert (np.asarray(uppers) >= returns[:-1] - 1e-9).all()
+    assert uppers[0] > 0.2  # not trivially loose: the goal is reachable in time
+
+
+def test_obs_keys_share_bins() -> None:
+    v = np.array([2.0, 2.5, 2.0, 4.0])
+    xy = np.array([[[10.2, 3.3]], [[10.9, 3.9]], [[11.1, 3.3]], [[10.2, 3.3]]])
+    present = np.ones((4, 1), bool)
+    k = obs_keys(v, xy, present)
+    assert k.dtype == np.int64
+    assert k[0] == k[1]  # same speed bin (1.389-2.778) and same 1 m cells
+    assert k[0] != k[2]  # x cell differs
+    assert k[0] != k[3]  # speed bin differs
+    absent = obs_keys(v[:1], xy[:1], np.zeros((1, 1), bool))
+    assert absent[0] != k[0]
+
+
+def test_default_policy() -> None:
+    sim = Simulator()
+    m = _model()
+    empty = m.pack(open_road_state(sim, speed=8.0))
+    ahead = m.pack(place_pedestrian(open_road_state(sim, speed=8.0), 9.0, 0.0))
+    aside = m.pack(place_pedestrian(open_road_state(sim, speed=0.0), 1.0, 2.5))
+    acts = m.default_actions(np.concatenate([empty, ahead, aside]))
+    np.testing.assert_array_equal(acts, [Action.MAINTAIN, Action.DECELERATE, Action.DECELERATE])
+    roll = m.rollout_lower_states(np.concatenate([empty, ahead]), horizon=8)
+    assert np.isfinite(roll).all() and roll[0] > roll[1] - 1e-9
+
+
+def test_sampled_scenarios_follow_the_belief_and_hide_pedestrians() -> None:
+    sim = Simulator()
+    st = sim.reset([parse_scene_id("S3/test/0100")])
+    st.ego[0, Ego.X] = 50.0
+    st.ego[0, Ego.S] = 50.0
+    belief = IntentionBelief(2)
+    belief.update(np.array([[60.0, -6.0], [0.0, 0.0]]), np.array([True, False]))
+    belief.update(np.array([[60.0, -6.3], [0.0, 0.0]]), np.array([True, False]))
+    world = DrivingWorld.from_layout("S3", st.ego[0], 0.0)
+    m = DrivingModel(world, belief, DrivingModelConfig(), sim)
+    assert m.hidden.count >= 1
+    batch = m.sample_scenarios(400, np.random.default_rng(1))
+    exo = m.layout.exo_view(batch.states)
+    np.testing.assert_allclose(exo[:, 0, [Exo.X, Exo.Y]], [[60.0, -6.3]] * 400)
+    hidden = exo[:, 1, Exo.PRESENT] > 0.5
+    assert 0.2 < hidden.mean() < 0.4  # hidden_prob = 0.3
+    assert (exo[hidden, 1, Exo.PHASE] == Phase.PRE).all()
+    np.testing.assert_allclose(batch.weights, 1.0)

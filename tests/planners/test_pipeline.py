@@ -1,0 +1,99 @@
+"""Perception pipeline: prediction, cached costmap, hybrid A*, steering, image, fallbacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from envs import Simulator, layout, parse_scene_id
+from planners.hybrid_astar import PlanResult, PlanStatus
+from planners.pipeline import PerceptionPipeline, PipelineConfig, route_goal_index
+
+
+def _obs(scene_id: str = "S1/test/0100") -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
+    sim = Simulator()
+    st = sim.reset([parse_scene_id(scene_id)])
+    st.ego[0, 0] = st.ego[0, 5] = 30.0  # x and distance travelled: the pedestrian in range
+    o = sim.observe(st)
+    return scene_id.split("/")[0], st.ego[0], o.exo_pos[0], o.visible[0]
+
+
+def _hist(pos: np.ndarray, vis: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    h = np.stack([pos + (t - 7) * 0.25 * vel for t in range(8)])
+    return h, np.repeat(vis[None], 8, axis=0)
+
+
+def test_perceive_plans_steers_and_draws() -> None:
+    fam, ego, pos, vis = _obs()
+    assert vis[0]
+    vel = np.array([[0.0, -1.0], [0.0, 0.0]])
+    hist, hvis = _hist(pos, vis, vel)
+    pp = PerceptionPipeline(PipelineConfig())
+    p = pp.perceive(fam, ego, pos, vis, hist, hvis)
+    assert p.path_source == "hybrid_astar" and p.replanned and p.fallbacks == ()
+    assert p.planned_path.shape[1] == 3 and len(p.planned_path) > 10
+    np.testing.assert_allclose(p.exo_velocities[0], [0.0, -1.0], atol=1e-9)
+    assert p.exo_paths.shape == (2, 12, 2)
+    np.testing.assert_allclose(p.exo_paths[0, -1], pos[0] + [0.0, -3.0], atol=1e-9)
+    assert np.isnan(p.exo_paths[1]).all()
+    assert abs(p.steer) < 0.05  # straight road
+    assert p.image is not None and p.image.shape == (84, 84, 3) and p.image.dtype == np.uint8
+    assert set(p.timings_ms) == {"predict", "costmap", "path", "steer", "image", "total"}
+    # The goal is on the route 40-60 m ahead; the static layer is built once.
+    assert 40.0 <= p.goal[0] - ego[0] <= 60.0
+    static = pp.static_costmap(fam)
+    p2 = pp.perceive(fam, ego, pos, vis, hist, hvis)
+    assert pp.static_costmap(fam) is static
+    assert not p2.replanned  # the kept path is still valid
+
+
+def test_route_fallback_when_hybrid_astar_raises(monkeypatch: pytest.MonkeyPatch) -> None:
+    fam, ego, pos, vis = _obs()
+    hist, hvis = _hist(pos, vis, np.zeros((2, 2)))
+    pp = PerceptionPipeline(PipelineConfig(render_image=False))
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("search exploded")
+
+    monkeypatch.setattr(pp.planner, "update", boom)
+    p = pp.perceive(fam, ego, pos, vis, hist, hvis)
+    assert p.path_source == "route" and p.image is None
+    assert "search exploded" in p.fallbacks[0]
+    np.testing.assert_allclose(p.planned_path[-1, :2], layout(fam).goal)
+    assert np.isfinite(p.steer)
+
+
+def test_route_fallback_when_hybrid_astar_fails(monkeypatch: pytest.MonkeyPatch) -> None:
+    fam, ego, pos, vis = _obs()
+    hist, hvis = _hist(pos, vis, np.zeros((2, 2)))
+    pp = PerceptionPipeline(PipelineConfig(render_image=False))
+    start = ego[:3][None]
+    failed = PlanResult(start, False, PlanStatus.NO_PATH, float("inf"), 3, 1.0)
+
+    def fail(pose: np.ndarray, goal: np.ndarray, costmap: object) -> tuple[np.ndarray, bool]:
+        pp.planner.last_result = failed
+        return start, True
+
+    monkeypatch.setattr(pp.planner, "update", fail)
+    p = pp.perceive(fam, ego, pos, vis, hist, hvis)
+    assert p.path_source == "route" and p.plan_status == "no_path"
+    assert "no_path" in p.fallbacks[0]
+
+
+def test_reset_forgets_path_and_past() -> None:
+    fam, ego, pos, vis = _obs()
+    hist, hvis = _hist(pos, vis, np.zeros((2, 2)))
+    pp = PerceptionPipeline(PipelineConfig(render_image=False))
+    pp.perceive(fam, ego, pos, vis, hist, hvis)
+    assert pp.planner.path is not None
+    pp.reset()
+    assert pp.planner.path is None
+    assert pp.perceive(fam, ego, pos, vis, hist, hvis).replanned
+
+
+def test_route_goal_index_moves_in_strides() -> None:
+    route = layout("S1").route  # 0.5 m spacing, 120 m
+    assert route_goal_index(route, np.array([0.0, 0.0]), 40.0, 20.0) == 80
+    assert route_goal_index(route, np.array([0.4, 0.0]), 40.0, 20.0) == 120  # 60 m point
+    assert route_goal_index(route, np.array([19.9, 0.0]), 40.0, 20.0) == 120
+    assert route_goal_index(route, np.array([100.0, 0.0]), 40.0, 20.0) == len(route) - 1
