@@ -61,10 +61,14 @@ class Observation:
     Attributes:
         visible: ``[B, N]`` bool: present, ahead, within range and in line of sight.
         exo_pos: ``[B, N, 2]`` m, zero where not visible.
+        exo_kind: ``[B, N]`` :class:`AgentKind` of the visible agents, -1 elsewhere.
+        exo_size: ``[B, N, 2]`` m length and width of the visible agents, 0 elsewhere.
     """
 
     visible: np.ndarray
     exo_pos: np.ndarray
+    exo_kind: np.ndarray | None = None  # [B, N] AgentKind (what a detector would classify)
+    exo_size: np.ndarray | None = None  # [B, N, 2] m (length, width) of the boxes
 
 
 def validate_action(acc: np.ndarray, steer: np.ndarray, batch: int, max_steer: float) -> None:
@@ -405,7 +409,14 @@ class Simulator:
             & ~np.eye(n, dtype=bool)[None]
         ).any(-1)
         visible = present & ahead & near & ~blocked_obs & ~blocked_car
-        return Observation(visible=visible, exo_pos=np.where(visible[..., None], pos, 0.0))
+        kind = np.where(visible, state.exo[..., Exo.KIND], -1).astype(np.int64)
+        size = np.where(visible[..., None], state.exo[..., [Exo.LENGTH, Exo.WIDTH]], 0.0)
+        return Observation(
+            visible=visible,
+            exo_pos=np.where(visible[..., None], pos, 0.0),
+            exo_kind=kind,
+            exo_size=size,
+        )
 
 
 @cache

@@ -60,3 +60,17 @@ def test_s9_pedestrian_hidden_by_the_corner_building(family: str) -> None:
     sim = Simulator()
     st = sim.reset([parse_scene_id(f"{family}/test/0000")])
     assert not sim.observe(st).visible[0, 0]
+
+
+def test_observation_reports_kind_and_size_of_visible_agents_only() -> None:
+    from envs import AgentKind
+
+    sim = Simulator()
+    st = sim.reset([parse_scene_id("S1C/test/0000")])  # incoming car at 120 m: beyond 50 m
+    obs = sim.observe(st)
+    assert obs.exo_kind[0].tolist() == [-1, -1]
+    st.ego[:, Ego.X] = 80.0  # now the car (x = 120) is 40 m ahead
+    obs = sim.observe(st)
+    assert obs.visible[0, 1] and obs.exo_kind[0, 1] == AgentKind.CAR
+    assert obs.exo_size[0, 1].tolist() == [4.5, 1.8]
+    assert obs.exo_kind[0, 0] == -1  # the pedestrian at x = 70 is behind the ego
