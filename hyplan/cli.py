@@ -216,6 +216,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "sim_1_scene_numba_steps_per_s": (">=", 5000.0),
         "sim_64_scenes_numba_scene_steps_per_s": (">=", 20000.0),
         "intention_image_ms": ("<=", 0.3),
+        "pt_ms_p50": ("<=", 50.0),
+        "pt_ms_per_paper_tree_p50": ("<=", 50.0),
+        "astar_replan_ms_p50": ("<=", 30.0),
+        "belief_ms_p50": ("<=", 1.0),
     }
     results: dict[str, dict[str, float]] = {}
     if args.what in ("env", "all"):

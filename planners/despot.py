@@ -36,6 +36,7 @@ sorted by (action, observation key). Arrays double when full.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from enum import StrEnum
@@ -419,6 +420,33 @@ _ACTION_FIELDS: dict[str, tuple[type, float]] = {
 }
 
 
+_POOL = threading.local()  # scenario buffers kept between searches, per thread
+
+
+def _pooled_buffers(
+    row_shape: tuple[int, ...], dtype: np.dtype, capacity: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scenario buffers of at least ``capacity`` rows, reused from the previous search.
+
+    A large tree holds hundreds of thousands of scenario rows; allocating and growing them
+    anew in every search cost more than the search's own work (profiled: ~1 s per episode).
+    Bound callbacks must therefore not keep views of ``BoundQuery.states`` after returning.
+    """
+    pool: dict[tuple[object, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = getattr(
+        _POOL, "buffers", {}
+    )
+    _POOL.buffers = pool
+    key = (row_shape, np.dtype(dtype).str)
+    bufs = pool.pop(key, None)
+    if bufs is not None and bufs[1].shape[0] >= capacity:
+        return bufs
+    return (
+        np.empty((capacity, *row_shape), dtype),
+        np.empty(capacity, dtype=np.float64),
+        np.empty(capacity, dtype=np.int64),
+    )
+
+
 class _Tree:
     """Preallocated storage: node arrays, per-(node, action) arrays, scenario buffer."""
 
@@ -436,9 +464,14 @@ class _Tree:
         self._bind()
         # Scenario buffer: a node's scenarios are the rows scen_start:scen_start+scen_len.
         self.entries = 0
-        self.state_buf = np.empty((entry_capacity, *root_states.shape[1:]), root_states.dtype)
-        self.weight_buf = np.empty(entry_capacity, dtype=np.float64)
-        self.sid_buf = np.empty(entry_capacity, dtype=np.int64)
+        self.state_buf, self.weight_buf, self.sid_buf = _pooled_buffers(
+            tuple(root_states.shape[1:]), root_states.dtype, entry_capacity
+        )
+
+    def release(self) -> None:
+        """Hand the scenario buffers back to the pool for the next search."""
+        key = (tuple(self.state_buf.shape[1:]), self.state_buf.dtype.str)
+        _POOL.buffers[key] = (self.state_buf, self.weight_buf, self.sid_buf)
 
     def _bind(self) -> None:
         # Attributes, not dict look-ups, in the hot path.
@@ -986,6 +1019,8 @@ def search(
         timed_out_in_trial=run.timed_out_in_trial,
         stop_reason=reason,
     )
+    tree = t.trimmed()
+    t.release()
     return SearchResult(
         action=int(np.argmax(q_lower)),
         pi=planner_policy(q_lower, config.pi_temperature, config.pi_floor),
@@ -995,6 +1030,6 @@ def search(
         root_upper=float(t.upper[0]),
         path_nodes=path_nodes,
         path_actions=path_actions,
-        tree=t.trimmed(),
+        tree=tree,
         stats=stats,
     )
