@@ -2,17 +2,16 @@
 
 An agent is anything with ``name``, ``reset(scene)`` and ``act(state, obs) -> Decision``
 (:class:`Agent`). Observation-only agents read ``obs`` and the static fields of ``state``
-(route, layout); the oracle is privileged by design. ``run_episode`` drives one scene,
-writes every decision to an :class:`~hyplan.recording.EpisodeWriter` when given one, and
-keeps going when the agent fails: the failure becomes a safe action (decelerate, steer along
-the route) and its reason is recorded (DEVELOPERS.md: the planner never crashes a run).
+(route, layout); the oracle is privileged by design. ``run_episode`` drives one scene with
+the one episode loop of :mod:`envs.runner` (which turns a failing agent's decision into a
+safe action and records why), writing every decision to an
+:class:`~hyplan.recording.EpisodeWriter` when given one.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-import traceback
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +19,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from envs import Action, Simulator, WorldState, layout, pure_pursuit
+from envs import Simulator, WorldState, layout
 from envs.control import OracleAgent, ReactiveAgent
+from envs.runner import EpisodeOutcome, ObservationHistory, StepInfo
+from envs.runner import run_episode as run_loop
 from envs.scenarios import Scene
 from envs.sim import Observation
 from envs.state import AgentKind, Ego, Exo
@@ -84,22 +85,7 @@ class OracleDriver:
         return Decision(int(acc[0]), float(steer[0]))
 
 
-@dataclass
-class EpisodeResult:
-    scene_id: str
-    family: str
-    method: str
-    crash: bool
-    near_miss: bool  # only in episodes without a crash
-    goal: bool
-    timeout: bool
-    off_road: bool
-    ttg_s: float | None
-    steps: int
-    ret: float
-    exec_ms: float  # mean per decision, over decisions with a pedestrian visible (else all)
-    fallbacks: int
-    path: str | None = None
+EpisodeResult = EpisodeOutcome  # the one outcome record lives in envs.runner
 
 
 def layout_record(family: str, sim: Simulator) -> dict[str, Any]:
@@ -115,11 +101,10 @@ def layout_record(family: str, sim: Simulator) -> dict[str, Any]:
     }
 
 
-def _step_record(
-    state: WorldState, obs: Observation, dec: Decision, res: Any, exec_ms: float, t_s: float
-) -> dict[str, Any]:
-    ego, exo = state.ego[0], res.state.exo[0]
-    new = res.state.ego[0]
+def _step_record(info: StepInfo) -> dict[str, Any]:
+    """One decision as the recorder's ``write_step`` expects it."""
+    res = info.result
+    new, exo = res.state.ego[0], res.state.exo[0]
     rec: dict[str, Any] = {
         "ego": {
             "x": new[Ego.X], "y": new[Ego.Y], "yaw": new[Ego.YAW],
@@ -128,26 +113,17 @@ def _step_record(
         "exo": {
             "x": exo[:, Exo.X], "y": exo[:, Exo.Y], "yaw": exo[:, Exo.YAW],
             "speed": exo[:, Exo.SPEED], "kind": exo[:, Exo.KIND].astype(int),
-            "present": exo[:, Exo.PRESENT] > 0.5, "visible": obs.visible[0],
+            "present": exo[:, Exo.PRESENT] > 0.5, "visible": info.obs.visible[0],
         },
-        "action": {"acc": dec.acc, "steer": dec.steer},
+        "action": {"acc": info.acc, "steer": info.steer},
         "reward": {k: float(v[0]) for k, v in res.components.items()},
         "events": {k: bool(v[0]) for k, v in res.events.items()},
-        "exec_ms": exec_ms,
+        "exec_ms": info.exec_ms,
         "t_end_s": float(res.state.time_s[0]),
-        "ped_visible": bool(
-            (obs.visible[0] & (state.exo[0, :, Exo.KIND] == AgentKind.PEDESTRIAN)).any()
-        ),
+        "ped_visible": info.ped_visible,
     }  # fmt: skip
-    del ego, t_s
-    rec.update(dec.record)
+    rec.update({k: v for k, v in info.record.items() if k != "traceback"})
     return rec
-
-
-def safe_decision(state: WorldState, sim: Simulator, reason: str) -> Decision:
-    """Decelerate and steer along the route: the fallback when an agent fails."""
-    steer = pure_pursuit(state.ego, state.route, sim.config.ego)
-    return Decision(int(Action.DECELERATE), float(steer[0]), {"fallback": reason})
 
 
 def run_episode(
@@ -155,64 +131,27 @@ def run_episode(
     scene: Scene,
     agent: Agent,
     writer: EpisodeWriter | None = None,
-) -> EpisodeResult:
-    """Drive ``scene`` with ``agent`` until it ends; record each decision to ``writer``."""
-    state = sim.reset([scene])
-    obs = sim.observe(state)
+) -> EpisodeOutcome:
+    """Drive ``scene`` with ``agent`` (``envs.runner``'s loop); record each decision."""
     agent.reset(scene)
+
+    def act(state: WorldState, obs: Observation, hist: ObservationHistory):
+        dec = agent.act(state, obs)
+        return dec.acc, dec.steer, dec.record
+
+    on_step = None
     if writer is not None:
         writer.write_scene(layout_record(scene.family, sim))
-    flags = dict.fromkeys(("crash", "near_miss", "goal", "timeout", "off_road"), False)
-    ret, steps, fallbacks = 0.0, 0, 0
-    exec_all: list[float] = []
-    exec_vis: list[float] = []
-    while not state.done[0]:
-        t0 = time.perf_counter()
-        try:
-            dec = agent.act(state, obs)
-            if not (np.isfinite(dec.steer) and int(dec.acc) in (0, 1, 2)):
-                raise ValueError(
-                    f"agent returned an invalid action acc={dec.acc} steer={dec.steer}"
-                )
-            dec.steer = float(np.clip(dec.steer, -sim.config.ego.max_steer_rad,
-                                      sim.config.ego.max_steer_rad))  # fmt: skip
-        except Exception as exc:
-            dec = safe_decision(state, sim, f"{type(exc).__name__}: {exc}")
-            dec.record["traceback"] = traceback.format_exc(limit=3)
-        exec_ms = 1e3 * (time.perf_counter() - t0)
-        if "fallback" in dec.record:
-            fallbacks += 1
-        res = sim.step(state, np.array([dec.acc]), np.array([dec.steer]))
-        seen = bool((obs.visible[0] & (state.exo[0, :, Exo.KIND] == AgentKind.PEDESTRIAN)).any())
-        exec_all.append(exec_ms)
-        if seen:
-            exec_vis.append(exec_ms)
-        if writer is not None:
-            writer.write_step(
-                float(state.time_s[0]), _step_record(state, obs, dec, res, exec_ms, 0)
-            )
-        for k in flags:
-            flags[k] |= bool(res.events[k][0])
-        ret += float(res.reward[0])
-        steps += 1
-        state = res.state
-        obs = sim.observe(state)
-    flags["near_miss"] &= not flags["crash"]
-    result = EpisodeResult(
-        scene_id=scene.scene_id,
-        family=scene.family,
-        method=agent.name,
-        ttg_s=float(state.time_s[0]) if flags["goal"] else None,
-        steps=steps,
-        ret=ret,
-        exec_ms=float(np.mean(exec_vis or exec_all)),
-        fallbacks=fallbacks,
-        path=str(writer.path) if writer is not None else None,
-        **flags,
-    )
+
+        def on_step(info: StepInfo) -> None:
+            writer.write_step(float(info.state.time_s[0]), _step_record(info))
+
+    out = run_loop(sim, scene, act, on_step)
+    out.method = agent.name
     if writer is not None:
-        writer.close({"fallbacks": fallbacks})
-    return result
+        out.path = str(writer.path)
+        writer.close({"fallbacks": out.fallbacks})
+    return out
 
 
 def make_agent(name: str, sim: Simulator) -> Agent:

@@ -34,10 +34,11 @@ from tensordict.nn import TensorDictModuleBase
 from envs.actions import NUM_ACTIONS, Action
 from envs.config import DEFAULT_CONFIG, SimConfig
 from envs.control import pure_pursuit
-from envs.runner import EpisodeOutcome
+from envs.runner import EpisodeOutcome, ObservationHistory, StepInfo
+from envs.runner import run_episode as run_loop
 from envs.scenarios import FAMILIES, Scene, layout
-from envs.sim import EVENT_NAMES, Simulator
-from envs.state import Ego
+from envs.sim import Observation, Simulator
+from envs.state import Ego, WorldState
 from planners.belief import BeliefConfig, IntentionBelief
 from planners.despot import DespotConfig, SearchResult, search
 from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
@@ -377,7 +378,7 @@ def run_episode(
     max_steps: int | None = None,
     seed: int | None = None,
 ) -> EpisodeRun:
-    """Drive one episode of ``scene`` with ``agent`` on the simulator directly.
+    """Drive one episode of ``scene`` with ``agent`` (``envs.runner``'s episode loop).
 
     The exo history is kept exactly as ``envs.CTS2Env`` keeps it (``history_len`` rows,
     the last one = the current observation). No printing; the caller presents results.
@@ -387,53 +388,24 @@ def run_episode(
         seed: the agent's seed for this episode (default: its config's).
     """
     sim = sim or Simulator(agent.sim.config)
-    cfg = sim.config
-    state = sim.reset([scene])
     agent.reset(seed)
-    n, h = cfg.max_exo, cfg.perception.history_len
-    hist = np.zeros((h, n, 2))
-    hvis = np.zeros((h, n), bool)
-    flags = dict.fromkeys(EVENT_NAMES, False)
     records: list[dict[str, object]] = []
-    ret, steps, exec_s = 0.0, 0, 0.0
-    limit = cfg.timing.max_decisions if max_steps is None else max_steps
-    while not state.done[0] and steps < limit:
-        obs = sim.observe(state)
-        hist = np.roll(hist, -1, axis=0)
-        hvis = np.roll(hvis, -1, axis=0)
-        hist[-1] = obs.exo_pos[0]
-        hvis[-1] = obs.visible[0]
+
+    def act(state: WorldState, obs: Observation, hist: ObservationHistory):
         view = AgentObservation(
-            scene.family,
-            state.ego[0],
-            obs.exo_pos[0],
-            obs.visible[0],
-            hist,
-            hvis,
-            float(state.time_s[0]),
-        )
-        t0 = time.perf_counter()
-        acc, steer, rec = agent.act(view)
-        exec_s += time.perf_counter() - t0
-        steer = float(np.clip(steer, -cfg.ego.max_steer_rad, cfg.ego.max_steer_rad))
-        res = sim.step(state, np.array([acc], np.int64), np.array([steer]))
-        for k in flags:
-            flags[k] |= bool(res.events[k][0])
+            scene.family, state.ego[0], obs.exo_pos[0], obs.visible[0],
+            hist.pos.copy(), hist.visible.copy(), float(state.time_s[0]),
+        )  # fmt: skip
+        return agent.act(view)
+
+    def on_step(info: StepInfo) -> None:
+        rec = info.record
+        res = info.result
         rec["reward"] = float(res.reward[0])
         rec["reward_components"] = {k: float(v[0]) for k, v in res.components.items()}
         rec["events"] = {k: bool(v[0]) for k, v in res.events.items()}
         records.append(rec)
-        ret += float(res.reward[0])
-        steps += 1
-        state = res.state
-    flags["near_miss"] &= not flags["crash"]
-    outcome = EpisodeOutcome(
-        scene_id=scene.scene_id,
-        family=scene.family,
-        ttg_s=float(state.time_s[0]) if flags["goal"] else None,
-        steps=steps,
-        ret=ret,
-        exec_ms=1e3 * exec_s / max(steps, 1),
-        **flags,
-    )
+
+    outcome = run_loop(sim, scene, act, on_step, max_steps=max_steps)
+    outcome.method = "isdespotp"
     return EpisodeRun(outcome=outcome, records=records)

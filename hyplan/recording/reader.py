@@ -132,6 +132,7 @@ class Steps:
     planner: dict[str, np.ndarray]  # [T] per statistic
     pi: np.ndarray  # [T, 3], NaN without the planner
     has_planner: np.ndarray  # [T] bool
+    fallback: list[str | None] = field(default_factory=list)  # [T] why a safe action was used
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
@@ -381,6 +382,7 @@ def _build_steps(messages: list[dict[str, Any]],
                             float) for s in stat_names},
         pi=pi,
         has_planner=np.array([idx in planner for idx in indices], dtype=bool),
+        fallback=[m.get("fallback") for m in messages],
     )
 
 

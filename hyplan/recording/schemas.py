@@ -274,6 +274,7 @@ STEP: dict[str, Any] = _obj(
         "events": _obj({e: _bool() for e in EVENT_NAMES}),
         "exec_ms": _num("wall time of the agent's decision [ms]"),
         "ped_visible": _bool("a pedestrian was observed at this decision"),
+        "fallback": _str("why the agent's own decision was replaced by a safe one (optional)"),
     },
     ("index", "t_s", "ego", "action", "reward", "events", "exec_ms"),
     title="hyplan.Step",

@@ -18,7 +18,8 @@ Contract with the simulator and the agents (topics and fields: ``schemas.py``):
     step ended, default ``t_s + dt_s``: a crash may end it at a substep); optional
     ``ped_visible`` (default: any exo agent present, visible and of a pedestrian kind);
     optional ``image`` uint8 [84,84,3] RGB; optional ``paths {exo: [N,T,2], ego: [P,2]}``;
-    optional ``planner {stats: {PT, PTN, PTD, BNN, OBF, NNET}, pi: [3], tree: {name: [n]}}``.
+    optional ``planner {stats: {PT, PTN, PTD, BNN, OBF, NNET}, pi: [3], tree: {name: [n]}}``;
+    optional ``fallback``: why the agent's decision was replaced by a safe action.
 ``close(extra)``
     Writes ``/episode/summary``, computed here from the steps seen (outcome flags with the
     no-crash rule for near misses, ttg, return, mean exec ms over steps with a pedestrian
@@ -387,7 +388,8 @@ class EpisodeWriter:
         self._emit(sc.TOPIC_STEP, log_ns, {
             "index": index, "t_s": t_s, "t_end_s": t_end, "ego": ego, "exo": exo,
             "action": action, "reward": reward, "events": events,
-            "exec_ms": _finite(exec_ms), "ped_visible": ped_visible})
+            "exec_ms": _finite(exec_ms), "ped_visible": ped_visible,
+            **({"fallback": str(step["fallback"])} if step.get("fallback") else {})})
 
         self._accumulate(t_end, reward, events, exec_ms, ped_visible)
         self._n_steps += 1

@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from envs import DEFAULT_CONFIG, Ego, Simulator, parse_scene_id, pure_pursuit, scenes
-from envs.runner import run_episode
+from envs.runner import reference_act
+from envs.runner import run_episode as _run
+
+
+def run_episode(sim, scene, agent: str):
+    return _run(sim, scene, reference_act(sim, agent))
 
 
 def test_pure_pursuit_steers_towards_the_path_and_wraps_angles() -> None:

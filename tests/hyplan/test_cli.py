@@ -73,6 +73,9 @@ def test_a_failing_agent_never_crashes_the_run(tmp_path: Path) -> None:
     # fallback decisions decelerate
     acc = np.asarray(ep.steps.acc)
     assert (acc[1::2] == Action.DECELERATE).all()
+    assert ep.steps.fallback[1] == "RuntimeError: planner exploded"
+    assert ep.steps.fallback[2].startswith("ValueError: invalid action")
+    assert ep.steps.fallback[0] is None
 
 
 def test_episode_result_matches_the_recorded_summary(tmp_path: Path) -> None:
