@@ -154,6 +154,86 @@ def run_episode(
     return out
 
 
+_STAT_NAMES = {"PT": "pt_ms", "PTN": "ptn", "PTD": "ptd", "BNN": "bnn", "OBF": "obf",
+               "NNET": "nnet_ms"}  # fmt: skip
+
+
+def planner_record(rec: dict[str, Any]) -> dict[str, Any]:
+    """A planner agent's record (``planners.isdespotp``) in the recorder's step format.
+
+    The belief tree becomes the recorder's fields (``TREE_FIELDS``): ``pruned`` marks the
+    unexpanded nodes below the root whose bound gap had closed (vertical pruning), and
+    ``on_chosen_path`` the nodes of the search's greedy path.
+    """
+    out: dict[str, Any] = {}
+    if rec.get("image") is not None:
+        out["image"] = rec["image"]
+    paths: dict[str, Any] = {}
+    if rec.get("exo_paths") is not None:
+        paths["exo"] = np.nan_to_num(np.asarray(rec["exo_paths"], dtype=float))
+    if rec.get("planned_path") is not None:
+        paths["ego"] = np.asarray(rec["planned_path"], dtype=float)[:, :2]
+    if paths:
+        out["paths"] = paths
+    stats = rec.get("stats")
+    if isinstance(stats, dict):
+        planner: dict[str, Any] = {
+            "stats": {k: float(stats[v]) for k, v in _STAT_NAMES.items() if v in stats},
+            "pi": np.asarray(rec.get("pi"), dtype=float),
+        }
+        tree = rec.get("tree")
+        if isinstance(tree, dict) and len(tree.get("parent", ())):
+            n = len(tree["parent"])
+            chosen = np.zeros(n, bool)
+            path_nodes = np.asarray(rec.get("path_nodes", []), dtype=np.int64)
+            chosen[path_nodes[(path_nodes >= 0) & (path_nodes < n)]] = True
+            gap = np.asarray(tree["upper"]) - np.asarray(tree["lower"])
+            pruned = (~np.asarray(tree["expanded"], bool)) & (gap <= rec.get("prune_gap", 1e-9))
+            pruned &= np.asarray(tree["depth"]) > 0
+            planner["tree"] = {
+                "parent": tree["parent"], "action": tree["action"], "obs": tree["obs_key"],
+                "depth": tree["depth"], "L": tree["lower"], "U": tree["upper"],
+                "weight": tree["weight"], "n_scenarios": tree["num_scenarios"],
+                "blocked": tree["blocked"], "pruned": pruned, "on_chosen_path": chosen,
+            }  # fmt: skip
+        out["planner"] = planner
+    fallbacks = rec.get("fallbacks")
+    if fallbacks:
+        out["fallback"] = "; ".join(str(f) for f in fallbacks)
+    return out
+
+
+class IsDespotPDriver:
+    """The IS-DESPOTp baseline (``planners.isdespotp``) as an :class:`Agent`."""
+
+    name = "isdespotp"
+
+    def __init__(self, sim: Simulator) -> None:
+        from planners.isdespotp import IsDespotPAgent, IsDespotPConfig
+
+        self._agent = IsDespotPAgent(IsDespotPConfig(), sim_config=sim.config)
+        self._hist: ObservationHistory | None = None
+        self._sim = sim
+
+    def reset(self, scene: Scene) -> None:
+        self._agent.reset(None)
+        cfg = self._sim.config
+        self._hist = ObservationHistory(cfg.perception.history_len, cfg.max_exo)
+        self._family = scene.family
+
+    def act(self, state: WorldState, obs: Observation) -> Decision:
+        from planners.isdespotp import AgentObservation
+
+        assert self._hist is not None, "reset() first"
+        self._hist.push(obs)
+        view = AgentObservation(
+            self._family, state.ego[0], obs.exo_pos[0], obs.visible[0],
+            self._hist.pos.copy(), self._hist.visible.copy(), float(state.time_s[0]),
+        )  # fmt: skip
+        acc, steer, rec = self._agent.act(view)
+        return Decision(int(acc), float(steer), planner_record(rec))
+
+
 def make_agent(name: str, sim: Simulator) -> Agent:
     """The agents this module knows; planners register theirs in :data:`AGENTS`."""
     try:
@@ -166,6 +246,7 @@ def make_agent(name: str, sim: Simulator) -> Agent:
 AGENTS: dict[str, Callable[[Simulator], Agent]] = {
     "reactive": ReactiveDriver,
     "oracle": OracleDriver,
+    "isdespotp": IsDespotPDriver,
 }
 
 

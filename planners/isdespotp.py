@@ -236,6 +236,9 @@ class IsDespotPAgent:
         return steer if math.isfinite(steer) else 0.0
 
 
+_PRUNE_GAP = 1e-9  # a leaf whose bound gap is this small was closed by vertical pruning
+
+
 def _record_search(
     record: dict[str, object], result: SearchResult | None, model: DrivingModel | None
 ) -> None:
@@ -252,6 +255,8 @@ def _record_search(
         root_lower=result.root_lower,
         root_upper=result.root_upper,
         path_actions=result.path_actions,
+        path_nodes=result.path_nodes,
+        prune_gap=_PRUNE_GAP,
         stats=stats,
         tree=tree,
         hidden_spots=None if model is None else model.hidden.positions,
