@@ -210,8 +210,11 @@ class IsDespotPDriver:
 
     def __init__(self, sim: Simulator) -> None:
         from planners.isdespotp import IsDespotPAgent, IsDespotPConfig
+        from planners.pipeline import PipelineConfig
 
-        self._agent = IsDespotPAgent(IsDespotPConfig(), sim_config=sim.config)
+        # The method does not need the intention image; it is drawn (~0.2 ms) for the replay.
+        cfg = IsDespotPConfig(pipeline=PipelineConfig(render_image=True))
+        self._agent = IsDespotPAgent(cfg, sim_config=sim.config)
         self._hist: ObservationHistory | None = None
         self._sim = sim
 
