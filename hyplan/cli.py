@@ -211,6 +211,30 @@ def bench_env(min_s: float = 1.0) -> dict[str, float]:
     return out
 
 
+def bench_recording_overhead(agent: str, scene_ids: list[str]) -> dict[str, float]:
+    """Wall time of the same episodes with and without MCAP recording, in one run."""
+    import tempfile
+
+    from envs import Simulator, parse_scene_id
+    from hyplan.rollout import make_agent, run_scenes
+
+    sim = Simulator()
+    chosen = [parse_scene_id(s) for s in scene_ids]
+    run_scenes(chosen[:1], make_agent(agent, sim), sim)  # warm up (compilation, caches)
+    t0 = time.perf_counter()
+    run_scenes(chosen, make_agent(agent, sim), sim)
+    plain = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        run_scenes(chosen, make_agent(agent, sim), sim, Path(tmp) / "run")
+        recorded = time.perf_counter() - t0
+    return {
+        f"{agent}_eval_s_without_recording": plain,
+        f"{agent}_eval_s_with_recording": recorded,
+        f"{agent}_recording_overhead_pct": 100.0 * (recorded - plain) / plain,
+    }
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     targets = {
         "sim_1_scene_numba_steps_per_s": (">=", 5000.0),
@@ -220,6 +244,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "pt_ms_per_paper_tree_p50": ("<=", 50.0),
         "astar_replan_ms_p50": ("<=", 30.0),
         "belief_ms_p50": ("<=", 1.0),
+        "isdespotp_recording_overhead_pct": ("<=", 5.0),
     }
     results: dict[str, dict[str, float]] = {}
     if args.what in ("env", "all"):
@@ -230,6 +255,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         results["recording"] = {
             "step_with_image_and_tree_us": bench_recording(200),
             "step_plain_us": bench_recording(200, image=False, planner=False),
+            **bench_recording_overhead(
+                "isdespotp", ["S1/test/0400", "S3/test/0400", "S9/test/0300"]
+            ),
+            **bench_recording_overhead(
+                "reactive", [f"S3/test/{i:04d}" for i in range(0, 1288, 64)]
+            ),
         }
     if args.what in ("planner", "all"):
         try:
