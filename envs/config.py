@@ -37,6 +37,22 @@ class EgoConfig:
     def accel_of(self, action: Action | int) -> float:
         return self.accel_mps2[int(action)]
 
+    def __post_init__(self) -> None:
+        _positive(self, "length_m", "width_m", "wheelbase_m", "rear_to_cg_m", "max_speed_mps")
+        if not 0.0 < self.rear_to_cg_m < self.wheelbase_m:
+            raise ValueError(
+                f"EgoConfig.rear_to_cg_m={self.rear_to_cg_m} must lie in (0, wheelbase_m="
+                f"{self.wheelbase_m})"
+            )
+        if not 0.0 < self.max_steer_rad < math.pi / 2:
+            raise ValueError(
+                f"EgoConfig.max_steer_rad={self.max_steer_rad} must lie in (0, pi/2)"
+            )
+        if len(self.accel_mps2) != len(Action):
+            raise ValueError(
+                f"EgoConfig.accel_mps2 needs one value per action {[a.name for a in Action]}"
+            )
+
 
 @dataclass(frozen=True)
 class TimingConfig:
@@ -47,6 +63,15 @@ class TimingConfig:
     @property
     def substeps(self) -> int:
         return round(self.decision_dt_s / self.substep_dt_s)
+
+    def __post_init__(self) -> None:
+        _positive(self, "decision_dt_s", "substep_dt_s", "timeout_s")
+        ratio = self.decision_dt_s / self.substep_dt_s
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(
+                f"TimingConfig.decision_dt_s={self.decision_dt_s} must be a whole multiple of "
+                f"substep_dt_s={self.substep_dt_s}"
+            )
 
     @property
     def max_decisions(self) -> int:
@@ -98,6 +123,22 @@ class SimConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     max_exo: int = 2  # exo-agent slots per scene (a pedestrian and an incoming car)
     max_obstacles: int = 2  # static obstacle slots per scene (parked cars)
+
+    def __post_init__(self) -> None:
+        if self.max_exo < 2 or self.max_obstacles < 1:
+            raise ValueError(
+                f"SimConfig needs max_exo >= 2 and max_obstacles >= 1 (the scenario families "
+                f"use them), got {self.max_exo} and {self.max_obstacles}"
+            )
+        if self.perception.history_len < 2:
+            raise ValueError("PerceptionConfig.history_len must be >= 2 (velocities need two)")
+
+
+def _positive(cfg: object, *names: str) -> None:
+    for name in names:
+        value = getattr(cfg, name)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{type(cfg).__name__}.{name}={value} must be a positive number")
 
 
 DEFAULT_CONFIG = SimConfig()

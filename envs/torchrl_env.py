@@ -54,6 +54,8 @@ class CTS2Env(EnvBase):
         seed: int | None = 0,
         device: str | torch.device = "cpu",
     ) -> None:
+        if num_scenes is not None and int(num_scenes) < 1:
+            raise ValueError(f"num_scenes must be >= 1 or None, got {num_scenes}")
         batch = () if num_scenes is None else (int(num_scenes),)
         super().__init__(device=device, batch_size=torch.Size(batch))
         self.sim = Simulator(config)

@@ -71,3 +71,21 @@ def test_layouts() -> None:
     s3 = layout("S3")
     assert s3.obstacles.tolist() == [[64.0, 4.0, 0.0, 4.5, 1.8]]  # lateral -4 is left: y = +4
     assert layout("S7").obstacles[0, 1] == -4.0
+
+
+def test_out_of_range_parameters_name_the_field() -> None:
+    import math
+
+    from envs import CTS2Env
+    from envs.config import EgoConfig, TimingConfig
+
+    with pytest.raises(ValueError, match="max_steer_rad"):
+        EgoConfig(max_steer_rad=math.radians(95))
+    with pytest.raises(ValueError, match="substep_dt_s"):
+        TimingConfig(decision_dt_s=0.25, substep_dt_s=0.07)
+    with pytest.raises(ValueError, match="timeout_s=-1"):
+        TimingConfig(timeout_s=-1)
+    with pytest.raises(ValueError, match="num_scenes"):
+        CTS2Env(num_scenes=0)
+    with pytest.raises(UnknownSceneError, match="unknown split"):
+        scenes("S1", "validation")
