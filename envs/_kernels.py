@@ -82,7 +82,8 @@ def step_kernel(
     ``params``: dt, substeps, v_max, l_r, wheelbase, length, width, goal radius,
     near-miss front, back and side margins.
     Outputs: ``ego_k [B, S, E]``, ``exo_k [B, N, S, X]`` (states after each substep, valid
-    up to ``last``), ``last [B]`` the last substep run, and the event flags ``[B]``.
+    up to ``last``; with a batch dimension of 1 they are scratch space reused per scene),
+    ``last [B]`` the last substep run, and the event flags ``[B]``.
     Then, as Simulator.step's numpy path: the new dynamic state, terminated / truncated,
     and the reward components ``comps [B, 6]`` in the order of ``REWARD_NAMES``.
     ``rparams``: timeout, goal, crash, crash base, offset, exponent, near miss, speed,
@@ -115,6 +116,7 @@ def step_kernel(
             comps[b, c] = 0.0
         if done[b]:
             continue
+        bb = b if ego_k.shape[0] > 1 else 0  # substep buffers: per scene, or one scratch row
         bo = b if obstacles.shape[0] > 1 else 0
         br = b if roads.shape[0] > 1 else 0
         bg = b if goal.shape[0] > 1 else 0
@@ -135,7 +137,7 @@ def step_kernel(
         dist_prev = 0.0
         # Ego substeps (closed form per substep, as bicycle_substeps).
         for k in range(ns):
-            ego_s_start[k] = s if k == 0 else ego_k[b, k - 1, ES]
+            ego_s_start[k] = s if k == 0 else ego_k[bb, k - 1, ES]
             t = (k + 1) * dt
             t_ramp = min(t, t_sat)
             dist = v0 * t_ramp + 0.5 * a * t_ramp * t_ramp
@@ -151,12 +153,12 @@ def step_kernel(
             mid = new_yaw - half + beta
             x += chord * math.cos(mid)
             y += chord * math.sin(mid)
-            ego_k[b, k, EX] = x
-            ego_k[b, k, EY] = y
-            ego_k[b, k, EYAW] = new_yaw
-            ego_k[b, k, ESPEED] = min(max(v0 + a * t, 0.0), v_max)
-            ego_k[b, k, ESTEER] = steer[b]
-            ego_k[b, k, ES] = s + dist
+            ego_k[bb, k, EX] = x
+            ego_k[bb, k, EY] = y
+            ego_k[bb, k, EYAW] = new_yaw
+            ego_k[bb, k, ESPEED] = min(max(v0 + a * t, 0.0), v_max)
+            ego_k[bb, k, ESTEER] = steer[b]
+            ego_k[bb, k, ES] = s + dist
         # Exo substeps (trigger-then-cross, as exo_substeps).
         for j in range(n_exo):
             row = exo[b, j]
@@ -171,7 +173,7 @@ def step_kernel(
                         first = jj
                         break
             for k in range(ns):
-                out = exo_k[b, j, k]
+                out = exo_k[bb, j, k]
                 for c in range(row.shape[0]):
                     out[c] = row[c]
                 kk = k + 1.0
@@ -207,14 +209,14 @@ def step_kernel(
                     out[XYAW] = math.atan2(ddy, ddx)
         # Events at every substep, stopping at the first terminal one.
         for k in range(ns):
-            ex, ey, eyaw = ego_k[b, k, EX], ego_k[b, k, EY], ego_k[b, k, EYAW]
+            ex, ey, eyaw = ego_k[bb, k, EX], ego_k[bb, k, EY], ego_k[bb, k, EYAW]
             c, s_ = math.cos(eyaw), math.sin(eyaw)
             shift = 0.5 * (nm_front - nm_back)
             gx, gy = ex + shift * c, ey + shift * s_
             gl, gw = length + nm_front + nm_back, width + 2.0 * nm_side
             hit = False
             for j in range(n_exo):
-                o = exo_k[b, j, k]
+                o = exo_k[bb, j, k]
                 if o[XPRESENT] <= 0.5:
                     continue
                 if _overlap(ex, ey, eyaw, length, width, o[XX], o[XY], o[XYAW], o[XLEN], o[XWID]):
@@ -243,17 +245,17 @@ def step_kernel(
                 crash[b] = hit
                 off_road[b] = (not on) and not hit
                 goal_hit[b] = at_goal and on and not hit
-                impact[b] = ego_k[b, k, ESPEED]
+                impact[b] = ego_k[bb, k, ESPEED]
                 break
         if crash[b]:
             near[b] = False
         # New state, termination and the reward components of the decision.
         k = last[b]
         for c in range(ego.shape[1]):
-            new_ego[b, c] = ego_k[b, k, c]
+            new_ego[b, c] = ego_k[bb, k, c]
         for j in range(exo.shape[1]):
             for c in range(exo.shape[2]):
-                new_exo[b, j, c] = exo_k[b, j, k, c]
+                new_exo[b, j, c] = exo_k[bb, j, k, c]
         new_time[b] = time_s[b] + (k + 1) * dt
         term[b] = crash[b] or off_road[b] or goal_hit[b]
         trunc[b] = (not term[b]) and new_time[b] >= rparams[0] - 1e-9

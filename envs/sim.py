@@ -50,8 +50,8 @@ class StepResult:
     events: dict[str, np.ndarray]
     terminated: np.ndarray  # crash, off-road or goal
     truncated: np.ndarray  # timeout
-    ego_substeps: np.ndarray  # [B, S, len(Ego)] ego states at the substeps actually run
-    exo_substeps: np.ndarray  # [B, N, S, len(Exo)]
+    ego_substeps: np.ndarray | None  # [B, S, len(Ego)] states after each substep
+    exo_substeps: np.ndarray | None  # [B, N, S, len(Exo)]; None with keep_substeps=False
 
 
 @dataclass
@@ -239,6 +239,7 @@ class Simulator:
         steer: np.ndarray,
         validate: bool = True,
         backend: str | None = None,
+        keep_substeps: bool = True,
     ) -> StepResult:
         """Advance every scene by one decision. Scenes already done stay as they are.
 
@@ -248,6 +249,8 @@ class Simulator:
             validate: check the action first (the planner's own calls skip it).
             backend: "numba" (compiled kernel) or "numpy" (the vectorised reference);
                 default: the simulator's ``backend``.
+            keep_substeps: return the substep states (``ego_substeps``, ``exo_substeps``);
+                the planner's many particle steps skip them (numba backend only).
         """
         cfg = self.config
         b = state.batch_size
@@ -259,7 +262,7 @@ class Simulator:
         accel = self._accel[acc]
         backend = backend or self.backend
         if backend == "numba":
-            return self._kernel_step(state, acc, accel, steer)
+            return self._kernel_step(state, acc, accel, steer, keep_substeps)
         if backend == "numpy":
             ego_k, exo_k, last, crash, near_miss, goal, off_road, impact = self._numpy_events(
                 state, accel, steer
@@ -300,14 +303,20 @@ class Simulator:
         return StepResult(new, reward, components, events, terminated, truncated, ego_k, exo_k)
 
     def _kernel_step(
-        self, state: WorldState, acc: np.ndarray, accel: np.ndarray, steer: np.ndarray
+        self,
+        state: WorldState,
+        acc: np.ndarray,
+        accel: np.ndarray,
+        steer: np.ndarray,
+        keep_substeps: bool = True,
     ) -> StepResult:
         from envs._kernels import step_kernel
 
         b, n, x = state.exo.shape
         ns = self.config.timing.substeps
-        ego_k = np.empty((b, ns, len(Ego)))
-        exo_k = np.empty((b, n, ns, x))
+        rows = b if keep_substeps else 1
+        ego_k = np.empty((rows, ns, len(Ego)))
+        exo_k = np.empty((rows, n, ns, x))
         last = np.empty(b, np.int64)
         crash, near, goal, off, term, trunc, done = (np.empty(b, bool) for _ in range(7))
         impact, time_s, reward = np.empty(b), np.empty(b), np.empty(b)
@@ -329,6 +338,8 @@ class Simulator:
             "timeout": trunc,
             "off_road": off,
         }
+        if not keep_substeps:
+            ego_k, exo_k = None, None
         return StepResult(new, reward, components, events, term, trunc, ego_k, exo_k)
 
     def _numpy_events(

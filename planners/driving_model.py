@@ -407,7 +407,7 @@ class DrivingModel:
         ratio = ratio * self._walk_headings(world.ego, exo, states[:, lay.goal_heading], uniforms)
 
         steer = self._steer(world.ego)
-        res = self.sim.step(world, executed, steer, validate=False)
+        res = self.sim.step(world, executed, steer, validate=False, keep_substeps=False)
         # The action cost is paid for the command, also when the change fails.
         rw = self.sim_config.reward
         reward = (

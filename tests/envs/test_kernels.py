@@ -60,3 +60,17 @@ def test_particles_share_static_arrays_and_step_like_repeats() -> None:
         b = sim.step(reps, acc, np.zeros(50), backend=backend)
         _compare(a, b)
         assert a.state.route is parts.route  # successors share the static arrays
+
+
+def test_dropping_substeps_changes_nothing_else() -> None:
+    sim = Simulator()
+    st = sim.reset([scene("S3", "test", i) for i in range(0, 1288, 100)])
+    st.ego[:, 3] = 12.0
+    st.ego[:, 0] = 58.0
+    acc = np.arange(len(st.ego)) % 3
+    for _ in range(6):
+        a = sim.step(st, acc, np.zeros(len(acc)))
+        b = sim.step(st, acc, np.zeros(len(acc)), keep_substeps=False)
+        _compare(a, b)
+        assert b.ego_substeps is None and a.ego_substeps.shape[0] == len(acc)
+        st = a.state
