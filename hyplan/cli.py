@@ -129,10 +129,29 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 # -- metrics / view ----------------------------------------------------------------------
 def cmd_metrics(args: argparse.Namespace) -> int:
     from hyplan.metrics import metrics_from_run
+    from hyplan.recording import parse_episode_filename
 
-    report = metrics_from_run(args.run_dir)
+    scenes = None
+    if args.same_scenes and len(args.run_dir) > 1:
+        # Compare on the scenes every run has (e.g. a full run against a subsample); the
+        # file names say which scene each file holds.
+        per_run = []
+        for d in args.run_dir:
+            ids = set()
+            for f in Path(d).glob("*.mcap"):
+                try:
+                    ids.add(parse_episode_filename(f.name)[1])
+                except ValueError:
+                    continue  # reported by the reader as a problem
+            per_run.append(ids)
+        scenes = set.intersection(*per_run)
+    report = metrics_from_run(args.run_dir, scenes=scenes)
     print(report.to_terminal())
-    out = Path(args.out or args.run_dir)
+    if report.problems:
+        print(f"\n{len(report.problems)} file(s) skipped:", file=sys.stderr)
+        for p in report.problems:
+            print(f"  {p.file}: {p.kind}: {p.reason}", file=sys.stderr)
+    out = Path(args.out or args.run_dir[0])
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.md").write_text(report.to_markdown())
     report.to_csv(out / "metrics.csv")
@@ -333,8 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--json", help="also write per-episode results to this JSON file")
         s.set_defaults(fn=cmd_simulate)
 
-    s = sub.add_parser("metrics", help="Tables I and II from the MCAP files of a run")
-    s.add_argument("run_dir")
+    s = sub.add_parser("metrics", help="Tables I and II from the MCAP files of runs")
+    s.add_argument("run_dir", nargs="+", help="one or more run folders (one report)")
+    s.add_argument("--same-scenes", action="store_true",
+                   help="with several runs: only the scenes that every run has")  # fmt: skip
     s.add_argument("--out", help="folder for metrics.md/csv/json/png (default: the run)")
     s.set_defaults(fn=cmd_metrics)
 

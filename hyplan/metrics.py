@@ -35,7 +35,7 @@ import math
 import os
 import re
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -332,14 +332,33 @@ def compute_metrics(
                          notes=notes, run_dir=None if run_dir is None else str(run_dir))
 
 
-def metrics_from_run(run_dir: str | os.PathLike[str], *, z: float = Z95) -> MetricsReport:
-    """Read every episode file of a run folder and compute its report."""
+def metrics_from_run(
+    run_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    *,
+    z: float = Z95,
+    scenes: Collection[str] | None = None,
+) -> MetricsReport:
+    """Read every episode file of one or more run folders and compute their report.
+
+    Several folders (one per method, say) make one comparison; their manifests are merged
+    (methods in folder order, training days joined). ``scenes`` keeps only those scene ids
+    (e.g. to compare methods on the same subsample).
+    """
+    dirs = [run_dir] if isinstance(run_dir, str | os.PathLike) else list(run_dir)
     problems: list[Problem] = []
-    # include_incomplete so that compute_metrics lists them (iter_run would list them too).
-    episodes = list(iter_run(run_dir, problems, include_incomplete=True))
+    episodes: list[Episode] = []
+    manifest: dict[str, Any] = {"methods": [], "training_days": {}}
+    for d in dirs:
+        # include_incomplete so that compute_metrics lists them (iter_run would list them too).
+        eps = iter_run(d, problems, include_incomplete=True)
+        episodes.extend(e for e in eps if scenes is None or e.scene_id in scenes)
+        m = load_manifest(d) or {}
+        manifest["methods"] += [x for x in m.get("methods", []) if x not in manifest["methods"]]
+        if isinstance(m.get("training_days"), dict):
+            manifest["training_days"].update(m["training_days"])
     problems = [p for p in problems if p.kind != "incomplete"]
-    return compute_metrics(episodes, manifest=load_manifest(run_dir), problems=problems, z=z,
-                           run_dir=run_dir)
+    return compute_metrics(episodes, manifest=manifest, problems=problems, z=z,
+                           run_dir=dirs[0] if len(dirs) == 1 else None)
 
 
 # --- presentation ---
