@@ -94,3 +94,19 @@ def test_demo_runs(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out
     assert "hyplan view" in out and "Table I" in out
     assert len(list(tmp_path.glob("*.mcap"))) == 9
+
+
+def test_metrics_compares_runs_on_their_common_scenes(tmp_path: Path, capsys) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["simulate", "--agent", "reactive", "--scene", "S4/test/0000",
+                 "--scene", "S4/test/0005", "--out", str(a)]) == 0  # fmt: skip
+    assert main(["simulate", "--agent", "oracle", "--scene", "S4/test/0005",
+                 "--out", str(b)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["metrics", str(a), str(b), "--same-scenes", "--out", str(tmp_path / "m")]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.startswith(("reactive", "oracle"))]
+    # Table I rows: both methods, one scene each (the common one).
+    table1 = [r for r in rows if len(r) == 12]
+    assert {r[0] for r in table1} == {"reactive", "oracle"}
+    assert all(r[-1] == "1" for r in table1)
