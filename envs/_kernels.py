@@ -269,3 +269,36 @@ def step_kernel(
         comps[b, 3] = rparams[7] * (new_ego[b, ESPEED] - v_max) / v_max
         comps[b, 4] = -rparams[8] if acc[b] != int(rparams[10]) else 0.0
         comps[b, 5] = -rparams[9] if off_road[b] else 0.0
+
+
+@njit(cache=True)
+def pure_pursuit_kernel(ego, path, rear_to_cg, wheelbase, max_steer, min_ld, ld_per_mps):
+    """Pure-pursuit steering ``[B]``, the same rule as :func:`envs.control.pure_pursuit`.
+
+    ``path``: ``[B, P, 2]`` or ``[1, P, 2]`` shared by every scene.
+    """
+    b_n = ego.shape[0]
+    p_n = path.shape[1]
+    out = np.empty(b_n)
+    for b in range(b_n):
+        pb = b if path.shape[0] > 1 else 0
+        yaw = ego[b, EYAW]
+        c, s = math.cos(yaw), math.sin(yaw)
+        rx, ry = ego[b, EX] - rear_to_cg * c, ego[b, EY] - rear_to_cg * s
+        nearest, best = 0, np.inf
+        for p in range(p_n):
+            d = math.hypot(path[pb, p, 0] - rx, path[pb, p, 1] - ry)
+            if d < best:
+                best, nearest = d, p
+        ld = max(min_ld, ld_per_mps * ego[b, ESPEED])
+        target = p_n - 1
+        for p in range(nearest, p_n):
+            if math.hypot(path[pb, p, 0] - rx, path[pb, p, 1] - ry) >= ld:
+                target = p
+                break
+        tx, ty = path[pb, target, 0] - rx, path[pb, target, 1] - ry
+        alpha = (math.atan2(ty, tx) - yaw + math.pi) % (2.0 * math.pi) - math.pi
+        ld_eff = max(math.hypot(tx, ty), 1e-3)
+        delta = math.atan2(2.0 * wheelbase * math.sin(alpha), ld_eff)
+        out[b] = min(max(delta, -max_steer), max_steer)
+    return out

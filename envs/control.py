@@ -38,7 +38,24 @@ def pure_pursuit(
     The target is the first path point at least ``L_d`` ahead of the rear axle's nearest
     path point; ``delta = atan(2 L sin(alpha) / L_d)`` with ``alpha`` the wrapped bearing
     of the target relative to the heading (wrapping avoids a reference-code bug).
+    Runs the compiled twin (``envs._kernels``); :func:`pure_pursuit_numpy` is the reference.
     """
+    from envs._kernels import pure_pursuit_kernel
+
+    cfg = cfg or PurePursuitConfig()
+    if path.ndim == 2:
+        path = path[None]
+    return pure_pursuit_kernel(
+        np.ascontiguousarray(ego, dtype=np.float64), np.ascontiguousarray(path, dtype=np.float64),
+        cfg_ego.rear_to_cg_m, cfg_ego.wheelbase_m, cfg_ego.max_steer_rad, cfg.min_lookahead_m,
+        cfg.lookahead_per_mps,
+    )  # fmt: skip
+
+
+def pure_pursuit_numpy(
+    ego: np.ndarray, path: np.ndarray, cfg_ego: EgoConfig, cfg: PurePursuitConfig | None = None
+) -> np.ndarray:
+    """The vectorised reference of :func:`pure_pursuit`."""
     cfg = cfg or PurePursuitConfig()
     if path.ndim == 2:
         path = path[None]

@@ -302,18 +302,19 @@ class DrivingModel:
         return out
 
     def unpack(self, states: np.ndarray) -> WorldState:
-        """The simulator state ``[n]`` of packed rows (static parts broadcast from the world)."""
+        """The simulator state ``[n]`` of packed rows; the static parts are the world's,
+        shared with batch dimension 1 (``WorldState`` allows it, the kernels broadcast)."""
         w, lay = self.world, self.layout
         n = states.shape[0]
         return WorldState(
             ego=states[:, lay.ego].copy(),
             exo=lay.exo_view(states).copy(),
-            obstacles=np.broadcast_to(w.obstacles, (n, *w.obstacles.shape)),
-            obstacle_present=np.broadcast_to(w.obstacle_present, (n, *w.obstacle_present.shape)),
-            roads=np.broadcast_to(w.roads, (n, *w.roads.shape)),
-            road_present=np.broadcast_to(w.road_present, (n, *w.road_present.shape)),
-            goal=np.broadcast_to(w.goal, (n, 2)),
-            route=np.broadcast_to(w.goal, (n, 1, 2)),  # the step never reads the route
+            obstacles=w.obstacles[None],
+            obstacle_present=w.obstacle_present[None],
+            roads=w.roads[None],
+            road_present=w.road_present[None],
+            goal=w.goal[None],
+            route=w.goal[None, None],  # the step never reads the route
             time_s=states[:, lay.time].copy(),
             done=np.zeros(n, dtype=bool),
             layout_id=np.full(n, w.layout_id, dtype=np.int64),
@@ -537,7 +538,21 @@ class DrivingModel:
 
     def _collision_step(self, ego: np.ndarray, exo: np.ndarray) -> np.ndarray:
         """``[n]`` first decision (1-based) at which the ego footprint meets a pedestrian
-        moving towards it under constant velocities, inf if none within the horizon."""
+        moving towards it under constant velocities, inf if none within the horizon.
+
+        Runs the compiled twin (``planners._kernels``); :meth:`_collision_step_numpy` is the
+        reference it is tested against.
+        """
+        from planners._kernels import collision_step_kernel
+
+        ec = self.sim_config.ego
+        return collision_step_kernel(
+            np.ascontiguousarray(ego), np.ascontiguousarray(exo), ec.length_m, ec.width_m,
+            self.config.ltr_horizon_s, self.sim_config.timing.decision_dt_s,
+        )  # fmt: skip
+
+    def _collision_step_numpy(self, ego: np.ndarray, exo: np.ndarray) -> np.ndarray:
+        """The vectorised reference of :meth:`_collision_step`."""
         cfg, ec = self.config, self.sim_config.ego
         dt = self.sim_config.timing.decision_dt_s
         yaw = ego[:, Ego.YAW]

@@ -74,3 +74,27 @@ def test_dropping_substeps_changes_nothing_else() -> None:
         _compare(a, b)
         assert b.ego_substeps is None and a.ego_substeps.shape[0] == len(acc)
         st = a.state
+
+
+def test_pure_pursuit_kernel_matches_numpy() -> None:
+    from envs import DEFAULT_CONFIG, Ego, layout
+    from envs.control import pure_pursuit, pure_pursuit_numpy
+
+    rng = np.random.default_rng(1)
+    ego = np.zeros((300, len(Ego)))
+    ego[:, Ego.X] = rng.uniform(-5, 30, 300)
+    ego[:, Ego.Y] = rng.uniform(-40, 5, 300)
+    ego[:, Ego.YAW] = rng.uniform(-np.pi, np.pi, 300)
+    ego[:, Ego.SPEED] = rng.uniform(0, 13.89, 300)
+    route = layout("S9").route
+    np.testing.assert_allclose(
+        pure_pursuit(ego, route, DEFAULT_CONFIG.ego),
+        pure_pursuit_numpy(ego, route, DEFAULT_CONFIG.ego),
+        atol=1e-12,
+    )
+    per_scene = np.repeat(route[None], 300, axis=0) + rng.normal(0, 0.5, (300, 1, 2))
+    np.testing.assert_allclose(
+        pure_pursuit(ego, per_scene, DEFAULT_CONFIG.ego),
+        pure_pursuit_numpy(ego, per_scene, DEFAULT_CONFIG.ego),
+        atol=1e-12,
+    )
