@@ -58,3 +58,29 @@ def collision_step_kernel(ego, exo, ego_length, ego_width, horizon_s, dt_s):
                 k = max(math.ceil(t_lo / dt_s - 1e-9), 1.0)
                 out[i] = min(out[i], k)
     return out
+
+
+_MIX = np.uint64(0x9E3779B97F4A7C15)
+_ABSENT = np.int64(np.iinfo(np.int64).min // 2)
+
+
+@njit(cache=True)
+def obs_keys_kernel(ego_speed, exo_xy, exo_present, speed_bin, position_bin):
+    """The same hash as ``driving_model.obs_keys`` (speed bin, then x and y cell per agent)."""
+    n, m = exo_xy.shape[0], exo_xy.shape[1]
+    out = np.empty(n, dtype=np.uint64)
+    shift = np.uint64(29)
+    for i in range(n):
+        h = np.uint64(0)
+        h = (h ^ np.uint64(np.int64(math.floor(ego_speed[i] / speed_bin)))) * _MIX
+        h ^= h >> shift
+        for j in range(m):
+            for d in range(2):
+                if exo_present[i, j]:
+                    cell = np.int64(math.floor(exo_xy[i, j, d] / position_bin))
+                else:
+                    cell = _ABSENT
+                h = (h ^ np.uint64(cell)) * _MIX
+                h ^= h >> shift
+        out[i] = h
+    return out.view(np.int64)

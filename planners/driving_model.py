@@ -211,7 +211,27 @@ def obs_keys(
         ego_speed: ``[n]`` m/s.
         exo_xy: ``[n, N, 2]`` m.
         exo_present: ``[n, N]`` bool; absent slots hash to a fixed value.
+    Runs the compiled twin (``planners._kernels``); :func:`obs_keys_numpy` is the reference.
     """
+    from planners._kernels import obs_keys_kernel
+
+    return obs_keys_kernel(
+        np.ascontiguousarray(ego_speed, dtype=np.float64),
+        np.ascontiguousarray(exo_xy, dtype=np.float64),
+        np.ascontiguousarray(exo_present, dtype=np.bool_),
+        speed_bin_mps,
+        position_bin_m,
+    )
+
+
+def obs_keys_numpy(
+    ego_speed: np.ndarray,
+    exo_xy: np.ndarray,
+    exo_present: np.ndarray,
+    speed_bin_mps: float = 1.389,
+    position_bin_m: float = 1.0,
+) -> np.ndarray:
+    """The vectorised reference of :func:`obs_keys`."""
     bins = [np.floor(ego_speed / speed_bin_mps).astype(np.int64)]
     cells = np.floor(exo_xy / position_bin_m).astype(np.int64)
     absent = np.iinfo(np.int64).min // 2

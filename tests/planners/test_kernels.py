@@ -30,3 +30,14 @@ def test_collision_step_kernel_matches_numpy() -> None:
     slow = model._collision_step_numpy(ego, exo)
     np.testing.assert_array_equal(fast, slow)
     assert np.isfinite(fast).sum() > 20 and (~np.isfinite(fast)).sum() > 20
+
+
+def test_obs_keys_kernel_matches_numpy() -> None:
+    from planners.driving_model import obs_keys, obs_keys_numpy
+
+    rng = np.random.default_rng(2)
+    speed = rng.uniform(0, 13.89, 500)
+    xy = rng.uniform(-80, 80, (500, 2, 2))
+    present = rng.random((500, 2)) < 0.7
+    np.testing.assert_array_equal(obs_keys(speed, xy, present), obs_keys_numpy(speed, xy, present))
+    assert len(np.unique(obs_keys(speed, xy, present))) > 450
