@@ -264,6 +264,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "astar_replan_ms_p50": ("<=", 30.0),
         "belief_ms_p50": ("<=", 1.0),
         "isdespotp_recording_overhead_pct": ("<=", 5.0),
+        "median_ms": ("<=", 5.0),  # NN evaluation of 16 belief nodes x 10 dropout passes
     }
     results: dict[str, dict[str, float]] = {}
     if args.what in ("env", "all"):
@@ -281,6 +282,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 "reactive", [f"S3/test/{i:04d}" for i in range(0, 1288, 64)]
             ),
         }
+    if args.what in ("nn", "all"):
+        from hyplan.train import bench_nn
+
+        results["nn"] = bench_nn()
+    if args.what in ("train", "all"):
+        from hyplan.train import bench_train
+
+        results["train"] = bench_train()
     if args.what in ("planner", "all"):
         try:
             from planners.bench import bench_planner
@@ -306,8 +315,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from envs import BENCHMARK_FAMILIES, Simulator, scenes
     from hyplan.metrics import metrics_from_run
-    from hyplan.rollout import AGENTS, default_run_dir, make_agent, run_scenes
+    from hyplan.rollout import all_agents, default_run_dir, make_agent, run_scenes
 
+    AGENTS = all_agents()
     sim = Simulator()
     run_dir = Path(args.out or default_run_dir("demo"))
     chosen = scenes(list(BENCHMARK_FAMILIES), "test", args.limit)
@@ -329,7 +339,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hyplan", description=__doc__)
+    p = argparse.ArgumentParser(
+        prog="hyplan",
+        description="HyPlan: learning-assisted POMDP planning on the rebuilt CARLA-CTS2 benchmark.",
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("scenes", help="list scenario families and scene counts per split")
@@ -366,10 +379,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_view)
 
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")
-    s.add_argument("what", choices=["env", "recording", "planner", "all"], nargs="?", default="env")
+    s.add_argument(
+        "what", choices=["env", "recording", "planner", "nn", "train", "all"], nargs="?",
+        default="env",
+    )
     s.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
     s.add_argument("--json", help="also write the figures to this JSON file")
     s.set_defaults(fn=cmd_bench)
+
+    # `hyplan train` parses its own arguments (hyplan.train) so that the other commands do
+    # not import torch; this entry only lists it in the help.
+    s = sub.add_parser("train", help="train HyPlan, NavPPO or NavA2C (hyplan train --help)",
+                       add_help=False)  # fmt: skip
+    s.add_argument("rest", nargs=argparse.REMAINDER)
+    s.set_defaults(fn=None)
 
     s = sub.add_parser("demo", help="the main job: run agents on test scenes, record, report")
     s.add_argument("--agents", default="reactive,oracle", help="comma-separated agent names")
@@ -380,7 +403,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _train_main(argv: list[str]) -> int:
+    from hyplan.train import add_train_arguments, cmd_train
+
+    p = argparse.ArgumentParser(prog="hyplan train", description="Train a method (Alg. 3).")
+    add_train_arguments(p)
+    return int(cmd_train(p.parse_args(argv)) or 0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "train":
+        return _train_main(argv[1:])
     args = build_parser().parse_args(argv)
     from envs import InvalidActionError, UnknownSceneError
 

@@ -238,12 +238,21 @@ class IsDespotPDriver:
 
 
 def make_agent(name: str, sim: Simulator) -> Agent:
-    """The agents this module knows; planners register theirs in :data:`AGENTS`."""
+    """An agent by name: the reference agents and IS-DESPOTp here, the learned ones
+    (NavPPO, NavA2C, HyPlan with the shipped checkpoints) from :mod:`hyplan.agents`."""
+    known = all_agents()
     try:
-        factory = AGENTS[name]
+        factory = known[name]
     except KeyError:
-        raise ValueError(f"unknown agent {name!r}; allowed: {', '.join(AGENTS)}") from None
+        raise ValueError(f"unknown agent {name!r}; allowed: {', '.join(known)}") from None
     return factory(sim)
+
+
+def all_agents() -> dict[str, Callable[[Simulator], Agent]]:
+    """Every agent factory; the learned ones need torch, so they are imported here, late."""
+    from hyplan.agents import LEARNED_AGENTS
+
+    return {**AGENTS, **{k: v for k, v in LEARNED_AGENTS.items() if k not in AGENTS}}
 
 
 AGENTS: dict[str, Callable[[Simulator], Agent]] = {
