@@ -354,7 +354,10 @@ def build_parser() -> argparse.ArgumentParser:
         ("evaluate", "run any registered agent on benchmark scenes and record them"),
     ):
         s = sub.add_parser(name, help=helptext)
-        s.add_argument("--agent", default="reactive", help="reactive | oracle | ...")
+        s.add_argument(
+            "--agent", default="reactive",
+            help="reactive | oracle | isdespotp | hyplan | navppo | nava2c",
+        )
         s.add_argument("--scenario", action="append", help="family, repeatable (default all 9)")
         s.add_argument("--scene", action="append", help="scene id such as S3/test/0412")
         s.add_argument("--split", default="test", choices=["train", "calibration", "test"])
@@ -395,8 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=None)
 
     s = sub.add_parser("demo", help="the main job: run agents on test scenes, record, report")
-    s.add_argument("--agents", default="reactive,oracle", help="comma-separated agent names")
-    s.add_argument("--limit", type=int, default=3, help="test scenes per scenario")
+    s.add_argument(
+        "--agents", default="hyplan,isdespotp,navppo,nava2c,reactive,oracle",
+        help="comma-separated agent names (the learned ones use the shipped checkpoints)",
+    )
+    s.add_argument("--limit", type=int, default=2, help="test scenes per scenario")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", help="run folder (default: a new folder under runs/)")
     s.set_defaults(fn=cmd_demo)
