@@ -22,7 +22,6 @@ config type or any config field, and :class:`NonFiniteWeightsError` for NaN / in
 from __future__ import annotations
 
 import dataclasses
-import importlib.metadata
 import math
 import os
 import typing
@@ -34,19 +33,17 @@ from typing import Any, TypeVar
 import torch
 from torch import nn
 
+from hyplan.version import package_version
+
 SCHEMA_VERSION: int = 1
 """Layout version of the checkpoint file; bump when the keys above change."""
 
-_UNKNOWN_VERSION = "0+unknown"
 _T = TypeVar("_T")
 
 
 def code_version() -> str:
-    """The installed ``hyplan`` version, or ``"0+unknown"`` when running from a bare tree."""
-    try:
-        return importlib.metadata.version("hyplan")
-    except importlib.metadata.PackageNotFoundError:
-        return _UNKNOWN_VERSION
+    """The package version a checkpoint records (:func:`hyplan.version.package_version`)."""
+    return package_version()
 
 
 class CheckpointError(RuntimeError):

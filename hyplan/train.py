@@ -50,6 +50,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from envs.scenarios import Scene, scenes
+from envs.state import AgentKind
 from envs.torchrl_env import CTS2Env
 from hyplan.checkpoint import (
     CheckpointMismatchError,
@@ -68,6 +69,8 @@ from hyplan.loss import (
 )
 from hyplan.models.navppo import NavPPOConfig, NavPPOModules, make_navppo
 from hyplan.perception import PLANNED_STEER_KEY, PerceptionTransform
+from hyplan.recording import RunWriter
+from hyplan.version import code_version
 
 __all__ = [
     "METHODS",
@@ -93,7 +96,7 @@ LOG_NAME = "log.jsonl"
 PLOT_NAME = "curves.png"
 _BACKENDS = ("direct", "process", "ray")
 # Fields that may change between a run and its resumption.
-_RESUMABLE_FIELDS = ("episodes", "out_dir", "checkpoint_every", "max_wall_s")
+_RESUMABLE_FIELDS = ("episodes", "out_dir", "checkpoint_every", "max_wall_s", "record")
 
 
 @dataclass(frozen=True)
@@ -123,6 +126,8 @@ class TrainConfig:
         checkpoint_every: write the checkpoint every this many episodes (and at the end).
         max_wall_s: stop (with a checkpoint) after this much wall time in this call.
         out_dir: the run folder.
+        record: write every training episode to MCAP under ``out_dir/episodes`` (one
+            collector only: with several workers the scene of an episode is not known here).
         net: NavPPO sizes.
     """
 
@@ -147,6 +152,7 @@ class TrainConfig:
     checkpoint_every: int = 10
     max_wall_s: float | None = None
     out_dir: str = "runs/train"
+    record: bool = True
     net: NavPPOConfig = field(default_factory=NavPPOConfig)
 
     def __post_init__(self) -> None:
@@ -226,9 +232,7 @@ def scene_order(config: TrainConfig) -> list[Scene]:
     return [pool[int(i)] for i in perm]
 
 
-def make_env(
-    modules: NavPPOModules, pool: Sequence[Scene], seed: int = 0
-) -> TransformedEnv:
+def make_env(modules: NavPPOModules, pool: Sequence[Scene], seed: int = 0) -> TransformedEnv:
     """``CTS2Env`` over ``pool`` (in order) + InitTracker + LSTM primer + perception."""
     env = CTS2Env(scene_pool=list(pool), shuffle=False, seed=seed)
     return TransformedEnv(
@@ -299,15 +303,72 @@ def _make_collector(
     if config.backend == "direct":
         return Collector(make_env(modules, pool, config.seed), policy, **common)
     if config.backend == "ray" and importlib.util.find_spec("ray") is None:
-        raise RuntimeError(
-            "backend='ray' needs the optional Ray extra: pip install 'hyplan[ray]'"
-        )
+        raise RuntimeError("backend='ray' needs the optional Ray extra: pip install 'hyplan[ray]'")
     n = config.num_collectors
     makers = [_EnvMaker(config.net, pool[w::n], config.seed + w) for w in range(n)]
     return Collector(makers, policy, backend=config.backend, sync=False, **common)
 
 
 # --------------------------------------------------------------------------- the loop
+
+
+def _episode_recorder(config: TrainConfig, run_dir: Path) -> RunWriter | None:
+    if not config.record or config.num_collectors != 1:
+        return None
+    return RunWriter(
+        run_dir / "episodes",
+        {"code_version": code_version(), "config": config_to_dict(config),
+         "methods": [f"{config.method}-train"], "split": config.split, "seed": config.seed},
+        exist_ok=True, pedestrian_kinds={int(AgentKind.PEDESTRIAN)},
+    )  # fmt: skip
+
+
+def _record_episode(run: RunWriter, ep: TensorDictBase, scene: Scene, config: TrainConfig) -> None:
+    """One collected training episode to MCAP (what the agent observed: the exo states are
+    the observed positions, the rest of the exo state is not in the tensordict)."""
+    nxt = ep.get("next")
+
+    def arr(td: TensorDictBase, key: str) -> np.ndarray:
+        return td.get(key).detach().cpu().numpy()
+
+    ego, acc, steer = arr(nxt, "ego"), arr(ep, "acc"), arr(ep, "steer").reshape(-1)
+    pos, vis, kind = arr(nxt, "exo_pos"), arr(nxt, "exo_visible"), arr(nxt, "exo_kind")
+    seen_ped = arr(ep, "exo_visible") & (arr(ep, "exo_kind") == int(AgentKind.PEDESTRIAN))
+    t0, t1 = arr(ep, "time_s").reshape(-1), arr(nxt, "time_s").reshape(-1)
+    rc, ev = nxt.get("reward_components"), nxt.get("events")
+    comps = {k: arr(rc, k).reshape(-1) for k in list(rc.keys())}
+    events = {k: arr(ev, k).reshape(-1) for k in list(ev.keys())}
+    images = arr(ep, "intention_image") if "intention_image" in ep.keys() else None  # noqa: SIM118
+    stats = {name: arr(ep, f"planner_{key}").reshape(-1) for name, key in (
+        ("PT", "pt_ms"), ("PTN", "ptn"), ("PTD", "ptd"), ("BNN", "bnn"), ("OBF", "obf"),
+        ("NNET", "nnet_ms")) if f"planner_{key}" in ep.keys()}  # noqa: SIM118  # fmt: skip
+    pi = arr(ep, "planner_pi") if "planner_pi" in ep.keys() else None  # noqa: SIM118
+    nan = np.full(pos.shape[1], np.nan)
+    meta = {"method": f"{config.method}-train", "scene_id": scene.scene_id,
+            "scenario": scene.family, "split": scene.split, "seed": config.seed}  # fmt: skip
+    with run.episode(meta, overwrite=True) as writer:
+        from envs import layout
+
+        lay = layout(scene.family)
+        writer.write_scene({"rects": lay.rects, "kinds": [n.upper() for n in lay.names],
+                            "route": lay.route, "goal": lay.goal})  # fmt: skip
+        for t in range(ego.shape[0]):
+            step: dict[str, Any] = {
+                "ego": dict(zip(("x", "y", "yaw", "speed", "steer"), ego[t, :5], strict=True)),
+                "exo": {"x": pos[t, :, 0], "y": pos[t, :, 1], "yaw": nan, "speed": nan,
+                        "kind": kind[t], "present": vis[t], "visible": vis[t]},
+                "action": {"acc": int(acc[t]), "steer": float(steer[t])},
+                "reward": {k: float(v[t]) for k, v in comps.items()},
+                "events": {k: bool(v[t]) for k, v in events.items()},
+                "t_end_s": float(t1[t]),
+                "ped_visible": bool(seen_ped[t].any()),
+            }  # fmt: skip
+            if images is not None:
+                step["image"] = images[t]
+            if stats:
+                step["planner"] = {"stats": {k: float(v[t]) for k, v in stats.items()},
+                                   "pi": None if pi is None else pi[t]}  # fmt: skip
+            writer.write_step(float(t0[t]), step)
 
 
 def _episode_stats(ep: TensorDictBase) -> dict[str, Any]:
@@ -431,6 +492,7 @@ def train(
 
     logs: list[EpisodeLog] = []
     pending: list[TensorDictBase] = []
+    recorder = _episode_recorder(config, run_dir)
     t_run = time.perf_counter()
     wall0 = counters["wall_ms"]
 
@@ -457,6 +519,8 @@ def train(
             if config.num_collectors == 1:
                 scene_id = pool[int(ep.get("scene_index")[0])].scene_id
             pending.append(ep)
+            if recorder is not None and scene_id != "?":
+                _record_episode(recorder, ep, pool[int(ep.get("scene_index")[0])], config)
             losses: dict[str, float] = {}
             if len(pending) >= config.update_every:
                 losses = _update(config, loss_module, optimizer, params, pending)
@@ -559,8 +623,10 @@ def plot_curves(log_path: str | Path, out_path: str | Path, window: int = 100) -
                 (_moving_average(goal, window), (40, 160, 40)),
             ],
         ),
-        ("total loss (moving avg)",
-         [(_moving_average(np.nan_to_num(loss), window), (120, 60, 120))]),
+        (
+            "total loss (moving avg)",
+            [(_moving_average(np.nan_to_num(loss), window), (120, 60, 120))],
+        ),
     ]
     w, h, pad = 900, 260, 50
     img = np.full((h * len(panels), w, 3), 255, np.uint8)
@@ -666,8 +732,12 @@ def add_train_arguments(parser: Any) -> None:
                         help="episodes per update (1 = Alg. 3)")  # fmt: skip
     parser.add_argument("--num-collectors", type=int, default=d.num_collectors,
                         help="collector workers")  # fmt: skip
-    parser.add_argument("--backend", choices=_BACKENDS, default=None,
-                        help="collector backend (default: direct; process if workers > 1)")
+    parser.add_argument(
+        "--backend",
+        choices=_BACKENDS,
+        default=None,
+        help="collector backend (default: direct; process if workers > 1)",
+    )
     parser.add_argument("--split", default=d.split, help="scene split")
     parser.add_argument("--families", nargs="*", default=None, help="scenario families")
     parser.add_argument("--num-scenarios", type=int, default=d.num_scenarios,
@@ -718,6 +788,7 @@ def cmd_train(args: Any) -> int:
     c = result.counters
     rows = read_log(result.log)
     last = rows[-50:]
+
     def mean(k: str) -> float:
         return sum(float(r[k]) for r in last) / max(len(last), 1)
 

@@ -8,13 +8,21 @@ from importlib import metadata
 from pathlib import Path
 
 
+def package_version() -> str:
+    """The installed ``hyplan`` version, or ``"0+unknown"`` when running from a bare tree.
+
+    Checkpoints compare this one (a commit does not invalidate the shipped weights)."""
+    try:
+        return metadata.version("hyplan")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
 @cache
 def code_version() -> str:
-    """``"0.1.0+g<sha>[.dirty]"`` inside a git checkout, else the package version."""
-    try:
-        version = metadata.version("hyplan")
-    except metadata.PackageNotFoundError:
-        version = "0+unknown"
+    """``"0.1.0+g<sha>[.dirty]"`` inside a git checkout, else the package version: what
+    runs record in their manifest."""
+    version = package_version()
     root = Path(__file__).resolve().parent.parent
     try:
         sha = subprocess.run(

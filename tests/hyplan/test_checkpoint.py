@@ -143,8 +143,10 @@ def test_nan_weights_are_reported_by_name(tmp_path: Path) -> None:
 
 
 def test_version_falls_back_when_not_installed(monkeypatch: pytest.MonkeyPatch) -> None:
-    def missing(_: str) -> str:
-        raise ck.importlib.metadata.PackageNotFoundError("hyplan")
+    import importlib.metadata
 
-    monkeypatch.setattr(ck.importlib.metadata, "version", missing)
+    def missing(_: str) -> str:
+        raise importlib.metadata.PackageNotFoundError("hyplan")
+
+    monkeypatch.setattr(importlib.metadata, "version", missing)
     assert code_version() == "0+unknown"

@@ -181,3 +181,21 @@ def test_confidence_hook_blends_the_lower_bound() -> None:
     assert lowers
     for out, ltr, up in lowers:
         np.testing.assert_allclose(out, 0.5 * ltr + 0.5 * up)
+
+
+def test_training_episodes_are_recorded_to_mcap(tmp_path) -> None:
+    from hyplan.recording import iter_run
+    from hyplan.train import TrainConfig, train
+
+    cfg = TrainConfig(method="navppo", episodes=2, out_dir=str(tmp_path / "run"), seed=3,
+                      families=("S9",))  # fmt: skip
+    result = train(cfg)
+    problems: list = []
+    eps = list(iter_run(tmp_path / "run" / "episodes", problems))
+    assert not problems and len(eps) == 2
+    for ep in eps:
+        assert ep.meta["method"] == "navppo-train"
+        assert ep.summary["steps"] == len(ep.steps) > 0
+        assert len(ep.image_indices) == len(ep.steps)
+    assert {e.scene_id for e in eps} == {log.scene_id for log in result.episodes}
+    assert sum(e.summary["steps"] for e in eps) == result.counters["frames"]
