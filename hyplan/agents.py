@@ -105,6 +105,8 @@ def load_network(
     net.load_state_dict(ckpt.model, strict=True)
     net.eval()
     net.set_mc_dropout(False)
+    # Table I's "training days": the wall time the checkpoint's training took.
+    net.training_days = float(ckpt.counters.get("wall_ms", 0)) / 86_400_000.0
     return net
 
 
@@ -166,6 +168,7 @@ class NavLearnerDriver:
     ) -> None:
         self.name = name
         self.net = net
+        self.training_days: float | None = getattr(net, "training_days", None)
         self.sample = sample
         self.seed = seed
         self._episode = 0
@@ -240,6 +243,7 @@ class HyPlanDriver:
         )
         self.planner = HyPlanPlanner(net, cfg, sim.config)
         self._obs = _Observed(sim, net)
+        self.training_days: float | None = getattr(net, "training_days", None)
 
     def reset(self, scene: Scene) -> None:
         self.planner.reset(None)

@@ -287,6 +287,11 @@ def run_scenes(
                 "config": dataclasses.asdict(sim.config),
                 "methods": [agent.name],
                 "split": split,
+                **(
+                    {"training_days": {agent.name: agent.training_days}}
+                    if getattr(agent, "training_days", None) is not None
+                    else {}
+                ),
                 "seed": seed,
                 "scenes": len(scenes),
             },

@@ -122,3 +122,16 @@ def test_observed_prev_reward_matches_the_env_terms() -> None:
     rw, v = sim.config.reward, sim.config.ego.max_speed_mps
     assert observed_prev_reward(sim, v, 1) == pytest.approx(0.0)
     assert observed_prev_reward(sim, 0.0, 2) == pytest.approx(-rw.speed - rw.action_change)
+
+
+def test_evaluation_manifest_records_training_days(tmp_path) -> None:
+    from envs import Simulator, parse_scene_id
+    from hyplan.metrics import metrics_from_run
+    from hyplan.rollout import make_agent, run_scenes
+
+    sim = Simulator()
+    agent = make_agent("navppo", sim)
+    run_scenes([parse_scene_id("S9/test/0000")], agent, sim, tmp_path / "r")
+    report = metrics_from_run(tmp_path / "r")
+    days = report.method("navppo").training_days
+    assert days is not None and 0.0 < days < 1.0  # the shipped run trained for ~40 minutes
