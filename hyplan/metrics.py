@@ -399,7 +399,7 @@ class MetricsReport:
     def _tables(self) -> list[tuple[str, list[str], list[list[str]]]]:
         t1 = [[m.method, str(m.si90), _f(m.crash_pct), _f(m.near_miss_pct), _f(m.goal_pct),
                _f(m.timeout_pct), _f(m.ttg_s), _f(m.ttg_all_s), _f(m.exec_ms),
-               _f(m.training_days, 1), str(m.n_scenarios), str(m.n_episodes)]
+               _f(m.training_days, 3), str(m.n_scenarios), str(m.n_episodes)]
               for m in self.methods]
         t2 = [[m.method, *(_f(m.effort[e], 2) for e in EFFORT_NAMES)] for m in self.methods]
         t3 = [[r.method, r.scenario, str(r.n_scenes), str(r.n_episodes),
