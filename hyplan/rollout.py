@@ -26,7 +26,7 @@ from envs.runner import run_episode as run_loop
 from envs.scenarios import Scene
 from envs.sim import Observation
 from envs.state import AgentKind, Ego, Exo
-from hyplan.recording import EpisodeWriter, RunWriter
+from hyplan.recording import EpisodeWriter, RunWriter, load_manifest
 from hyplan.version import code_version
 
 
@@ -280,18 +280,20 @@ def run_scenes(
     scenes = list(scenes)
     run = None
     if run_dir is not None:
+        # Several methods may share a run folder (the demo): keep the others' entries.
+        old = load_manifest(run_dir) or {}
+        methods = [m for m in old.get("methods", []) if m != agent.name] + [agent.name]
+        days = dict(old.get("training_days") or {})
+        if getattr(agent, "training_days", None) is not None:
+            days[agent.name] = agent.training_days
         run = RunWriter(
             run_dir,
             {
                 "code_version": code_version(),
                 "config": dataclasses.asdict(sim.config),
-                "methods": [agent.name],
+                "methods": methods,
                 "split": split,
-                **(
-                    {"training_days": {agent.name: agent.training_days}}
-                    if getattr(agent, "training_days", None) is not None
-                    else {}
-                ),
+                **({"training_days": days} if days else {}),
                 "seed": seed,
                 "scenes": len(scenes),
             },

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -90,10 +91,15 @@ def test_episode_result_matches_the_recorded_summary(tmp_path: Path) -> None:
 
 
 def test_demo_runs(tmp_path: Path, capsys) -> None:
-    assert main(["demo", "--agents", "reactive", "--limit", "1", "--out", str(tmp_path)]) == 0
+    assert (
+        main(["demo", "--agents", "reactive,navppo", "--limit", "1", "--out", str(tmp_path)]) == 0
+    )
     out = capsys.readouterr().out
     assert "hyplan view" in out and "Table I" in out
-    assert len(list(tmp_path.glob("*.mcap"))) == 9
+    assert len(list(tmp_path.glob("*.mcap"))) == 18
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["methods"] == ["reactive", "navppo"]
+    assert set(manifest["training_days"]) == {"navppo"}
 
 
 def test_metrics_compares_runs_on_their_common_scenes(tmp_path: Path, capsys) -> None:
