@@ -27,11 +27,11 @@ from viewer.app import _EGO_RGB, ViewerApp
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-WIDTH, HEIGHT = 1280, 800
+WIDTH, HEIGHT = 1280, 1400  # tall: the whole control panel, image included, fits on screen
 STEP = 40
 # Virtual time lets the page settle without wall-clock waits; too little catches viser's
 # fade-in, so a second try gets more.
-BUDGETS_MS = (5000, 7000)
+BUDGETS_MS = (5000, 8000, 12000)
 PANEL_X = 940  # viser's control panel sits right of this column at 1280 px wide
 
 
