@@ -125,16 +125,12 @@ class _Observed:
     def __init__(self, sim: Simulator, net: NavPPO) -> None:
         self.sim = sim
         self.net = net
-        cfg = sim.config
-        self.hist = ObservationHistory(cfg.perception.history_len, cfg.max_exo)
         self.family = ""
         self.steps = 0
         self.prev_acc = int(Action.MAINTAIN)
         self.hidden = net.initial_state(1)
 
     def start(self, scene: Scene) -> None:
-        cfg = self.sim.config
-        self.hist = ObservationHistory(cfg.perception.history_len, cfg.max_exo)
         self.family = scene.family
         self.steps = 0
         self.prev_acc = int(Action.MAINTAIN)
@@ -143,12 +139,10 @@ class _Observed:
     def prev_reward(self, speed: float) -> float:
         return 0.0 if self.steps == 0 else observed_prev_reward(self.sim, speed, self.prev_acc)
 
-    def view(self, state: WorldState, obs: Observation) -> AgentObservation:
-        self.hist.push(obs)
-        return AgentObservation(
-            self.family, state.ego[0], obs.exo_pos[0], obs.visible[0],
-            self.hist.pos.copy(), self.hist.visible.copy(), float(state.time_s[0]),
-        )  # fmt: skip
+    def view(
+        self, state: WorldState, obs: Observation, hist: ObservationHistory
+    ) -> AgentObservation:
+        return AgentObservation.from_history(self.family, state, obs, hist)
 
 
 class NavLearnerDriver:
@@ -183,9 +177,9 @@ class NavLearnerDriver:
         self._episode += 1
 
     @torch.no_grad()
-    def act(self, state: WorldState, obs: Observation) -> Decision:
+    def act(self, state: WorldState, obs: Observation, hist: ObservationHistory) -> Decision:
         o = self._obs
-        view = o.view(state, obs)
+        view = o.view(state, obs, hist)
         p = self.pipeline.perceive(
             view.family, view.ego, view.exo_pos, view.exo_visible, view.exo_hist,
             view.exo_hist_visible,
@@ -250,9 +244,9 @@ class HyPlanDriver:
         self._obs.start(scene)
 
     @torch.no_grad()
-    def act(self, state: WorldState, obs: Observation) -> Decision:
+    def act(self, state: WorldState, obs: Observation, hist: ObservationHistory) -> Decision:
         o = self._obs
-        view = o.view(state, obs)
+        view = o.view(state, obs, hist)
         speed = float(state.ego[0, Ego.SPEED])
         h, c = o.hidden
         dec = self.planner.decide(
@@ -337,7 +331,7 @@ def validate_network(
         ep_rewards: list[float] = []
 
         def act(state: WorldState, obs: Observation, hist: ObservationHistory) -> tuple:
-            dec = agent.act(state, obs)
+            dec = agent.act(state, obs, hist)
             return dec.acc, dec.steer, dec.record
 
         def on_step(info: StepInfo, vals: list[float] = ep_values,

@@ -48,7 +48,9 @@ class Agent(Protocol):
 
     def reset(self, scene: Scene) -> None: ...
 
-    def act(self, state: WorldState, obs: Observation) -> Decision: ...
+    def act(self, state: WorldState, obs: Observation, hist: ObservationHistory) -> Decision:
+        """``hist``: the episode loop's exo observation history (as CTS2Env keeps it)."""
+        ...
 
 
 class ReactiveDriver:
@@ -58,14 +60,12 @@ class ReactiveDriver:
 
     def __init__(self, sim: Simulator) -> None:
         self._agent = ReactiveAgent(sim)
-        self._prev: np.ndarray | None = None
 
     def reset(self, scene: Scene) -> None:
-        self._prev = None
+        pass
 
-    def act(self, state: WorldState, obs: Observation) -> Decision:
-        acc, steer = self._agent.act(state, obs, self._prev)
-        self._prev = np.where(obs.visible[..., None], obs.exo_pos, np.nan)
+    def act(self, state: WorldState, obs: Observation, hist: ObservationHistory) -> Decision:
+        acc, steer = self._agent.act(state, obs, hist.previous())
         return Decision(int(acc[0]), float(steer[0]))
 
 
@@ -80,7 +80,7 @@ class OracleDriver:
     def reset(self, scene: Scene) -> None:
         pass
 
-    def act(self, state: WorldState, obs: Observation) -> Decision:
+    def act(self, state: WorldState, obs: Observation, hist: ObservationHistory) -> Decision:
         acc, steer = self._agent.act(state)
         return Decision(int(acc[0]), float(steer[0]))
 
@@ -136,7 +136,7 @@ def run_episode(
     agent.reset(scene)
 
     def act(state: WorldState, obs: Observation, hist: ObservationHistory):
-        dec = agent.act(state, obs)
+        dec = agent.act(state, obs, hist)
         return dec.acc, dec.steer, dec.record
 
     on_step = None
@@ -215,24 +215,16 @@ class IsDespotPDriver:
         # The method does not need the intention image; it is drawn (~0.2 ms) for the replay.
         cfg = IsDespotPConfig(pipeline=PipelineConfig(render_image=True))
         self._agent = IsDespotPAgent(cfg, sim_config=sim.config)
-        self._hist: ObservationHistory | None = None
-        self._sim = sim
+        self._family = ""
 
     def reset(self, scene: Scene) -> None:
         self._agent.reset(None)
-        cfg = self._sim.config
-        self._hist = ObservationHistory(cfg.perception.history_len, cfg.max_exo)
         self._family = scene.family
 
-    def act(self, state: WorldState, obs: Observation) -> Decision:
+    def act(self, state: WorldState, obs: Observation, hist: ObservationHistory) -> Decision:
         from planners.isdespotp import AgentObservation
 
-        assert self._hist is not None, "reset() first"
-        self._hist.push(obs)
-        view = AgentObservation(
-            self._family, state.ego[0], obs.exo_pos[0], obs.visible[0],
-            self._hist.pos.copy(), self._hist.visible.copy(), float(state.time_s[0]),
-        )  # fmt: skip
+        view = AgentObservation.from_history(self._family, state, obs, hist)
         acc, steer, rec = self._agent.act(view)
         return Decision(int(acc), float(steer), planner_record(rec))
 

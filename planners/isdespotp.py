@@ -115,6 +115,16 @@ class AgentObservation:
     exo_hist_visible: np.ndarray
     time_s: float
 
+    @classmethod
+    def from_history(
+        cls, family: str, state: WorldState, obs: Observation, hist: ObservationHistory
+    ) -> AgentObservation:
+        """Scene 0 of a simulator step as the agent sees it (the episode loop's history)."""
+        return cls(
+            family, state.ego[0], obs.exo_pos[0], obs.visible[0],
+            hist.pos.copy(), hist.visible.copy(), float(state.time_s[0]),
+        )  # fmt: skip
+
 
 class IsDespotPAgent:
     """IS-DESPOT with hand-made bounds over the shared perception pipeline.
@@ -397,11 +407,7 @@ def run_episode(
     records: list[dict[str, object]] = []
 
     def act(state: WorldState, obs: Observation, hist: ObservationHistory):
-        view = AgentObservation(
-            scene.family, state.ego[0], obs.exo_pos[0], obs.visible[0],
-            hist.pos.copy(), hist.visible.copy(), float(state.time_s[0]),
-        )  # fmt: skip
-        return agent.act(view)
+        return agent.act(AgentObservation.from_history(scene.family, state, obs, hist))
 
     def on_step(info: StepInfo) -> None:
         rec = info.record

@@ -35,8 +35,8 @@ def test_learner_driver_runs_an_episode_with_records() -> None:
     records: list[dict] = []
     act = agent.act
 
-    def spy(state, obs):
-        dec = act(state, obs)
+    def spy(state, obs, hist):
+        dec = act(state, obs, hist)
         records.append(dec.record)
         return dec
 
@@ -60,8 +60,8 @@ def test_hyplan_driver_runs_an_episode_with_planner_records() -> None:
     records: list[dict] = []
     act = agent.act
 
-    def spy(state, obs):
-        dec = act(state, obs)
+    def spy(state, obs, hist):
+        dec = act(state, obs, hist)
         records.append(dec.record)
         return dec
 

@@ -55,13 +55,13 @@ class _Broken:
     def reset(self, scene) -> None:
         self.inner.reset(scene)
 
-    def act(self, state, obs) -> Decision:
+    def act(self, state, obs, hist) -> Decision:
         self.calls += 1
         if self.calls == 3:
             return Decision(int(Action.MAINTAIN), float("nan"))
         if self.calls % 2 == 0:
             raise RuntimeError("planner exploded")
-        return self.inner.act(state, obs)
+        return self.inner.act(state, obs, hist)
 
 
 def test_a_failing_agent_never_crashes_the_run(tmp_path: Path) -> None:
