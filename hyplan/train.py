@@ -306,7 +306,25 @@ def _make_collector(
         raise RuntimeError("backend='ray' needs the optional Ray extra: pip install 'hyplan[ray]'")
     n = config.num_collectors
     makers = [_EnvMaker(config.net, pool[w::n], config.seed + w) for w in range(n)]
-    return Collector(makers, policy, backend=config.backend, sync=False, **common)
+    if config.backend == "ray":
+        # Each Ray actor runs a single-process Collector that gathers whole episodes.
+        per_worker = {"trajs_per_batch": 1, "traj_format": "cat"}
+        return Collector(
+            makers, policy, backend="ray", sync=False, frames_per_batch=1,
+            total_frames=2**62,  # RayCollector runs while collected < total; -1 stops at once
+            collector_kwargs=[dict(per_worker) for _ in range(n)],
+            ray_init_config={"num_cpus": n, "include_dashboard": False,
+                             "log_to_driver": False},
+        )  # fmt: skip
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    # Atomic: a worker keeps its own copy and sees new weights only when the trainer calls
+    # update_policy_weights_() after an update (never a mix of two versions mid-episode).
+    schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+    return Collector(
+        makers, policy, backend=config.backend, sync=False, weight_sync_schemes=schemes,
+        **common,
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the loop
@@ -551,7 +569,8 @@ def train(
                 break
     finally:
         collector.shutdown()
-    plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
+    if (run_dir / LOG_NAME).exists():
+        plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
     return TrainResult(run_dir, run_dir / CHECKPOINT_NAME, run_dir / LOG_NAME, counters, logs)
 
 

@@ -1,0 +1,63 @@
+"""Collector workers: the process backend and Ray (optional extra) collect whole episodes
+with the learner's current weights.
+
+The check that weights reach the workers: after the trainer sets the actor so that it
+always brakes (a huge DECELERATE bias) and calls ``update_policy_weights_()``, the episodes
+collected afterwards by every worker hold DECELERATE only, whereas the untrained actor
+samples all three actions.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+import torch
+
+from envs.actions import Action
+from hyplan.models.navppo import make_navppo
+from hyplan.train import TrainConfig, _make_collector, make_policy, scene_order
+
+pytestmark = pytest.mark.slow
+
+
+def _force_decelerate(modules) -> None:
+    head = modules.net.actor_head.module.linear
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([-50.0, -50.0, -50.0]))
+        head.bias[int(Action.DECELERATE)] = 50.0
+
+
+def _check_backend(backend: str, tmp_path) -> None:
+    cfg = TrainConfig(method="navppo", episodes=4, num_collectors=2, backend=backend,
+                      out_dir=str(tmp_path), families=("S1",), seed=3)  # fmt: skip
+    torch.manual_seed(0)
+    modules = make_navppo(cfg.net)
+    collector = _make_collector(cfg, modules, make_policy(cfg, modules), scene_order(cfg))
+    try:
+        it = iter(collector)
+        first = next(it)
+        assert bool(first["next", "done"][-1].all())  # a whole episode per batch
+        acts = set(first["acc"].reshape(-1).tolist())
+        assert len(acts) >= 2, f"the untrained actor should sample several actions, got {acts}"
+        _force_decelerate(modules)
+        collector.update_policy_weights_()
+        # Episodes already in flight on the other worker used the old weights; after one
+        # more per worker, every worker runs the new ones.
+        later = [next(it) for _ in range(3)]
+    finally:
+        collector.shutdown()
+    last = later[-1]
+    assert set(last["acc"].reshape(-1).tolist()) == {int(Action.DECELERATE)}
+    assert int(last.numel()) >= 2  # a whole episode, not a single frame
+
+
+def test_process_workers_receive_weights(tmp_path) -> None:
+    _check_backend("process", tmp_path)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                    reason="Ray is optional: pip install 'hyplan[ray]'")
+def test_ray_workers_receive_weights(tmp_path) -> None:
+    _check_backend("ray", tmp_path)
