@@ -260,7 +260,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "sim_64_scenes_numba_scene_steps_per_s": (">=", 20000.0),
         "intention_image_ms": ("<=", 0.3),
         "pt_ms_p50": ("<=", 50.0),
-        "pt_ms_per_paper_tree_p50": ("<=", 50.0),
+        "paper_tree_pt_ms_p50": ("<=", 50.0),  # searches stopped at the paper's 543 nodes
         "astar_replan_ms_p50": ("<=", 30.0),
         "belief_ms_p50": ("<=", 1.0),
         "isdespotp_recording_overhead_pct": ("<=", 5.0),
@@ -292,11 +292,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         results["train"] = bench_train()
     if args.what in ("planner", "all"):
         try:
-            from planners.bench import bench_planner
+            from planners.bench import bench_paper_trees, bench_planner
         except ImportError as e:
             print(f"planner benchmark unavailable: {e}", file=sys.stderr)
         else:
-            results["planner"] = bench_planner()
+            results["planner"] = {**bench_planner(), **bench_paper_trees()}
     for group, vals in results.items():
         print(f"[{group}]")
         for k, v in vals.items():

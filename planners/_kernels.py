@@ -2,21 +2,110 @@
 
 Each kernel computes exactly what its numpy reference in :mod:`planners.driving_model`
 computes (``tests/planners/test_kernels.py`` holds them equal); the reference stays as the
-readable definition.
+readable definition. The transition kernel calls the simulator's own kernels
+(``envs._kernels.step_kernel``, ``pure_pursuit_kernel``), so kinematics, collisions and
+rewards keep one source of truth.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit
 
-from envs.state import Ego, Exo
+from envs._kernels import pure_pursuit_kernel, step_kernel
+from envs.state import Ego, Exo, Phase
 
 _EX, _EY, _EYAW, _ESPEED = int(Ego.X), int(Ego.Y), int(Ego.YAW), int(Ego.SPEED)
+_ES = int(Ego.S)
 _XX, _XY, _XVX, _XVY = int(Exo.X), int(Exo.Y), int(Exo.VX), int(Exo.VY)
 _XLEN, _XWID, _XPRESENT = int(Exo.LENGTH), int(Exo.WIDTH), int(Exo.PRESENT)
+_XPHASE, _XCDX, _XCDY = int(Exo.PHASE), int(Exo.CROSS_DX), int(Exo.CROSS_DY)
+_P_CROSS = float(Phase.CROSS)
+_NE, _NX = len(Ego), len(Exo)
+_PP_CACHE = 8  # steering of the last few distinct ego states kept by model_step_kernel
+
+# Columns of the transition kernel's ``mparams`` (built by DrivingModel._step_params).
+(
+    MP_SPEED_RATIO,  # 1.0: weight the speed failure by p/q (proposal differs from p)
+    MP_Q_FAIL,  # chance of a failed speed change the sample is drawn with
+    MP_W_FAIL,  # p/q of a failed change
+    MP_W_OK,  # (1 - p)/(1 - q) of a successful change
+    MP_HEADING_NOISE,  # s
+    MP_USE_PROPOSALS,  # 1.0: the heading proposal is on
+    MP_RADIUS,  # proposal radius
+    MP_MAX_BIAS,  # largest heading bias
+    MP_ACTION_CHANGE,  # action-change weight of the reward
+    MP_SPEED_BIN,
+    MP_POSITION_BIN,
+    MP_REAR_TO_CG,  # pure pursuit: rear axle offset, wheelbase, steering bound,
+    MP_WHEELBASE,
+    MP_MAX_STEER,
+    MP_MIN_LOOKAHEAD,  # minimum look-ahead, look-ahead per m/s
+    MP_LOOKAHEAD_PER_MPS,
+    MP_MAINTAIN,  # the MAINTAIN action index
+) = range(17)
+NUM_MPARAMS = 17
+
+# Columns of the bound kernels' ``bparams`` (built by DrivingModel._bound_params).
+(
+    BP_DISCOUNT,
+    BP_DECISION_DT,
+    BP_TIMEOUT,
+    BP_V_MAX,
+    BP_ROOT_REMAINING,  # route left at the root
+    BP_ROOT_S,  # ego S at the root
+    BP_GOAL_RADIUS,
+    BP_GOAL,  # goal reward
+    BP_SPEED,  # speed weight
+    BP_CRASH,  # crash weight, base, offset, exponent
+    BP_CRASH_BASE,
+    BP_CRASH_OFFSET,
+    BP_CRASH_EXPONENT,
+    BP_EGO_LENGTH,
+    BP_EGO_WIDTH,
+    BP_LTR_HORIZON,
+    BP_ACCEL,  # full acceleration (upper bound)
+) = range(17)
+NUM_BPARAMS = 17
+
+
+@njit(cache=True, inline="always")
+def _collision_step_row(ego, exo, ego_length, ego_width, horizon_s, dt_s):
+    """``collision_step_kernel`` for one scenario: ``ego [len(Ego)]``, ``exo [N, len(Exo)]``."""
+    out = np.inf
+    c, s = math.cos(ego[_EYAW]), math.sin(ego[_EYAW])
+    v = ego[_ESPEED]
+    for j in range(exo.shape[0]):
+        o = exo[j]
+        if o[_XPRESENT] <= 0.5:
+            continue
+        dx, dy = o[_XX] - ego[_EX], o[_XY] - ego[_EY]
+        px, py = dx * c + dy * s, -dx * s + dy * c
+        vx = o[_XVX] * c + o[_XVY] * s - v
+        vy = -o[_XVX] * s + o[_XVY] * c
+        if not px * vx + py * vy < 0.0:
+            continue
+        t_lo, t_hi = 0.0, horizon_s
+        for p, vel, half in (
+            (px, vx, 0.5 * (ego_length + o[_XLEN])),
+            (py, vy, 0.5 * (ego_width + o[_XWID])),
+        ):
+            if abs(vel) < 1e-9:
+                if abs(p) > half:
+                    t_lo, t_hi = np.inf, -np.inf
+                continue
+            t1, t2 = (-half - p) / vel, (half - p) / vel
+            t_lo = max(t_lo, min(t1, t2))
+            t_hi = min(t_hi, max(t1, t2))
+        if t_lo <= t_hi:
+            k = max(math.ceil(t_lo / dt_s - 1e-9), 1.0)
+            out = min(out, k)
+    return out
 
 
 @njit(cache=True)
@@ -28,35 +117,9 @@ def collision_step_kernel(ego, exo, ego_length, ego_width, horizon_s, dt_s):
     ``ego``: ``[n, len(Ego)]``; ``exo``: ``[n, N, len(Exo)]``; returns ``[n]``.
     """
     n = ego.shape[0]
-    out = np.full(n, np.inf)
+    out = np.empty(n)
     for i in range(n):
-        c, s = math.cos(ego[i, _EYAW]), math.sin(ego[i, _EYAW])
-        v = ego[i, _ESPEED]
-        for j in range(exo.shape[1]):
-            o = exo[i, j]
-            if o[_XPRESENT] <= 0.5:
-                continue
-            dx, dy = o[_XX] - ego[i, _EX], o[_XY] - ego[i, _EY]
-            px, py = dx * c + dy * s, -dx * s + dy * c
-            vx = o[_XVX] * c + o[_XVY] * s - v
-            vy = -o[_XVX] * s + o[_XVY] * c
-            if not px * vx + py * vy < 0.0:
-                continue
-            t_lo, t_hi = 0.0, horizon_s
-            for p, vel, half in (
-                (px, vx, 0.5 * (ego_length + o[_XLEN])),
-                (py, vy, 0.5 * (ego_width + o[_XWID])),
-            ):
-                if abs(vel) < 1e-9:
-                    if abs(p) > half:
-                        t_lo, t_hi = np.inf, -np.inf
-                    continue
-                t1, t2 = (-half - p) / vel, (half - p) / vel
-                t_lo = max(t_lo, min(t1, t2))
-                t_hi = min(t_hi, max(t1, t2))
-            if t_lo <= t_hi:
-                k = max(math.ceil(t_lo / dt_s - 1e-9), 1.0)
-                out[i] = min(out[i], k)
+        out[i] = _collision_step_row(ego[i], exo[i], ego_length, ego_width, horizon_s, dt_s)
     return out
 
 
@@ -84,3 +147,268 @@ def obs_keys_kernel(ego_speed, exo_xy, exo_present, speed_bin, position_bin):
                 h ^= h >> shift
         out[i] = h
     return out.view(np.int64)
+
+
+def _envs_stamp() -> str:
+    """sha256 of the simulator's kernel and column sources.
+
+    numba's cache does not notice a change in a jitted function of another file that a
+    cached kernel calls (it keeps the old code), but it does hash a kernel's closure: the
+    transition kernel closes over this stamp, so an edit of ``envs/_kernels.py`` or
+    ``envs/state.py`` recompiles it.
+    """
+    import envs._kernels
+    import envs.state
+
+    h = hashlib.sha256()
+    for mod in (envs._kernels, envs.state):
+        h.update(Path(str(mod.__file__)).read_bytes())
+    return h.hexdigest()
+
+
+def _make_model_step_kernel(envs_stamp: str) -> Any:
+    """The compiled transition kernel, closing over ``envs_stamp`` (see _envs_stamp)."""
+
+    @njit(cache=True)
+    def model_step_kernel(
+        states, actions, uniforms, n_exo, mparams, accel_table, path, obstacles,
+        obstacle_present, roads, road_present, goal, params, rparams,
+    ):  # fmt: skip
+        """One decision of n packed scenario rows: the twin of ``DrivingModel.step_numpy``.
+
+        Speed-failure sampling and its p/q, the walking pedestrians' heading noise and
+        proposal (as ``DrivingModel._walk_headings``), pure-pursuit steering along ``path``
+        (``[1, P, 2]``; computed once per distinct ego among the last few), the simulator's
+        ``step_kernel`` (static arrays with batch dimension 1, ``params`` / ``rparams`` the
+        simulator's) and the observation hash (``obs_keys_kernel``).
+
+        Args:
+            states: ``[n, C]`` packed rows (``StateLayout(n_exo)``); actions ``[n]`` int64;
+                uniforms ``[n, 1 + 2 n_exo]``.
+            mparams: ``[NUM_MPARAMS]`` model parameters (the ``MP_*`` columns).
+            accel_table: ``[A]`` acceleration of each action.
+        Returns:
+            ``(next_states [n, C], rewards [n], terminal [n], obs_keys [n], importance [n])``.
+        """
+        envs_stamp  # noqa: B018 (in the closure, so in numba's cache key)
+        n = states.shape[0]
+        eo, xo = 0, _NE
+        go = _NE + n_exo * _NX
+        to = go + n_exo
+        maintain = int(mparams[MP_MAINTAIN])
+        q_fail = mparams[MP_Q_FAIL]
+        speed_ratio = mparams[MP_SPEED_RATIO] > 0.5
+        s = mparams[MP_HEADING_NOISE]
+        use_prop = mparams[MP_USE_PROPOSALS] > 0.5
+        radius, max_bias = mparams[MP_RADIUS], mparams[MP_MAX_BIAS]
+        ego = np.empty((n, _NE))
+        exo = np.empty((n, n_exo, _NX))
+        time_s = np.empty(n)
+        done = np.zeros(n, dtype=np.bool_)
+        executed = np.empty(n, dtype=np.int64)
+        accel = np.empty(n)
+        steer = np.empty(n)
+        ratio = np.empty(n)
+        changes = np.empty(n, dtype=np.bool_)
+        cached = np.empty((_PP_CACHE, 4))  # X, Y, YAW, SPEED of recent distinct egos
+        cached_steer = np.empty(_PP_CACHE)
+        n_cached, next_slot = 0, 0
+        for i in range(n):
+            row = states[i]
+            for c in range(_NE):
+                ego[i, c] = row[eo + c]
+            for j in range(n_exo):
+                for c in range(_NX):
+                    exo[i, j, c] = row[xo + j * _NX + c]
+            time_s[i] = row[to]
+            # Speed-change failure: sampled from q (proposal) or p, weighted p/q.
+            a = actions[i]
+            change = a != maintain
+            failed = change and uniforms[i, 0] < q_fail
+            r = 1.0
+            if speed_ratio and change:
+                r = mparams[MP_W_FAIL] if failed else mparams[MP_W_OK]
+            executed[i] = maintain if failed else a
+            accel[i] = accel_table[executed[i]]
+            changes[i] = change
+            # Heading of every walking pedestrian (proposal near the car), in place.
+            h = 1.0
+            if s > 0.0:
+                for j in range(n_exo):
+                    o = exo[i, j]
+                    if not (o[_XPRESENT] > 0.5 and o[_XPHASE] == _P_CROSS):
+                        continue
+                    u1, u2 = uniforms[i, 1 + j], uniforms[i, 1 + n_exo + j]
+                    z = math.sqrt(-2.0 * math.log1p(-u1)) * math.cos(2.0 * math.pi * u2)
+                    g = row[go + j]
+                    mean = g
+                    biased = False
+                    if use_prop:
+                        rx, ry = ego[i, _EX] - o[_XX], ego[i, _EY] - o[_XY]
+                        if math.hypot(rx, ry) < radius:
+                            d = (math.atan2(ry, rx) - g + math.pi) % (2.0 * math.pi) - math.pi
+                            mean = g + min(max(d, -max_bias), max_bias)
+                            biased = True
+                    theta = mean + s * z
+                    if biased:
+                        h *= math.exp((-0.5 * ((theta - g) / s) ** 2) + 0.5 * z**2)
+                    o[_XCDX] = math.cos(theta)
+                    o[_XCDY] = math.sin(theta)
+            ratio[i] = r * h
+            # Pure pursuit, reused for an ego seen in one of the last few distinct rows (the
+            # rows of a node mostly share one or two ego states).
+            hit = -1
+            for c in range(n_cached):
+                if (
+                    ego[i, _EX] == cached[c, 0]
+                    and ego[i, _EY] == cached[c, 1]
+                    and ego[i, _EYAW] == cached[c, 2]
+                    and ego[i, _ESPEED] == cached[c, 3]
+                ):
+                    hit = c
+                    break
+            if hit >= 0:
+                steer[i] = cached_steer[hit]
+            else:
+                steer[i] = pure_pursuit_kernel(
+                    ego[i : i + 1], path, mparams[MP_REAR_TO_CG], mparams[MP_WHEELBASE],
+                    mparams[MP_MAX_STEER], mparams[MP_MIN_LOOKAHEAD], mparams[MP_LOOKAHEAD_PER_MPS],
+                )[0]  # fmt: skip
+                slot = next_slot % _PP_CACHE
+                next_slot += 1
+                n_cached = min(n_cached + 1, _PP_CACHE)
+                cached[slot, 0] = ego[i, _EX]
+                cached[slot, 1] = ego[i, _EY]
+                cached[slot, 2] = ego[i, _EYAW]
+                cached[slot, 3] = ego[i, _ESPEED]
+                cached_steer[slot] = steer[i]
+        ns = int(params[1])
+        ego_k = np.empty((1, ns, _NE))
+        exo_k = np.empty((1, n_exo, ns, _NX))
+        last = np.empty(n, np.int64)
+        crash = np.empty(n, np.bool_)
+        near = np.empty(n, np.bool_)
+        goal_hit = np.empty(n, np.bool_)
+        off_road = np.empty(n, np.bool_)
+        term = np.empty(n, np.bool_)
+        trunc = np.empty(n, np.bool_)
+        new_done = np.empty(n, np.bool_)
+        impact = np.empty(n)
+        new_time = np.empty(n)
+        new_ego = np.empty((n, _NE))
+        new_exo = np.empty((n, n_exo, _NX))
+        comps = np.empty((n, 6))
+        step_kernel(
+            ego, exo, obstacles, obstacle_present, roads, road_present, goal, done, accel, steer,
+            params, ego_k, exo_k, last, crash, near, goal_hit, off_road, impact, time_s, executed,
+            rparams, new_ego, new_exo, new_time, new_done, term, trunc, comps,
+        )  # fmt: skip
+        nxt = states.copy()
+        rewards = np.empty(n)
+        terminal = np.empty(n, np.bool_)
+        exo_xy = np.empty((n, n_exo, 2))
+        present = np.empty((n, n_exo), np.bool_)
+        ac = mparams[MP_ACTION_CHANGE]
+        for i in range(n):
+            for c in range(_NE):
+                nxt[i, eo + c] = new_ego[i, c]
+            for j in range(n_exo):
+                for c in range(_NX):
+                    nxt[i, xo + j * _NX + c] = new_exo[i, j, c]
+                exo_xy[i, j, 0] = new_exo[i, j, _XX]
+                exo_xy[i, j, 1] = new_exo[i, j, _XY]
+                present[i, j] = new_exo[i, j, _XPRESENT] > 0.5
+            nxt[i, to] = new_time[i]
+            # The simulator's reward (components summed in order), with the action cost paid
+            # for the command, also when the change fails.
+            total = 0.0
+            for c in range(comps.shape[1]):
+                total += comps[i, c]
+            rewards[i] = (total - comps[i, 4]) - ac * (1.0 if changes[i] else 0.0)
+            terminal[i] = term[i] or trunc[i]
+        keys = obs_keys_kernel(
+            new_ego[:, _ESPEED], exo_xy, present, mparams[MP_SPEED_BIN], mparams[MP_POSITION_BIN]
+        )
+        return nxt, rewards, terminal, keys, ratio
+
+    return model_step_kernel
+
+
+model_step_kernel = _make_model_step_kernel(_envs_stamp())
+
+
+@njit(cache=True, inline="always")
+def _steps_left(time_s, bparams):
+    dt = bparams[BP_DECISION_DT]
+    return max(math.ceil((bparams[BP_TIMEOUT] - time_s) / dt - 1e-9), 0.0)
+
+
+@njit(cache=True, inline="always")
+def _remaining(ego_s, bparams):
+    return max(bparams[BP_ROOT_REMAINING] - (ego_s - bparams[BP_ROOT_S]), 0.0)
+
+
+@njit(cache=True)
+def lower_tr_kernel(states, n_exo, bparams):
+    """L_tr of each packed scenario row ``[n]``: the twin of
+    ``DrivingModel.lower_tr_states_numpy`` (``bparams``: the ``BP_*`` columns)."""
+    n = states.shape[0]
+    out = np.empty(n)
+    gamma, dt, v_max = bparams[BP_DISCOUNT], bparams[BP_DECISION_DT], bparams[BP_V_MAX]
+    to = _NE + n_exo * _NX + n_exo
+    for i in range(n):
+        row = states[i]
+        ego = row[:_NE]
+        exo = row[_NE : _NE + n_exo * _NX].reshape((n_exo, _NX))
+        v = ego[_ESPEED]
+        steps_left = _steps_left(row[to], bparams)
+        k_col = _collision_step_row(
+            ego, exo, bparams[BP_EGO_LENGTH], bparams[BP_EGO_WIDTH], bparams[BP_LTR_HORIZON], dt
+        )
+        remaining = max(_remaining(ego[_ES], bparams) - bparams[BP_GOAL_RADIUS], 0.0)
+        if v > 1e-3:
+            k_goal = max(math.ceil(remaining / (v * dt)), 1.0)
+        else:
+            k_goal = np.inf
+        r_speed = bparams[BP_SPEED] * (v - v_max) / v_max
+        if k_col <= min(k_goal, steps_left):
+            crash = -bparams[BP_CRASH] * (
+                bparams[BP_CRASH_BASE]
+                + (bparams[BP_CRASH_OFFSET] + v / v_max) ** bparams[BP_CRASH_EXPONENT]
+            )
+            m = k_col - 1.0
+            out[i] = r_speed * ((1.0 - gamma**m) / (1.0 - gamma)) + gamma**m * crash
+        elif k_goal <= steps_left:
+            out[i] = (
+                r_speed * ((1.0 - gamma**k_goal) / (1.0 - gamma))
+                + gamma ** (k_goal - 1.0) * bparams[BP_GOAL]
+            )
+        else:
+            out[i] = r_speed * ((1.0 - gamma**steps_left) / (1.0 - gamma))
+    return out
+
+
+@njit(cache=True)
+def upper_heuristic_kernel(states, n_exo, bparams):
+    """Goal-reward upper bound of each packed scenario row ``[n]``: the twin of
+    ``DrivingModel.upper_heuristic_states_numpy`` (``bparams``: the ``BP_*`` columns)."""
+    n = states.shape[0]
+    out = np.empty(n)
+    dt, v_max, a = bparams[BP_DECISION_DT], bparams[BP_V_MAX], bparams[BP_ACCEL]
+    to = _NE + n_exo * _NX + n_exo
+    for i in range(n):
+        row = states[i]
+        v = min(row[_ESPEED], v_max)
+        rem = max(_remaining(row[_ES], bparams) - bparams[BP_GOAL_RADIUS], 0.0)
+        t1 = (v_max - v) / a
+        d1 = v * t1 + 0.5 * a * t1**2
+        if rem <= d1:
+            t_goal = (-v + math.sqrt(v**2 + 2.0 * a * rem)) / a
+        else:
+            t_goal = t1 + (rem - d1) / v_max
+        k_min = max(math.ceil(t_goal / dt - 1e-9), 1.0)
+        if k_min <= _steps_left(row[to], bparams):
+            out[i] = bparams[BP_DISCOUNT] ** (k_min - 1.0) * bparams[BP_GOAL]
+        else:
+            out[i] = 0.0
+    return out

@@ -4,6 +4,10 @@
 decisions in which a pedestrian is observed (the benchmark's definition of execution time):
 planning time PT p50/p95, BNN, PTN, PTD, hybrid A* replanning time, belief-update time and
 the share of the decision time spent in each phase. It returns numbers; the CLI prints them.
+
+Trees of the paper's size are timed directly: :func:`bench_paper_trees` runs the same
+episodes with ``max_belief_nodes = 543`` (the paper's IS-DESPOTp BNN) and a budget that does
+not bind, and reports PT over the decisions whose search stopped at that size.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from envs.scenarios import parse_scene_id
 from planners.despot import DespotConfig
 from planners.isdespotp import IsDespotPAgent, IsDespotPConfig, run_episode
 
-__all__ = ["DEFAULT_BENCH_SCENES", "bench_planner"]
+__all__ = ["DEFAULT_BENCH_SCENES", "bench_paper_trees", "bench_planner"]
 
 PAPER_BNN = 543  # IS-DESPOTp belief nodes per decision in the paper's Table II
 DEFAULT_BENCH_SCENES: tuple[str, ...] = ("S1/test/0400", "S3/test/0400", "S4/test/0700")
@@ -121,4 +125,53 @@ def bench_planner(
         "share_belief": t_belief / total,
         "share_path": t_path / total,
         "share_other": max(0.0, 1.0 - (t_search + t_bounds + t_belief + t_path) / total),
+    }
+
+
+def bench_paper_trees(
+    n_decisions: int = 40,
+    scenes: tuple[str, ...] = DEFAULT_BENCH_SCENES,
+    num_scenarios: int = 500,
+    num_nodes: int = PAPER_BNN,
+    seed: int = 0,
+) -> dict[str, float]:
+    """PT of IS-DESPOTp searches that build trees of ``num_nodes`` belief nodes.
+
+    Every search runs until its tree holds ``num_nodes`` nodes (or its bound gap closes,
+    or 10 s pass); only the decisions stopped by the node limit are counted, until
+    ``n_decisions`` of them (episodes of ``scenes`` in turn).
+
+    Returns:
+        ``paper_tree_decisions``, ``paper_tree_pt_ms_p50`` / ``_p95``, ``paper_tree_bnn_mean``,
+        ``paper_tree_ptn_mean``, ``paper_tree_ptd_mean``, ``paper_tree_nnet_ms_p50``.
+    """
+    base = IsDespotPConfig()
+    search_cfg = DespotConfig(
+        num_scenarios=num_scenarios, time_budget_s=10.0, max_belief_nodes=num_nodes
+    )
+    agent = IsDespotPAgent(replace(base, search=search_cfg, seed=seed))
+    pt, bnn, ptn, ptd, nnet = [], [], [], [], []
+    for sid in scenes * max(1, n_decisions):
+        if len(pt) >= n_decisions:
+            break
+        run = run_episode(parse_scene_id(sid), agent)
+        for rec in run.records:
+            stats = rec.get("stats")
+            if not isinstance(stats, dict) or len(pt) >= n_decisions:
+                continue
+            if stats.get("stop_reason") != "node_limit":
+                continue
+            pt.append(float(stats["pt_ms"]))
+            bnn.append(float(stats["bnn"]))
+            ptn.append(float(stats["ptn"]))
+            ptd.append(float(stats["ptd"]))
+            nnet.append(float(stats["nnet_ms"]))
+    return {
+        "paper_tree_decisions": float(len(pt)),
+        "paper_tree_pt_ms_p50": _pct(pt, 50),
+        "paper_tree_pt_ms_p95": _pct(pt, 95),
+        "paper_tree_bnn_mean": float(np.mean(bnn)) if bnn else float("nan"),
+        "paper_tree_ptn_mean": float(np.mean(ptn)) if ptn else float("nan"),
+        "paper_tree_ptd_mean": float(np.mean(ptd)) if ptd else float("nan"),
+        "paper_tree_nnet_ms_p50": _pct(nnet, 50),
     }

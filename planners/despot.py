@@ -85,6 +85,9 @@ class DespotConfig:
         normalize_importance: renormalise the children of each (node, action) to the
             parent's weight after the p/q factors (self-normalised IS-DESPOT).
         max_nodes: initial node capacity of the tree (doubled when full).
+        max_belief_nodes: stop once the tree holds this many belief nodes (``None`` = no
+            limit); a trial stops expanding there, so BNN exceeds it by at most one
+            expansion's children. Benchmarks use it to time trees of a given size.
     """
 
     num_scenarios: int = 500
@@ -100,6 +103,7 @@ class DespotConfig:
     pi_floor: float = 1e-6
     normalize_importance: bool = True
     max_nodes: int = 1024
+    max_belief_nodes: int | None = None
 
     def __post_init__(self) -> None:
         checks = {
@@ -115,6 +119,8 @@ class DespotConfig:
             "pi_temperature > 0": self.pi_temperature > 0.0,
             "pi_floor >= 0": self.pi_floor >= 0.0,
             "max_nodes >= 1": self.max_nodes >= 1,
+            "max_belief_nodes is None or >= 1": self.max_belief_nodes is None
+            or self.max_belief_nodes >= 1,
         }
         failed = [name for name, ok in checks.items() if not ok]
         if failed:
@@ -126,6 +132,7 @@ class StopReason(StrEnum):
 
     TARGET_GAP = "target_gap"
     MAX_TRIALS = "max_trials"
+    NODE_LIMIT = "node_limit"
     TIME_BUDGET = "time_budget"
     # The last trial expanded and blocked nothing, so every further trial would repeat it.
     STALLED = "stalled"
@@ -594,6 +601,7 @@ class _Search:
             raise ValueError("model.fallback_lower must be finite")
         self.lam = config.regularization
         self.gamma = config.discount
+        self._action_ids = np.arange(self.num_actions, dtype=np.int64)
 
         batch = model.sample_scenarios(config.num_scenarios, rng)
         states = np.asarray(batch.states)
@@ -641,6 +649,10 @@ class _Search:
         if not weights.sum() > 0:
             raise ValueError("all scenario weights are zero; re-seed the belief")
 
+    def node_limit_reached(self) -> bool:
+        limit = self.cfg.max_belief_nodes
+        return limit is not None and self.tree.size >= limit
+
     def over_budget(self) -> bool:
         return time.perf_counter() - self.t_start >= self.cfg.time_budget_s
 
@@ -653,35 +665,43 @@ class _Search:
         t = self.tree
         rows = slice(first_row, first_row + num_nodes)
         ents = slice(first_entry, first_entry + int(offsets[-1]))
-        fields: dict[str, np.ndarray] = {
-            "states": _read_only(t.state_buf[ents]),
-            "weights": _read_only(t.weight_buf[ents]),
-            "scenario_ids": _read_only(t.sid_buf[ents]),
-            "node_of_scenario": np.repeat(np.arange(num_nodes), offsets[1:] - offsets[:-1]),
-            "scenario_offsets": offsets,
-            "node_ids": np.arange(first_row, first_row + num_nodes),
-            "parent_ids": t.parent[rows].copy(),
-            "actions": t.action[rows].copy(),
-            "obs_keys": t.obs_key[rows].copy(),
-            "depth": t.depth[rows].copy(),
-            "node_weights": t.weight[rows].copy(),
-        }
+        states = _read_only(t.state_buf[ents])
+        weights = _read_only(t.weight_buf[ents])
+        scenario_ids = _read_only(t.sid_buf[ents])
+        node_of_scenario = np.repeat(np.arange(num_nodes), offsets[1:] - offsets[:-1])
+        node_ids = np.arange(first_row, first_row + num_nodes)
+        parent_ids = t.parent[rows].copy()
+        actions = t.action[rows].copy()
+        obs_keys = t.obs_key[rows].copy()
+        depth = t.depth[rows].copy()
+        node_weights = t.weight[rows].copy()
+
+        def query(upper: np.ndarray | None) -> BoundQuery:
+            return BoundQuery(
+                states, weights, scenario_ids, node_of_scenario, offsets, node_ids,
+                parent_ids, actions, obs_keys, depth, node_weights, upper,
+            )  # fmt: skip
+
         t0 = time.perf_counter()
         # Upper first: a pruning lower bound L = (1 - phi) L_tr + phi U reuses it.
-        upper_raw = self._as_values(self.upper_fn(BoundQuery(**fields)), num_nodes, "upper_bound")
-        lower_query = BoundQuery(**fields, upper=upper_raw.copy())
-        lower_raw = self._as_values(self.lower_fn(lower_query), num_nodes, "lower_bound")
+        upper_raw = self._as_values(self.upper_fn(query(None)), num_nodes, "upper_bound")
+        lower_raw = self._as_values(
+            self.lower_fn(query(upper_raw.copy())), num_nodes, "lower_bound"
+        )
         self.nnet_s += time.perf_counter() - t0
         self.bound_calls += 1
 
-        lower = lower_raw.copy()
-        bad = ~np.isfinite(lower)
-        if bad.any():
+        # The raw arrays are only read (copied into the tree), so copy them only to repair.
+        lower = lower_raw
+        if not np.isfinite(lower).all():
+            bad = ~np.isfinite(lower)
+            lower = lower.copy()
             lower[bad] = self.fallback_lower
             self.lower_fallbacks += int(bad.sum())
-        upper = upper_raw.copy()
-        bad = ~np.isfinite(upper)
-        if bad.any():
+        upper = upper_raw
+        if not np.isfinite(upper).all():
+            bad = ~np.isfinite(upper)
+            upper = upper.copy()
             upper[bad] = lower[bad]
             self.upper_fallbacks += int(bad.sum())
         self.clips += int(np.count_nonzero(self._real_violation(lower, upper)))
@@ -754,14 +774,19 @@ class _Search:
         n = int(t.scen_len[b])
         depth = int(t.depth[b])
         w_b = float(t.weight[b])
-        local = np.tile(np.arange(n), na)  # [A*n], action-major
-        acts = np.repeat(np.arange(na, dtype=np.int64), n)
-        sids = t.sid_buf[s0 : s0 + n][local]
+        block = slice(s0, s0 + n)
+        # Every scenario under every action: [A*n] rows, action-major.
+        sid_b = t.sid_buf[block]
+        sids = np.concatenate([sid_b] * na)
+        acts = np.repeat(self._action_ids, n)
         next_states, rewards, terminal, obs, ratio = self._step(
-            t.state_buf[s0 : s0 + n][local], acts, self.uniforms[sids, depth], depth
+            np.concatenate([t.state_buf[block]] * na),
+            acts,
+            np.concatenate([self.uniforms[sid_b, depth]] * na),
+            depth,
         )
         w_new = propagate_weights(
-            t.weight_buf[s0 : s0 + n], ratio.reshape(na, n), self.cfg.normalize_importance
+            t.weight_buf[block], ratio.reshape(na, n), self.cfg.normalize_importance
         ).ravel()
         # Rewards carry the post-transition weight, so a reward that depends on the sampled
         # transition (a crash) is importance-corrected too.
@@ -806,15 +831,17 @@ class _Search:
         t.depth[rows] = child_depth
         t.weight[rows] = child_w
         t.scen_start[rows] = e0 + starts
-        offsets = np.append(starts, total)
+        offsets = np.empty(m + 1, dtype=np.int64)
+        offsets[:m] = starts
+        offsets[m] = total
         t.scen_len[rows] = offsets[1:] - offsets[:-1]
         # lambda in local units: DESPOT charges lambda per node in global units.
         t.penalty[rows] = self.lam / (child_w * self.gamma**child_depth)
         t.size = first_row + m
         t.child_end[b] = first_row + m
         child_acts = s_act[starts]
-        t.q_cstart[b] = first_row + np.searchsorted(child_acts, np.arange(na), side="left")
-        t.q_cend[b] = first_row + np.searchsorted(child_acts, np.arange(na), side="right")
+        t.q_cstart[b] = first_row + np.searchsorted(child_acts, self._action_ids, side="left")
+        t.q_cend[b] = first_row + np.searchsorted(child_acts, self._action_ids, side="right")
 
         self._evaluate(first_row, m, e0, offsets)
         self.update_node(b)
@@ -842,8 +869,18 @@ class _Search:
         t = self.tree
         reward = t.q_reward[b]
         base = reward - t.penalty[b]
-        q_lo = base + self._child_sum(b, t.lower)
-        q_up = base + self._child_sum(b, t.upper)
+        cs, ce = int(t.child_start[b]), int(t.child_end[b])
+        if ce == cs:
+            q_lo = base + 0.0
+            q_up = base + 0.0
+        else:  # _child_sum of the lower and the upper bounds, sharing the weights
+            na = self.num_actions
+            frac = t.weight[cs:ce] / t.weight[b]
+            acts = t.action[cs:ce]
+            lo = np.bincount(acts, weights=frac * t.lower[cs:ce], minlength=na)
+            up = np.bincount(acts, weights=frac * t.upper[cs:ce], minlength=na)
+            q_lo = base + self.gamma * lo
+            q_up = base + self.gamma * up
         t.q_lower[b] = q_lo
         t.q_upper[b] = q_up
         lower = max(float(t.lower[b]), float(q_lo.max()))
@@ -905,6 +942,8 @@ class _Search:
                 if cur != 0 and self.over_budget():
                     self.timed_out_in_trial = True
                     break
+                if cur != 0 and self.node_limit_reached():
+                    break
                 self.expand(cur)
                 changed = True
             a = int(t.q_upper[cur].argmax())
@@ -935,6 +974,8 @@ class _Search:
             return StopReason.TARGET_GAP
         if self.cfg.max_trials is not None and trials >= self.cfg.max_trials:
             return StopReason.MAX_TRIALS
+        if self.node_limit_reached():
+            return StopReason.NODE_LIMIT
         if self.over_budget():
             return StopReason.TIME_BUDGET
         if not last_changed:

@@ -6,13 +6,15 @@ A scenario is one full world hypothesis packed into a float row ``[C]`` (see
 pedestrian's goal heading, and the clock. Static parts (parked cars, roads, goal) are
 shared by all scenarios and kept in the model.
 
-Transition: :meth:`DrivingModel.step` unpacks the n rows into an ``envs.WorldState`` and
-calls ``envs.Simulator.step`` with ``B = n`` (one source of truth for kinematics,
+Transition: :meth:`DrivingModel.step_numpy` unpacks the n rows into an ``envs.WorldState``
+and calls ``envs.Simulator.step`` with ``B = n`` (one source of truth for kinematics,
 collisions and rewards, DESIGN.md), the ego steering by pure pursuit along the current
-planned path. A pedestrian's intention is expressed with the simulator's exo phases: a
-walking hypothesis is phase CROSS along its heading, "stop" is phase DONE, a hidden
-pedestrian behind an occluder waits in phase PRE until the ego is within its crossing
-distance. Model noise (all from the search's per-scenario uniforms):
+planned path; :meth:`DrivingModel.step` does the same in one compiled kernel
+(``planners._kernels.model_step_kernel``) that calls the simulator's own kernel. A
+pedestrian's intention is expressed with the simulator's exo phases: a walking hypothesis
+is phase CROSS along its heading, "stop" is phase DONE, a hidden pedestrian behind an
+occluder waits in phase PRE until the ego is within its crossing distance. Model noise
+(all from the search's per-scenario uniforms):
 
 * the commanded speed change fails (the ego keeps its speed) with probability 0.05;
 * a walking pedestrian's heading each step is its goal heading plus N(0, s), s = 0.05 pi.
@@ -45,7 +47,7 @@ import numpy as np
 
 from envs.actions import NUM_ACTIONS, Action
 from envs.config import SimConfig
-from envs.control import pure_pursuit
+from envs.control import PurePursuitConfig, pure_pursuit
 from envs.scenarios import FAR_SIDEWALK_LATERAL_M, LAYOUT_IDS, PEDESTRIAN_SIZE_M, layout
 from envs.sim import Simulator
 from envs.state import AgentKind, Ego, Exo, Phase, WorldState
@@ -292,6 +294,12 @@ class DrivingModel:
         worst_step = rw.action_change + rw.speed + rw.near_miss
         self._fallback = -(worst_crash + rw.off_road) - worst_step / (1.0 - self.config.discount)
         self._v_max = v_max
+        self._mparams_for: DrivingModelConfig | None = None
+        self._mparams = np.zeros(0)
+        self._static_for: DrivingWorld | None = None
+        self._bparams_for: tuple[DrivingModelConfig, DrivingWorld] | None = None
+        self._bparams = np.zeros(0)
+        self._static_arrays: tuple[np.ndarray, ...] = ()
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -402,10 +410,87 @@ class DrivingModel:
         rows[:, Exo.CROSS_LEFT] = spots.lateral_m[pick] + FAR_SIDEWALK_LATERAL_M
         return rows, rows[:, Exo.YAW].copy(), has
 
+    def _step_params(self) -> np.ndarray:
+        """The transition kernel's ``mparams`` of the current config (``_kernels.MP_*``)."""
+        if self._mparams_for is self.config:
+            return self._mparams
+        from planners import _kernels as k
+
+        cfg, ec = self.config, self.sim_config.ego
+        pp = PurePursuitConfig()
+        p_fail = cfg.speed_fail_prob
+        q_fail = cfg.speed_fail_proposal if cfg.use_proposals else p_fail
+        mp = np.zeros(k.NUM_MPARAMS)
+        mp[k.MP_SPEED_RATIO] = float(cfg.use_proposals and p_fail != q_fail)
+        mp[k.MP_Q_FAIL] = q_fail
+        mp[k.MP_W_FAIL] = p_fail / q_fail if q_fail > 0 else 1.0
+        mp[k.MP_W_OK] = (1.0 - p_fail) / (1.0 - q_fail)
+        mp[k.MP_HEADING_NOISE] = cfg.heading_noise_rad
+        mp[k.MP_USE_PROPOSALS] = float(cfg.use_proposals)
+        mp[k.MP_RADIUS] = cfg.proposal_radius_m
+        mp[k.MP_MAX_BIAS] = cfg.proposal_max_bias_rad
+        mp[k.MP_ACTION_CHANGE] = self.sim_config.reward.action_change
+        mp[k.MP_SPEED_BIN] = cfg.speed_bin_mps
+        mp[k.MP_POSITION_BIN] = cfg.position_bin_m
+        mp[k.MP_REAR_TO_CG] = ec.rear_to_cg_m
+        mp[k.MP_WHEELBASE] = ec.wheelbase_m
+        mp[k.MP_MAX_STEER] = ec.max_steer_rad
+        mp[k.MP_MIN_LOOKAHEAD] = pp.min_lookahead_m
+        mp[k.MP_LOOKAHEAD_PER_MPS] = pp.lookahead_per_mps
+        mp[k.MP_MAINTAIN] = int(Action.MAINTAIN)
+        self._mparams, self._mparams_for = mp, self.config
+        return mp
+
+    def _static(self) -> tuple[np.ndarray, ...]:
+        """The world's static arrays with batch dimension 1 and the path ``[1, P, 2]``."""
+        w = self.world
+        if self._static_for is not w:
+            self._static_arrays = tuple(
+                np.ascontiguousarray(a[None], dtype=dt)
+                for a, dt in (
+                    (w.path_xy, np.float64),
+                    (w.obstacles, np.float64),
+                    (w.obstacle_present, np.bool_),
+                    (w.roads, np.float64),
+                    (w.road_present, np.bool_),
+                    (w.goal, np.float64),
+                )
+            )
+            self._static_for = w
+        return self._static_arrays
+
     def step(
         self, states: np.ndarray, actions: np.ndarray, uniforms: np.ndarray, depth: int
     ) -> StepBatch:
-        """One decision for n scenarios (see the module docstring for noise and proposals)."""
+        """One decision for n scenarios (see the module docstring for noise and proposals).
+
+        Runs the compiled twin (``planners._kernels.model_step_kernel``, which calls the
+        simulator's own kernel); :meth:`step_numpy` is the reference. A simulator with the
+        numpy backend takes the reference path.
+        """
+        if self.sim.backend != "numba":
+            return self.step_numpy(states, actions, uniforms, depth)
+        from planners._kernels import model_step_kernel
+
+        sim = self.sim
+        path, obstacles, obstacle_present, roads, road_present, goal = self._static()
+        nxt, reward, terminal, keys, ratio = model_step_kernel(
+            np.ascontiguousarray(states, dtype=np.float64),
+            np.ascontiguousarray(actions, dtype=np.int64),
+            np.ascontiguousarray(uniforms, dtype=np.float64),
+            self.layout.num_exo, self._step_params(), sim._accel, path, obstacles,
+            obstacle_present, roads, road_present, goal, sim._params, sim._rparams,
+        )  # fmt: skip
+        self.steps_taken += states.shape[0]
+        return StepBatch(
+            next_states=nxt, rewards=reward, terminal=terminal, obs_keys=keys, importance=ratio
+        )
+
+    def step_numpy(
+        self, states: np.ndarray, actions: np.ndarray, uniforms: np.ndarray, depth: int
+    ) -> StepBatch:
+        """The numpy reference of :meth:`step`: unpacks the rows and calls
+        ``Simulator.step`` (see the module docstring for noise and proposals)."""
         cfg = self.config
         lay = self.layout
         n = states.shape[0]
@@ -511,6 +596,36 @@ class DrivingModel:
         t = self.sim_config.timing
         return np.maximum(np.ceil((t.timeout_s - time_s) / t.decision_dt_s - 1e-9), 0.0)
 
+    def _bound_params(self) -> np.ndarray:
+        """The bound kernels' ``bparams`` of the current config (``_kernels.BP_*``)."""
+        key = self._bparams_for
+        if key is not None and key[0] is self.config and key[1] is self.world:
+            return self._bparams
+        from planners import _kernels as k
+
+        cfg, sc = self.config, self.sim_config
+        rw = sc.reward
+        bp = np.zeros(k.NUM_BPARAMS)
+        bp[k.BP_DISCOUNT] = cfg.discount
+        bp[k.BP_DECISION_DT] = sc.timing.decision_dt_s
+        bp[k.BP_TIMEOUT] = sc.timing.timeout_s
+        bp[k.BP_V_MAX] = self._v_max
+        bp[k.BP_ROOT_REMAINING] = self.world.remaining_m
+        bp[k.BP_ROOT_S] = self.world.ego[Ego.S]
+        bp[k.BP_GOAL_RADIUS] = sc.events.goal_radius_m
+        bp[k.BP_GOAL] = rw.goal
+        bp[k.BP_SPEED] = rw.speed
+        bp[k.BP_CRASH] = rw.crash
+        bp[k.BP_CRASH_BASE] = rw.crash_base
+        bp[k.BP_CRASH_OFFSET] = rw.crash_offset
+        bp[k.BP_CRASH_EXPONENT] = rw.crash_exponent
+        bp[k.BP_EGO_LENGTH] = sc.ego.length_m
+        bp[k.BP_EGO_WIDTH] = sc.ego.width_m
+        bp[k.BP_LTR_HORIZON] = cfg.ltr_horizon_s
+        bp[k.BP_ACCEL] = sc.ego.accel_mps2[int(Action.ACCELERATE)]
+        self._bparams, self._bparams_for = bp, (self.config, self.world)
+        return bp
+
     def lower_tr_states(self, states: np.ndarray) -> np.ndarray:
         """L_tr of each scenario ``[n]`` (local value, see the module docstring).
 
@@ -520,7 +635,18 @@ class DrivingModel:
         steps before plus gamma**(k_c - 1) times the crash penalty at the current speed.
         Without a collision the ego keeps its speed to the goal: the speed terms until then
         plus the discounted goal reward, if it gets there before the timeout.
+        Runs the compiled twin (``planners._kernels.lower_tr_kernel``);
+        :meth:`lower_tr_states_numpy` is the reference.
         """
+        from planners._kernels import lower_tr_kernel
+
+        return lower_tr_kernel(
+            np.ascontiguousarray(states, dtype=np.float64), self.layout.num_exo,
+            self._bound_params(),
+        )  # fmt: skip
+
+    def lower_tr_states_numpy(self, states: np.ndarray) -> np.ndarray:
+        """The vectorised reference of :meth:`lower_tr_states`."""
         cfg, sc = self.config, self.sim_config
         lay = self.layout
         gamma = cfg.discount
@@ -608,7 +734,18 @@ class DrivingModel:
         goal at full acceleration (0 if the goal cannot be reached before the timeout).
 
         Every other reward component is <= 0, so this bounds the value from above.
+        Runs the compiled twin (``planners._kernels.upper_heuristic_kernel``);
+        :meth:`upper_heuristic_states_numpy` is the reference.
         """
+        from planners._kernels import upper_heuristic_kernel
+
+        return upper_heuristic_kernel(
+            np.ascontiguousarray(states, dtype=np.float64), self.layout.num_exo,
+            self._bound_params(),
+        )  # fmt: skip
+
+    def upper_heuristic_states_numpy(self, states: np.ndarray) -> np.ndarray:
+        """The vectorised reference of :meth:`upper_heuristic_states`."""
         sc, lay = self.sim_config, self.layout
         dt = sc.timing.decision_dt_s
         a = sc.ego.accel_mps2[int(Action.ACCELERATE)]

@@ -458,6 +458,25 @@ def test_time_budget_kept_with_slow_callback() -> None:
     assert result.stats.nnet_ms >= 5.0 * result.stats.num_bound_calls * 0.9
 
 
+@pytest.mark.parametrize("limit", [1, 40, 300])
+def test_node_limit_stops_the_search(limit: int) -> None:
+    params = TigerParams(horizon=20, reset_on_open=True)
+    model = TigerModel(params)
+    cfg = DespotConfig(num_scenarios=200, max_depth=20, discount=0.95, time_budget_s=60.0,
+                       target_gap=0.0, max_belief_nodes=limit)  # fmt: skip
+    result = search(model, model.lower_bound, model.upper_bound, cfg, np.random.default_rng(0))
+    assert result.stats.stop_reason == StopReason.NODE_LIMIT
+    # Tiger: an expansion adds at most 3 actions x 2 observations = 6 children.
+    assert limit <= result.stats.bnn < max(limit, 1 + 6) + 6
+    unlimited = search(
+        model, model.lower_bound, model.upper_bound,
+        DespotConfig(num_scenarios=200, max_depth=20, discount=0.95, time_budget_s=60.0,
+                     target_gap=0.0, max_trials=200),
+        np.random.default_rng(0),
+    )  # fmt: skip
+    assert unlimited.stats.bnn > 300  # the limit, not convergence, stopped the searches
+
+
 def test_zero_budget_still_expands_root() -> None:
     model = TigerModel(TigerParams(horizon=5))
     cfg = DespotConfig(num_scenarios=50, max_depth=5, discount=0.95, time_budget_s=0.0)
