@@ -106,6 +106,7 @@ class BaselineLossConfig:
     clip_epsilon: float = 0.2
     critic_coef: float = 0.5
     entropy_coef: float = 0.01
+    normalize_advantage: bool = False
 
 
 def make_gae(
@@ -322,7 +323,7 @@ def make_navppo_baseline_loss(
         entropy_coeff=cfg.entropy_coef,
         critic_coeff=cfg.critic_coef,
         loss_critic_type="l2",
-        normalize_advantage=False,
+        normalize_advantage=cfg.normalize_advantage,
     )
     loss.set_keys(action=ACTION_KEY, sample_log_prob=LOG_PROB_KEY, value=VALUE_KEY)
     _recurrent_gae_estimator(loss, cfg.gamma, cfg.lmbda)

@@ -113,6 +113,8 @@ class TrainConfig:
         ppo_epochs: epochs over each update's episodes (HyPlan and NavPPO; NavA2C: 1).
         update_every: episodes per update (1 = after every episode, as in Alg. 3).
         entropy_coef: entropy bonus of the baselines (reference: 0.01); HyPlan has none.
+        normalize_advantage: NavPPO: standardise the advantages of each update (as most
+            PPO implementations do); off reproduces the reference's raw advantages.
         max_grad_norm: gradient norm clip per update step.
         num_collectors: collector workers (> 1: one process each, or Ray actors).
         backend: ``"direct"`` (in-process), ``"process"`` or ``"ray"``.
@@ -139,6 +141,7 @@ class TrainConfig:
     ppo_epochs: int = 4
     update_every: int = 1
     entropy_coef: float = 0.01
+    normalize_advantage: bool = False
     max_grad_norm: float = 1.0
     num_collectors: int = 1
     backend: str = "direct"
@@ -284,7 +287,8 @@ def _make_loss(config: TrainConfig, modules: NavPPOModules) -> Any:
             modules, HyPlanLossConfig(gamma=config.gamma, lmbda=config.gae_lambda)
         )
     base = BaselineLossConfig(
-        gamma=config.gamma, lmbda=config.gae_lambda, entropy_coef=config.entropy_coef
+        gamma=config.gamma, lmbda=config.gae_lambda, entropy_coef=config.entropy_coef,
+        normalize_advantage=config.normalize_advantage,
     )
     if config.method == "navppo":
         return make_navppo_baseline_loss(modules, base)
@@ -757,6 +761,10 @@ def add_train_arguments(parser: Any) -> None:
         default=None,
         help="collector backend (default: direct; process if workers > 1)",
     )
+    parser.add_argument("--entropy-coef", type=float, default=d.entropy_coef,
+                        help="entropy bonus (navppo, nava2c)")
+    parser.add_argument("--normalize-advantage", action="store_true",
+                        help="standardise each update's advantages (navppo)")
     parser.add_argument("--split", default=d.split, help="scene split")
     parser.add_argument("--families", nargs="*", default=None, help="scenario families")
     parser.add_argument("--num-scenarios", type=int, default=d.num_scenarios,
@@ -781,6 +789,8 @@ def config_from_args(args: Any) -> TrainConfig:
         num_scenarios=args.num_scenarios, time_budget_s=args.time_budget,
         max_trials=args.max_trials, checkpoint_every=args.checkpoint_every,
         max_wall_s=args.max_wall_s, out_dir=args.out,
+        entropy_coef=getattr(args, "entropy_coef", TrainConfig.entropy_coef),
+        normalize_advantage=bool(getattr(args, "normalize_advantage", False)),
     )  # fmt: skip
 
 

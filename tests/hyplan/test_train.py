@@ -199,3 +199,20 @@ def test_training_episodes_are_recorded_to_mcap(tmp_path) -> None:
         assert len(ep.image_indices) == len(ep.steps)
     assert {e.scene_id for e in eps} == {log.scene_id for log in result.episodes}
     assert sum(e.summary["steps"] for e in eps) == result.counters["frames"]
+
+
+def test_train_flags_reach_the_baseline_losses() -> None:
+    import argparse
+
+    from hyplan.train import _make_loss, add_train_arguments, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    cfg = config_from_args(p.parse_args(["--normalize-advantage", "--entropy-coef", "0.03"]))
+    assert cfg.normalize_advantage and cfg.entropy_coef == 0.03
+    loss = _make_loss(cfg, make_navppo(cfg.net))
+    assert loss.normalize_advantage is True
+    assert float(loss.entropy_coeff) == pytest.approx(0.03)
+    default = _make_loss(config_from_args(p.parse_args([])), make_navppo(cfg.net))
+    assert default.normalize_advantage is False
+    assert float(default.entropy_coeff) == pytest.approx(0.01)
