@@ -3,7 +3,8 @@
 :meth:`envs.sim.Simulator.step` has two backends that compute the same thing: the numpy
 reference (vectorised over scenes, substeps and agents; easy to read) and this kernel
 (plain loops compiled by numba, which avoids numpy's per-call overhead that dominates
-small batches). ``tests/envs/test_kernels.py`` holds them equal on random worlds.
+small batches). ``tests/envs/test_kernels.py`` holds them equal on random worlds;
+``tests/envs/test_kernels_speed.py`` holds the kernel's shortcuts exact.
 
 Static arrays (obstacles, roads, goal) may have a batch dimension of 1, shared by every
 scene: the planner's K scenario particles of one scene use that.
@@ -31,7 +32,7 @@ EX, EY, EYAW, ESPEED, ESTEER, ES = (
     XVY,
     XLEN,
     XWID,
-    _XKIND,
+    XKIND,
     XPRESENT,
     XPHASE,
     XALONG,
@@ -45,11 +46,37 @@ EX, EY, EYAW, ESPEED, ESTEER, ES = (
     XCLEFT,
 ) = (int(c) for c in Exo)
 P_PRE, P_CROSS, P_DONE = int(Phase.PRE), int(Phase.CROSS), int(Phase.DONE)
+NX_NAMED = len(Exo)  # the columns above, 0 .. NX_NAMED - 1
+
+
+@njit(cache=True, inline="always")
+def _cross_terms(ca, sa, cb, sb):
+    """``|u_a.u_b|, |u_a.n_b|, |n_a.u_b|, |n_a.n_b|`` of two boxes' unit axes."""
+    uu = abs(ca * cb + sa * sb)
+    un = abs(-ca * sb + sa * cb)
+    nu = abs(-sa * cb + ca * sb)
+    nn = abs(sa * sb + ca * cb)
+    return uu, un, nu, nn
+
+
+@njit(cache=True, inline="always")
+def _separated(dx, dy, ca, sa, hla, hwa, cb, sb, hlb, hwb, uu, un, nu, nn):
+    """Whether one of the four edge normals separates the boxes (``d = b - a``)."""
+    if abs(dx * ca + dy * sa) > hla + hlb * uu + hwb * un:
+        return True
+    if abs(-dx * sa + dy * ca) > hwa + hlb * nu + hwb * nn:
+        return True
+    if abs(dx * cb + dy * sb) > hlb + hla * uu + hwa * nu:
+        return True
+    return abs(-dx * sb + dy * cb) > hwb + hla * un + hwa * nn
 
 
 @njit(cache=True, inline="always")
 def _overlap(ax, ay, ayaw, al, aw, bx, by, byaw, bl, bw):
-    """Separating-axis test of two oriented boxes (same rule as geometry.boxes_overlap)."""
+    """Separating-axis test of two oriented boxes (same rule as geometry.boxes_overlap).
+
+    The kernel runs the same steps with each box's radius and axes computed once.
+    """
     dx, dy = bx - ax, by - ay
     ra = 0.5 * math.hypot(al, aw)
     rb = 0.5 * math.hypot(bl, bw)
@@ -57,18 +84,19 @@ def _overlap(ax, ay, ayaw, al, aw, bx, by, byaw, bl, bw):
         return False
     ca, sa = math.cos(ayaw), math.sin(ayaw)
     cb, sb = math.cos(byaw), math.sin(byaw)
-    hla, hwa, hlb, hwb = 0.5 * al, 0.5 * aw, 0.5 * bl, 0.5 * bw
-    uu = abs(ca * cb + sa * sb)
-    un = abs(-ca * sb + sa * cb)
-    nu = abs(-sa * cb + ca * sb)
-    nn = abs(sa * sb + ca * cb)
-    if abs(dx * ca + dy * sa) > hla + hlb * uu + hwb * un:
-        return False
-    if abs(-dx * sa + dy * ca) > hwa + hlb * nu + hwb * nn:
-        return False
-    if abs(dx * cb + dy * sb) > hlb + hla * uu + hwa * nu:
-        return False
-    return not abs(-dx * sb + dy * cb) > hwb + hla * un + hwa * nn
+    uu, un, nu, nn = _cross_terms(ca, sa, cb, sb)
+    return not _separated(
+        dx, dy, ca, sa, 0.5 * al, 0.5 * aw, cb, sb, 0.5 * bl, 0.5 * bw, uu, un, nu, nn
+    )
+
+
+@njit(cache=True, inline="always")
+def _same(a, b):
+    """``a`` and ``b`` are the same number, signed zeros told apart (a NaN never is)."""
+    return a == b and (a != 0.0 or math.copysign(1.0, a) == math.copysign(1.0, b))
+
+
+_EGO_CACHE = 4  # ego motions (and their static events) of the last few distinct rows kept
 
 
 @njit(cache=True)
@@ -88,14 +116,60 @@ def step_kernel(
     and the reward components ``comps [B, 6]`` in the order of ``REWARD_NAMES``.
     ``rparams``: timeout, goal, crash, crash base, offset, exponent, near miss, speed,
     action change and off-road weights; the MAINTAIN action index.
+
+    Work done once instead of per pair: box radii and axes (the ego's per substep, the
+    obstacles' and roads' per call, an exo agent's per yaw), and the ego's motion with its
+    static events (obstacles, road, goal), which depend only on the ego row, the command
+    and the static arrays: kept for the last few distinct ones (a planner node's scenario
+    rows mostly share one or two). Every value is computed by the same expressions as
+    ``_overlap`` and the plain loops, so results are bit for bit those of computing it all
+    each time.
     """
     dt = params[0]
     ns = int(params[1])
     v_max, lr, wb, length, width = params[2], params[3], params[4], params[5], params[6]
     goal_r, nm_front, nm_back, nm_side = params[7], params[8], params[9], params[10]
     b_n = ego.shape[0]
+    n_e = ego.shape[1]
     n_exo = exo.shape[1]
-    ego_s_start = np.empty(ns)
+    n_x = exo.shape[2]
+    n_obs = obstacles.shape[1]
+    n_road = roads.shape[1]
+    # The ego footprint and its near-miss box: half sizes and circumscribed radii.
+    shift = 0.5 * (nm_front - nm_back)
+    gl, gw = length + nm_front + nm_back, width + 2.0 * nm_side
+    hl_e, hw_e, hl_g, hw_g = 0.5 * length, 0.5 * width, 0.5 * gl, 0.5 * gw
+    ra_e = 0.5 * math.hypot(length, width)
+    ra_g = 0.5 * math.hypot(gl, gw)
+    # Axes (cos, sin) and circumscribed radius of every obstacle, axes of every road.
+    ob_ax = np.empty((obstacles.shape[0], n_obs, 3))
+    for i in range(obstacles.shape[0]):
+        for m in range(n_obs):
+            ob_ax[i, m, 0] = math.cos(obstacles[i, m, 2])
+            ob_ax[i, m, 1] = math.sin(obstacles[i, m, 2])
+            ob_ax[i, m, 2] = 0.5 * math.hypot(obstacles[i, m, 3], obstacles[i, m, 4])
+    rd_ax = np.empty((roads.shape[0], n_road, 2))
+    for i in range(roads.shape[0]):
+        for r in range(n_road):
+            rd_ax[i, r, 0] = math.cos(roads[i, r, 2])
+            rd_ax[i, r, 1] = math.sin(roads[i, r, 2])
+    # Ego cache: key (ego row, accel, steer; static rows), substep states, S at the start
+    # of each substep, per substep cos / sin of the yaw and the near-miss box centre, the
+    # static events (obstacle hit, on road, at goal) up to the first one that ends the
+    # decision, and that substep (ns when none does).
+    c_key = np.empty((_EGO_CACHE, n_e + 2))
+    c_idx = np.empty((_EGO_CACHE, 3), np.int64)
+    c_ego = np.empty((_EGO_CACHE, ns, n_e))
+    c_s0 = np.empty((_EGO_CACHE, ns))
+    c_trig = np.empty((_EGO_CACHE, ns, 4))
+    c_static = np.empty((_EGO_CACHE, ns, 3), np.bool_)
+    c_first = np.empty(_EGO_CACHE, np.int64)
+    n_cached, next_slot = 0, 0
+    # Per exo slot: last box size and its radius terms, last yaw and its cos / sin.
+    x_size = np.full((n_exo, 2), np.nan)
+    x_rad = np.empty((n_exo, 4))  # crash and near-miss radius thresholds, half sizes
+    x_yaw = np.full(n_exo, np.nan)
+    x_cs = np.empty((n_exo, 2))
     for b in range(b_n):
         crash[b] = False
         near[b] = False
@@ -103,11 +177,6 @@ def step_kernel(
         off_road[b] = False
         impact[b] = 0.0
         last[b] = ns - 1
-        for c in range(ego.shape[1]):
-            new_ego[b, c] = ego[b, c]
-        for j in range(exo.shape[1]):
-            for c in range(exo.shape[2]):
-                new_exo[b, j, c] = exo[b, j, c]
         new_time[b] = time_s[b]
         new_done[b] = done[b]
         term[b] = False
@@ -115,132 +184,271 @@ def step_kernel(
         for c in range(comps.shape[1]):
             comps[b, c] = 0.0
         if done[b]:
-            continue
+            for c in range(n_e):
+                new_ego[b, c] = ego[b, c]
+            for j in range(n_exo):
+                for c in range(n_x):
+                    new_exo[b, j, c] = exo[b, j, c]
+            continue  # (a live scene's new state is written at the end)
         bb = b if ego_k.shape[0] > 1 else 0  # substep buffers: per scene, or one scratch row
         bo = b if obstacles.shape[0] > 1 else 0
         br = b if roads.shape[0] > 1 else 0
         bg = b if goal.shape[0] > 1 else 0
-        v0 = ego[b, ESPEED]
         a = accel[b]
-        if a != 0.0:
-            v_lim = v_max if a >= 0.0 else 0.0
-            t_sat = max((v_lim - v0) / a, 0.0)
-            finite = True
-        else:
-            v_lim = 0.0
-            t_sat = np.inf
-            finite = False
-        beta = math.atan(lr / wb * math.tan(steer[b]))
-        yaw_per_m = math.sin(beta) / lr
-        x, y, yaw, s = ego[b, EX], ego[b, EY], ego[b, EYAW], ego[b, ES]
-        yaw0 = yaw
-        dist_prev = 0.0
-        # Ego substeps (closed form per substep, as bicycle_substeps).
+        st = steer[b]
+        slot = -1
+        for ci in range(n_cached):
+            if c_idx[ci, 0] != bo or c_idx[ci, 1] != br or c_idx[ci, 2] != bg:
+                continue
+            if not (_same(c_key[ci, n_e], a) and _same(c_key[ci, n_e + 1], st)):
+                continue
+            hit_c = True
+            for c in range(n_e):
+                if not _same(c_key[ci, c], ego[b, c]):
+                    hit_c = False
+                    break
+            if hit_c:
+                slot = ci
+                break
+        if slot < 0:
+            slot = next_slot % _EGO_CACHE
+            next_slot += 1
+            n_cached = min(n_cached + 1, _EGO_CACHE)
+            for c in range(n_e):
+                c_key[slot, c] = ego[b, c]
+            c_key[slot, n_e] = a
+            c_key[slot, n_e + 1] = st
+            c_idx[slot, 0] = bo
+            c_idx[slot, 1] = br
+            c_idx[slot, 2] = bg
+            v0 = ego[b, ESPEED]
+            if a != 0.0:
+                v_lim = v_max if a >= 0.0 else 0.0
+                t_sat = max((v_lim - v0) / a, 0.0)
+                finite = True
+            else:
+                v_lim = 0.0
+                t_sat = np.inf
+                finite = False
+            beta = math.atan(lr / wb * math.tan(st))
+            yaw_per_m = math.sin(beta) / lr
+            x, y, yaw, s = ego[b, EX], ego[b, EY], ego[b, EYAW], ego[b, ES]
+            yaw0 = yaw
+            dist_prev = 0.0
+            # Ego substeps (closed form per substep, as bicycle_substeps).
+            for k in range(ns):
+                c_s0[slot, k] = s if k == 0 else c_ego[slot, k - 1, ES]
+                t = (k + 1) * dt
+                t_ramp = min(t, t_sat)
+                dist = v0 * t_ramp + 0.5 * a * t_ramp * t_ramp
+                if finite and t > t_sat:
+                    dist += (t - t_sat) * v_lim
+                ds = dist - dist_prev
+                dist_prev = dist
+                new_yaw = yaw0 + yaw_per_m * dist
+                dyaw = yaw_per_m * ds
+                half = 0.5 * dyaw
+                sinc = 1.0 if abs(half) < 1e-12 else math.sin(half) / half
+                chord = ds * sinc
+                mid = new_yaw - half + beta
+                x += chord * math.cos(mid)
+                y += chord * math.sin(mid)
+                c_ego[slot, k, EX] = x
+                c_ego[slot, k, EY] = y
+                c_ego[slot, k, EYAW] = new_yaw
+                c_ego[slot, k, ESPEED] = min(max(v0 + a * t, 0.0), v_max)
+                c_ego[slot, k, ESTEER] = st
+                c_ego[slot, k, ES] = s + dist
+            # Static events at every substep, up to the first that ends the decision.
+            k_static = ns
+            for k in range(ns):
+                ex, ey, eyaw = c_ego[slot, k, EX], c_ego[slot, k, EY], c_ego[slot, k, EYAW]
+                ce, se = math.cos(eyaw), math.sin(eyaw)
+                c_trig[slot, k, 0] = ce
+                c_trig[slot, k, 1] = se
+                c_trig[slot, k, 2] = ex + shift * ce
+                c_trig[slot, k, 3] = ey + shift * se
+                ob_hit = False
+                for m in range(n_obs):
+                    if not obstacle_present[bo, m]:
+                        continue
+                    dx, dy = obstacles[bo, m, 0] - ex, obstacles[bo, m, 1] - ey
+                    rb = ob_ax[bo, m, 2]
+                    if dx * dx + dy * dy > (ra_e + rb) * (ra_e + rb):
+                        continue
+                    cb, sb = ob_ax[bo, m, 0], ob_ax[bo, m, 1]
+                    uu, un, nu, nn = _cross_terms(ce, se, cb, sb)
+                    hlb, hwb = 0.5 * obstacles[bo, m, 3], 0.5 * obstacles[bo, m, 4]
+                    if not _separated(dx, dy, ce, se, hl_e, hw_e, cb, sb, hlb, hwb, uu, un, nu, nn):
+                        ob_hit = True
+                        break
+                on = False
+                for r in range(n_road):
+                    if not road_present[br, r]:
+                        continue
+                    cr, sr = rd_ax[br, r, 0], rd_ax[br, r, 1]
+                    px, py = ex - roads[br, r, 0], ey - roads[br, r, 1]
+                    if (
+                        abs(px * cr + py * sr) <= 0.5 * roads[br, r, 3]
+                        and abs(-px * sr + py * cr) <= 0.5 * roads[br, r, 4]
+                    ):
+                        on = True
+                        break
+                at_goal = math.hypot(ex - goal[bg, 0], ey - goal[bg, 1]) <= goal_r
+                c_static[slot, k, 0] = ob_hit
+                c_static[slot, k, 1] = on
+                c_static[slot, k, 2] = at_goal
+                if ob_hit or (not on) or at_goal:
+                    k_static = k
+                    break
+            c_first[slot] = k_static
         for k in range(ns):
-            ego_s_start[k] = s if k == 0 else ego_k[bb, k - 1, ES]
-            t = (k + 1) * dt
-            t_ramp = min(t, t_sat)
-            dist = v0 * t_ramp + 0.5 * a * t_ramp * t_ramp
-            if finite and t > t_sat:
-                dist += (t - t_sat) * v_lim
-            ds = dist - dist_prev
-            dist_prev = dist
-            new_yaw = yaw0 + yaw_per_m * dist
-            dyaw = yaw_per_m * ds
-            half = 0.5 * dyaw
-            sinc = 1.0 if abs(half) < 1e-12 else math.sin(half) / half
-            chord = ds * sinc
-            mid = new_yaw - half + beta
-            x += chord * math.cos(mid)
-            y += chord * math.sin(mid)
-            ego_k[bb, k, EX] = x
-            ego_k[bb, k, EY] = y
-            ego_k[bb, k, EYAW] = new_yaw
-            ego_k[bb, k, ESPEED] = min(max(v0 + a * t, 0.0), v_max)
-            ego_k[bb, k, ESTEER] = steer[b]
-            ego_k[bb, k, ES] = s + dist
-        # Exo substeps (trigger-then-cross, as exo_substeps).
+            ego_k[bb, k, EX] = c_ego[slot, k, EX]
+            ego_k[bb, k, EY] = c_ego[slot, k, EY]
+            ego_k[bb, k, EYAW] = c_ego[slot, k, EYAW]
+            ego_k[bb, k, ESPEED] = c_ego[slot, k, ESPEED]
+            ego_k[bb, k, ESTEER] = c_ego[slot, k, ESTEER]
+            ego_k[bb, k, ES] = c_ego[slot, k, ES]
+        # Exo substeps (trigger-then-cross, as exo_substeps); every column written once.
         for j in range(n_exo):
-            row = exo[b, j]
-            phase = row[XPHASE]
-            pre = phase == P_PRE and row[XPRESENT] > 0.5
-            pre_step = row[XPSPEED] * dt
+            phase = exo[b, j, XPHASE]
+            present = exo[b, j, XPRESENT]
+            pre = phase == P_PRE and present > 0.5
+            p_speed = exo[b, j, XPSPEED]
+            pre_step = p_speed * dt
+            along, trig = exo[b, j, XALONG], exo[b, j, XTRIG]
             first = 0
             if pre:
                 first = ns
                 for jj in range(ns):
-                    if row[XALONG] - pre_step * jj - ego_s_start[jj] < row[XTRIG]:
+                    if along - pre_step * jj - c_s0[slot, jj] < trig:
                         first = jj
                         break
+            x0, y0, yaw_in = exo[b, j, XX], exo[b, j, XY], exo[b, j, XYAW]
+            bl, bw, kind = exo[b, j, XLEN], exo[b, j, XWID], exo[b, j, XKIND]
+            pdx, pdy, cdx, cdy = exo[b, j, XPDX], exo[b, j, XPDY], exo[b, j, XCDX], exo[b, j, XCDY]
+            cspeed, cleft = exo[b, j, XCSPEED], exo[b, j, XCLEFT]
+            yaw_pre, yaw_cross = yaw_in, yaw_in
+            have_pre, have_cross = False, False
             for k in range(ns):
-                out = exo_k[bb, j, k]
-                for c in range(row.shape[0]):
-                    out[c] = row[c]
                 kk = k + 1.0
                 n_pre = min(kk, float(first))
                 n_cross = kk - n_pre
                 crossing = phase == P_CROSS or (pre and n_cross > 0)
-                walked = min(row[XCSPEED] * dt * n_cross, row[XCLEFT]) if crossing else 0.0
+                walked = min(cspeed * dt * n_cross, cleft) if crossing else 0.0
                 pre_d = pre_step * n_pre if pre else 0.0
-                out[XX] = row[XX] + row[XPDX] * pre_d + row[XCDX] * walked
-                out[XY] = row[XY] + row[XPDY] * pre_d + row[XCDY] * walked
-                out[XALONG] = row[XALONG] - pre_d
-                left = row[XCLEFT] - walked
-                out[XCLEFT] = left
+                left = cleft - walked
                 done_now = crossing and left <= 1e-9
                 if done_now:
-                    out[XPHASE] = P_DONE
+                    phase_k = float(P_DONE)
                 elif crossing:
-                    out[XPHASE] = P_CROSS
+                    phase_k = float(P_CROSS)
+                else:
+                    phase_k = phase
                 if crossing and not done_now:
-                    sp = row[XCSPEED]
+                    sp = cspeed
                 elif pre and not crossing:
-                    sp = row[XPSPEED]
+                    sp = p_speed
                 else:
                     sp = 0.0
                 if crossing:
-                    ddx, ddy = row[XCDX], row[XCDY]
+                    ddx, ddy = cdx, cdy
                 else:
-                    ddx, ddy = row[XPDX], row[XPDY]
-                out[XSPEED] = sp
-                out[XVX] = sp * ddx
-                out[XVY] = sp * ddy
+                    ddx, ddy = pdx, pdy
+                yaw_k = yaw_in
                 if sp > 0.0:
-                    out[XYAW] = math.atan2(ddy, ddx)
-        # Events at every substep, stopping at the first terminal one.
+                    if crossing:
+                        if not have_cross:
+                            yaw_cross = math.atan2(ddy, ddx)
+                            have_cross = True
+                        yaw_k = yaw_cross
+                    else:
+                        if not have_pre:
+                            yaw_pre = math.atan2(ddy, ddx)
+                            have_pre = True
+                        yaw_k = yaw_pre
+                exo_k[bb, j, k, XX] = x0 + pdx * pre_d + cdx * walked
+                exo_k[bb, j, k, XY] = y0 + pdy * pre_d + cdy * walked
+                exo_k[bb, j, k, XYAW] = yaw_k
+                exo_k[bb, j, k, XSPEED] = sp
+                exo_k[bb, j, k, XVX] = sp * ddx
+                exo_k[bb, j, k, XVY] = sp * ddy
+                exo_k[bb, j, k, XLEN] = bl
+                exo_k[bb, j, k, XWID] = bw
+                exo_k[bb, j, k, XKIND] = kind
+                exo_k[bb, j, k, XPRESENT] = present
+                exo_k[bb, j, k, XPHASE] = phase_k
+                exo_k[bb, j, k, XALONG] = along - pre_d
+                exo_k[bb, j, k, XTRIG] = trig
+                exo_k[bb, j, k, XPDX] = pdx
+                exo_k[bb, j, k, XPDY] = pdy
+                exo_k[bb, j, k, XPSPEED] = p_speed
+                exo_k[bb, j, k, XCDX] = cdx
+                exo_k[bb, j, k, XCDY] = cdy
+                exo_k[bb, j, k, XCSPEED] = cspeed
+                exo_k[bb, j, k, XCLEFT] = left
+                for c in range(NX_NAMED, n_x):
+                    exo_k[bb, j, k, c] = exo[b, j, c]
+            # Radius terms of a present agent's box (kept while its size repeats).
+            if present > 0.5 and not (_same(x_size[j, 0], bl) and _same(x_size[j, 1], bw)):
+                x_size[j, 0] = bl
+                x_size[j, 1] = bw
+                rb = 0.5 * math.hypot(bl, bw)
+                x_rad[j, 0] = (ra_e + rb) * (ra_e + rb)
+                x_rad[j, 1] = (ra_g + rb) * (ra_g + rb)
+                x_rad[j, 2] = 0.5 * bl
+                x_rad[j, 3] = 0.5 * bw
+        # Events at every substep, stopping at the first terminal one (a crash makes the
+        # near-miss flag moot, so the first hit ends the search).
+        k_static = c_first[slot]
         for k in range(ns):
-            ex, ey, eyaw = ego_k[bb, k, EX], ego_k[bb, k, EY], ego_k[bb, k, EYAW]
-            c, s_ = math.cos(eyaw), math.sin(eyaw)
-            shift = 0.5 * (nm_front - nm_back)
-            gx, gy = ex + shift * c, ey + shift * s_
-            gl, gw = length + nm_front + nm_back, width + 2.0 * nm_side
+            ex, ey = c_ego[slot, k, EX], c_ego[slot, k, EY]
+            ce, se = c_trig[slot, k, 0], c_trig[slot, k, 1]
+            gx, gy = c_trig[slot, k, 2], c_trig[slot, k, 3]
             hit = False
             for j in range(n_exo):
-                o = exo_k[bb, j, k]
-                if o[XPRESENT] <= 0.5:
+                if exo_k[bb, j, k, XPRESENT] <= 0.5:
                     continue
-                if _overlap(ex, ey, eyaw, length, width, o[XX], o[XY], o[XYAW], o[XLEN], o[XWID]):
-                    hit = True
-                if _overlap(gx, gy, eyaw, gl, gw, o[XX], o[XY], o[XYAW], o[XLEN], o[XWID]):
+                bx, by = exo_k[bb, j, k, XX], exo_k[bb, j, k, XY]
+                have_axes = False
+                cb = sb = uu = un = nu = nn = 0.0
+                dx, dy = bx - ex, by - ey
+                if not dx * dx + dy * dy > x_rad[j, 0]:
+                    byaw = exo_k[bb, j, k, XYAW]
+                    if not _same(x_yaw[j], byaw):
+                        x_yaw[j] = byaw
+                        x_cs[j, 0] = math.cos(byaw)
+                        x_cs[j, 1] = math.sin(byaw)
+                    cb, sb = x_cs[j, 0], x_cs[j, 1]
+                    uu, un, nu, nn = _cross_terms(ce, se, cb, sb)
+                    have_axes = True
+                    if not _separated(
+                        dx, dy, ce, se, hl_e, hw_e, cb, sb, x_rad[j, 2], x_rad[j, 3],
+                        uu, un, nu, nn,
+                    ):  # fmt: skip
+                        hit = True
+                        break
+                if near[b]:
+                    continue
+                dx, dy = bx - gx, by - gy
+                if dx * dx + dy * dy > x_rad[j, 1]:
+                    continue
+                if not have_axes:
+                    byaw = exo_k[bb, j, k, XYAW]
+                    if not _same(x_yaw[j], byaw):
+                        x_yaw[j] = byaw
+                        x_cs[j, 0] = math.cos(byaw)
+                        x_cs[j, 1] = math.sin(byaw)
+                    cb, sb = x_cs[j, 0], x_cs[j, 1]
+                    uu, un, nu, nn = _cross_terms(ce, se, cb, sb)
+                if not _separated(
+                    dx, dy, ce, se, hl_g, hw_g, cb, sb, x_rad[j, 2], x_rad[j, 3], uu, un, nu, nn
+                ):
                     near[b] = True
-            for m in range(obstacles.shape[1]):
-                if not obstacle_present[bo, m]:
-                    continue
-                ob = obstacles[bo, m]
-                if _overlap(ex, ey, eyaw, length, width, ob[0], ob[1], ob[2], ob[3], ob[4]):
-                    hit = True
-            on = False
-            for r in range(roads.shape[1]):
-                if not road_present[br, r]:
-                    continue
-                rd = roads[br, r]
-                cr, sr = math.cos(rd[2]), math.sin(rd[2])
-                px, py = ex - rd[0], ey - rd[1]
-                if abs(px * cr + py * sr) <= 0.5 * rd[3] and abs(-px * sr + py * cr) <= 0.5 * rd[4]:
-                    on = True
-                    break
-            at_goal = math.hypot(ex - goal[bg, 0], ey - goal[bg, 1]) <= goal_r
-            if hit or (not on) or at_goal:
+            if hit or k == k_static:
+                hit = hit or c_static[slot, k, 0]
+                on = c_static[slot, k, 1]
+                at_goal = c_static[slot, k, 2]
                 last[b] = k
                 crash[b] = hit
                 off_road[b] = (not on) and not hit
@@ -251,10 +459,10 @@ def step_kernel(
             near[b] = False
         # New state, termination and the reward components of the decision.
         k = last[b]
-        for c in range(ego.shape[1]):
+        for c in range(n_e):
             new_ego[b, c] = ego_k[bb, k, c]
-        for j in range(exo.shape[1]):
-            for c in range(exo.shape[2]):
+        for j in range(n_exo):
+            for c in range(n_x):
                 new_exo[b, j, c] = exo_k[bb, j, k, c]
         new_time[b] = time_s[b] + (k + 1) * dt
         term[b] = crash[b] or off_road[b] or goal_hit[b]
