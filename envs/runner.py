@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -42,6 +42,9 @@ class EpisodeOutcome:
     fallbacks: int = 0
     method: str = ""
     path: str | None = None
+    # Planning effort (paper Table II), mean over the decisions a planner made: PT, PTN, PTD,
+    # BNN, OBF, NNET; empty for agents without a planner (filled by hyplan.rollout).
+    effort: dict[str, float] = field(default_factory=dict)
 
 
 class ObservationHistory:

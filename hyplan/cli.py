@@ -90,6 +90,14 @@ def _print_table(results: list) -> None:
             f"{100 * np.mean([e.goal for e in eps]):.1f}",
             f"{np.mean(ttg):.2f}" if ttg else "-", f"{np.mean([e.exec_ms for e in eps]):.2f}",
         ])  # fmt: skip
+    effort_names = [n for n in ("PT", "NNET", "BNN", "PTN", "PTD", "OBF")
+                    if any(n in e.effort for e in results)]  # fmt: skip
+    if effort_names:  # planning effort (Table II): mean over episodes of per-episode means
+        head += [f"{n} ms" if n in ("PT", "NNET") else n for n in effort_names]
+        for row, eps in zip(rows, by.values(), strict=True):
+            for n in effort_names:
+                vals = [e.effort[n] for e in eps if n in e.effort]
+                row.append(f"{np.mean(vals):.2f}" if vals else "-")
     if len(rows) > 1:  # mean over scenarios, each weighing the same (REFERENCE.md 1)
         cols = np.array([[float(c) if c != "-" else np.nan for c in r[2:]] for r in rows])
         rows.append(["mean", str(len(results)), *(f"{v:.2f}" for v in np.nanmean(cols, 0))])

@@ -134,9 +134,16 @@ def run_episode(
 ) -> EpisodeOutcome:
     """Drive ``scene`` with ``agent`` (``envs.runner``'s loop); record each decision."""
     agent.reset(scene)
+    effort: dict[str, list[float]] = {name: [] for name in _STAT_NAMES}
 
     def act(state: WorldState, obs: Observation, hist: ObservationHistory):
         dec = agent.act(state, obs, hist)
+        planner = dec.record.get("planner") if isinstance(dec.record, dict) else None
+        stats = planner.get("stats") if isinstance(planner, dict) else None
+        if isinstance(stats, dict):  # planner_record's form: Table II names
+            for name in effort:
+                if name in stats:
+                    effort[name].append(float(stats[name]))
         return dec.acc, dec.steer, dec.record
 
     on_step = None
@@ -148,6 +155,7 @@ def run_episode(
 
     out = run_loop(sim, scene, act, on_step)
     out.method = agent.name
+    out.effort = {k: float(np.mean(v)) for k, v in effort.items() if v}
     if writer is not None:
         out.path = str(writer.path)
         writer.close({"fallbacks": out.fallbacks})

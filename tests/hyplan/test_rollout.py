@@ -31,3 +31,16 @@ def test_isdespotp_episode_records_trees_and_stats(tmp_path: Path) -> None:
     assert ep.image(i).shape == (84, 84, 3)
     paths = ep.paths(i)
     assert paths["ego"].shape[1] == 2 and paths["exo"].shape[-1] == 2
+    # The outcome's planning effort is the mean of the recorded per-decision statistics.
+    for name in ("PT", "BNN", "PTN", "PTD", "OBF", "NNET"):
+        col = ep.steps.planner[name]
+        assert res.effort[name] == np.float64(col[np.isfinite(col)].mean()).item()
+    assert res.effort["BNN"] >= 1.0
+
+
+def test_agents_without_planner_have_no_effort() -> None:
+    from hyplan.rollout import ReactiveDriver
+
+    sim = Simulator()
+    [res] = run_scenes([parse_scene_id("S1/test/0010")], ReactiveDriver(sim), sim, None)
+    assert res.effort == {}
