@@ -31,7 +31,10 @@ Storage. The tree is a set of preallocated numpy arrays (node = row, no node obj
 parent, action, observation key, depth, weight, bounds, counts, flags, per-(node, action)
 Q arrays ``[N, A]``; the scenarios of a node are a contiguous slice of a scenario buffer
 (states, weights, root scenario ids). The children of one expansion are contiguous rows,
-sorted by (action, observation key). Arrays double when full.
+sorted by (action, observation key). Arrays double when full. The bookkeeping on these
+arrays (grouping an expansion into children, storing bounds, backups, the descent of a
+trial) runs in the compiled kernels of ``planners._despot_kernels``; the numpy/Python
+methods of ``_Search`` are their reference and build the same tree (``_COMPILED = False``).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from planners import _despot_kernels as _k
 from planners.model import BoundFn, BoundQuery, DespotModel, StepBatch
 
 __all__ = [
@@ -60,7 +64,10 @@ __all__ = [
 ]
 
 # U < L by less than this (relative) is floating-point noise of the backup, not a bound error.
-_CLIP_TOLERANCE = 1e-9
+_CLIP_TOLERANCE = _k.CLIP_TOLERANCE
+# Run the bookkeeping in the compiled kernels (planners._despot_kernels); False runs the
+# numpy/Python reference methods of _Search instead (tests compare the two).
+_COMPILED = True
 
 
 @dataclass(frozen=True)
@@ -397,33 +404,42 @@ def vertical_pruning_lower(
 # --------------------------------------------------------------------------- the tree
 
 
-# Node arrays: name -> (dtype, fill value). Per-action arrays are listed separately.
-_NODE_FIELDS: dict[str, tuple[type, float]] = {
-    "parent": (np.int64, -1),
-    "action": (np.int64, -1),
-    "obs_key": (np.int64, -1),
-    "depth": (np.int64, 0),
-    "weight": (np.float64, 0.0),
-    "lower": (np.float64, 0.0),
-    "upper": (np.float64, 0.0),
-    "util_upper": (np.float64, 0.0),
-    "default_lower": (np.float64, 0.0),
-    "initial_upper": (np.float64, 0.0),
-    "penalty": (np.float64, 0.0),
-    "visits": (np.int64, 0),
-    "blocked": (np.bool_, False),
-    "expanded": (np.bool_, False),
-    "scen_start": (np.int64, 0),
-    "scen_len": (np.int64, 0),
-    "child_start": (np.int64, -1),
-    "child_end": (np.int64, -1),
+# Node fields: name -> (block, row in the block, fill value). The float, int and bool node
+# fields are rows of three [fields, capacity] blocks and the per-action fields slices of two
+# [fields, capacity, A] blocks, so the compiled kernels take the whole tree in five arrays.
+_NODE_FIELDS: dict[str, tuple[str, int, float]] = {
+    "parent": ("it", _k.I_PARENT, -1),
+    "action": ("it", _k.I_ACTION, -1),
+    "obs_key": ("it", _k.I_OBS_KEY, -1),
+    "depth": ("it", _k.I_DEPTH, 0),
+    "weight": ("fl", _k.F_WEIGHT, 0.0),
+    "lower": ("fl", _k.F_LOWER, 0.0),
+    "upper": ("fl", _k.F_UPPER, 0.0),
+    "util_upper": ("fl", _k.F_UTIL_UPPER, 0.0),
+    "default_lower": ("fl", _k.F_DEFAULT_LOWER, 0.0),
+    "initial_upper": ("fl", _k.F_INITIAL_UPPER, 0.0),
+    "penalty": ("fl", _k.F_PENALTY, 0.0),
+    "visits": ("it", _k.I_VISITS, 0),
+    "blocked": ("bl", _k.B_BLOCKED, False),
+    "expanded": ("bl", _k.B_EXPANDED, False),
+    "scen_start": ("it", _k.I_SCEN_START, 0),
+    "scen_len": ("it", _k.I_SCEN_LEN, 0),
+    "child_start": ("it", _k.I_CHILD_START, -1),
+    "child_end": ("it", _k.I_CHILD_END, -1),
 }
-_ACTION_FIELDS: dict[str, tuple[type, float]] = {
-    "q_lower": (np.float64, 0.0),
-    "q_upper": (np.float64, 0.0),
-    "q_reward": (np.float64, 0.0),
-    "q_cstart": (np.int64, 0),
-    "q_cend": (np.int64, 0),
+_ACTION_FIELDS: dict[str, tuple[str, int, float]] = {
+    "q_lower": ("qf", _k.Q_LOWER, 0.0),
+    "q_upper": ("qf", _k.Q_UPPER, 0.0),
+    "q_reward": ("qf", _k.Q_REWARD, 0.0),
+    "q_cstart": ("qi", _k.QI_CSTART, 0),
+    "q_cend": ("qi", _k.QI_CEND, 0),
+}
+_BLOCKS: dict[str, tuple[type, int]] = {
+    "fl": (np.float64, _k.NUM_F),
+    "it": (np.int64, _k.NUM_I),
+    "bl": (np.bool_, _k.NUM_B),
+    "qf": (np.float64, _k.NUM_QF),
+    "qi": (np.int64, _k.NUM_QI),
 }
 
 
@@ -455,7 +471,11 @@ def _pooled_buffers(
 
 
 class _Tree:
-    """Preallocated storage: node arrays, per-(node, action) arrays, scenario buffer."""
+    """Preallocated storage: node arrays, per-(node, action) arrays, scenario buffer.
+
+    The node arrays are rows of a few blocks (``fl``, ``it``, ``bl``, ``qf``, ``qi``; see
+    ``planners._despot_kernels``); each field is also bound as an attribute (a view).
+    """
 
     def __init__(
         self, capacity: int, num_actions: int, root_states: np.ndarray, entry_capacity: int
@@ -463,17 +483,28 @@ class _Tree:
         self.num_actions = num_actions
         self.size = 0
         self.growths = 0
-        self.arrays: dict[str, np.ndarray] = {}
-        for name, (dtype, fill) in _NODE_FIELDS.items():
-            self.arrays[name] = np.full(capacity, fill, dtype=dtype)
-        for name, (dtype, fill) in _ACTION_FIELDS.items():
-            self.arrays[name] = np.full((capacity, num_actions), fill, dtype=dtype)
+        self.blocks = self._new_blocks(capacity)
         self._bind()
         # Scenario buffer: a node's scenarios are the rows scen_start:scen_start+scen_len.
         self.entries = 0
         self.state_buf, self.weight_buf, self.sid_buf = _pooled_buffers(
             tuple(root_states.shape[1:]), root_states.dtype, entry_capacity
         )
+
+    def _new_blocks(self, capacity: int) -> dict[str, np.ndarray]:
+        blocks: dict[str, np.ndarray] = {}
+        for name, (dtype, rows) in _BLOCKS.items():
+            shape = (
+                (rows, capacity)
+                if name in ("fl", "it", "bl")
+                else (rows, capacity, self.num_actions)
+            )
+            blocks[name] = np.zeros(shape, dtype=dtype)
+        for fields in (_NODE_FIELDS, _ACTION_FIELDS):
+            for block, row, fill in fields.values():
+                if fill:
+                    blocks[block][row] = fill
+        return blocks
 
     def release(self) -> None:
         """Hand the scenario buffers back to the pool for the next search."""
@@ -482,12 +513,17 @@ class _Tree:
 
     def _bind(self) -> None:
         # Attributes, not dict look-ups, in the hot path.
-        for name, arr in self.arrays.items():
-            setattr(self, name, arr)
+        b = self.blocks
+        self.fl, self.it, self.bl, self.qf, self.qi = b["fl"], b["it"], b["bl"], b["qf"], b["qi"]
+        self.arrays: dict[str, np.ndarray] = {}
+        for fields in (_NODE_FIELDS, _ACTION_FIELDS):
+            for name, (block, row, _) in fields.items():
+                self.arrays[name] = b[block][row]
+                setattr(self, name, b[block][row])
 
     @property
     def capacity(self) -> int:
-        return int(self.arrays["parent"].shape[0])
+        return int(self.fl.shape[1])
 
     def reserve(self, nodes: int, entries: int) -> None:
         """Make room for ``nodes`` more nodes and ``entries`` more scenario rows."""
@@ -496,12 +532,10 @@ class _Tree:
             new_cap = self.capacity
             while new_cap < need:
                 new_cap *= 2
-            for name, arr in self.arrays.items():
-                fields = _NODE_FIELDS if arr.ndim == 1 else _ACTION_FIELDS
-                dtype, fill = fields[name]
-                grown = np.full((new_cap, *arr.shape[1:]), fill, dtype=dtype)
-                grown[: self.size] = arr[: self.size]
-                self.arrays[name] = grown
+            grown = self._new_blocks(new_cap)
+            for name, arr in self.blocks.items():
+                grown[name][:, : self.size] = arr[:, : self.size]
+            self.blocks = grown
             self._bind()
             self.growths += 1
         need = self.entries + entries
@@ -511,9 +545,9 @@ class _Tree:
                 new_cap *= 2
             for name in ("state_buf", "weight_buf", "sid_buf"):
                 old = getattr(self, name)
-                grown = np.empty((new_cap, *old.shape[1:]), dtype=old.dtype)
-                grown[: self.entries] = old[: self.entries]
-                setattr(self, name, grown)
+                grown_buf = np.empty((new_cap, *old.shape[1:]), dtype=old.dtype)
+                grown_buf[: self.entries] = old[: self.entries]
+                setattr(self, name, grown_buf)
             self.growths += 1
 
     def trimmed(self) -> TreeArrays:
@@ -565,6 +599,11 @@ class _Tree:
     q_reward: np.ndarray
     q_cstart: np.ndarray
     q_cend: np.ndarray
+    fl: np.ndarray
+    it: np.ndarray
+    bl: np.ndarray
+    qf: np.ndarray
+    qi: np.ndarray
 
 
 def _read_only(arr: np.ndarray) -> np.ndarray:
@@ -577,7 +616,13 @@ def _read_only(arr: np.ndarray) -> np.ndarray:
 
 
 class _Search:
-    """State of one search run; a private helper of :func:`search`."""
+    """State of one search run; a private helper of :func:`search`.
+
+    ``compiled`` (default) runs the bookkeeping in the kernels of
+    ``planners._despot_kernels``; ``compiled=False`` runs the numpy/Python reference
+    methods (:meth:`expand`, :meth:`update_node`, :meth:`backup`, :meth:`_trial_reference`),
+    which define what the kernels compute; both build the same tree.
+    """
 
     def __init__(
         self,
@@ -587,12 +632,14 @@ class _Search:
         config: DespotConfig,
         rng: np.random.Generator,
         t_start: float,
+        compiled: bool = True,
     ) -> None:
         self.model = model
         self.lower_fn = lower_bound
         self.upper_fn = upper_bound
         self.cfg = config
         self.t_start = t_start
+        self.compiled = compiled
         self.num_actions = int(model.num_actions)
         if self.num_actions < 1:
             raise ValueError(f"model.num_actions must be >= 1, got {self.num_actions}")
@@ -602,6 +649,13 @@ class _Search:
         self.lam = config.regularization
         self.gamma = config.discount
         self._action_ids = np.arange(self.num_actions, dtype=np.int64)
+        # Powers of gamma for the kernels, computed as the reference computes them: numpy's
+        # power in weu, Python's float power in the lambda penalty.
+        depths = np.arange(config.max_depth + 2)
+        self._weu_pow = np.power(float(self.gamma), depths.astype(np.float64))
+        self._penalty_pow = np.array([self.gamma ** int(d) for d in depths], dtype=np.float64)
+        self._path = np.zeros(config.max_depth + 2, dtype=np.int64)
+        self.counts = np.zeros(_k.NUM_C, dtype=np.int64)
 
         batch = model.sample_scenarios(config.num_scenarios, rng)
         states = np.asarray(batch.states)
@@ -628,13 +682,32 @@ class _Search:
 
         self.nnet_s = 0.0
         self.bound_calls = 0
-        self.lower_fallbacks = 0
-        self.upper_fallbacks = 0
-        self.clips = 0
-        self.blocked_nodes = 0
         self.expansions = 0
         self.timed_out_in_trial = False
-        self._evaluate(first_row=0, num_nodes=1, first_entry=0, offsets=np.array([0, k]))
+        if compiled:
+            # The root's query: node 0, no parent, action or key, all k scenarios.
+            meta = np.zeros(7 + k, dtype=np.int64)
+            meta[1:4] = -1
+            meta[6] = k
+            self._evaluate_compiled(0, 1, 0, meta, np.ones(1))
+        else:
+            self._evaluate(first_row=0, num_nodes=1, first_entry=0, offsets=np.array([0, k]))
+
+    # Statistics counters (an array the kernels add to).
+    @staticmethod
+    def _counter(index: int) -> property:
+        def get(self: _Search) -> int:
+            return int(self.counts[index])
+
+        def put(self: _Search, value: int) -> None:
+            self.counts[index] = value
+
+        return property(get, put)
+
+    lower_fallbacks = _counter(_k.C_LOWER_FALLBACKS)
+    upper_fallbacks = _counter(_k.C_UPPER_FALLBACKS)
+    clips = _counter(_k.C_CLIPS)
+    blocked_nodes = _counter(_k.C_BLOCKED)
 
     @staticmethod
     def _check_root(states: np.ndarray, weights: np.ndarray) -> None:
@@ -658,23 +731,25 @@ class _Search:
 
     # ---------------------------------------------------------------- bounds
 
-    def _evaluate(
-        self, first_row: int, num_nodes: int, first_entry: int, offsets: np.ndarray
-    ) -> None:
-        """Call both bound callbacks once for nodes first_row..first_row+num_nodes-1."""
+    def _call_bounds(
+        self,
+        first_entry: int,
+        offsets: np.ndarray,
+        node_of_scenario: np.ndarray,
+        node_ids: np.ndarray,
+        parent_ids: np.ndarray,
+        actions: np.ndarray,
+        obs_keys: np.ndarray,
+        depth: np.ndarray,
+        node_weights: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Call the upper, then the lower bound callback once; their raw values."""
         t = self.tree
-        rows = slice(first_row, first_row + num_nodes)
+        num_nodes = node_ids.shape[0]
         ents = slice(first_entry, first_entry + int(offsets[-1]))
         states = _read_only(t.state_buf[ents])
         weights = _read_only(t.weight_buf[ents])
         scenario_ids = _read_only(t.sid_buf[ents])
-        node_of_scenario = np.repeat(np.arange(num_nodes), offsets[1:] - offsets[:-1])
-        node_ids = np.arange(first_row, first_row + num_nodes)
-        parent_ids = t.parent[rows].copy()
-        actions = t.action[rows].copy()
-        obs_keys = t.obs_key[rows].copy()
-        depth = t.depth[rows].copy()
-        node_weights = t.weight[rows].copy()
 
         def query(upper: np.ndarray | None) -> BoundQuery:
             return BoundQuery(
@@ -690,6 +765,25 @@ class _Search:
         )
         self.nnet_s += time.perf_counter() - t0
         self.bound_calls += 1
+        return lower_raw, upper_raw
+
+    def _evaluate(
+        self, first_row: int, num_nodes: int, first_entry: int, offsets: np.ndarray
+    ) -> None:
+        """Call both bound callbacks once for nodes first_row..first_row+num_nodes-1."""
+        t = self.tree
+        rows = slice(first_row, first_row + num_nodes)
+        lower_raw, upper_raw = self._call_bounds(
+            first_entry,
+            offsets,
+            np.repeat(np.arange(num_nodes), offsets[1:] - offsets[:-1]),
+            np.arange(first_row, first_row + num_nodes),
+            t.parent[rows].copy(),
+            t.action[rows].copy(),
+            t.obs_key[rows].copy(),
+            t.depth[rows].copy(),
+            t.weight[rows].copy(),
+        )
 
         # The raw arrays are only read (copied into the tree), so copy them only to repair.
         lower = lower_raw
@@ -722,6 +816,28 @@ class _Search:
                 t.blocked[idx] = True
                 self.blocked_nodes += int(block.sum())
 
+    def _evaluate_compiled(
+        self, first_row: int, m: int, first_entry: int, meta: np.ndarray, node_w: np.ndarray
+    ) -> None:
+        """:meth:`_evaluate` with the query's arrays from ``meta`` (the layout of
+        ``_despot_kernels.expand_children``) and the repair and storage in a kernel."""
+        lower_raw, upper_raw = self._call_bounds(
+            first_entry,
+            meta[5 * m : 6 * m + 1],
+            meta[6 * m + 1 :],
+            meta[:m],
+            meta[m : 2 * m],
+            meta[2 * m : 3 * m],
+            meta[3 * m : 4 * m],
+            meta[4 * m : 5 * m],
+            node_w,
+        )
+        t = self.tree
+        _k.store_bounds(
+            t.fl, t.bl, first_row, m, lower_raw, upper_raw, self.fallback_lower,
+            float(self.lam), self.counts,
+        )  # fmt: skip
+
     @staticmethod
     def _as_values(values: object, num_nodes: int, name: str) -> np.ndarray:
         arr = np.asarray(values, dtype=np.float64)
@@ -738,6 +854,32 @@ class _Search:
 
     # ---------------------------------------------------------------- expansion
 
+    def _step_arrays(
+        self, out: StepBatch, states_shape: tuple[int, ...], n: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The model's step arrays with their shapes checked (a wrong shape is a model bug).
+
+        Returns (next_states, rewards [n], terminal [n], obs_keys [n], p/q factors [n] or
+        None); the values of rewards and factors are checked by the caller.
+        """
+        next_states = np.asarray(out.next_states)
+        rewards = np.asarray(out.rewards, dtype=np.float64)
+        terminal = np.asarray(out.terminal, dtype=bool)
+        obs = np.asarray(out.obs_keys, dtype=np.int64)
+        if next_states.shape != states_shape:
+            raise ValueError(f"step: next_states shape {next_states.shape} != {states_shape}")
+        for name, arr in (("rewards", rewards), ("terminal", terminal), ("obs_keys", obs)):
+            if arr.shape != (n,):
+                raise ValueError(f"step: {name} has shape {arr.shape}, expected ({n},)")
+        ratio = None
+        if out.importance is not None:
+            ratio = np.asarray(out.importance, dtype=np.float64)
+            if ratio.shape != (n,):
+                if not np.all(np.isfinite(rewards)):  # the reference checks rewards first
+                    raise ValueError("step: rewards must be finite")
+                raise ValueError("step: importance must be [n], finite and non-negative")
+        return next_states, rewards, terminal, obs, ratio
+
     def _step(
         self, states: np.ndarray, actions: np.ndarray, uniforms: np.ndarray, depth: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -747,27 +889,20 @@ class _Search:
         """
         out: StepBatch = self.model.step(states, actions, uniforms, depth)
         n = actions.shape[0]
-        next_states = np.asarray(out.next_states)
-        rewards = np.asarray(out.rewards, dtype=np.float64)
-        terminal = np.asarray(out.terminal, dtype=bool)
-        obs = np.asarray(out.obs_keys, dtype=np.int64)
-        if next_states.shape != states.shape:
-            raise ValueError(f"step: next_states shape {next_states.shape} != {states.shape}")
-        for name, arr in (("rewards", rewards), ("terminal", terminal), ("obs_keys", obs)):
-            if arr.shape != (n,):
-                raise ValueError(f"step: {name} has shape {arr.shape}, expected ({n},)")
+        next_states, rewards, terminal, obs, ratio = self._step_arrays(out, states.shape, n)
         if not np.all(np.isfinite(rewards)):
             raise ValueError("step: rewards must be finite")
-        if out.importance is None:
+        if ratio is None:
             ratio = np.ones(n)
-        else:
-            ratio = np.asarray(out.importance, dtype=np.float64)
-            if ratio.shape != (n,) or not np.all(np.isfinite(ratio)) or np.any(ratio < 0):
-                raise ValueError("step: importance must be [n], finite and non-negative")
+        elif not np.all(np.isfinite(ratio)) or np.any(ratio < 0):
+            raise ValueError("step: importance must be [n], finite and non-negative")
         return next_states, rewards, terminal, obs, ratio
 
     def expand(self, b: int) -> None:
-        """Step all scenarios of node b under all A actions; create and bound the children."""
+        """Step all scenarios of node b under all A actions; create and bound the children.
+
+        The reference of :meth:`_expand_compiled`.
+        """
         t = self.tree
         na = self.num_actions
         s0 = int(t.scen_start[b])
@@ -846,6 +981,48 @@ class _Search:
         self._evaluate(first_row, m, e0, offsets)
         self.update_node(b)
 
+    def _expand_compiled(self, b: int) -> None:
+        """:meth:`expand` with the grouping into children, the bound repair and the backup
+        of b in kernels (``_despot_kernels.expand_children``, ``store_bounds``,
+        ``update_node``)."""
+        t = self.tree
+        na = self.num_actions
+        s0 = int(t.scen_start[b])
+        n = int(t.scen_len[b])
+        depth = int(t.depth[b])
+        acts, uniforms = _k.step_inputs(t.sid_buf, s0, n, depth, self.uniforms, na)
+        states = np.concatenate([t.state_buf[s0 : s0 + n]] * na)
+        out: StepBatch = self.model.step(states, acts, uniforms, depth)
+        next_states, rewards, terminal, obs, ratio = self._step_arrays(out, states.shape, na * n)
+        has_ratio = ratio is not None
+        lam = float(self.lam)
+        while True:
+            code, m, total, order, meta, node_w = _k.expand_children(
+                b, t.fl, t.it, t.bl, t.qf, t.qi, t.weight_buf, t.sid_buf, t.size, t.entries,
+                rewards, terminal, obs, ratio if has_ratio else rewards, has_ratio, na,
+                bool(self.cfg.normalize_importance), lam, self._penalty_pow,
+            )  # fmt: skip
+            if code != _k.NEED_CAPACITY:
+                break
+            t.reserve(m, total)
+        if code == _k.BAD_REWARDS:
+            raise ValueError("step: rewards must be finite")
+        if code == _k.BAD_IMPORTANCE:
+            raise ValueError("step: importance must be [n], finite and non-negative")
+        self.expansions += 1
+        if m > 0:
+            first_row = t.size
+            e0 = t.entries
+            dst = t.state_buf[e0 : e0 + total]
+            if next_states.dtype == dst.dtype:
+                np.take(next_states, order, axis=0, out=dst, mode="clip")
+            else:
+                dst[...] = next_states[order]
+            t.size = first_row + m
+            t.entries = e0 + total
+            self._evaluate_compiled(first_row, m, e0, meta, node_w)
+        _k.update_node(b, t.fl, t.it, t.qf, float(self.gamma), lam, self.counts)
+
     # ---------------------------------------------------------------- backup
 
     def _child_sum(self, b: int, values: np.ndarray) -> np.ndarray:
@@ -865,6 +1042,7 @@ class _Search:
 
         Bounds only tighten (L never falls, U never rises), as in DESPOT's backup, so a
         loose heuristic at a deep node cannot undo what shallower expansions proved.
+        The reference of ``_despot_kernels.update_node``.
         """
         t = self.tree
         reward = t.q_reward[b]
@@ -907,7 +1085,10 @@ class _Search:
         self.blocked_nodes += 1
 
     def backup(self, path: list[int]) -> bool:
-        """Back the bounds up along a trial path (leaf to root); True if a node got blocked."""
+        """Back the bounds up along a trial path (leaf to root); True if a node got blocked.
+
+        The reference of ``_despot_kernels.backup_path``.
+        """
         t = self.tree
         any_blocked = False
         for b in reversed(path):
@@ -927,6 +1108,10 @@ class _Search:
 
     def trial(self) -> tuple[int, bool]:
         """Run one trial; return (depth where it ended, whether it changed the tree)."""
+        return self._trial_compiled() if self.compiled else self._trial_reference()
+
+    def _trial_reference(self) -> tuple[int, bool]:
+        """The reference of :meth:`_trial_compiled` (numpy/Python throughout)."""
         t = self.tree
         cfg = self.cfg
         cur = 0
@@ -967,6 +1152,36 @@ class _Search:
         changed = self.backup(path) or changed
         t.visits[path] += 1
         return int(t.depth[cur]), changed
+
+    def _trial_compiled(self) -> tuple[int, bool]:
+        """One trial: the descent (``_despot_kernels.descend``) and the backup
+        (``backup_path``) compiled; the budget, the node limit and expansions here."""
+        t = self.tree
+        cfg = self.cfg
+        path = self._path
+        path[0] = 0
+        cur, plen = 0, 1
+        fresh = changed = False
+        max_depth, prune_gap, xi = int(cfg.max_depth), float(cfg.prune_gap), float(cfg.xi)
+        while True:
+            code, cur, plen = _k.descend(
+                cur, plen, fresh, path, t.fl, t.it, t.bl, t.qf, t.qi, max_depth, prune_gap, xi,
+                self._weu_pow,
+            )  # fmt: skip
+            if code == _k.TRIAL_END:
+                break
+            # The root is always expanded, so every search has Q values to act on.
+            if cur != 0 and self.over_budget():
+                self.timed_out_in_trial = True
+                break
+            if cur != 0 and self.node_limit_reached():
+                break
+            self._expand_compiled(cur)
+            changed = fresh = True
+        blocked = _k.backup_path(
+            path, plen, t.fl, t.it, t.bl, t.qf, float(self.gamma), float(self.lam), self.counts
+        )
+        return int(t.depth[cur]), changed or blocked
 
     def stop_reason(self, trials: int, last_changed: bool) -> StopReason | None:
         t = self.tree
@@ -1026,7 +1241,7 @@ def search(
             callback returns arrays of the wrong shape, or non-finite rewards/importance.
     """
     t_start = time.perf_counter()
-    run = _Search(model, lower_bound, upper_bound, config, rng, t_start)
+    run = _Search(model, lower_bound, upper_bound, config, rng, t_start, compiled=_COMPILED)
     trials = 0
     depths: list[int] = []
     reason: StopReason | None = None
