@@ -211,19 +211,28 @@ class Costmap:
         _, _, inside = self.world_to_cell(points)
         return np.where(inside, d, -self.resolution_m)
 
-    def with_predictions(self, exo_paths: np.ndarray | None) -> Costmap:
+    def with_predictions(
+        self,
+        exo_paths: np.ndarray | None,
+        time_window: PredictionTimeWindow | None = None,
+    ) -> Costmap:
         """A new costmap: this one's static layer plus the predicted exo paths.
 
         Args:
             exo_paths: ``[N, T, 2]`` m predicted positions at time indices ``0..T-1``
                 (non-finite rows = no prediction, e.g. an unseen agent), or None.
+            time_window: draw only the predicted points the ego can reach about when the
+                agent is there (see :func:`time_gate`); None draws every point.
         Returns:
             A costmap that shares the static arrays and has a new ``cost``.
         """
         if exo_paths is None or np.size(exo_paths) == 0:
             return replace(self, cost=self.static_cost)
+        exo_paths = np.asarray(exo_paths, dtype=np.float64)
+        if time_window is not None:
+            exo_paths = time_gate(exo_paths, time_window)
         dynamic = _draw_predictions(
-            np.asarray(exo_paths, dtype=np.float64),
+            exo_paths,
             self.shape,
             self.origin_xy,
             self.resolution_m,
@@ -232,6 +241,40 @@ class Costmap:
         cost = np.minimum(self.static_cost + dynamic, np.float32(self.config.lethal_cost))
         cost.setflags(write=False)
         return replace(self, cost=cost)
+
+
+@dataclass(frozen=True)
+class PredictionTimeWindow:
+    """Which predicted points matter to the ego now (time-aware prediction costs).
+
+    Attributes:
+        ego_xy: ``[2]`` m ego position; ego_speed_mps: its speed.
+        dt_s: time between predicted points (index t is at ``t * dt_s``).
+        window_s: a point is kept when the ego's arrival time there, distance /
+            ``max(speed, min_speed_mps)``, is within this of the point's time.
+        min_speed_mps: floor of the speed in the arrival time (a stopped ego still plans).
+    """
+
+    ego_xy: tuple[float, float]
+    ego_speed_mps: float
+    dt_s: float
+    window_s: float
+    min_speed_mps: float = 2.0
+
+
+def time_gate(exo_paths: np.ndarray, window: PredictionTimeWindow) -> np.ndarray:
+    """``exo_paths [N, T, 2]`` with the points outside the time window set to NaN.
+
+    A crossing pedestrian's predicted line spans the road; without the gate a path
+    planner pays for (and detours around) the positions the pedestrian will hold long
+    after the ego has passed, or has long left.
+    """
+    paths = np.array(exo_paths, dtype=np.float64, copy=True)
+    d = np.hypot(paths[..., 0] - window.ego_xy[0], paths[..., 1] - window.ego_xy[1])
+    t_arrive = d / max(float(window.ego_speed_mps), window.min_speed_mps)
+    t_point = np.arange(paths.shape[-2]) * window.dt_s
+    paths[np.abs(t_arrive - t_point) > window.window_s] = np.nan
+    return paths
 
 
 def _grid_shape(size_m: tuple[float, float], resolution_m: float) -> tuple[int, int]:

@@ -35,7 +35,7 @@ from envs.geometry import box_corners
 from envs.render import IntentionRenderer
 from envs.scenarios import PEDESTRIAN_SIZE_M, layout
 from envs.state import Ego
-from planners.costmap import Costmap, build_static_costmap
+from planners.costmap import Costmap, PredictionTimeWindow, build_static_costmap
 from planners.hybrid_astar import PathPlanner, PathPlannerConfig
 from planners.prediction import (
     ConstantVelocityPredictor,
@@ -61,6 +61,10 @@ class PipelineConfig:
         costmap_margin_m: margin around the layout's bounding box.
         past_len: ego positions kept for the intention image.
         render_image: draw the intention image (policies without a network may skip it).
+        prediction_time_window_s: draw into the costmap only the predicted points the ego
+            reaches within this many seconds of the agent's time there
+            (:class:`planners.costmap.PredictionTimeWindow`); None (default) draws all,
+            as every recorded result so far did.
         path: hybrid A* and path-reuse parameters.
     """
 
@@ -72,6 +76,7 @@ class PipelineConfig:
     costmap_margin_m: float = 2.0
     past_len: int = 40
     render_image: bool = True
+    prediction_time_window_s: float | None = None
     path: PathPlannerConfig = field(default_factory=PathPlannerConfig)
 
 
@@ -210,7 +215,13 @@ class PerceptionPipeline:
         times["predict"] = _ms(t0)
 
         t0 = time.perf_counter()
-        costmap = self.static_costmap(family).with_predictions(paths)
+        window = None
+        if cfg.prediction_time_window_s is not None:
+            window = PredictionTimeWindow(
+                (float(pose[0]), float(pose[1])), float(ego[Ego.SPEED]),
+                cfg.prediction_dt_s, cfg.prediction_time_window_s,
+            )  # fmt: skip
+        costmap = self.static_costmap(family).with_predictions(paths, window)
         times["costmap"] = _ms(t0)
 
         t0 = time.perf_counter()

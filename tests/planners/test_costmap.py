@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from planners.costmap import (
+    PredictionTimeWindow,
+    time_gate,
     CellClass,
     CostmapConfig,
     LayoutKind,
@@ -149,3 +151,38 @@ def test_inflation_prefers_cells_far_from_lethal() -> None:
     near_kerb, lane_centre = cm.cost_at(np.array([[10.0, 3.2], [10.0, 1.75]]))
     assert near_kerb > 0.0
     assert lane_centre == 0.0
+
+
+def test_time_gate_keeps_points_the_ego_reaches_about_then() -> None:
+    # A pedestrian 10 m ahead of an ego at 10 m/s: the ego gets there in 1.0 s. Its
+    # predicted points are at t = 0, 0.25, ... 2.75 s (it stands still, so every point is
+    # 10 m away); a 0.5 s window keeps t in [0.5, 1.5]: indices 2..6.
+    path = np.tile(np.array([[10.0, 0.0]]), (12, 1))[None]
+    window = PredictionTimeWindow((0.0, 0.0), 10.0, 0.25, 0.5)
+    gated = time_gate(path, window)
+    kept = np.flatnonzero(np.isfinite(gated[0, :, 0]))
+    np.testing.assert_array_equal(kept, [2, 3, 4, 5, 6])
+    assert np.isfinite(path).all()  # the input is not changed
+    # A stopped ego uses the speed floor (2 m/s): arrival 5 s, beyond every point.
+    stopped = time_gate(path, PredictionTimeWindow((0.0, 0.0), 0.0, 0.25, 0.5))
+    assert not np.isfinite(stopped).any()
+
+
+def test_time_window_drops_the_costs_of_points_out_of_time() -> None:
+    rects, kinds = _road_scene(with_obstacle=False)
+    static = build_static_costmap(rects, kinds, origin_xy=(0.0, -8.0), size_m=(20.0, 16.0))
+    # Crossing pedestrian at x = 6 walking +y at 2 m/s from y = -3; ego at the origin at
+    # 6 m/s. Point k (t = 0.25 k s, y = -3 + 0.5 k) is reached at hypot(6, y) / 6 s; with a
+    # 0.3 s window only k = 3, 4, 5 (arrival 1.031, 1.014, 1.004 s) are kept.
+    t = np.arange(12) * 0.25
+    paths = np.stack([np.full(12, 6.0), -3.0 + 2.0 * t], axis=-1)[None]
+    window = PredictionTimeWindow((0.0, 0.0), 6.0, 0.25, 0.3)
+    kept = np.flatnonzero(np.isfinite(time_gate(paths, window)[0, :, 0]))
+    np.testing.assert_array_equal(kept, [3, 4, 5])
+    ungated = static.with_predictions(paths)
+    gated = static.with_predictions(paths, window)
+    now, then, later = np.array([[6.0, -3.0]]), np.array([[6.0, -1.0]]), np.array([[6.0, 1.5]])
+    assert ungated.cost_at(now)[0] > static.cost_at(now)[0]
+    assert gated.cost_at(now)[0] == static.cost_at(now)[0]  # t = 0: gone when the ego comes
+    assert gated.cost_at(then)[0] > static.cost_at(then)[0]
+    assert gated.cost_at(later)[0] == static.cost_at(later)[0]  # t = 2.25 s: not there yet
