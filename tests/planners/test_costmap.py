@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from planners.costmap import (
-    PredictionTimeWindow,
-    time_gate,
     CellClass,
     CostmapConfig,
     LayoutKind,
+    PredictionTimeWindow,
     build_costmap,
     build_static_costmap,
     rasterize_rectangles,
+    time_gate,
 )
 
 
