@@ -60,6 +60,19 @@ def _cross_terms(ca, sa, cb, sb):
 
 
 @njit(cache=True, inline="always")
+def _exo_axes(x_yaw, x_cs, j, byaw, ce, se):
+    """Exo box j's unit axis (cos, sin) at yaw ``byaw``, recomputed only when its yaw
+    changed (cached in ``x_yaw``/``x_cs``), and its cross terms with the ego's axis."""
+    if not _same(x_yaw[j], byaw):
+        x_yaw[j] = byaw
+        x_cs[j, 0] = math.cos(byaw)
+        x_cs[j, 1] = math.sin(byaw)
+    cb, sb = x_cs[j, 0], x_cs[j, 1]
+    uu, un, nu, nn = _cross_terms(ce, se, cb, sb)
+    return cb, sb, uu, un, nu, nn
+
+
+@njit(cache=True, inline="always")
 def _separated(dx, dy, ca, sa, hla, hwa, cb, sb, hlb, hwb, uu, un, nu, nn):
     """Whether one of the four edge normals separates the boxes (``d = b - a``)."""
     if abs(dx * ca + dy * sa) > hla + hlb * uu + hwb * un:
@@ -413,14 +426,9 @@ def step_kernel(
                 have_axes = False
                 cb = sb = uu = un = nu = nn = 0.0
                 dx, dy = bx - ex, by - ey
+                byaw = exo_k[bb, j, k, XYAW]
                 if not dx * dx + dy * dy > x_rad[j, 0]:
-                    byaw = exo_k[bb, j, k, XYAW]
-                    if not _same(x_yaw[j], byaw):
-                        x_yaw[j] = byaw
-                        x_cs[j, 0] = math.cos(byaw)
-                        x_cs[j, 1] = math.sin(byaw)
-                    cb, sb = x_cs[j, 0], x_cs[j, 1]
-                    uu, un, nu, nn = _cross_terms(ce, se, cb, sb)
+                    cb, sb, uu, un, nu, nn = _exo_axes(x_yaw, x_cs, j, byaw, ce, se)
                     have_axes = True
                     if not _separated(
                         dx, dy, ce, se, hl_e, hw_e, cb, sb, x_rad[j, 2], x_rad[j, 3],
@@ -434,13 +442,7 @@ def step_kernel(
                 if dx * dx + dy * dy > x_rad[j, 1]:
                     continue
                 if not have_axes:
-                    byaw = exo_k[bb, j, k, XYAW]
-                    if not _same(x_yaw[j], byaw):
-                        x_yaw[j] = byaw
-                        x_cs[j, 0] = math.cos(byaw)
-                        x_cs[j, 1] = math.sin(byaw)
-                    cb, sb = x_cs[j, 0], x_cs[j, 1]
-                    uu, un, nu, nn = _cross_terms(ce, se, cb, sb)
+                    cb, sb, uu, un, nu, nn = _exo_axes(x_yaw, x_cs, j, byaw, ce, se)
                 if not _separated(
                     dx, dy, ce, se, hl_g, hw_g, cb, sb, x_rad[j, 2], x_rad[j, 3], uu, un, nu, nn
                 ):

@@ -789,8 +789,7 @@ def config_from_args(args: Any) -> TrainConfig:
         num_scenarios=args.num_scenarios, time_budget_s=args.time_budget,
         max_trials=args.max_trials, checkpoint_every=args.checkpoint_every,
         max_wall_s=args.max_wall_s, out_dir=args.out,
-        entropy_coef=getattr(args, "entropy_coef", TrainConfig.entropy_coef),
-        normalize_advantage=bool(getattr(args, "normalize_advantage", False)),
+        entropy_coef=args.entropy_coef, normalize_advantage=args.normalize_advantage,
     )  # fmt: skip
 
 

@@ -12,13 +12,14 @@ not bind, and reports PT over the decisions whose search stopped at that size.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import numpy as np
 
 from envs.scenarios import parse_scene_id
 from planners.despot import DespotConfig
-from planners.isdespotp import IsDespotPAgent, IsDespotPConfig, run_episode
+from planners.isdespotp import EpisodeRun, IsDespotPAgent, IsDespotPConfig, run_episode
 
 __all__ = ["DEFAULT_BENCH_SCENES", "bench_paper_trees", "bench_planner"]
 
@@ -28,6 +29,17 @@ DEFAULT_BENCH_SCENES: tuple[str, ...] = ("S1/test/0400", "S3/test/0400", "S4/tes
 
 def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
+
+
+def _episodes(
+    agent: IsDespotPAgent, scenes: tuple[str, ...], rounds: int, enough: Callable[[], bool]
+) -> Iterator[EpisodeRun]:
+    """Episodes of ``scenes`` in turn (at most ``rounds`` times each), until ``enough()``
+    holds before the next one."""
+    for sid in scenes * max(1, rounds):
+        if enough():
+            return
+        yield run_episode(parse_scene_id(sid), agent)
 
 
 def bench_planner(
@@ -71,10 +83,7 @@ def bench_planner(
     agent = IsDespotPAgent(cfg)
     pt, dec, bnn, ptn, ptd, obf, astar, bel = [], [], [], [], [], [], [], []
     t_search = t_bounds = t_belief = t_path = t_total = 0.0
-    for sid in scenes * max(1, n_decisions):
-        if len(pt) >= n_decisions:
-            break
-        run = run_episode(parse_scene_id(sid), agent)
+    for run in _episodes(agent, scenes, n_decisions, lambda: len(pt) >= n_decisions):
         for rec in run.records:
             stats = rec.get("stats")
             timings = rec.get("perception_ms") or {}
@@ -151,10 +160,7 @@ def bench_paper_trees(
     )
     agent = IsDespotPAgent(replace(base, search=search_cfg, seed=seed))
     pt, bnn, ptn, ptd, nnet = [], [], [], [], []
-    for sid in scenes * max(1, n_decisions):
-        if len(pt) >= n_decisions:
-            break
-        run = run_episode(parse_scene_id(sid), agent)
+    for run in _episodes(agent, scenes, n_decisions, lambda: len(pt) >= n_decisions):
         for rec in run.records:
             stats = rec.get("stats")
             if not isinstance(stats, dict) or len(pt) >= n_decisions:

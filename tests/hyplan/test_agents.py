@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from envs.runner import EpisodeOutcome
 from envs.scenarios import scenes
 from envs.sim import Simulator
 from hyplan import agents
@@ -28,10 +29,8 @@ torch.set_num_threads(1)
 SCENE = scenes(["S1"], "test")[0]
 
 
-def test_learner_driver_runs_an_episode_with_records() -> None:
-    sim = Simulator()
-    torch.manual_seed(0)
-    agent = NavLearnerDriver(sim, NavPPO().eval(), "navppo")
+def _run_recorded(sim: Simulator, agent) -> tuple[EpisodeOutcome, list[dict]]:
+    """Drive SCENE with ``agent`` and keep the record of every decision."""
     records: list[dict] = []
     act = agent.act
 
@@ -40,8 +39,15 @@ def test_learner_driver_runs_an_episode_with_records() -> None:
         records.append(dec.record)
         return dec
 
-    agent.act = spy  # type: ignore[method-assign]
-    out = run_episode(sim, SCENE, agent)
+    agent.act = spy
+    return run_episode(sim, SCENE, agent), records
+
+
+def test_learner_driver_runs_an_episode_with_records() -> None:
+    sim = Simulator()
+    torch.manual_seed(0)
+    agent = NavLearnerDriver(sim, NavPPO().eval(), "navppo")
+    out, records = _run_recorded(sim, agent)
     assert out.steps == len(records) > 0 and out.fallbacks == 0
     assert out.crash or out.goal or out.timeout
     r = records[0]
@@ -57,16 +63,7 @@ def test_hyplan_driver_runs_an_episode_with_planner_records() -> None:
         num_scenarios=16, max_trials=2, time_budget_s=30.0, max_depth=5, sample_action=False
     )
     agent = HyPlanDriver(sim, NavPPO().eval(), cfg)
-    records: list[dict] = []
-    act = agent.act
-
-    def spy(state, obs, hist):
-        dec = act(state, obs, hist)
-        records.append(dec.record)
-        return dec
-
-    agent.act = spy  # type: ignore[method-assign]
-    out = run_episode(sim, SCENE, agent)
+    out, records = _run_recorded(sim, agent)
     assert out.steps == len(records) > 0 and out.fallbacks == 0
     planner = records[0]["planner"]
     assert set(planner["stats"]) == {"PT", "PTN", "PTD", "BNN", "OBF", "NNET"}
