@@ -1,10 +1,13 @@
 """Compiled (numba) kernel of one simulator decision, the fast twin of the numpy path.
 
-:meth:`envs.sim.Simulator.step` has two backends that compute the same thing: the numpy
-reference (vectorised over scenes, substeps and agents; easy to read) and this kernel
-(plain loops compiled by numba, which avoids numpy's per-call overhead that dominates
-small batches). ``tests/envs/test_kernels.py`` holds them equal on random worlds;
-``tests/envs/test_kernels_speed.py`` holds the kernel's shortcuts exact.
+:meth:`envs.sim.Simulator.step` has two backends that compute the same thing (picked by
+:mod:`envs.backend`): the numpy reference (vectorised over scenes, substeps and agents;
+easy to read) and this kernel (plain loops compiled by numba, which avoids numpy's per-call
+overhead that dominates small batches). ``tests/envs/test_kernels.py`` holds them equal on
+random worlds and holds the kernel's shortcuts (shared per-row work) exact.
+The kernel's constants are the typed records :class:`envs.params.StepParams` and
+:class:`envs.params.RewardParams` (named fields, no positional float arrays), passed as plain
+tuples for numba's fast dispatch and rebuilt as records in the kernel's first lines.
 
 Static arrays (obstacles, roads, goal) may have a batch dimension of 1, shared by every
 scene: the planner's K scenario particles of one scene use that.
@@ -17,6 +20,7 @@ import math
 import numpy as np
 from numba import njit
 
+from envs.params import RewardParams, StepParams
 from envs.state import Ego, Exo, Phase
 
 # numba needs plain ints for the columns.
@@ -115,20 +119,20 @@ _EGO_CACHE = 4  # ego motions (and their static events) of the last few distinct
 @njit(cache=True)
 def step_kernel(
     ego, exo, obstacles, obstacle_present, roads, road_present, goal, done,
-    accel, steer, params, ego_k, exo_k, last, crash, near, goal_hit, off_road, impact,
-    time_s, acc, rparams, new_ego, new_exo, new_time, new_done, term, trunc, comps,
+    accel, steer, step_params, ego_k, exo_k, last, crash, near, goal_hit, off_road, impact,
+    time_s, acc, reward_params, new_ego, new_exo, new_time, new_done, term, trunc, comps,
 ):  # fmt: skip
     """One decision for every scene; outputs are written into the given arrays.
 
-    ``params``: dt, substeps, v_max, l_r, wheelbase, length, width, goal radius,
-    near-miss front, back and side margins.
+    ``step_params``: ``tuple`` of an :class:`envs.params.StepParams` (substep dt [s],
+    substeps, v_max [m/s], ego geometry [m], goal radius and near-miss margins [m]).
     Outputs: ``ego_k [B, S, E]``, ``exo_k [B, N, S, X]`` (states after each substep, valid
     up to ``last``; with a batch dimension of 1 they are scratch space reused per scene),
     ``last [B]`` the last substep run, and the event flags ``[B]``.
     Then, as Simulator.step's numpy path: the new dynamic state, terminated / truncated,
     and the reward components ``comps [B, 6]`` in the order of ``REWARD_NAMES``.
-    ``rparams``: timeout, goal, crash, crash base, offset, exponent, near miss, speed,
-    action change and off-road weights; the MAINTAIN action index.
+    ``reward_params``: ``tuple`` of an :class:`envs.params.RewardParams` (timeout [s], the
+    reward weights of :class:`envs.config.RewardConfig`, the MAINTAIN action index).
 
     Work done once instead of per pair: box radii and axes (the ego's per substep, the
     obstacles' and roads' per call, an exo agent's per yaw), and the ego's motion with its
@@ -138,10 +142,14 @@ def step_kernel(
     ``_overlap`` and the plain loops, so results are bit for bit those of computing it all
     each time.
     """
-    dt = params[0]
-    ns = int(params[1])
-    v_max, lr, wb, length, width = params[2], params[3], params[4], params[5], params[6]
-    goal_r, nm_front, nm_back, nm_side = params[7], params[8], params[9], params[10]
+    p = StepParams(*step_params)
+    dt = p.substep_dt_s
+    ns = p.substeps
+    v_max, lr, wb = p.max_speed_mps, p.rear_to_cg_m, p.wheelbase_m
+    length, width = p.length_m, p.width_m
+    goal_r = p.goal_radius_m
+    nm_front, nm_back, nm_side = p.near_miss_front_m, p.near_miss_back_m, p.near_miss_side_m
+    rp = RewardParams(*reward_params)
     b_n = ego.shape[0]
     n_e = ego.shape[1]
     n_exo = exo.shape[1]
@@ -468,17 +476,17 @@ def step_kernel(
                 new_exo[b, j, c] = exo_k[bb, j, k, c]
         new_time[b] = time_s[b] + (k + 1) * dt
         term[b] = crash[b] or off_road[b] or goal_hit[b]
-        trunc[b] = (not term[b]) and new_time[b] >= rparams[0] - 1e-9
+        trunc[b] = (not term[b]) and new_time[b] >= rp.timeout_s - 1e-9
         new_done[b] = term[b] or trunc[b]
-        comps[b, 0] = rparams[1] if goal_hit[b] else 0.0
+        comps[b, 0] = rp.goal if goal_hit[b] else 0.0
         if crash[b]:
-            comps[b, 1] = -rparams[2] * (
-                rparams[3] + (rparams[4] + impact[b] / v_max) ** rparams[5]
+            comps[b, 1] = -rp.crash * (
+                rp.crash_base + (rp.crash_offset + impact[b] / v_max) ** rp.crash_exponent
             )
-        comps[b, 2] = -rparams[6] if near[b] else 0.0
-        comps[b, 3] = rparams[7] * (new_ego[b, ESPEED] - v_max) / v_max
-        comps[b, 4] = -rparams[8] if acc[b] != int(rparams[10]) else 0.0
-        comps[b, 5] = -rparams[9] if off_road[b] else 0.0
+        comps[b, 2] = -rp.near_miss if near[b] else 0.0
+        comps[b, 3] = rp.speed * (new_ego[b, ESPEED] - v_max) / v_max
+        comps[b, 4] = -rp.action_change if acc[b] != rp.maintain else 0.0
+        comps[b, 5] = -rp.off_road if off_road[b] else 0.0
 
 
 @njit(cache=True)

@@ -142,3 +142,7 @@ def _positive(cfg: object, *names: str) -> None:
 
 
 DEFAULT_CONFIG = SimConfig()
+
+DISCOUNT = 0.98
+"""gamma per decision (0.25 s) of the planner, its bounds and the learners (REFERENCE.md 3).
+The one place it is written; every default elsewhere imports it."""

@@ -1,4 +1,4 @@
-"""Bird's-eye rendering and the 84x84x3 intention image (paper Section III-A, Fig. 1).
+"""The 84x84x3 intention image (paper Section III-A, Fig. 1).
 
 The intention image is ego-centric: the ego sits near the bottom, heading up, and each
 channel carries one kind of information so a CNN can tell them apart:
@@ -20,7 +20,6 @@ import numpy as np
 
 from envs.geometry import box_corners
 from envs.scenarios import FAMILIES, SurfaceKind, layout
-from envs.state import Box
 
 STATIC_VALUES = {SurfaceKind.ROAD: 0, SurfaceKind.SIDEWALK: 120, SurfaceKind.OBSTACLE: 255}
 OUTSIDE_VALUE = 255
@@ -148,48 +147,3 @@ class IntentionRenderer:
     @staticmethod
     def _to_px(a: np.ndarray, xy: np.ndarray) -> np.ndarray:
         return np.rint(xy @ a[:, :2].T + a[:, 2]).astype(np.int32)
-
-
-BEV_COLOURS = {
-    SurfaceKind.ROAD: (70, 70, 70),
-    SurfaceKind.SIDEWALK: (170, 170, 150),
-    SurfaceKind.OBSTACLE: (60, 60, 160),
-}
-
-
-def render_bev(
-    family: str,
-    ego_box: np.ndarray,
-    exo_boxes: np.ndarray,
-    exo_visible: np.ndarray,
-    metres_per_px: float = 0.1,
-    route: bool = True,
-) -> np.ndarray:
-    """A whole-scene bird's-eye RGB image for people (north-up, x to the right).
-
-    Args:
-        ego_box: ``[len(Box)]``; exo_boxes ``[N, len(Box)]``; exo_visible ``[N]`` bool
-            (seen agents are drawn in red, hidden ones in orange).
-    """
-    lay = layout(family)
-    corners = box_corners(lay.rects)
-    lo = corners.reshape(-1, 2).min(axis=0)
-    hi = corners.reshape(-1, 2).max(axis=0)
-    w, h = np.ceil((hi - lo) / metres_per_px).astype(int)
-    img = np.full((h, w, 3), 235, np.uint8)
-
-    def px(xy: np.ndarray) -> np.ndarray:
-        q = (xy - lo) / metres_per_px
-        return np.rint(np.stack([q[..., 0], h - 1 - q[..., 1]], axis=-1)).astype(np.int32)
-
-    for kind in (SurfaceKind.ROAD, SurfaceKind.SIDEWALK, SurfaceKind.OBSTACLE):
-        for cnr in corners[lay.kinds == kind]:
-            cv2.fillPoly(img, [px(cnr)], BEV_COLOURS[kind])
-    if route:
-        cv2.polylines(img, [px(lay.route)], False, (200, 200, 60), 1)
-    cv2.circle(img, tuple(px(lay.goal)), max(1, int(3.0 / metres_per_px)), (60, 200, 60), 2)
-    for box, vis in zip(exo_boxes, exo_visible, strict=True):
-        cv2.fillPoly(img, [px(box_corners(box[None])[0])], (220, 40, 40) if vis else (240, 160, 40))
-    cv2.fillPoly(img, [px(box_corners(np.asarray(ego_box)[None])[0])], (40, 90, 220))
-    _ = Box  # box columns documented in envs.state
-    return img

@@ -216,9 +216,19 @@ def get_family(name: str) -> ScenarioFamily:
         ) from None
 
 
+MAX_PED_SPEED_MPS = 10.0
+"""Upper bound of a scene's pedestrian speed [m/s]: a sprint; the grids use 0.2-2.9 m/s."""
+
+
 @dataclass(frozen=True)
 class Scene:
-    """One benchmark scene: a family plus the pedestrian's speed and crossing distance."""
+    """One benchmark scene: a family plus the pedestrian's speed and crossing distance.
+
+    Validated on construction (a custom scene included): a known family and split, an
+    index >= 0, a finite speed in (0, ``MAX_PED_SPEED_MPS``] m/s and a finite crossing
+    distance >= 0 m (the train grid starts at 0 m: the pedestrian starts crossing when the
+    ego reaches its position along the route). Raises ``ValueError`` naming the field.
+    """
 
     family: str
     split: str
@@ -226,9 +236,35 @@ class Scene:
     ped_speed_mps: float
     crossing_distance_m: float
 
+    def __post_init__(self) -> None:
+        get_family(self.family)  # UnknownSceneError (a ValueError) names the allowed ones
+        _check_split(self.split)
+        if isinstance(self.index, bool) or not isinstance(self.index, int | np.integer) \
+                or self.index < 0:
+            raise ValueError(f"Scene index={self.index!r}: must be an integer >= 0")
+        speed = _as_float("ped_speed_mps", self.ped_speed_mps)
+        if not 0.0 < speed <= MAX_PED_SPEED_MPS:
+            raise ValueError(f"Scene ped_speed_mps={self.ped_speed_mps!r}: must be finite and "
+                             f"in (0, {MAX_PED_SPEED_MPS:g}] m/s")
+        dist = _as_float("crossing_distance_m", self.crossing_distance_m)
+        if dist < 0.0:
+            raise ValueError(f"Scene crossing_distance_m={self.crossing_distance_m!r}: must be "
+                             "finite and >= 0 m")
+
     @property
     def scene_id(self) -> str:
         return f"{self.family}/{self.split}/{self.index:04d}"
+
+
+def _as_float(name: str, value: object) -> float:
+    """``value`` as a finite float, or a ValueError that names the field."""
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"Scene {name}={value!r}: must be a number") from None
+    if not math.isfinite(v):
+        raise ValueError(f"Scene {name}={value!r}: must be finite")
+    return v
 
 
 _SCENE_ID = re.compile(r"^(?P<family>[A-Za-z0-9]+)/(?P<split>[a-z]+)/(?P<index>\d+)$")

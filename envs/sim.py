@@ -12,13 +12,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from functools import cache
+from typing import Any
 
 import numpy as np
 
 from envs.actions import NUM_ACTIONS, Action
+from envs.backend import Backend, check_backend, get_backend, resolve_backend
 from envs.config import DEFAULT_CONFIG, SimConfig
 from envs.geometry import boxes_overlap_pruned, grown_boxes, points_in_boxes, segments_hit_boxes
 from envs.kinematics import bicycle_substeps, exo_substeps
+from envs.params import RewardParams, StepParams
 from envs.scenarios import (
     CAR_LENGTH_M,
     CAR_WIDTH_M,
@@ -34,6 +37,15 @@ from envs.state import AgentKind, Box, Ego, Exo, Phase, WorldState
 
 EVENT_NAMES: tuple[str, ...] = ("crash", "near_miss", "goal", "timeout", "off_road")
 REWARD_NAMES: tuple[str, ...] = ("goal", "crash", "near_miss", "speed", "action_change", "off_road")
+
+
+def counted_near_miss(crash: Any, near_miss: Any) -> Any:
+    """The outcome rule of the benchmark (REFERENCE.md 1): a near miss counts only in an
+    episode (or step) without a crash. Works on bools and on bool arrays alike; the one
+    place the rule is written."""
+    if isinstance(crash, np.ndarray) or isinstance(near_miss, np.ndarray):
+        return np.logical_and(near_miss, np.logical_not(crash))
+    return bool(near_miss) and not bool(crash)
 
 
 class InvalidActionError(ValueError):
@@ -101,26 +113,54 @@ def validate_action(acc: np.ndarray, steer: np.ndarray, batch: int, max_steer: f
 
 
 class Simulator:
-    """Batched, deterministic 2D rebuild of the CARLA-CTS2 scenes."""
+    """Batched, deterministic 2D rebuild of the CARLA-CTS2 scenes.
 
-    def __init__(self, config: SimConfig = DEFAULT_CONFIG, backend: str = "numba") -> None:
-        if backend not in ("numba", "numpy"):
-            raise ValueError(f"unknown backend {backend!r}; allowed: numba, numpy")
+    Args:
+        config: the physical constants.
+        backend: ``"numba"`` or ``"numpy"`` to pin this simulator's step to one twin;
+            None (default) follows the switch of :mod:`envs.backend` at every step.
+
+    The kernel inputs (:attr:`accel_table`, :attr:`step_params`, :attr:`reward_params`,
+    :attr:`kernel_params`) are public so that a model stepping packed scenarios in its own
+    kernel (the planner's driving model) calls ``envs._kernels.step_kernel`` with the
+    simulator's constants.
+    """
+
+    def __init__(self, config: SimConfig = DEFAULT_CONFIG, backend: str | None = None) -> None:
         self.config = config
-        self.backend = backend
+        self.backend: Backend | None = None if backend is None else check_backend(backend)
         self._accel = np.asarray(config.ego.accel_mps2, dtype=np.float64)
-        e, ev = config.ego, config.events
-        self._params = np.array([
-            config.timing.substep_dt_s, config.timing.substeps, e.max_speed_mps,
-            e.rear_to_cg_m, e.wheelbase_m, e.length_m, e.width_m, ev.goal_radius_m,
-            ev.near_miss_front_m, ev.near_miss_back_m, ev.near_miss_side_m,
-        ])  # fmt: skip
-        rw = config.reward
-        self._rparams = np.array([
-            config.timing.timeout_s, rw.goal, rw.crash, rw.crash_base, rw.crash_offset,
-            rw.crash_exponent, rw.near_miss, rw.speed, rw.action_change, rw.off_road,
-            int(Action.MAINTAIN),
-        ])  # fmt: skip
+        self._accel_view = self._accel.view()
+        self._accel_view.flags.writeable = False
+        self._step_params = StepParams.of(config)
+        self._reward_params = RewardParams.of(config)
+        self._kernel_params = (tuple(self._step_params), tuple(self._reward_params))
+
+    @property
+    def active_backend(self) -> Backend:
+        """The backend a step runs now: this simulator's override, else the switch."""
+        return self.backend if self.backend is not None else get_backend()
+
+    @property
+    def accel_table(self) -> np.ndarray:
+        """``[A]`` m/s^2 longitudinal acceleration of each :class:`Action` (read-only)."""
+        return self._accel_view
+
+    @property
+    def step_params(self) -> StepParams:
+        """Decision constants of the step kernel."""
+        return self._step_params
+
+    @property
+    def reward_params(self) -> RewardParams:
+        """Timeout and reward weights of the step kernel."""
+        return self._reward_params
+
+    @property
+    def kernel_params(self) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+        """``(tuple(step_params), tuple(reward_params))``: the records as the step kernel
+        takes them."""
+        return self._kernel_params
 
     # -- reset -------------------------------------------------------------------------
     def reset(self, scenes: list[Scene]) -> WorldState:
@@ -248,7 +288,7 @@ class Simulator:
             steer: ``[B]`` rad within the steering bound.
             validate: check the action first (the planner's own calls skip it).
             backend: "numba" (compiled kernel) or "numpy" (the vectorised reference);
-                default: the simulator's ``backend``.
+                default: :attr:`active_backend` (the simulator's, else the switch).
             keep_substeps: return the substep states (``ego_substeps``, ``exo_substeps``);
                 the planner's many particle steps skip them (numba backend only).
         """
@@ -260,15 +300,11 @@ class Simulator:
         steer = np.asarray(steer, dtype=np.float64)
         dt = cfg.timing.substep_dt_s
         accel = self._accel[acc]
-        backend = backend or self.backend
-        if backend == "numba":
+        if resolve_backend(backend if backend is not None else self.backend) == "numba":
             return self._kernel_step(state, acc, accel, steer, keep_substeps)
-        if backend == "numpy":
-            ego_k, exo_k, last, crash, near_miss, goal, off_road, impact = self._numpy_events(
-                state, accel, steer
-            )
-        else:
-            raise ValueError(f"unknown backend {backend!r}; allowed: numba, numpy")
+        ego_k, exo_k, last, crash, near_miss, goal, off_road, impact = self._numpy_events(
+            state, accel, steer
+        )
         rows = np.arange(b)
         active = ~state.done
         new = state.advance()
@@ -324,9 +360,9 @@ class Simulator:
         comps = np.empty((b, len(REWARD_NAMES)))
         step_kernel(
             state.ego, state.exo, state.obstacles, state.obstacle_present, state.roads,
-            state.road_present, state.goal, state.done, accel, steer, self._params,
+            state.road_present, state.goal, state.done, accel, steer, self._kernel_params[0],
             ego_k, exo_k, last, crash, near, goal, off, impact,
-            state.time_s, acc, self._rparams, ego, exo, time_s, done, term, trunc, comps,
+            state.time_s, acc, self._kernel_params[1], ego, exo, time_s, done, term, trunc, comps,
         )  # fmt: skip
         new = replace(state, ego=ego, exo=exo, time_s=time_s, done=done)
         np.sum(comps, axis=1, out=reward)
@@ -384,7 +420,7 @@ class Simulator:
         crash = crash_k[rows, last]
         off_road = off_k[rows, last] & ~crash
         goal = goal_k[rows, last] & ~crash & ~off_road
-        near_miss = (near_k & ran).any(axis=1) & ~crash
+        near_miss = counted_near_miss(crash, (near_k & ran).any(axis=1))
         impact = ego_k[rows, last, Ego.SPEED]
         return ego_k, exo_k, last, crash, near_miss, goal, off_road, impact
 

@@ -17,6 +17,7 @@ so opening a file never runs code from it):
 Loading checks everything a silent mismatch could corrupt and raises one error that
 names each difference: :class:`CheckpointMismatchError` for schema, code version, kind,
 config type or any config field, and :class:`NonFiniteWeightsError` for NaN / inf weights.
+A file that is not a checkpoint at all raises :class:`CheckpointError` (their base).
 """
 
 from __future__ import annotations
@@ -191,6 +192,35 @@ def save_checkpoint(
     return path
 
 
+_KEYS = ("schema_version", "code_version", "kind", "config_type", "config", "model",
+         "optimizer", "counters", "extra")  # fmt: skip
+
+
+def _read(path: Path, map_location: str | torch.device) -> dict[str, Any]:
+    """The checkpoint's payload; :class:`CheckpointError` for anything but a checkpoint.
+
+    A file that is missing or cannot be opened raises ``OSError`` from ``open``. Random
+    bytes, a truncated file or a pickle of anything but plain data (torch's
+    ``UnpicklingError`` under ``weights_only=True``) become one :class:`CheckpointError`
+    that names the file; the torch error is chained, never advised around.
+    """
+    with path.open("rb") as fh:  # a missing or unreadable file raises here, as OSError
+        try:
+            raw = torch.load(fh, map_location=map_location, weights_only=True)
+        except Exception as e:  # UnpicklingError, RuntimeError, OSError, EOFError, ...
+            raise CheckpointError(
+                f"{path} is not a readable HyPlan checkpoint ({type(e).__name__}); "
+                "the file is damaged or of another kind"
+            ) from e
+    if not isinstance(raw, dict) or "schema_version" not in raw:
+        raise CheckpointError(f"{path} is not a HyPlan checkpoint")
+    if raw["schema_version"] == SCHEMA_VERSION:
+        missing = [k for k in _KEYS if k not in raw]
+        if missing:
+            raise CheckpointError(f"{path} is not a HyPlan checkpoint (no {', '.join(missing)})")
+    return raw
+
+
 def load_checkpoint(
     path: str | os.PathLike[str],
     *,
@@ -217,12 +247,12 @@ def load_checkpoint(
         CheckpointMismatchError: schema, code version, kind, config type or config fields
             differ; the message names each.
         NonFiniteWeightsError: a weight is NaN or infinite; the message names the tensors.
-        CheckpointError: the file is not a checkpoint, or an optimizer state is asked for
-            but missing.
+        CheckpointError: the file is not a checkpoint (random bytes, truncated, another
+            pickle; the message names the file), or an optimizer state is asked for but
+            missing. The errors above subclass it.
+        OSError: the file is missing or cannot be read.
     """
-    raw = torch.load(Path(path), map_location=map_location, weights_only=True)
-    if not isinstance(raw, dict) or "schema_version" not in raw:
-        raise CheckpointError(f"{path} is not a HyPlan checkpoint")
+    raw = _read(Path(path), map_location)
     diffs: list[tuple[str, Any, Any]] = []
     if raw["schema_version"] != SCHEMA_VERSION:
         diffs.append(("schema_version", raw["schema_version"], SCHEMA_VERSION))

@@ -1,19 +1,114 @@
 """The ``hyplan`` command: scenes, simulate, evaluate, metrics, view, bench, demo.
 
 Each subcommand parses its arguments here and calls library functions that return results;
-only this module prints (STYLE.md: algorithms never print).
+only this module prints (STYLE.md: algorithms never print). A bad input ends in one line,
+``hyplan CMD: error: ...`` on stderr, and a non-zero exit (2 for a bad argument, 1 when
+the input holds nothing to work on); no command writes anything before its inputs check.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
+
+DEFAULT_THREADS = 1
+"""Torch threads per process for simulate / evaluate / demo. One decision is a few small
+tensor operations: on a busy 2-core machine NavA2C's decision took 73 ms with torch's
+default thread count and 2.4 ms with one thread."""
+
+
+class CliError(Exception):
+    """A bad input, reported as one line with exit status ``status``."""
+
+    def __init__(self, message: str, status: int = 2) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _set_threads(n: int) -> None:
+    """Torch's intra-op threads for this process (before any agent is made)."""
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def _check_agents(names: Iterable[str]) -> None:
+    """Each name must be registered; the registry's error lists the allowed names."""
+    from hyplan.agents import UnknownAgentError, agent_factory, agent_names
+
+    for name in names:
+        if name not in agent_names():
+            try:
+                agent_factory(name)
+            except UnknownAgentError as err:
+                raise CliError(str(err)) from None
+
+
+def cold_kernel_modules(modules: Iterable[ModuleType] | None = None) -> list[str]:
+    """Modules whose numba kernels will compile on first use (nothing cached for them yet).
+
+    Every project kernel is ``@njit(cache=True)``: compiled once, then loaded from the
+    cache index next to the source (``__pycache__/*.nbi``), which numba drops when the
+    source changes. A module counts as cold when it has cached, non-inlined kernels and
+    none of them has a cache entry; a module with one compiled kernel is warm (its other
+    kernels may simply be unused). ``modules``: default, every module loaded now.
+    """
+    try:
+        from numba.core.registry import CPUDispatcher
+    except ImportError:
+        return []
+    cold = []
+    for mod in list(modules if modules is not None else sys.modules.values()):
+        kernels = [obj for obj in vars(mod).values() if isinstance(obj, CPUDispatcher)
+                   and getattr(obj, "__module__", None) == mod.__name__
+                   and hasattr(getattr(obj, "_cache", None), "_cache_file")
+                   and obj.targetoptions.get("inline") != "always"]
+        if not kernels:
+            continue
+        try:
+            # numba's own index (private API): {} when missing or stale.
+            entries = sum(len(k._cache._cache_file._load_index()) for k in kernels)
+        except Exception:  # another numba version: say nothing rather than guess
+            continue
+        if entries == 0:
+            cold.append(mod.__name__)
+    return sorted(cold)
+
+
+_LAZY_KERNEL_MODULES: tuple[str, ...] = ("envs._kernels",)
+"""Kernel modules that load only on first use (the simulator's, at its first step), so the
+check imports them first; an agent's planner kernels load when the agent is made."""
+
+
+def _warn_if_compiling() -> None:
+    for name in _LAZY_KERNEL_MODULES:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            continue
+    cold = cold_kernel_modules()
+    if cold:
+        print(f"hyplan: compiling numba kernels ({', '.join(cold)}); first run only, up to "
+              "a minute; later runs load them from the cache ...", file=sys.stderr, flush=True)
 
 
 def _progress(total: int, desc: str):
@@ -75,9 +170,10 @@ def _select_scenes(args: argparse.Namespace) -> list:
 
 
 def _print_table(results: list) -> None:
-    from hyplan.rollout import EpisodeResult
+    from hyplan.agents import EpisodeOutcome
+    from hyplan.metrics import EFFORT_NAMES, effort_unit
 
-    by: dict[str, list[EpisodeResult]] = {}
+    by: dict[str, list[EpisodeOutcome]] = {}
     for r in results:
         by.setdefault(r.family, []).append(r)
     head = ["scenario", "episodes", "crash %", "near-miss %", "goal %", "TTG s", "exec ms"]
@@ -90,10 +186,9 @@ def _print_table(results: list) -> None:
             f"{100 * np.mean([e.goal for e in eps]):.1f}",
             f"{np.mean(ttg):.2f}" if ttg else "-", f"{np.mean([e.exec_ms for e in eps]):.2f}",
         ])  # fmt: skip
-    effort_names = [n for n in ("PT", "NNET", "BNN", "PTN", "PTD", "OBF")
-                    if any(n in e.effort for e in results)]  # fmt: skip
+    effort_names = [n for n in EFFORT_NAMES if any(n in e.effort for e in results)]
     if effort_names:  # planning effort (Table II): mean over episodes of per-episode means
-        head += [f"{n} ms" if n in ("PT", "NNET") else n for n in effort_names]
+        head += [f"{n}{effort_unit(n)}" for n in effort_names]
         for row, eps in zip(rows, by.values(), strict=True):
             for n in effort_names:
                 vals = [e.effort[n] for e in eps if n in e.effort]
@@ -109,12 +204,14 @@ def _print_table(results: list) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from envs import Simulator
-    from hyplan.rollout import default_run_dir, make_agent, run_scenes
+    from hyplan.agents import default_run_dir, make_agent, run_scenes
 
+    _check_agents([args.agent])
+    chosen = _select_scenes(args)
     sim = Simulator()
     agent = make_agent(args.agent, sim)
-    chosen = _select_scenes(args)
     run_dir = None if args.no_record else Path(args.out or default_run_dir(args.agent))
+    _warn_if_compiling()
     bar = _progress(len(chosen), args.agent)
     t0 = time.perf_counter()
     results = run_scenes(
@@ -135,44 +232,83 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 # -- metrics / view ----------------------------------------------------------------------
-def cmd_metrics(args: argparse.Namespace) -> int:
-    from hyplan.metrics import metrics_from_run
+def _scene_ids(path: Path) -> set[str]:
+    """Scene ids of a run folder's episode files (or of one file), from the file names."""
     from hyplan.recording import parse_episode_filename
 
+    ids = set()
+    for f in [path] if path.is_file() else path.glob("*.mcap"):
+        try:
+            ids.add(parse_episode_filename(f.name)[1])
+        except ValueError:
+            continue  # reported by the reader as a problem
+    return ids
+
+
+def _metrics_outputs(args: argparse.Namespace, paths: list[Path]) -> tuple[Path, str]:
+    """Folder and file stem of the outputs: ``--out``, else the run folder, else next to
+    the episode file as ``<file>.metrics.*`` (a run's own ``metrics.*`` stays untouched)."""
+    if args.out:
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise CliError(f"--out {out} is a file, not a folder")
+        return out, "metrics"
+    first = paths[0]
+    return (first, "metrics") if first.is_dir() else (first.parent, f"{first.stem}.metrics")
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from hyplan.metrics import metrics_from_run
+
+    paths = [Path(p) for p in args.run_dir]
+    for p in paths:
+        if not p.exists():
+            raise CliError(f"no such run folder or episode file: {p}")
+    out, stem = _metrics_outputs(args, paths)
     scenes = None
-    if args.same_scenes and len(args.run_dir) > 1:
+    if args.same_scenes and len(paths) > 1:
         # Compare on the scenes every run has (e.g. a full run against a subsample); the
         # file names say which scene each file holds.
-        per_run = []
-        for d in args.run_dir:
-            ids = set()
-            for f in Path(d).glob("*.mcap"):
-                try:
-                    ids.add(parse_episode_filename(f.name)[1])
-                except ValueError:
-                    continue  # reported by the reader as a problem
-            per_run.append(ids)
-        scenes = set.intersection(*per_run)
-    report = metrics_from_run(args.run_dir, scenes=scenes)
+        scenes = set.intersection(*(_scene_ids(p) for p in paths))
+    report = metrics_from_run(paths, scenes=scenes)
+    _print_problems(report.problems)
+    if not report.methods:
+        where = ", ".join(str(p) for p in paths)
+        if scenes is not None:
+            raise CliError(f"no episodes of scenes common to {where}", status=1)
+        raise CliError(f"no episodes in {where}", status=1)
     print(report.to_terminal())
-    if report.problems:
-        print(f"\n{len(report.problems)} file(s) skipped:", file=sys.stderr)
-        for p in report.problems:
-            print(f"  {p.file}: {p.kind}: {p.reason}", file=sys.stderr)
-    out = Path(args.out or args.run_dir[0])
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.md").write_text(report.to_markdown())
-    report.to_csv(out / "metrics.csv")
-    report.to_json(out / "metrics.json")
-    report.plot(out / "metrics.png")
-    print(f"\nwritten: {out}/metrics.md, metrics.csv, metrics.json, metrics.png")
+    files = [out / f"{stem}.{ext}" for ext in ("md", "csv", "json", "png")]
+    files[0].write_text(report.to_markdown())
+    report.to_csv(files[1])
+    report.to_json(files[2])
+    report.plot(files[3])
+    print(f"\nwritten: {', '.join(str(f) for f in files)}")
+    for w in report.warnings:
+        print(f"hyplan metrics: warning: {w}", file=sys.stderr)
     return 0
+
+
+def _print_problems(problems: list) -> None:
+    if problems:
+        print(f"{len(problems)} file(s) skipped:", file=sys.stderr)
+        for p in problems:
+            print(f"  {p.file}: {p.kind}: {p.reason}", file=sys.stderr)
 
 
 def cmd_view(args: argparse.Namespace) -> int:
     import viewer  # lazy: the viewer is only needed here (DESIGN.md, one-way arrows)
 
-    viewer.main(args.path, host=args.host, port=args.port)
+    if not Path(args.path).exists():
+        raise CliError(f"no such episode file or run folder: {args.path}")
+    app = viewer.serve(args.path, host=args.host, port=args.port)
+    if app.port != args.port:
+        # viser takes the next free port by itself; say so, or the user opens the wrong one.
+        print(f"hyplan view: port {args.port} in use; serving on port {app.port} instead",
+              file=sys.stderr)
+    print(f"HyPlan viewer on {app.url} (Ctrl-C to stop)", flush=True)
+    viewer.serve_forever(app)
     return 0
 
 
@@ -243,7 +379,7 @@ def bench_recording_overhead(agent: str, scene_ids: list[str]) -> dict[str, floa
     import tempfile
 
     from envs import Simulator, parse_scene_id
-    from hyplan.rollout import make_agent, run_scenes
+    from hyplan.agents import make_agent, run_scenes
 
     sim = Simulator()
     chosen = [parse_scene_id(s) for s in scene_ids]
@@ -291,16 +427,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
             ),
         }
     if args.what in ("nn", "all"):
-        from hyplan.train import bench_nn
+        from hyplan.learning.bench import bench_nn
 
         results["nn"] = bench_nn()
     if args.what in ("train", "all"):
-        from hyplan.train import bench_train
+        from hyplan.learning.bench import bench_train
 
         results["train"] = bench_train()
     if args.what in ("planner", "all"):
         try:
-            from planners.bench import bench_paper_trees, bench_planner
+            from hyplan.bench import bench_paper_trees, bench_planner
         except ImportError as e:
             print(f"planner benchmark unavailable: {e}", file=sys.stderr)
         else:
@@ -322,20 +458,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
 # -- demo --------------------------------------------------------------------------------
 def cmd_demo(args: argparse.Namespace) -> int:
     from envs import BENCHMARK_FAMILIES, Simulator, scenes
+    from hyplan.agents import agent_names, default_run_dir, make_agent, run_scenes
     from hyplan.metrics import metrics_from_run
-    from hyplan.rollout import all_agents, default_run_dir, make_agent, run_scenes
 
-    AGENTS = all_agents()
+    methods = agent_names() if args.agents is None else [m for m in args.agents.split(",") if m]
+    if not methods:
+        raise CliError("--agents names no agent")
+    _check_agents(methods)
     sim = Simulator()
+    # Every agent first: a missing checkpoint fails now, not after the other methods ran.
+    agents = {m: make_agent(m, sim) for m in methods}
     run_dir = Path(args.out or default_run_dir("demo"))
     chosen = scenes(list(BENCHMARK_FAMILIES), "test", args.limit)
-    methods = [m for m in args.agents.split(",") if m]
-    for m in methods:
-        if m not in AGENTS:
-            raise SystemExit(f"unknown agent {m!r}; allowed: {', '.join(AGENTS)}")
-    for m in methods:
+    _warn_if_compiling()
+    for m, agent in agents.items():
         bar = _progress(len(chosen), m)
-        run_scenes(chosen, make_agent(m, sim), sim, run_dir, args.seed, "test",
+        run_scenes(chosen, agent, sim, run_dir, args.seed, "test",
                    progress=lambda r, b=bar: b.update(1))  # fmt: skip
         bar.close()
     report = metrics_from_run(run_dir)
@@ -362,31 +500,34 @@ def build_parser() -> argparse.ArgumentParser:
         ("evaluate", "run any registered agent on benchmark scenes and record them"),
     ):
         s = sub.add_parser(name, help=helptext)
-        s.add_argument(
-            "--agent", default="reactive",
-            help="reactive | oracle | isdespotp | hyplan | navppo | nava2c",
-        )
+        s.add_argument("--agent", default="reactive",
+                       help="a registered agent (hyplan.agents.AGENTS); a wrong name lists them")
         s.add_argument("--scenario", action="append", help="family, repeatable (default all 9)")
         s.add_argument("--scene", action="append", help="scene id such as S3/test/0412")
         s.add_argument("--split", default="test", choices=["train", "calibration", "test"])
-        s.add_argument("--limit", type=int, help="at most N scenes per family, spread evenly")
+        s.add_argument("--limit", type=positive_int,
+                       help="at most N scenes per family, spread evenly")
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--out", help="run folder (default: a new folder under runs/)")
         s.add_argument("--no-record", action="store_true", help="do not write MCAP files")
         s.add_argument("--json", help="also write per-episode results to this JSON file")
+        _add_threads(s)
         s.set_defaults(fn=cmd_simulate)
 
     s = sub.add_parser("metrics", help="Tables I and II from the MCAP files of runs")
-    s.add_argument("run_dir", nargs="+", help="one or more run folders (one report)")
+    s.add_argument("run_dir", nargs="+",
+                   help="run folders or episode .mcap files (one report)")
     s.add_argument("--same-scenes", action="store_true",
                    help="with several runs: only the scenes that every run has")  # fmt: skip
-    s.add_argument("--out", help="folder for metrics.md/csv/json/png (default: the run)")
+    s.add_argument("--out", help="folder for metrics.md/csv/json/png (default: the run "
+                                 "folder; for a file, <file>.metrics.* next to it)")
     s.set_defaults(fn=cmd_metrics)
 
     s = sub.add_parser("view", help="replay a run or an episode file in the browser")
     s.add_argument("path")
     s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8080)
+    s.add_argument("--port", type=int, default=8080,
+                   help="first port to try; a taken one moves to the next free port, loudly")
     s.set_defaults(fn=cmd_view)
 
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")
@@ -398,7 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", help="also write the figures to this JSON file")
     s.set_defaults(fn=cmd_bench)
 
-    # `hyplan train` parses its own arguments (hyplan.train) so that the other commands do
+    # `hyplan train` parses its own arguments (hyplan.learning.cli) so that the other commands do
     # not import torch; this entry only lists it in the help.
     s = sub.add_parser("train", help="train HyPlan, NavPPO or NavA2C (hyplan train --help)",
                        add_help=False)  # fmt: skip
@@ -407,18 +548,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("demo", help="the main job: run agents on test scenes, record, report")
     s.add_argument(
-        "--agents", default="hyplan,isdespotp,navppo,nava2c,reactive,oracle",
-        help="comma-separated agent names (the learned ones use the shipped checkpoints)",
+        "--agents", default=None,
+        help="comma-separated agent names (default: every registered agent; the learned ones "
+             "use the shipped checkpoints)",
     )
-    s.add_argument("--limit", type=int, default=2, help="test scenes per scenario")
+    s.add_argument("--limit", type=positive_int, default=2, help="test scenes per scenario")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", help="run folder (default: a new folder under runs/)")
+    _add_threads(s)
     s.set_defaults(fn=cmd_demo)
     return p
 
 
+def _add_threads(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--threads", type=positive_int, default=DEFAULT_THREADS,
+                   help=f"torch threads for the agents (default {DEFAULT_THREADS}: small "
+                        "per-decision tensors run fastest on one)")
+
+
 def _train_main(argv: list[str]) -> int:
-    from hyplan.train import add_train_arguments, cmd_train
+    from hyplan.learning.cli import add_train_arguments, cmd_train
 
     p = argparse.ArgumentParser(prog="hyplan train", description="Train a method (Alg. 3).")
     add_train_arguments(p)
@@ -430,13 +579,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == "train":
         return _train_main(argv[1:])
     args = build_parser().parse_args(argv)
-    from envs import InvalidActionError, UnknownSceneError
-
     try:
+        if getattr(args, "threads", None) is not None:
+            _set_threads(args.threads)  # before any agent (and its torch modules) is made
         return int(args.fn(args) or 0)
-    except (UnknownSceneError, InvalidActionError, FileNotFoundError) as e:
+    except CliError as e:
+        print(f"hyplan {args.command}: error: {e}", file=sys.stderr)
+        return e.status
+    except Exception as e:
+        if not _is_input_error(e):
+            raise
         print(f"hyplan {args.command}: error: {e}", file=sys.stderr)
         return 2
+
+
+def _is_input_error(e: Exception) -> bool:
+    """Errors whose message names a bad input and the allowed values (no traceback)."""
+    if isinstance(e, FileNotFoundError):
+        return True
+    if not isinstance(e, ValueError):
+        return False
+    # Imported only now: `hyplan view` and `hyplan metrics` need neither package.
+    from envs import InvalidActionError, UnknownSceneError
+    from hyplan.agents import UnknownAgentError
+
+    return isinstance(e, UnknownSceneError | InvalidActionError | UnknownAgentError)
 
 
 if __name__ == "__main__":

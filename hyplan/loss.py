@@ -9,8 +9,8 @@ The paper trains NavPPO on each episode driven by IS-DESPOT* (Alg. 3) by minimis
 
 with ``A_t`` the GAE of ``delta_t = r_t + gamma V(I_{t+1}, s_t, x_{t+1}) - V(I_t, s_{t-1}, x_t)``.
 The ratio's denominator is the *planner's* probability of the executed action, read from
-the ``"planner_pi"`` key the collector policy writes, not the learner's own old
-probability: NavPPO imitates the planner within a trust region weighted by the advantage.
+the key :data:`hyplan.keys.PLANNER_PI_KEY` the collector policy writes, not the learner's
+own old probability: NavPPO imitates the planner within a trust region weighted by the advantage.
 
 What :class:`PlannerRatioPPOLoss` computes for the critic term, and why it is the paper's
 ``c J_V``: GAE is evaluated once per episode with the critic's current weights and
@@ -51,6 +51,8 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import A2CLoss, ClipPPOLoss, LossModule, ValueEstimators
 from torchrl.objectives.value import GAE
 
+from envs.config import DISCOUNT
+from hyplan.keys import PLANNER_PI_KEY
 from hyplan.models.navppo import (
     ACTION_KEY,
     LOG_PROB_KEY,
@@ -58,7 +60,6 @@ from hyplan.models.navppo import (
     NavPPOModules,
 )
 
-PLANNER_PI_KEY = "planner_pi"  # float32 [..., 3], IS-DESPOT*'s policy, every entry > 0
 ADVANTAGE_KEY = "advantage"  # float32 [..., 1]
 VALUE_TARGET_KEY = "value_target"  # float32 [..., 1]
 
@@ -68,7 +69,7 @@ class HyPlanLossConfig:
     """Coefficients of HyPlan's planner-ratio PPO loss (paper Sect. III-B).
 
     Args:
-        gamma: discount of the GAE.
+        gamma: discount of the GAE (:data:`envs.config.DISCOUNT`).
         lmbda: GAE decay ``lambda`` (REFERENCE.md: about 0.9).
         clip_epsilon: the ratio is clipped to ``[1 - eps, 1 + eps]``.
         critic_coef: ``c``, weight of the critic term.
@@ -78,7 +79,7 @@ class HyPlanLossConfig:
         average_advantage: standardise the advantages per batch; off in the paper.
     """
 
-    gamma: float = 0.99
+    gamma: float = DISCOUNT
     lmbda: float = 0.9
     clip_epsilon: float = 0.2
     critic_coef: float = 0.5
@@ -101,7 +102,7 @@ class BaselineLossConfig:
     (REFERENCE.md section 7): entropy 0.01, value coefficient 0.5, clip 0.2, GAE lambda
     about 0.9 (PPO); A2C uses Monte-Carlo returns (lambda = 1)."""
 
-    gamma: float = 0.99
+    gamma: float = DISCOUNT
     lmbda: float = 0.9
     clip_epsilon: float = 0.2
     critic_coef: float = 0.5

@@ -24,7 +24,10 @@ over scenes) and for the across-scenario averages (z sqrt(sum_s var_s / n_s) / S
 closed-form, so reports are deterministic without a seed.
 
 Files that are corrupt, foreign, of another schema version or truncated (no summary) are
-never counted: they are listed, by file name, in ``MetricsReport.problems``.
+never counted: they are listed, by file name, in ``MetricsReport.problems``. A run folder
+whose manifest promises more episodes than it holds (a killed run) gets a warning
+("incomplete run: 174 of 360 scenes") in ``MetricsReport.warnings``, which every output
+format shows first.
 """
 
 from __future__ import annotations
@@ -44,13 +47,27 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hyplan.recording.reader import Episode, Problem, iter_run, load_manifest
-from hyplan.recording.schemas import PLANNER_STAT_NAMES
+from envs.sim import counted_near_miss
+from hyplan.keys import PLANNER_STATS
+from hyplan.recording.reader import (
+    Episode,
+    Problem,
+    RecordingError,
+    iter_run,
+    load_manifest,
+    read_episode,
+)
 
 Z95 = 1.959963984540054
 SI90_MAX_FAIL = 0.10  # a scenario counts for SI90 when at most 10 % of its scenes fail
-EFFORT_NAMES: tuple[str, ...] = ("PT", "NNET", "BNN", "PTN", "PTD", "OBF")  # Table II order
-assert set(EFFORT_NAMES) == set(PLANNER_STAT_NAMES)
+EFFORT_NAMES: tuple[str, ...] = ("PT", "NNET", "BNN", "PTN", "PTD", "OBF")
+"""Table II's column order of the planner statistics (``hyplan.keys.PLANNER_STATS``)."""
+assert set(EFFORT_NAMES) == set(PLANNER_STATS)
+
+
+def effort_unit(name: str) -> str:
+    """``" ms"`` for the statistics that are times (PT, NNET), else ``""``."""
+    return " ms" if PLANNER_STATS[name].endswith("_ms") else ""
 
 Interval = tuple[float, float]
 _NAN_CI: Interval = (math.nan, math.nan)
@@ -112,7 +129,7 @@ def episode_outcome(ep: Episode) -> EpisodeOutcome:
     st = ep.steps
     crash = bool(s.get("crash", False))
     goal = bool(s.get("goal", False)) and not crash
-    near_miss = bool(s.get("near_miss", False)) and not crash
+    near_miss = counted_near_miss(crash, bool(s.get("near_miss", False)))
     timeout = bool(s.get("timeout", False)) and not crash and not goal
     end_s = s.get("end_s")
     if end_s is None:
@@ -296,8 +313,12 @@ def compute_metrics(
     problems: Iterable[Problem] = (),
     z: float = Z95,
     run_dir: str | os.PathLike[str] | None = None,
+    warnings: Iterable[str] = (),
 ) -> MetricsReport:
-    """Metrics of complete episodes; incomplete ones are listed as problems, not counted."""
+    """Metrics of complete episodes; incomplete ones are listed as problems, not counted.
+
+    ``warnings`` (e.g. an incomplete run) are passed through to the report.
+    """
     problem_list = list(problems)
     notes: list[str] = []
     groups: dict[tuple[str, str], list[EpisodeOutcome]] = defaultdict(list)
@@ -329,7 +350,28 @@ def compute_metrics(
         d = days.get(method) if isinstance(days, dict) else None
         method_rows.append(_method_metrics(method, rows, None if d is None else float(d), z))
     return MetricsReport(methods=method_rows, scenarios=scen_rows, problems=problem_list,
-                         notes=notes, run_dir=None if run_dir is None else str(run_dir))
+                         notes=notes, run_dir=None if run_dir is None else str(run_dir),
+                         warnings=list(warnings))
+
+
+def run_completeness(episodes: Iterable[Episode], manifest: dict[str, Any] | None) -> str | None:
+    """A warning when a run folder holds fewer complete episodes than its manifest says.
+
+    The manifest's ``scenes`` is the number of scenes each of its ``methods`` ran, so a
+    complete run has ``scenes x methods`` complete episodes. None when complete, or when
+    the manifest does not say (folders written by hand).
+    """
+    if not manifest or not isinstance(manifest.get("scenes"), int):
+        return None
+    methods = [str(m) for m in manifest.get("methods") or []]
+    expected = manifest["scenes"] * max(len(methods), 1)
+    keys = {(e.method, e.scene_id, e.seed) for e in episodes
+            if e.complete and (not methods or e.method in methods)}
+    if len(keys) >= expected:
+        return None
+    per = (f" ({manifest['scenes']} scenes x {len(methods)} methods)"
+           if len(methods) > 1 else "")
+    return f"incomplete run: {len(keys)} of {expected} scenes{per}"
 
 
 def metrics_from_run(
@@ -338,27 +380,44 @@ def metrics_from_run(
     z: float = Z95,
     scenes: Collection[str] | None = None,
 ) -> MetricsReport:
-    """Read every episode file of one or more run folders and compute their report.
+    """Read every episode file of one or more run folders (or single episode files) and
+    compute their report.
 
     Several folders (one per method, say) make one comparison; their manifests are merged
     (methods in folder order, training days joined). ``scenes`` keeps only those scene ids
-    (e.g. to compare methods on the same subsample).
+    (e.g. to compare methods on the same subsample). A folder whose manifest promises more
+    episodes than it holds adds a warning (:func:`run_completeness`). Raises
+    ``FileNotFoundError`` for a path that does not exist.
     """
-    dirs = [run_dir] if isinstance(run_dir, str | os.PathLike) else list(run_dir)
+    paths = [run_dir] if isinstance(run_dir, str | os.PathLike) else list(run_dir)
     problems: list[Problem] = []
     episodes: list[Episode] = []
+    warnings: list[str] = []
     manifest: dict[str, Any] = {"methods": [], "training_days": {}}
-    for d in dirs:
+    for d in paths:
+        if not Path(d).exists():
+            raise FileNotFoundError(f"no such run folder or episode file: {d}")
+        if not Path(d).is_dir():
+            try:
+                eps = [read_episode(d)]
+            except RecordingError as err:
+                problems.append(Problem(Path(d).name, err.kind, err.reason))
+                eps = []
+            episodes.extend(e for e in eps if scenes is None or e.scene_id in scenes)
+            continue
         # include_incomplete so that compute_metrics lists them (iter_run would list them too).
-        eps = iter_run(d, problems, include_incomplete=True)
+        eps = list(iter_run(d, problems, include_incomplete=True))
         episodes.extend(e for e in eps if scenes is None or e.scene_id in scenes)
         m = load_manifest(d) or {}
+        warning = run_completeness(eps, m)
+        if warning is not None:
+            warnings.append(warning + (f" in {d}" if len(paths) > 1 else ""))
         manifest["methods"] += [x for x in m.get("methods", []) if x not in manifest["methods"]]
         if isinstance(m.get("training_days"), dict):
             manifest["training_days"].update(m["training_days"])
     problems = [p for p in problems if p.kind != "incomplete"]
     return compute_metrics(episodes, manifest=manifest, problems=problems, z=z,
-                           run_dir=dirs[0] if len(dirs) == 1 else None)
+                           run_dir=paths[0] if len(paths) == 1 else None, warnings=warnings)
 
 
 # --- presentation ---
@@ -382,6 +441,7 @@ class MetricsReport:
     problems: list[Problem]
     notes: list[str] = field(default_factory=list)
     run_dir: str | None = None
+    warnings: list[str] = field(default_factory=list)  # shown first in every output
 
     def method(self, name: str) -> MethodMetrics:
         for m in self.methods:
@@ -413,7 +473,7 @@ class MetricsReport:
              ["method", "SI90", "crash %", "near-miss %", "goal %", "timeout %", "TTG s",
               "TTG(all) s", "exec ms", "train days", "scenarios", "episodes"], t1),
             ("Table II: planning effort (mean over decisions, episodes, scenes, scenarios)",
-             ["method", "PT ms", "NNET ms", "BNN", "PTN", "PTD", "OBF"], t2),
+             ["method", *(f"{e}{effort_unit(e)}" for e in EFFORT_NAMES)], t2),
             ("Per scenario (95% Wilson intervals)",
              ["method", "scenario", "scenes", "episodes", "crash %", "near-miss %", "goal %",
               "timeout %", "SI90", "TTG s", "exec ms"], t3),
@@ -423,7 +483,9 @@ class MetricsReport:
         return [f"{p.file}: {p.kind}: {p.reason}" for p in self.problems]
 
     def to_markdown(self) -> str:
-        out: list[str] = []
+        out: list[str] = [f"> **Warning: {w}**" for w in self.warnings]
+        if out:
+            out.append("")
         for title, head, rows in self._tables():
             out += [f"### {title}", "", "| " + " | ".join(head) + " |",
                     "|" + "|".join("---" for _ in head) + "|"]
@@ -435,7 +497,9 @@ class MetricsReport:
         return "\n".join(out).rstrip() + "\n"
 
     def to_terminal(self) -> str:
-        out: list[str] = []
+        out: list[str] = [f"WARNING: {w}" for w in self.warnings]
+        if out:
+            out.append("")
         for title, head, rows in self._tables():
             widths = [max(len(c) for c in col) for col in zip(head, *rows)]
             out.append(title)
@@ -462,6 +526,7 @@ class MetricsReport:
             return obj
 
         return clean({"run_dir": self.run_dir,
+                      "warnings": list(self.warnings),
                       "methods": [asdict(m) for m in self.methods],
                       "scenarios": [asdict(r) for r in self.scenarios],
                       "problems": [asdict(p) for p in self.problems],
@@ -471,7 +536,11 @@ class MetricsReport:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2))
 
     def to_csv(self, path: str | os.PathLike[str]) -> None:
-        """One row per (method, scenario) plus one per method with scenario ``ALL``."""
+        """One row per (method, scenario) plus one per method with scenario ``ALL``.
+
+        Warnings come first as ``# warning: ...`` lines (``pandas.read_csv(comment="#")``
+        skips them); a complete run's file has none.
+        """
         cols = ["method", "scenario", "n_scenes", "n_episodes", "si90"]
         for r in _RATES:
             cols += [f"{r}_pct", f"{r}_ci_low", f"{r}_ci_high"]
@@ -494,6 +563,8 @@ class MetricsReport:
             return d
 
         with open(path, "w", newline="") as f:
+            for warning in self.warnings:
+                f.write(f"# warning: {warning}\n")
             w = csv.DictWriter(f, fieldnames=cols)
             w.writeheader()
             for r in self.scenarios:
@@ -516,12 +587,18 @@ def _bar_chart(report: MetricsReport) -> np.ndarray:
     methods = [m.method for m in report.methods]
     scenarios = sorted({r.scenario for r in report.scenarios}, key=_natural_key)
     panels = (("crash %", "crash_pct"), ("near-miss %", "near_miss_pct"))
-    left, right, top, panel_h, gap = 70, 180, 30, 220, 60
+    left, right, top, panel_h, gap = 70, 180, 30 + 20 * len(report.warnings), 220, 60
     group_w = max(40, 14 * max(len(methods), 1) + 16)
     width = left + right + group_w * max(len(scenarios), 1)
+    for warning in report.warnings:
+        (text_w, _), _ = cv2.getTextSize(f"WARNING: {warning}", cv2.FONT_HERSHEY_SIMPLEX,
+                                         0.45, 1)
+        width = max(width, text_w + 16)
     height = top + len(panels) * (panel_h + gap) + 10
     img = np.full((height, width, 3), 255, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
+    for k, warning in enumerate(report.warnings):  # the title line: red, above the panels
+        cv2.putText(img, f"WARNING: {warning}", (8, 16 + 20 * k), font, 0.45, (0, 0, 200), 1)
     values = {(r.method, r.scenario): r for r in report.scenarios}
     for p, (label, attr) in enumerate(panels):
         y0 = top + p * (panel_h + gap)  # top of the panel
@@ -562,8 +639,10 @@ __all__ = [
     "MetricsReport",
     "ScenarioMetrics",
     "compute_metrics",
+    "effort_unit",
     "episode_outcome",
     "mean_interval",
     "metrics_from_run",
+    "run_completeness",
     "wilson_interval",
 ]

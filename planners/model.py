@@ -1,6 +1,6 @@
 """The model protocol that the generic IS-DESPOT* search runs on (paper Sec. III-B, III-C).
 
-IS-DESPOT* (``planners.despot``) knows nothing of driving: it plans over any POMDP that can
+IS-DESPOT* (``planners.search``) knows nothing of driving: it plans over any POMDP that can
 
 * sample K scenarios from its current belief, each with an importance weight
   (:meth:`DespotModel.sample_scenarios`);

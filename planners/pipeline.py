@@ -153,6 +153,11 @@ class PerceptionPipeline:
         self._past.clear()
         self.family = None
 
+    @property
+    def ego_past(self) -> np.ndarray:
+        """``[P, 2]`` m, the ego positions kept for the intention image (last = now)."""
+        return np.asarray(self._past, np.float64).reshape(-1, 2)
+
     def static_costmap(self, family: str) -> Costmap:
         """The static costmap layer of ``family``'s layout (built once, then cached)."""
         if family not in self._static:

@@ -37,8 +37,7 @@ NO_EPISODE = "(no episode matches)"
 ACTION_NAMES: tuple[str, ...] = ("DECELERATE", "MAINTAIN", "ACCELERATE")  # envs' Action order
 COLOR_MODES: tuple[str, ...] = ("bound gap U-L", "value (L+U)/2")
 
-# Drawing sizes and colours (display only; the physics sizes live in envs).
-_EGO_SIZE_M = (4.5, 1.8)
+# Drawing sizes and colours (display only; the ego's size comes from the recording).
 _PED_SIZE_M = (0.6, 0.6, 1.8)
 _CAR_SIZE_M = (4.5, 1.8, 1.5)
 _EGO_RGB = (230, 50, 50)
@@ -93,7 +92,8 @@ class ViewerApp:
     Args:
         source: a ``.mcap`` episode file or a run folder of them.
         host: interface to bind (127.0.0.1: local only, by default).
-        port: first port to try; viser moves on to the next free one (see :attr:`port`).
+        port: first port to try; viser moves on to the next free one (:attr:`port` is
+            the one it got, :attr:`requested_port` the one asked for).
     """
 
     def __init__(self, source: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
@@ -118,8 +118,9 @@ class ViewerApp:
 
         self.server = viser.ViserServer(host=host, port=port, label="HyPlan replay",
                                         verbose=False)
+        self.requested_port = port
         self.host = self.server.get_host()
-        self.port = self.server.get_port()
+        self.port = self.server.get_port()  # read back: viser skips a taken port
         self.server.on_client_connect(self._on_connect)
         # Flat, even light: the benchmark is 2D, and unlit colours keep the map legible
         # (the default environment map washes the road and the tree's colour scale out).
@@ -184,6 +185,8 @@ class ViewerApp:
                 label="intention image", format="png")
         with gui.add_folder("Step"):
             self.step_markdown = gui.add_markdown("No episode loaded.")
+        with gui.add_folder("Scene", expand_by_default=False):
+            self.scene_markdown = gui.add_markdown("No episode loaded.")
         with gui.add_folder("Belief tree"):
             self.tree_color = gui.add_dropdown("Colour", COLOR_MODES,
                                                initial_value=COLOR_MODES[0])
@@ -294,13 +297,11 @@ class ViewerApp:
         steps = ep.steps
         pts = [np.stack([steps.ego["x"], steps.ego["y"]], axis=1)]
         layout = ep.layout
-        ego_size = _EGO_SIZE_M
+        ego_size = ep.ego_size  # recorded, or the reader's default for files without it
+        self.scene_markdown.content = scene_text(ep)
         if layout is not None:
             self._add_layout(layout)
             pts += [geo.rect_corners(layout["rects"]).reshape(-1, 2), layout["route"]]
-            extra = layout.get("extra") or {}
-            if isinstance(extra, dict) and isinstance(extra.get("ego_size"), list | tuple):
-                ego_size = (float(extra["ego_size"][0]), float(extra["ego_size"][1]))
         allpts = np.concatenate([p.reshape(-1, 2) for p in pts])
         allpts = allpts[np.isfinite(allpts).all(axis=1)]
         if len(allpts) == 0:
@@ -685,6 +686,22 @@ class ViewerApp:
         self.server.stop()
 
 
+def scene_text(ep: Episode) -> str:
+    """The Scene panel: the recorded scene parameters as a table (markdown)."""
+    params = ep.scene_params
+    length, width = ep.ego_size
+    lines = [f"`{ep.scene_id}` · ego {_fmt(length)} x {_fmt(width)} m", ""]
+    if not params:
+        return "\n".join([*lines, "This file records no scene parameters."])
+    lines += ["| parameter | value |", "|---|---|"]
+    for key, value in params.items():
+        # 6 digits: the grid's values (48.75 m) shown as they are, not rounded for display.
+        shown = (", ".join(_fmt(v, 6) for v in value) if isinstance(value, list)
+                 else _fmt(value, 6))
+        lines.append(f"| {key} | {shown or '—'} |")
+    return "\n".join(lines)
+
+
 def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
     """uint8 sRGB -> uint8 linear: viser's client takes per-instance colours as linear,
     unlike a mesh's single colour, so without this the tree's colour scale washes out."""
@@ -705,10 +722,8 @@ def serve(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> Viewer
     return ViewerApp(path, host=host, port=port)
 
 
-def main(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
-    """Serve until interrupted (the ``hyplan view`` command)."""
-    app = serve(path, host=host, port=port)
-    log.info("HyPlan viewer on %s (Ctrl-C to stop)", app.url)
+def serve_forever(app: ViewerApp) -> None:
+    """Block until Ctrl-C, then stop ``app``."""
     try:
         while True:
             time.sleep(1.0)
@@ -716,3 +731,10 @@ def main(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
         pass
     finally:
         app.stop()
+
+
+def main(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
+    """Serve until interrupted (``hyplan view`` serves and announces the URL itself)."""
+    app = serve(path, host=host, port=port)
+    log.info("HyPlan viewer on %s (Ctrl-C to stop)", app.url)
+    serve_forever(app)

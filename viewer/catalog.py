@@ -123,7 +123,11 @@ class Catalog:
 
     @property
     def methods(self) -> list[str]:
-        return sorted({e.method for e in self.entries})
+        """The recorded methods in the registry's (the tables') order, others after."""
+        from hyplan.agents.registry import agent_names  # light: names only, no method
+
+        order = {name: i for i, name in enumerate(agent_names())}
+        return sorted({e.method for e in self.entries}, key=lambda m: (order.get(m, len(order)), m))
 
     @property
     def scenarios(self) -> list[str]:

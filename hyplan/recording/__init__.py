@@ -1,9 +1,11 @@
 """Per-episode MCAP recording and reading (DESIGN.md, "Recording").
 
-Topics and schemas: :mod:`hyplan.recording.schemas`. Writing: :class:`EpisodeWriter` (one
-file per episode) and :class:`RunWriter` (a run folder with ``manifest.json``). Reading:
-:func:`read_episode` and :func:`iter_run`, robust to truncated, corrupt and foreign files.
-Depends on numpy, cv2 and mcap only, so metrics and the viewer need no torch.
+Topics and schemas: :mod:`hyplan.recording.schemas` (every topic name is defined there
+once; import ``schemas.TOPIC_*``). Writing: :class:`EpisodeWriter` (one file per episode)
+and :class:`RunWriter` (a run folder with ``manifest.json``); :func:`scene_parameters`
+gives the layout's ``scene`` record. Reading: :func:`read_episode` and :func:`iter_run`,
+robust to truncated, corrupt and foreign files. Depends on numpy, cv2 and mcap only (envs
+only inside the writer's summary and ``scene_parameters``), so the viewer needs no torch.
 """
 
 from hyplan.recording.reader import (
@@ -21,7 +23,8 @@ from hyplan.recording.reader import (
     read_episode,
     read_run,
 )
-from hyplan.recording.schemas import SCHEMA_VERSION, TOPICS
+from hyplan.recording.scene_params import scene_parameters
+from hyplan.recording.schemas import DEFAULT_EGO_SIZE_M, SCHEMA_VERSION, TOPIC_NAMES, TOPICS
 from hyplan.recording.writer import (
     EpisodeWriter,
     RunWriter,
@@ -32,8 +35,10 @@ from hyplan.recording.writer import (
 )
 
 __all__ = [
+    "DEFAULT_EGO_SIZE_M",
     "SCHEMA_VERSION",
     "TOPICS",
+    "TOPIC_NAMES",
     "CorruptEpisodeError",
     "Episode",
     "EpisodeWriter",
@@ -52,5 +57,6 @@ __all__ = [
     "parse_episode_filename",
     "read_episode",
     "read_run",
+    "scene_parameters",
     "split_scene_id",
 ]

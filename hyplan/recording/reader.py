@@ -10,7 +10,9 @@ leaves no summary section: every complete chunk is still recovered, and
 Files that cannot be an episode raise a :class:`RecordingError` subclass that names the
 file: :class:`CorruptEpisodeError` (not MCAP, bad CRC, undecodable record or message),
 :class:`ForeignFileError` (a valid MCAP that HyPlan did not write),
-:class:`IncompatibleVersionError` (another major ``schema_version``).
+:class:`IncompatibleVersionError` (a major ``schema_version`` not in
+``schemas.READABLE_MAJORS``). Files of format 1 (nested-list layout) read into the same
+:class:`Episode` as format 2 files.
 
 ``iter_run(run_dir)`` walks a run folder (``RunWriter``'s layout), yields the complete
 episodes and lists every file it skipped, with the reason, in ``problems``.
@@ -140,7 +142,13 @@ class Steps:
 
 @dataclass
 class Episode:
-    """One recorded episode. ``summary`` is None when the episode did not close."""
+    """One recorded episode. ``summary`` is None when the episode did not close.
+
+    ``layout`` (None when the file has none): ``rects [M, 5]`` (cx, cy [m], yaw [rad],
+    length, width [m]), ``kinds [M]`` kind names, ``route [P, 2]`` m, ``goal [2]`` m,
+    ``ego_size`` (length, width) m (the default ego's when the file does not say),
+    ``scene`` (the scene's parameters, or None), ``extra``.
+    """
 
     path: Path
     meta: dict[str, Any]
@@ -176,6 +184,18 @@ class Episode:
     @property
     def seed(self) -> int:
         return int(self.meta["seed"])
+
+    @property
+    def scene_params(self) -> dict[str, Any] | None:
+        """The scene's parameters (speed, crossing distance, family geometry), if recorded."""
+        return None if self.layout is None else self.layout.get("scene")
+
+    @property
+    def ego_size(self) -> tuple[float, float]:
+        """(length, width) [m] of the ego: recorded, or ``schemas.DEFAULT_EGO_SIZE_M``."""
+        if self.layout is None:
+            return sc.DEFAULT_EGO_SIZE_M
+        return self.layout["ego_size"]
 
     @property
     def image_indices(self) -> list[int]:
@@ -242,19 +262,15 @@ def _scan(path: Path) -> _Raw:
     raw = _Raw()
     try:
         with open(path, "rb") as f:
-            reader = StreamReader(f, emit_chunks=True, validate_crcs=True,
-                                  record_size_limit=_RECORD_LIMIT_BYTES)
-            for record in reader.records:
-                raw.n_records += 1
-                if isinstance(record, Chunk):
-                    # A chunk arrives whole or not at all (EndOfFile): this is what makes
-                    # a truncated file readable up to its last complete chunk.
-                    inner = breakup_chunk(record, validate_crc=True)
-                    raw.n_chunks += 1
-                    for rec in inner:
-                        _take(raw, rec)
-                else:
-                    _take(raw, record)
+            try:
+                _read_records(f, raw)
+            except struct.error:
+                # mcap reads a non-chunk record's fields straight from the stream, so a cut
+                # inside one (a message index after the last chunk, say) shows up as a
+                # short struct read at the end of the file: that is a truncation too.
+                if f.tell() >= os.fstat(f.fileno()).st_size:
+                    raise EndOfFile() from None
+                raise
     except OSError as err:
         raise RecordingError(path, f"cannot read: {err}") from err
     except InvalidMagic:
@@ -270,6 +286,22 @@ def _scan(path: Path) -> _Raw:
             UnicodeDecodeError, MemoryError, RuntimeError, *_DECOMPRESS_ERRORS) as err:
         raw.error = f"{type(err).__name__}: {err}"
     return raw
+
+
+def _read_records(f: Any, raw: _Raw) -> None:
+    reader = StreamReader(f, emit_chunks=True, validate_crcs=True,
+                          record_size_limit=_RECORD_LIMIT_BYTES)
+    for record in reader.records:
+        raw.n_records += 1
+        if isinstance(record, Chunk):
+            # A chunk arrives whole or not at all (EndOfFile): this is what makes a
+            # truncated file readable up to its last complete chunk.
+            inner = breakup_chunk(record, validate_crc=True)
+            raw.n_chunks += 1
+            for rec in inner:
+                _take(raw, rec)
+        else:
+            _take(raw, record)
 
 
 def _take(raw: _Raw, record: Any) -> None:
@@ -386,6 +418,38 @@ def _build_steps(messages: list[dict[str, Any]],
     )
 
 
+def _layout(lay: dict[str, Any]) -> dict[str, Any]:
+    """The ``/scene/layout`` message as arrays, from either format.
+
+    Format 2: rects and route as lists of objects, kinds as names, ``ego_size`` and
+    ``scene`` fields. Format 1: ``[M, 5]`` and ``[P, 2]`` nested lists, int or str kinds
+    (ints index ``kind_names``), ``ego_size`` (if any) under ``extra``.
+    """
+    rects_in, route_in = lay["rects"], lay["route"]
+    if rects_in and isinstance(rects_in[0], dict):
+        rects_in = [[r[f] for f in sc.RECT_FIELDS] for r in rects_in]
+    if route_in and isinstance(route_in[0], dict):
+        route_in = [[p["x"], p["y"]] for p in route_in]
+    names = [str(n) for n in lay.get("kind_names") or []]
+    kinds = [k if isinstance(k, str) else (names[k] if 0 <= k < len(names) else str(k))
+             for k in lay["kinds"]]
+    extra = lay.get("extra") if isinstance(lay.get("extra"), dict) else {}
+    size = lay.get("ego_size", extra.get("ego_size"))
+    ego_size = sc.DEFAULT_EGO_SIZE_M
+    if isinstance(size, list | tuple) and len(size) == 2:
+        ego_size = (float(size[0]), float(size[1]))
+    scene = lay.get("scene")
+    return {**lay,
+            "rects": np.asarray(rects_in, dtype=float).reshape(-1, 5),
+            "kinds": np.asarray(kinds, dtype=str),
+            "kind_names": names,
+            "route": np.asarray(route_in, dtype=float).reshape(-1, 2),
+            "goal": np.asarray(lay["goal"], dtype=float),
+            "ego_size": ego_size,
+            "scene": scene if isinstance(scene, dict) else None,
+            "extra": extra}
+
+
 def _cross_check(summary: dict[str, Any], steps: Steps) -> list[str]:
     """Disagreements between the summary and the steps (kept as warnings, not fixed)."""
     out = []
@@ -416,10 +480,10 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
     meta = (_loads(path, meta_msgs[0], "episode meta") if meta_msgs
             else _meta_from_metadata(raw.metadata[sc.METADATA_EPISODE]))
     major = sc.schema_major(str(meta.get("schema_version", "")))
-    if major != sc.SCHEMA_MAJOR:
+    if major not in sc.READABLE_MAJORS:
         raise IncompatibleVersionError(
-            path, f"schema_version {meta.get('schema_version')!r}, reader knows "
-                  f"{sc.SCHEMA_VERSION!r}")
+            path, f"schema_version {meta.get('schema_version')!r}; this reader knows "
+                  + ", ".join(f"hyplan.recording/{m}" for m in sc.READABLE_MAJORS))
     missing = [k for k in sc.META_REQUIRED if k not in meta]
     if missing:
         raise CorruptEpisodeError(path, f"episode meta lacks {missing}", raw.n_messages)
@@ -446,11 +510,11 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
     layout = None
     if raw.by_topic.get(sc.TOPIC_LAYOUT):
         lay = _loads(path, raw.by_topic[sc.TOPIC_LAYOUT][0], "scene layout")
-        layout = {**lay,
-                  "rects": np.asarray(lay["rects"], dtype=float).reshape(-1, 5),
-                  "kinds": np.asarray(lay["kinds"]),
-                  "route": np.asarray(lay["route"], dtype=float).reshape(-1, 2),
-                  "goal": np.asarray(lay["goal"], dtype=float)}
+        try:
+            layout = _layout(lay)
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise CorruptEpisodeError(path, f"malformed scene layout: {err!r}",
+                                      raw.n_messages) from err
 
     summary = None
     if raw.by_topic.get(sc.TOPIC_SUMMARY):

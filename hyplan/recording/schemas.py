@@ -23,11 +23,12 @@ Fields and units (m, rad, m/s, s; times of day never appear):
 
 - EpisodeMeta: schema_version, method, scene_id ("S3/test/0412"), scenario, split, seed,
   config (dict), code_version, dt_s [s] (decision period).
-- SceneLayout: rects [M,5] (cx, cy [m], yaw [rad], length, width [m]), kinds [M] (int or
-  str), kind_names (name of each int kind), route [P,2] m, goal [2] m, extra (dict).
+- SceneLayout: rects [M] {cx, cy [m], yaw [rad], length, width [m]}, kinds [M] (kind name
+  of each rect), route [P] {x, y} m, goal [2] m, ego_size [2] (length, width) m,
+  scene (optional: the scene's parameters, :data:`SCENE_PARAMS`), extra (dict).
 - Step: index, t_s (decision time) [s], t_end_s (time the step ended) [s],
   ego {x, y [m], yaw [rad], speed [m/s], steer [rad]},
-  exo {x, y [m], yaw [rad], speed [m/s], kind, present, visible: [N] lists},
+  exo {x, y [m], yaw [rad], speed [m/s], kind (int), present, visible: [N] lists},
   action {acc: 0 DECELERATE / 1 MAINTAIN / 2 ACCELERATE, steer [rad]},
   reward {component: value, ..., total}, events {crash, near_miss, goal, timeout,
   off_road: bool, during this step}, exec_ms [ms] (agent's decision wall time),
@@ -41,9 +42,11 @@ Fields and units (m, rad, m/s, s; times of day never appear):
   data (base64 PNG of the RGB uint8 [84,84,3] intention image).
 - SceneUpdate: cubes for rects, ego and exo boxes; line strips for route and paths.
 - EpisodeSummary: outcome, crash, near_miss (only without crash), goal, timeout, off_road,
-  steps, ttg_s (None unless goal) [s], end_s [s], return, reward_sums, exec_ms_mean,
-  exec_ms_visible [ms] (mean over steps with a pedestrian visible), n_visible_steps,
-  planner_means {stat: mean over decisions}, n_planner_steps, extra (caller's fields).
+  steps, ttg_s [s] (only with goal), end_s [s], return, reward_sums, exec_ms_mean,
+  exec_ms_visible [ms] (mean over steps with a pedestrian visible; only when there are
+  such steps), n_visible_steps, planner_means {stat: mean over decisions} (only with a
+  planner), n_planner_steps, extra (caller's fields). A value that does not exist is
+  left out, never written as null.
 
 Besides the topics, two MCAP metadata records: ``hyplan.episode`` (written first, outside
 any chunk, so even a file cut before its first chunk names its episode) and
@@ -53,6 +56,21 @@ string there.
 Order within a step: the auxiliary messages (planner, tree, predictions, scene, image) are
 written first and ``/step`` last, so a recovered ``/step`` message implies that all the
 messages of that step were in complete chunks too (it acts as the step's commit record).
+
+Every channel's JSON schema stays inside the subset that Foxglove's schema reader
+(``parseJsonSchema`` of foxglove/mcap ``typescript/support``) turns into datatypes: each
+object has ``"type": "object"`` and ``properties``; a field's ``type`` is one string
+(boolean, string, number, integer, object, array; no ``null``, no type lists, ``oneOf``
+only for numeric constants); an array's ``items`` is one schema of a scalar or object type
+(no arrays of arrays); ``contentEncoding`` only ``base64`` on a plain string field. So
+matrices are lists of objects (``rects``, ``route``), kinds have one type, and a missing
+number is a missing field (summary) or ``null`` in a number field (a step's non-finite
+values), which Foxglove shows as no value. ``tests/hyplan/test_recording.py`` holds every
+embedded schema to these rules.
+
+Format versions: 2 (this one) changed the layout (objects instead of nested lists, kinds
+as names, ``ego_size`` and ``scene`` as fields), made ``exo.kind`` integers only and left
+absent summary values out. The reader reads versions 1 and 2.
 
 Large arrays (trees, predicted paths) use the ``ndarray`` encoding: ``{"dtype": "<f4",
 "shape": [..], "b64": "..."}`` (little-endian raw bytes, base64), which is ~100x cheaper to
@@ -69,10 +87,17 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = "hyplan.recording/1"
-"""Bumped on any incompatible change; the reader refuses another major version."""
+from hyplan.keys import PLANNER_STATS as PLANNER_STATS_BY_NAME
 
-SCHEMA_MAJOR = 1
+SCHEMA_VERSION = "hyplan.recording/2"
+"""Bumped on any incompatible change; the reader refuses a major version it does not know."""
+
+SCHEMA_MAJOR = 2
+READABLE_MAJORS: tuple[int, ...] = (1, 2)
+"""Format versions the reader understands (1: nested-list layout, mixed-type kinds)."""
+DEFAULT_EGO_SIZE_M: tuple[float, float] = (4.5, 1.8)
+"""(length, width) [m] of the ego when a file's layout does not say; equal to
+``envs.config.EgoConfig()``'s (a test holds them equal; recording does not import envs)."""
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 METADATA_EPISODE = "hyplan.episode"
@@ -92,11 +117,18 @@ TOPIC_DYNAMIC = "/scene/dynamic"
 TOPIC_IMAGE = "/intention_image"
 TOPIC_SUMMARY = "/episode/summary"
 
+TOPIC_NAMES: tuple[str, ...] = (
+    TOPIC_META, TOPIC_LAYOUT, TOPIC_STATIC, TOPIC_STEP, TOPIC_PLANNER, TOPIC_TREE,
+    TOPIC_PATHS, TOPIC_DYNAMIC, TOPIC_IMAGE, TOPIC_SUMMARY,
+)
+
+RECT_FIELDS: tuple[str, ...] = ("cx", "cy", "yaw", "length", "width")
 EGO_FIELDS: tuple[str, ...] = ("x", "y", "yaw", "speed", "steer")
 EXO_FLOAT_FIELDS: tuple[str, ...] = ("x", "y", "yaw", "speed")
 EXO_BOOL_FIELDS: tuple[str, ...] = ("present", "visible")
 EVENT_NAMES: tuple[str, ...] = ("crash", "near_miss", "goal", "timeout", "off_road")
-PLANNER_STAT_NAMES: tuple[str, ...] = ("PT", "PTN", "PTD", "BNN", "OBF", "NNET")
+PLANNER_STAT_NAMES: tuple[str, ...] = tuple(PLANNER_STATS_BY_NAME)
+
 TREE_FIELDS: tuple[str, ...] = (
     "parent", "action", "obs", "depth", "L", "U", "weight",
     "n_scenarios", "blocked", "pruned", "on_chosen_path",
@@ -141,8 +173,6 @@ def _obj(props: dict[str, Any], required: tuple[str, ...] = (), title: str = "",
         out["additionalProperties"] = True
     return out
 
-
-_NULLABLE_NUM: dict[str, Any] = {"type": ["number", "null"]}
 
 NDARRAY: dict[str, Any] = _obj(
     {
@@ -247,16 +277,47 @@ EPISODE_META: dict[str, Any] = _obj(
     title="hyplan.EpisodeMeta",
     extra=True,
 )
+SCENE_PARAMS: dict[str, dict[str, Any]] = {
+    "scene_id": _str("scenario/split/index, e.g. S3/test/0412"),
+    "family": _str("scenario family, e.g. S3"),
+    "split": _str("train | calibration | test"),
+    "index": _int("index of the scene in its family's split"),
+    "ped_speed_mps": _num("pedestrian walking speed [m/s]"),
+    "crossing_distance_m": _num("the pedestrian starts crossing when the ego is this close "
+                                "along the route [m]"),
+    "ped_along_m": _num("pedestrian start along the route [m]"),
+    "ped_lateral_m": _num("pedestrian start from the ego lane centre, < 0 left [m]"),
+    "ped_walks_towards_ego": _bool("walks towards the ego on the sidewalk first (S6)"),
+    "route_length_m": _num("length of the ego route [m]"),
+    "straight_m": _num("first straight of the route [m]"),
+    "turn_radius_m": _num("radius of the right turn [m] (only with a turn)"),
+    "after_turn_m": _num("straight after the turn [m]"),
+    "road_left_m": _num("carriageway edge left of the ego lane centre [m]"),
+    "road_right_m": _num("carriageway edge right of the ego lane centre [m]"),
+    "n_parked": _int("number of parked cars"),
+    "parked_along_m": _arr(_num(), "[n_parked] parked car centres along the route [m]"),
+    "parked_lateral_m": _arr(_num(), "[n_parked] parked car centres, lateral [m]"),
+    "building_at_corner": _bool("a building hides the new road (S9)"),
+    "oncoming_speed_mps": _num("speed of an oncoming car [m/s] (only with one)"),
+    "in_benchmark": _bool("one of the nine benchmark families"),
+    "description": _str(),
+}
+"""Fields of ``/scene/layout``'s ``scene`` (see :func:`hyplan.recording.scene_parameters`):
+flat, one JSON type each; a field that does not apply is left out."""
+
 SCENE_LAYOUT: dict[str, Any] = _obj(
     {
-        "rects": _arr(_FLOATS, "[M,5] cx, cy [m], yaw [rad], length, width [m]"),
-        "kinds": _arr({"type": ["integer", "string"]}, "[M] kind of each rect"),
-        "kind_names": _arr(_str(), "name of each integer kind"),
-        "route": _arr(_FLOATS, "[P,2] ego route polyline [m]"),
+        "rects": _arr(_obj({f: _num() for f in RECT_FIELDS}, RECT_FIELDS),
+                      "[M] rectangles: centre cx, cy [m], yaw [rad], length, width [m]"),
+        "kinds": _arr(_str(), "[M] kind name of each rect (ROAD, SIDEWALK, PARKED_CAR, ...)"),
+        "route": _arr(_obj({"x": _num(), "y": _num()}, ("x", "y")),
+                      "[P] ego route polyline [m]"),
         "goal": _arr(_num(), "[2] goal x, y [m]"),
+        "ego_size": _arr(_num(), "[2] ego length, width [m]"),
+        "scene": _obj(SCENE_PARAMS, title="hyplan.SceneParameters", extra=True),
         "extra": _obj({}, extra=True),
     },
-    ("rects", "kinds", "route", "goal"),
+    ("rects", "kinds", "route", "goal", "ego_size"),
     title="hyplan.SceneLayout",
 )
 STEP: dict[str, Any] = _obj(
@@ -266,7 +327,7 @@ STEP: dict[str, Any] = _obj(
         "t_end_s": _num("simulation time at which the step ended [s]"),
         "ego": _obj({f: _num() for f in EGO_FIELDS}, EGO_FIELDS),
         "exo": _obj({**{f: _FLOATS for f in EXO_FLOAT_FIELDS},
-                     "kind": _arr({"type": ["integer", "string"]}),
+                     "kind": _arr(_int("agent kind (envs.AgentKind)")),
                      **{f: _arr(_bool()) for f in EXO_BOOL_FIELDS}}),
         "action": _obj({"acc": _int("0 DECELERATE, 1 MAINTAIN, 2 ACCELERATE"),
                         "steer": _num("[rad]")}, ("acc", "steer")),
@@ -310,18 +371,20 @@ EPISODE_SUMMARY: dict[str, Any] = _obj(
         "outcome": _str("crash | goal | timeout | off_road | other"),
         **{e: _bool() for e in EVENT_NAMES},
         "steps": _int(),
-        "ttg_s": _NULLABLE_NUM,
+        "ttg_s": _num("time to goal [s] (only when the goal was reached)"),
         "end_s": _num("end time of the last step [s]"),
         "return": _num("undiscounted sum of reward totals"),
         "reward_sums": _obj({}, extra=True),
-        "exec_ms_mean": _NULLABLE_NUM,
-        "exec_ms_visible": _NULLABLE_NUM,
+        "exec_ms_mean": _num("mean decision time [ms] (only with timed steps)"),
+        "exec_ms_visible": _num("mean decision time with a pedestrian visible [ms] "
+                                "(only with such steps)"),
         "n_visible_steps": _int(),
-        "planner_means": {"type": ["object", "null"]},
+        "planner_means": _obj({s: _num() for s in PLANNER_STAT_NAMES}, extra=True),
         "n_planner_steps": _int(),
         "extra": _obj({}, extra=True),
+        "caller_conflicts": _obj({}, extra=True),
     },
-    ("outcome", *EVENT_NAMES, "steps", "ttg_s", "end_s"),
+    ("outcome", *EVENT_NAMES, "steps", "end_s"),
     title="hyplan.EpisodeSummary",
 )
 

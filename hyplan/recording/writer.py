@@ -7,15 +7,18 @@ Contract with the simulator and the agents (topics and fields: ``schemas.py``):
     "seed": int, "config": dict, "code_version": str}`` (``dt_s`` optional, default 0.25 s).
 ``write_scene(layout)`` once
     ``{"rects": [M,5] (cx, cy [m], yaw [rad], length, width [m]), "kinds": [M] int or str,
-    "kind_names": [str] (optional, name of each int kind), "route": [P,2] m, "goal": (x, y) m}``;
-    any other key is kept under ``extra`` (``ego_size`` = (length, width) m sizes the ego box).
+    "kind_names": [str] (optional, name of each int kind), "route": [P,2] m, "goal": (x, y) m,
+    "ego_size": (length, width) m (optional, default ``DEFAULT_EGO_SIZE_M``), "scene": the
+    scene's parameters (optional, :func:`scene_parameters`: flat, one JSON value each)}``;
+    any other key is kept under ``extra``.
 ``write_step(t_s, step)`` once per decision
     ``t_s``: simulation time of the decision [s]. ``step``:
-    ``ego {x, y, yaw, speed, steer}``; ``exo {x, y, yaw, speed, kind, present, visible}`` as
-    [N] arrays; ``action {acc: 0/1/2, steer: rad}``; ``reward {name: value, ..., total}``
-    (total = sum of the others when absent); ``events {crash, near_miss, goal, timeout,
-    off_road}`` (what happened during this step); ``exec_ms``; optional ``t_end_s`` (when the
-    step ended, default ``t_s + dt_s``: a crash may end it at a substep); optional
+    ``ego {x, y, yaw, speed, steer}``; ``exo {x, y, yaw, speed, kind (int), present,
+    visible}`` as [N] arrays; ``action {acc: 0/1/2, steer: rad}``; ``reward {name: value,
+    ..., total}`` (total = sum of the others when absent); ``events {crash, near_miss,
+    goal, timeout, off_road}`` (what happened during this step); ``exec_ms``; optional
+    ``t_end_s`` (when the step ended, default ``t_s + dt_s``: a crash may end it at a
+    substep); optional
     ``ped_visible`` (default: any exo agent present, visible and of a pedestrian kind);
     optional ``image`` uint8 [84,84,3] RGB; optional ``paths {exo: [N,T,2], ego: [P,2]}``;
     optional ``planner {stats: {PT, PTN, PTD, BNN, OBF, NNET}, pi: [3], tree: {name: [n]}}``;
@@ -28,7 +31,6 @@ Contract with the simulator and the agents (topics and fields: ``schemas.py``):
 Durability: chunks are small (256 KiB) and the file object is flushed after every write
 that the MCAP writer makes, which it does once per finished chunk, so a process that dies
 mid-episode leaves a file that the reader can read up to its last complete chunk.
-``flush_every`` steps (optional) forces a chunk boundary more often.
 """
 
 from __future__ import annotations
@@ -59,7 +61,6 @@ from hyplan.recording import schemas as sc
 DEFAULT_CHUNK_BYTES = 256 * 1024
 """Small enough that a crash loses little, large enough that zstd still compresses well."""
 
-_EGO_SIZE_M = (4.5, 2.0)  # drawing only: default ego box when the layout gives none [m]
 _EXO_SIZE_M = 0.6  # drawing only: pedestrian box side [m]
 _MAX_LINE_POINTS = 16  # drawing only: points per Foxglove line strip (formatting costs ~1 µs each)
 
@@ -109,6 +110,31 @@ def _finite(value: Any) -> float | None:
 def _float_list(values: Any) -> list[float | None]:
     flat = np.asarray(values, dtype=float).ravel().tolist()
     return [v if math.isfinite(v) else None for v in flat]
+
+
+def _kind_name(kind: Any, kind_names: list[str]) -> str:
+    """A layout kind as its name: ints index ``kind_names`` (their digits without one)."""
+    if isinstance(kind, str):
+        return kind
+    k = int(kind)
+    return kind_names[k] if 0 <= k < len(kind_names) else str(k)
+
+
+def _flat_params(params: Mapping[str, Any]) -> dict[str, Any]:
+    """Scene parameters as flat JSON: scalars or lists of scalars, absent values left out.
+
+    Foxglove's schema reader takes one type per field and no nested lists (schemas.py).
+    """
+    out: dict[str, Any] = {}
+    for key, value in _jsonable(dict(params)).items():
+        if value is None:
+            continue
+        if isinstance(value, dict) or (isinstance(value, list) and any(
+                isinstance(v, list | dict) or v is None for v in value)):
+            raise ValueError(f"scene parameter {key!r} must be a scalar or a flat list of "
+                             f"scalars, got {value!r}")
+        out[key] = value
+    return out
 
 
 def _jsonable(obj: Any) -> Any:
@@ -225,8 +251,6 @@ class EpisodeWriter:
         compression: ``"zstd"``, ``"lz4"`` or ``"none"``.
         pedestrian_kinds: exo ``kind`` values that count as pedestrians when a step does not
             say ``ped_visible`` itself; None counts every exo agent.
-        foxglove: also write the Foxglove scene topics (``/scene/static``, ``/scene/dynamic``).
-        flush_every: force a chunk boundary every this many steps (0: only by size).
     """
 
     def __init__(
@@ -236,18 +260,14 @@ class EpisodeWriter:
         *,
         chunk_bytes: int = DEFAULT_CHUNK_BYTES,
         compression: str = "zstd",
-        pedestrian_kinds: Collection[int | str] | None = None,
-        foxglove: bool = True,
-        flush_every: int = 0,
+        pedestrian_kinds: Collection[int] | None = None,
     ) -> None:
         self.path = Path(path)
         self.meta = _validate_meta(meta)
         self._dt_s: float = self.meta["dt_s"]
-        self._ped_kinds = None if pedestrian_kinds is None else set(pedestrian_kinds)
-        self._foxglove = foxglove
-        self._flush_every = int(flush_every)
+        self._ped_kinds = None if pedestrian_kinds is None else {int(k) for k in pedestrian_kinds}
         self._closed = False
-        self._ego_size = _EGO_SIZE_M
+        self._ego_size = sc.DEFAULT_EGO_SIZE_M
         # Running summary (so close() needs no second pass and can't disagree with the steps).
         self._n_steps = 0
         self._last_t_end = 0.0
@@ -312,25 +332,32 @@ class EpisodeWriter:
     def write_scene(self, layout: Mapping[str, Any]) -> None:
         """Write the static layout (``/scene/layout``) and its Foxglove view (``/scene/static``)."""
         rects = np.asarray(layout["rects"], dtype=float).reshape(-1, 5)
-        kinds = np.asarray(layout["kinds"]).reshape(-1).tolist()
+        kind_names = [str(k) for k in layout.get("kind_names", [])]
+        kinds = [_kind_name(k, kind_names)
+                 for k in np.asarray(layout["kinds"], dtype=object).reshape(-1).tolist()]
         if len(kinds) != len(rects):
             raise ValueError(f"{len(rects)} rects but {len(kinds)} kinds")
-        kind_names = [str(k) for k in layout.get("kind_names", [])]
         route = np.asarray(layout["route"], dtype=float).reshape(-1, 2)
         goal = np.asarray(layout["goal"], dtype=float).reshape(2)
-        known = {"rects", "kinds", "kind_names", "route", "goal"}
-        extra = _jsonable({k: v for k, v in layout.items() if k not in known})
-        if "ego_size" in layout:
-            self._ego_size = tuple(float(v) for v in layout["ego_size"])[:2]  # type: ignore[assignment]
-        self._emit(sc.TOPIC_LAYOUT, 0, {
-            "rects": rects.tolist(), "kinds": kinds, "kind_names": kind_names,
-            "route": route.tolist(), "goal": goal.tolist(), "extra": extra})
-        if not self._foxglove:
-            return
+        if layout.get("ego_size") is not None:
+            size = np.asarray(layout["ego_size"], dtype=float).reshape(-1)
+            if size.shape != (2,) or not (np.isfinite(size).all() and (size > 0).all()):
+                raise ValueError(f"ego_size must be (length, width) > 0 m, got {size.tolist()}")
+            self._ego_size = (float(size[0]), float(size[1]))
+        known = {"rects", "kinds", "kind_names", "route", "goal", "ego_size", "scene"}
+        msg: dict[str, Any] = {
+            "rects": [dict(zip(sc.RECT_FIELDS, r, strict=True)) for r in rects.tolist()],
+            "kinds": kinds,
+            "route": [{"x": x, "y": y} for x, y in route.tolist()],
+            "goal": goal.tolist(),
+            "ego_size": list(self._ego_size),
+        }
+        if layout.get("scene") is not None:
+            msg["scene"] = _flat_params(layout["scene"])
+        msg["extra"] = _jsonable({k: v for k, v in layout.items() if k not in known})
+        self._emit(sc.TOPIC_LAYOUT, 0, msg)
         cubes = []
-        for (cx, cy, yaw, length, width), kind in zip(rects.tolist(), kinds):
-            name = kind if isinstance(kind, str) else (
-                kind_names[kind] if 0 <= kind < len(kind_names) else str(kind))
+        for (cx, cy, yaw, length, width), name in zip(rects.tolist(), kinds, strict=True):
             rgba, height = _KIND_STYLE.get(name.upper(), _DEFAULT_STYLE)
             cubes.append({"pose": _pose(cx, cy, height / 2, yaw),
                           "size": {"x": length, "y": width, "z": height},
@@ -380,8 +407,7 @@ class EpisodeWriter:
                    else {}),
                 **({"ego_path": sc.encode_ndarray(paths["ego"], "<f4")} if "ego" in paths
                    else {})})
-        if self._foxglove:
-            self._write_dynamic(log_ns, ego, exo, paths)
+        self._write_dynamic(log_ns, ego, exo, paths)
         image = step.get("image")
         if image is not None:
             self._write_image(log_ns, image)
@@ -393,15 +419,18 @@ class EpisodeWriter:
 
         self._accumulate(t_end, reward, events, exec_ms, ped_visible)
         self._n_steps += 1
-        if self._flush_every and self._n_steps % self._flush_every == 0:
-            self._mcap.flush()
 
     def _exo_record(self, exo_in: Mapping[str, Any] | None) -> dict[str, list[Any]]:
         if exo_in is None:
             return {f: [] for f in (*sc.EXO_FLOAT_FIELDS, "kind", *sc.EXO_BOOL_FIELDS)}
         out: dict[str, list[Any]] = {f: _float_list(exo_in[f]) for f in sc.EXO_FLOAT_FIELDS}
         n = len(out["x"])
-        out["kind"] = np.asarray(exo_in.get("kind", np.zeros(n, int))).reshape(-1).tolist()
+        kind = np.asarray(exo_in.get("kind", np.zeros(n, int))).reshape(-1)
+        integral = kind.dtype.kind in "iub" or (
+            kind.dtype.kind == "f" and np.array_equal(kind, np.round(kind)))
+        if not integral:
+            raise ValueError(f"exo kind must be integers (envs.AgentKind), got {kind.tolist()}")
+        out["kind"] = kind.astype(np.int64).tolist()
         for f in sc.EXO_BOOL_FIELDS:
             out[f] = np.asarray(exo_in.get(f, np.ones(n, bool)), dtype=bool).reshape(-1).tolist()
         return out
@@ -492,34 +521,43 @@ class EpisodeWriter:
     # --- end ---
 
     def summary(self) -> dict[str, Any]:
-        """The summary that ``close`` would write now (without the caller's extras)."""
+        """The summary that ``close`` would write now (without the caller's extras).
+
+        Values that do not exist (ttg without a goal, exec ms without a timed step, planner
+        means without a planner) are left out, not null (schemas.py: Foxglove's rules).
+        """
+        from envs.sim import counted_near_miss  # lazy: the viewer reads files without envs
+
         crash = self._any["crash"]
         # CTS02 log processing: a near miss only counts in an episode without a crash,
         # and a crash is never a success even if the goal was touched in the same step.
-        near_miss = self._any["near_miss"] and not crash
+        near_miss = counted_near_miss(crash, self._any["near_miss"])
         goal = self._any["goal"] and not crash
         timeout = self._any["timeout"] and not crash and not goal
         off_road = self._any["off_road"]
         outcome = ("crash" if crash else "goal" if goal else "timeout" if timeout
                    else "off_road" if off_road else "other")
-        n = self._n_steps
-        return {
+        out: dict[str, Any] = {
             "schema_version": sc.SCHEMA_VERSION,
             "outcome": outcome, "crash": crash, "near_miss": near_miss, "goal": goal,
             "timeout": timeout, "off_road": off_road,
-            "steps": n,
-            "ttg_s": self._ttg_s if goal else None,
+            "steps": self._n_steps,
             "end_s": self._last_t_end,
             "return": self._return,
             "reward_sums": dict(self._reward_sums),
-            "exec_ms_mean": self._exec_sum / self._n_exec if self._n_exec else None,
-            "exec_ms_visible": (self._exec_visible_sum / self._n_visible
-                                if self._n_visible else None),
             "n_visible_steps": self._n_visible,
-            "planner_means": ({k: self._planner_sums[k] / self._planner_counts[k]
-                               for k in self._planner_sums} if self._n_planner else None),
             "n_planner_steps": self._n_planner,
         }
+        if goal and self._ttg_s is not None:
+            out["ttg_s"] = self._ttg_s
+        if self._n_exec:
+            out["exec_ms_mean"] = self._exec_sum / self._n_exec
+        if self._n_visible:
+            out["exec_ms_visible"] = self._exec_visible_sum / self._n_visible
+        if self._n_planner and self._planner_sums:
+            out["planner_means"] = {k: self._planner_sums[k] / self._planner_counts[k]
+                                    for k in self._planner_sums}
+        return out
 
     def close(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Write ``/episode/summary`` and finish the file; returns the summary written.
@@ -676,6 +714,10 @@ def bench_recording(n_steps: int = 200, *, image: bool = True, planner: bool = T
     Synthetic steps shaped like the real ones (``n_exo`` agents, an 84x84 image, a planner
     tree of ``n_nodes`` rows, predicted paths) go to a temporary file that is then removed.
     """
+    # The summary's outcome rule lives in envs (imported on first close): a real run has
+    # imported envs long before, so the bench does too rather than time torch's import.
+    import envs.sim  # noqa: F401
+
     rng = np.random.default_rng(0)
     # Intention images are flat regions and thin lines; noise would make PNG look slow.
     img = np.zeros((84, 84, 3), dtype=np.uint8)

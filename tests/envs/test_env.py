@@ -10,8 +10,15 @@ from torchrl.collectors import Collector
 from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
-from envs import CTS2Env, InvalidActionError
-from envs.policies import ReactivePolicy
+from envs import CTS2Env, InvalidActionError, Simulator
+from hyplan.agents.policy import AgentPolicy
+from hyplan.agents.reactive import ReactiveAgent
+
+
+def reactive_policy() -> AgentPolicy:
+    """The reactive reference agent as a TorchRL policy (one agent per batch slot)."""
+    sim = Simulator()
+    return AgentPolicy(lambda i: ReactiveAgent(sim))
 
 
 def test_check_env_specs_single_and_batched() -> None:
@@ -35,7 +42,7 @@ def test_same_seed_same_episode() -> None:
 
 def test_observation_content_and_reward_components() -> None:
     env = CTS2Env(scene_pool=["S4/test/0100"])
-    td = env.rollout(200, ReactivePolicy())
+    td = env.rollout(200, reactive_policy())
     last = td[-1]["next"]
     comps = last["reward_components"]
     total = sum(comps[k] for k in comps.keys())  # noqa: SIM118 (TensorDict)
@@ -79,7 +86,7 @@ def test_bad_actions_raise_before_the_state_changes() -> None:
 
 def test_batched_env_resets_done_slots_only() -> None:
     env = CTS2Env(split="test", num_scenes=4, seed=0)
-    td = env.rollout(120, ReactivePolicy(), break_when_any_done=False)
+    td = env.rollout(120, reactive_policy(), break_when_any_done=False)
     assert td.batch_size == torch.Size([4, 120])
     done = td["next", "done"].squeeze(-1)
     assert done.any()
@@ -98,7 +105,7 @@ def test_parallel_env_and_collector() -> None:
         penv.close()
     coll = Collector(
         lambda: CTS2Env(split="test", families="S4"),
-        ReactivePolicy(),
+        reactive_policy(),
         frames_per_batch=64,
         total_frames=128,
     )
@@ -111,7 +118,7 @@ def test_parallel_env_and_collector() -> None:
 def test_parallel_env_steps() -> None:
     penv = ParallelEnv(2, lambda: CTS2Env(split="test", families="S1"))
     try:
-        td = penv.rollout(10, ReactivePolicy())
+        td = penv.rollout(10, reactive_policy())
         assert td.batch_size == torch.Size([2, 10])
         assert (td["next", "ego"][:, -1, 0] > 0).all()
     finally:

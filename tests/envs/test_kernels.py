@@ -1,12 +1,24 @@
-"""The compiled step kernel equals the numpy reference, and shared static arrays broadcast."""
+"""The compiled step kernel equals the numpy reference, and shared static arrays broadcast.
+
+Also: the kernel's shortcuts change no result. ``step_kernel`` computes box radii and axes
+once instead of per pair (its overlap test is checked against the numpy reference
+``envs.geometry.boxes_overlap_pruned``) and keeps the ego's motion and static events of the
+last few distinct rows (a batch whose rows share ego states must step bit for bit as the
+same rows stepped one call each); and the backend switch picks the twin.
+"""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
-from envs import FAMILIES, Simulator, scene
+from envs import FAMILIES, Simulator, scene, use_backend
+from envs._kernels import _overlap, step_kernel
+from envs.geometry import boxes_overlap_pruned
 from envs.sim import EVENT_NAMES, REWARD_NAMES
+from envs.state import Exo
 
 
 def _compare(a, b) -> None:
@@ -98,3 +110,112 @@ def test_pure_pursuit_kernel_matches_numpy() -> None:
         pure_pursuit_numpy(ego, per_scene, DEFAULT_CONFIG.ego),
         atol=1e-12,
     )
+    from envs.backend import use_backend
+
+    with use_backend("numpy"):  # the one switch selects the reference, exactly
+        np.testing.assert_array_equal(
+            pure_pursuit(ego, route, DEFAULT_CONFIG.ego),
+            pure_pursuit_numpy(ego, route, DEFAULT_CONFIG.ego),
+        )
+
+
+def test_backend_switch_picks_the_step() -> None:
+    sim = Simulator()
+    st = sim.reset([scene("S3", "test", i) for i in range(0, 1288, 200)])
+    st.ego[:, 3] = 12.0
+    acc = np.arange(len(st.ego)) % 3
+    steer = np.zeros(len(acc))
+    fast = sim.step(st, acc, steer)
+    # Only the compiled step drops the substeps (keep_substeps=False): it tells the twins apart.
+    assert sim.step(st, acc, steer, keep_substeps=False).ego_substeps is None
+    with use_backend("numpy"):
+        assert sim.active_backend == "numpy"
+        assert sim.step(st, acc, steer, keep_substeps=False).ego_substeps is not None
+        ref = sim.step(st, acc, steer)
+        np.testing.assert_array_equal(
+            ref.state.ego, sim.step(st, acc, steer, backend="numpy").state.ego
+        )
+        pinned = Simulator(backend="numba")
+        assert pinned.active_backend == "numba"
+        np.testing.assert_array_equal(pinned.step(st, acc, steer).state.ego, fast.state.ego)
+    _compare(fast, ref)
+    assert sim.active_backend == "numba"
+    with pytest.raises(ValueError, match="unknown backend"):
+        Simulator(backend="cuda")
+
+
+def test_overlap_kernel_equals_numpy_reference_on_random_and_touching_boxes() -> None:
+    rng = np.random.default_rng(0)
+    cases = []
+    for _ in range(4000):
+        al, aw, bl, bw = rng.uniform(0.3, 5.0, 4)
+        yaw_a, yaw_b = rng.uniform(-math.pi, math.pi, 2)
+        bx, by = rng.uniform(-6.0, 6.0, 2)
+        cases.append((0.0, 0.0, yaw_a, al, aw, bx, by, yaw_b, bl, bw))
+    # Touching edges and corners, exact in binary, axis-aligned and rotated by pi / 2.
+    for gap in (-0.5, 0.0, 0.5):
+        cases.append((0.0, 0.0, 0.0, 4.0, 2.0, 3.0 + gap, 0.0, 0.0, 2.0, 2.0))
+        cases.append((0.0, 0.0, 0.0, 4.0, 2.0, 0.0, 2.0 + gap, 0.0, 2.0, 2.0))
+        cases.append((0.0, 0.0, 0.0, 4.0, 2.0, 3.0 + gap, 2.0 + gap, 0.0, 2.0, 2.0))
+        cases.append((1.0, -1.0, math.pi / 2, 4.0, 2.0, 1.0, 2.0 + gap, 0.0, 2.0, 2.0))
+    boxes = np.array(cases)  # [C, 10]: box a (x, y, yaw, length, width), then box b
+    reference = boxes_overlap_pruned(boxes[:, :5], boxes[:, 5:])
+    got = np.array([bool(_overlap(*c)) for c in cases])
+    np.testing.assert_array_equal(got, reference)
+    assert 0 < got.sum() < len(cases)
+
+
+def _kernel_step(ego, exo, st, done, accel, steer, time_s, acc, sim):
+    """``step_kernel`` called directly; every output array, in the kernel's order."""
+    b, n, x = exo.shape
+    ns = sim.config.timing.substeps
+    outs = [np.zeros((b, ns, ego.shape[1])), np.zeros((b, n, ns, x)), np.zeros(b, np.int64)]
+    outs += [np.zeros(b, bool) for _ in range(4)] + [np.zeros(b)]
+    rest = [np.zeros_like(ego), np.zeros_like(exo), np.zeros(b)]
+    rest += [np.zeros(b, bool) for _ in range(3)] + [np.zeros((b, len(REWARD_NAMES)))]
+    step_kernel(
+        ego, exo, st.obstacles, st.obstacle_present, st.roads, st.road_present, st.goal, done,
+        accel, steer, sim.step_params, *outs, time_s, acc, sim.reward_params, *rest,
+    )  # fmt: skip
+    return outs + rest
+
+
+def test_kernel_rows_sharing_an_ego_step_as_if_alone() -> None:
+    sim = Simulator()
+    rng = np.random.default_rng(1)
+    for fam in ("S1", "S3", "S7", "S9"):
+        one = sim.reset([scene(fam, "test", 200)])
+        # A few distinct ego rows (two differ only in the sign of a zero yaw) and commands
+        # (signed zero steering among them), repeated nearby in the batch as in a tree node.
+        base = np.repeat(one.ego, 5, axis=0)
+        base[:, 0] += np.array([0.0, 0.0, 20.0, 35.0, 50.0]) + rng.uniform(-2.0, 0.0)
+        base[:, 2] = [0.0, -0.0, 0.0, 0.2, -0.1]
+        base[:, 3] = [5.0, 5.0, 0.0, 13.89, 8.0]
+        combos = np.stack(
+            [rng.integers(0, 5, 30), rng.integers(0, 4, 30), rng.integers(0, 3, 30)], axis=1
+        )
+        rows = np.repeat(combos, 3, axis=0)
+        for w in range(0, len(rows), 6):
+            rows[w : w + 6] = rng.permutation(rows[w : w + 6])
+        k = len(rows)
+        st = one.particles(k)
+        ego = base[rows[:, 0]]
+        steer = np.array([0.0, -0.0, 0.05, -0.3])[rows[:, 1]]
+        acc = rows[:, 2]
+        accel = sim.accel_table[acc]
+        exo = st.exo.copy()
+        exo[:, 0, Exo.X] = ego[:, 0] + rng.uniform(-6.0, 8.0, k)
+        exo[:, 0, Exo.Y] = ego[:, 1] + rng.uniform(-3.0, 3.0, k)
+        exo[:, 0, Exo.YAW] = rng.uniform(-math.pi, math.pi, k)
+        exo[:, 0, Exo.PRESENT] = 1.0
+        done = rng.random(k) < 0.1
+        time_s = rng.uniform(0.0, 25.0, k)
+        batch = _kernel_step(ego, exo, st, done, accel, steer, time_s, acc, sim)
+        assert batch[3].any()  # some crashes
+        for i in range(k):
+            s = slice(i, i + 1)
+            alone = _kernel_step(
+                ego[s], exo[s], st, done[s], accel[s], steer[s], time_s[s], acc[s], sim
+            )
+            for got, want in zip(batch, alone, strict=True):
+                assert got[s].tobytes() == want.tobytes()

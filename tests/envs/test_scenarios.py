@@ -89,3 +89,42 @@ def test_out_of_range_parameters_name_the_field() -> None:
         CTS2Env(num_scenes=0)
     with pytest.raises(UnknownSceneError, match="unknown split"):
         scenes("S1", "validation")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "needle"),
+    [
+        ("ped_speed_mps", -1.2, "ped_speed_mps=-1.2"),
+        ("ped_speed_mps", 0.0, "ped_speed_mps=0.0"),
+        ("ped_speed_mps", float("nan"), "ped_speed_mps=nan: must be finite"),
+        ("ped_speed_mps", 100.0, r"ped_speed_mps=100.0: must be finite and in \(0, 10\]"),
+        ("crossing_distance_m", -5.0, "crossing_distance_m=-5.0"),
+        ("crossing_distance_m", float("nan"), "crossing_distance_m=nan"),
+        ("crossing_distance_m", float("inf"), "crossing_distance_m=inf"),
+        ("crossing_distance_m", "far", "crossing_distance_m='far': must be a number"),
+        ("index", -1, "index=-1"),
+        ("family", "S42", "unknown scenario 'S42'"),
+        ("split", "dev", "unknown split 'dev'"),
+    ],
+)
+def test_a_custom_scene_with_a_bad_field_names_it(field: str, value: object, needle: str) -> None:
+    from dataclasses import replace
+
+    good = scene("S3", "test", 412)
+    with pytest.raises(ValueError, match=needle):
+        replace(good, **{field: value})
+
+
+def test_every_benchmark_scene_is_a_valid_scene() -> None:
+    # Scene validates on construction: the whole grid (0 m train distances included) passes.
+    from envs.scenarios import MAX_PED_SPEED_MPS, Scene
+
+    n = 0
+    for fam in FAMILIES:
+        for split in SPLITS:
+            g = GRIDS[split]
+            assert min(g.speeds_mps) > 0 and max(g.speeds_mps) <= MAX_PED_SPEED_MPS
+            assert min(g.distances_m) >= 0
+            n += len(scenes(fam, split))
+    assert n == 2572 * len(FAMILIES)
+    assert Scene("S1", "train", 0, 0.6, 0.0).crossing_distance_m == 0.0

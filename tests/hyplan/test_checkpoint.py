@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
+import pickle
 import re
 from pathlib import Path
 
@@ -13,6 +15,7 @@ from tensordict import TensorDict
 import hyplan.checkpoint as ck
 from hyplan.checkpoint import (
     SCHEMA_VERSION,
+    CheckpointError,
     CheckpointMismatchError,
     NonFiniteWeightsError,
     code_version,
@@ -150,3 +153,58 @@ def test_version_falls_back_when_not_installed(monkeypatch: pytest.MonkeyPatch) 
 
     monkeypatch.setattr(importlib.metadata, "version", missing)
     assert code_version() == "0+unknown"
+
+
+class _NotPlainData:
+    """Pickles as a class reference, which ``weights_only=True`` refuses."""
+
+    def __init__(self) -> None:
+        self.weights = [1.0, 2.0]
+
+
+def _garbage_files(tmp_path: Path) -> dict[str, Path]:
+    m, _, _ = _trained(SMALL)
+    good = save_checkpoint(tmp_path / "good.pt", m.net, SMALL, kind="navppo/hyplan")
+    files = {
+        "random bytes": tmp_path / "random.pt",
+        "truncated": tmp_path / "truncated.pt",
+        "empty": tmp_path / "empty.pt",
+        "another pickle": tmp_path / "object.pt",
+        "a torch.save of an object": tmp_path / "object_torch.pt",
+        "plain data, not a checkpoint": tmp_path / "plain.pt",
+        "a checkpoint without its weights": tmp_path / "partial.pt",
+    }
+    files["random bytes"].write_bytes(bytes(torch.randint(0, 256, (4096,)).to(torch.uint8)))
+    files["truncated"].write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    files["empty"].write_bytes(b"")
+    files["another pickle"].write_bytes(pickle.dumps(_NotPlainData()))
+    torch.save(_NotPlainData(), files["a torch.save of an object"])
+    torch.save({"weights": torch.zeros(3)}, files["plain data, not a checkpoint"])
+    torch.save({"schema_version": SCHEMA_VERSION, "kind": "navppo/hyplan"},
+               files["a checkpoint without its weights"])  # fmt: skip
+    return files
+
+
+def test_garbage_files_raise_a_checkpoint_error_naming_the_file(tmp_path: Path) -> None:
+    for what, path in _garbage_files(tmp_path).items():
+        with pytest.raises(CheckpointError) as err:
+            load_checkpoint(path, config=SMALL)
+        msg = str(err.value)
+        assert str(path) in msg, what
+        assert "weights_only" not in msg, f"{what}: torch's advice leaked: {msg}"
+        assert type(err.value) is CheckpointError, what
+    assert issubclass(CheckpointMismatchError, CheckpointError)
+    assert issubclass(NonFiniteWeightsError, CheckpointError)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("method", ["navppo", "nava2c", "hyplan"])
+def test_shipped_checkpoints_are_there_and_load(method: str) -> None:
+    """The weights ship with the package: a missing file fails, it is never skipped."""
+    path = Path(str(importlib.resources.files("hyplan") / "checkpoints" / f"{method}.pt"))
+    assert path.is_file(), f"{path} is missing: the package ships it (docs/training.md)"
+    assert path.stat().st_size < 5 * 2**20  # no optimizer state
+    ckpt = load_checkpoint(path, config=NavPPOConfig(), kind=f"navppo/{method}",
+                           model=make_navppo().net, allow_version_mismatch=True)  # fmt: skip
+    assert ckpt.optimizer is None and ckpt.counters["episodes"] > 0

@@ -17,8 +17,10 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.modules import ProbabilisticActor, set_recurrent_mode
 
+from envs.config import DISCOUNT
 from envs.state import Ego
 from envs.torchrl_env import CTS2Env
+from hyplan.keys import PLANNER_PI_KEY
 from hyplan.loss import (
     BaselineLossConfig,
     HyPlanLossConfig,
@@ -81,7 +83,7 @@ def test_every_term_against_hand_computation() -> None:
         {
             "obs": torch.as_tensor(obs, dtype=torch.float32),
             "acc": torch.as_tensor(acc),
-            "planner_pi": torch.as_tensor(planner, dtype=torch.float32),
+            PLANNER_PI_KEY: torch.as_tensor(planner, dtype=torch.float32),
             "advantage": torch.as_tensor(adv, dtype=torch.float32)[:, None],
             "value_target": torch.as_tensor(target, dtype=torch.float32)[:, None],
         },
@@ -133,7 +135,7 @@ def test_critic_term_is_c_times_mean_squared_advantage_at_the_first_epoch() -> N
         {
             "obs": obs,
             "acc": torch.zeros(6, dtype=torch.long),
-            "planner_pi": torch.full((6, 3), 1 / 3),
+            PLANNER_PI_KEY: torch.full((6, 3), 1 / 3),
             "advantage": adv,
             "value_target": adv + v_old,
         },
@@ -150,7 +152,7 @@ def test_gradient_step_moves_log_prob_with_the_advantage_sign(advantage: float) 
         {
             "obs": torch.tensor([[1.0, -0.5]]),
             "acc": torch.tensor([2]),
-            "planner_pi": torch.full((1, 3), 1 / 3),  # rho = 1: inside the clip range
+            PLANNER_PI_KEY: torch.full((1, 3), 1 / 3),  # rho = 1: inside the clip range
             "advantage": torch.tensor([[advantage]]),
             "value_target": torch.zeros(1, 1),
         },
@@ -178,7 +180,7 @@ def test_clipped_ratio_gives_no_policy_gradient() -> None:
             "obs": torch.tensor([[1.0, -0.5]]),
             "acc": torch.tensor([0]),
             # pi_psi(0) = 1/3, planner 0.2: rho = 1.67 > 1.2 with A > 0, so the clip binds.
-            "planner_pi": torch.tensor([[0.2, 0.4, 0.4]]),
+            PLANNER_PI_KEY: torch.tensor([[0.2, 0.4, 0.4]]),
             "advantage": torch.tensor([[1.0]]),
             "value_target": torch.zeros(1, 1),
         },
@@ -198,7 +200,7 @@ def test_planner_pi_with_a_zero_entry_is_refused() -> None:
         {
             "obs": torch.zeros(1, 2),
             "acc": torch.tensor([0]),
-            "planner_pi": torch.tensor([[0.0, 0.5, 0.5]]),
+            PLANNER_PI_KEY: torch.tensor([[0.0, 0.5, 0.5]]),
             "advantage": torch.ones(1, 1),
             "value_target": torch.zeros(1, 1),
         },
@@ -249,7 +251,7 @@ def _rollout(
             },
             [],
         )
-        td["planner_pi"] = torch.softmax(td["logits"], -1)
+        td[PLANNER_PI_KEY] = torch.softmax(td["logits"], -1)
         steps.append(td)
         if end is not None:
             cur, init, h, c = _obs(g), True, torch.zeros(1, H), torch.zeros(1, H)
@@ -373,7 +375,8 @@ def test_nava2c_monte_carlo_returns(modules: NavPPOModules) -> None:
         est = loss.value_estimator(ep.clone())
         out = loss(ep)
     # The first episode terminates at t = 2 with rewards (0, 0, 1): G = (g^2, g, 1).
-    g = 0.99
+    g = DISCOUNT  # the default of BaselineLossConfig.gamma
+    assert BaselineLossConfig().gamma == HyPlanLossConfig().gamma == g
     np.testing.assert_allclose(est["value_target"][:3, 0].numpy(), [g**2, g, 1.0], atol=1e-5)
     # Entropy enters as a bonus (-coef * H), not a penalty (REFERENCE.md section 8).
     assert out["loss_entropy"].item() == pytest.approx(-0.01 * out["entropy"].item(), rel=1e-5)
@@ -404,7 +407,7 @@ def test_collector_batch_with_a_reset(modules: NavPPOModules) -> None:
     stand_in = TensorDictModule(
         lambda logits: (torch.softmax(logits, -1), torch.zeros(*logits.shape[:-1], 1)),
         in_keys=["logits"],
-        out_keys=["planner_pi", "steer"],
+        out_keys=[PLANNER_PI_KEY, "steer"],
     )  # the planner's policy := the actor's, and straight steering
     collector = Collector(
         env, TensorDictSequential(modules.actor, stand_in), frames_per_batch=130, total_frames=130

@@ -255,3 +255,76 @@ def test_compute_metrics_skips_incomplete(run_dir: Path) -> None:
     rep = compute_metrics(contents.episodes, manifest=contents.manifest)
     assert [p.file for p in rep.problems] == ["B__S3-test-0001__seed0.mcap"]
     assert rep.method("B").n_episodes == 7
+
+
+# --- incomplete runs and single files ---------------------------------------------------
+
+def _small_run(root: Path, manifest: dict[str, Any], episodes: list[tuple[str, int]],
+               aborted: tuple[str, int] | None = None) -> Path:
+    """A run folder with one goal episode per (method, index) of S1 and an optional
+    episode that a killed process left behind (aborted, no summary)."""
+    run = RunWriter(root, {"split": "test", "code_version": "test", **manifest})
+    for method, index in episodes:
+        _record(run, method, "S1", index, end_s=1.0, last={"goal": True}, vis=(5,))
+    if aborted is not None:
+        method, index = aborted
+        meta = {"method": method, "scene_id": f"S1/test/{index:04d}", "scenario": "S1",
+                "split": "test", "seed": 0}
+        w = run.episode(meta)
+        w.write_step(0.0, {"ego": {"x": 0.0, "y": 0.0, "yaw": 0.0, "speed": 1.0, "steer": 0.0},
+                           "action": {"acc": 1, "steer": 0.0}, "exec_ms": 1.0})
+        w.abort("KeyboardInterrupt")
+    return run.run_dir
+
+
+def test_incomplete_run_warns_in_every_output(tmp_path: Path) -> None:
+    run = _small_run(tmp_path / "run", {"methods": ["A"], "scenes": 5}, [("A", 0), ("A", 1)],
+                     aborted=("A", 2))
+    report = metrics_from_run(run)
+    warning = "incomplete run: 2 of 5 scenes"
+    assert report.warnings == [warning]
+    assert report.method("A").n_episodes == 2
+    assert report.to_terminal().splitlines()[0] == f"WARNING: {warning}"
+    assert report.to_markdown().splitlines()[0] == f"> **Warning: {warning}**"
+    report.to_csv(tmp_path / "m.csv")
+    lines = (tmp_path / "m.csv").read_text().splitlines()
+    assert lines[0] == f"# warning: {warning}" and lines[1].startswith("method,scenario")
+    report.to_json(tmp_path / "m.json")
+    assert json.loads((tmp_path / "m.json").read_text())["warnings"] == [warning]
+    report.plot(tmp_path / "m.png")
+    img = cv2.imread(str(tmp_path / "m.png"))
+    top = img[:24]  # the title line: red text (BGR 0, 0, 200)
+    assert ((top[..., 2] > 150) & (top[..., 0] < 80) & (top[..., 1] < 80)).sum() > 20
+    assert img.shape[1] >= cv2.getTextSize(f"WARNING: {warning}", cv2.FONT_HERSHEY_SIMPLEX,
+                                           0.45, 1)[0][0]
+
+
+def test_completeness_counts_scenes_times_methods(tmp_path: Path) -> None:
+    # The demo's folder: each method ran the manifest's scenes; B was killed after one.
+    run = _small_run(tmp_path / "demo", {"methods": ["A", "B"], "scenes": 2},
+                     [("A", 0), ("A", 1), ("B", 0)])
+    assert metrics_from_run(run).warnings == [
+        "incomplete run: 3 of 4 scenes (2 scenes x 2 methods)"]
+    done = _small_run(tmp_path / "done", {"methods": ["A"], "scenes": 2}, [("A", 0), ("A", 1)])
+    assert metrics_from_run(done).warnings == []
+    both = metrics_from_run([done, run])
+    assert both.warnings == [f"incomplete run: 3 of 4 scenes (2 scenes x 2 methods) in {run}"]
+
+
+def test_metrics_of_one_episode_file(run_dir: Path) -> None:
+    one = metrics_from_run(run_dir / episode_filename("A", "S1/test/0002", 0))
+    s1 = one.scenario("A", "S1")
+    assert (s1.n_episodes, s1.goal_pct, s1.near_miss_pct) == (1, 100.0, 100.0)
+    assert one.warnings == [] and one.problems == []
+    noise = metrics_from_run(run_dir / "noise.mcap")
+    assert noise.methods == [] and [p.kind for p in noise.problems] == ["corrupt"]
+    with pytest.raises(FileNotFoundError, match="no such run folder"):
+        metrics_from_run(run_dir / "missing")
+
+
+def test_effort_names_are_the_planner_stats() -> None:
+    from hyplan.keys import PLANNER_STATS
+    from hyplan.metrics import EFFORT_NAMES, effort_unit
+
+    assert sorted(EFFORT_NAMES) == sorted(PLANNER_STATS)
+    assert [effort_unit(n) for n in EFFORT_NAMES] == [" ms", " ms", "", "", "", ""]

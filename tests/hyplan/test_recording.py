@@ -1,4 +1,5 @@
-"""MCAP episode recording: round trip, computed summary, truncation, corrupt and foreign files."""
+"""MCAP episode recording: round trip, computed summary, truncation, corrupt and foreign files,
+the scene parameters a file carries, and every channel's schema against Foxglove's reader."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
 from hyplan.recording import (
+    DEFAULT_EGO_SIZE_M,
     CorruptEpisodeError,
     EpisodeWriter,
     ForeignFileError,
@@ -26,6 +28,7 @@ from hyplan.recording import (
     iter_run,
     parse_episode_filename,
     read_episode,
+    scene_parameters,
 )
 from hyplan.recording import schemas as sc
 
@@ -110,11 +113,11 @@ def test_foxglove_topics_carry_foxglove_schemas(tmp_path: Path) -> None:
     with open(path, "rb") as f:
         msgs = {ch.topic: (schema.name, json.loads(m.data))
                 for schema, ch, m in make_reader(f).iter_messages()}
-    assert msgs["/intention_image"][0] == "foxglove.CompressedImage"
-    assert msgs["/intention_image"][1]["format"] == "png"
-    name, static = msgs["/scene/static"]
+    assert msgs[sc.TOPIC_IMAGE][0] == "foxglove.CompressedImage"
+    assert msgs[sc.TOPIC_IMAGE][1]["format"] == "png"
+    name, static = msgs[sc.TOPIC_STATIC]
     assert name == "foxglove.SceneUpdate" and len(static["entities"][0]["cubes"]) == 2
-    dyn = msgs["/scene/dynamic"][1]["entities"][0]
+    dyn = msgs[sc.TOPIC_DYNAMIC][1]["entities"][0]
     assert len(dyn["cubes"]) == 2  # ego + the one present pedestrian
     assert len(dyn["lines"]) == 3  # ego path + two predicted paths
     assert dyn["lines"][0]["points"][0].keys() == {"x", "y", "z"}
@@ -293,3 +296,261 @@ def test_file_name_example() -> None:
 def test_bench_recording_runs() -> None:
     us = bench_recording(10, image=True, planner=True)
     assert 0 < us < 1e5
+
+
+# --- Foxglove's JSON-schema reader ---------------------------------------------------------
+# A port of ``parseJsonSchema`` in foxglove/mcap ``typescript/support/src/parseJsonSchema.ts``
+# (the function Foxglove runs on every ``jsonschema`` channel; a throw there drops the topic
+# from the Plot and Raw Messages panels). It accepts exactly:
+#   - an object schema: ``"type": "object"`` with a ``properties`` mapping (it iterates it);
+#   - per field: ``oneOf`` only when every alternative has a numeric ``const``; else ``type``
+#     one string of boolean | string | number | integer | object | array ("null", type
+#     lists and unknown names throw); ``contentEncoding`` absent or "base64" on a string;
+#   - an array's ``items``: one schema of type boolean | string (no contentEncoding) |
+#     number | integer | object (an array of arrays, a union or a missing ``items`` throws).
+
+class FoxgloveSchemaError(ValueError):
+    pass
+
+
+def foxglove_datatypes(schema: dict[str, Any], type_name: str) -> dict[str, list[str]]:
+    """Foxglove's datatypes of a JSON schema (type name -> field names), or the error it
+    would throw."""
+    out: dict[str, list[str]] = {}
+
+    def visit(node: Any, name: str, path: str) -> None:
+        if not isinstance(node, dict) or node.get("type") != "object":
+            raise FoxgloveSchemaError(f'{name}: expected "type": "object", got {node!r}')
+        props = node.get("properties")
+        if not isinstance(props, dict):
+            raise FoxgloveSchemaError(f"{name}: object without properties")
+        fields = []
+        for field_name, field in props.items():
+            where = f"{path}{field_name}"
+            if isinstance(field.get("oneOf"), list):
+                if not all(isinstance(a.get("const"), int | float) for a in field["oneOf"]):
+                    raise FoxgloveSchemaError(f"{where}: oneOf alternatives must be numbers")
+                fields.append(field_name)
+                continue
+            kind = field.get("type")
+            if kind == "string":
+                if field.get("contentEncoding") not in (None, "base64"):
+                    raise FoxgloveSchemaError(f"{where}: contentEncoding")
+            elif kind == "object":
+                visit(field, f"{name}.{field_name}", f"{where}.")
+            elif kind == "array":
+                items = field.get("items")
+                if not isinstance(items, dict):
+                    raise FoxgloveSchemaError(f"{where}: array without one items schema")
+                item_kind = items.get("type")
+                if item_kind == "object":
+                    visit(items, f"{name}.{field_name}", f"{where}[].")
+                elif item_kind == "string" and items.get("contentEncoding") is not None:
+                    raise FoxgloveSchemaError(f"{where}: contentEncoding for array items")
+                elif item_kind not in ("boolean", "string", "number", "integer", "object"):
+                    raise FoxgloveSchemaError(f"{where}: unsupported array item type "
+                                              f"{item_kind!r}")
+            elif kind not in ("boolean", "number", "integer"):
+                raise FoxgloveSchemaError(f"{where}: unsupported type {kind!r}")
+            fields.append(field_name)
+        out[name] = fields
+
+    visit(schema, type_name, "")
+    return out
+
+
+_JSON_TYPES: dict[str, tuple[type, ...]] = {
+    "boolean": (bool,), "string": (str,), "integer": (int,), "number": (int, float),
+    "object": (dict,), "array": (list,),
+}
+
+
+def conforms(value: Any, schema: dict[str, Any], where: str = "") -> list[str]:
+    """Where ``value`` disagrees with ``schema``'s types (null allowed for numbers only:
+    a step's non-finite value, which Foxglove shows as missing)."""
+    kind = schema.get("type")
+    if value is None:
+        return [] if kind in ("number", "integer") else [f"{where}: null for {kind}"]
+    if isinstance(value, bool) and kind in ("integer", "number"):
+        return [f"{where}: bool for {kind}"]
+    if not isinstance(value, _JSON_TYPES[kind]):
+        return [f"{where}: {type(value).__name__} for {kind}"]
+    bad: list[str] = []
+    if kind == "object":
+        for key in schema.get("required", []):
+            if key not in value:
+                bad.append(f"{where}.{key}: required, missing")
+        for key, sub in schema["properties"].items():
+            if key in value:
+                bad += conforms(value[key], sub, f"{where}.{key}")
+    elif kind == "array":
+        for i, item in enumerate(value):
+            bad += conforms(item, schema["items"], f"{where}[{i}]")
+    return bad
+
+
+def _full_episode(path: Path, *, scene: bool = True) -> None:
+    """Every topic the writer has: layout with scene parameters, image, tree, paths, close."""
+    from envs import parse_scene_id
+
+    rng = np.random.default_rng(11)
+    layout = {**LAYOUT, "ego_size": (4.5, 1.8), "family": "S3"}
+    if scene:
+        layout["scene"] = scene_parameters(parse_scene_id("S3/test/0412"))
+    with EpisodeWriter(path, META) as w:
+        w.write_scene(layout)
+        for i in range(3):
+            step = _step(i, rng, image=True, planner=True, events={"goal": i == 2})
+            step["exo"]["x"][1] = np.nan  # a non-finite value is null in a number field
+            w.write_step(0.25 * i, step)
+
+
+def test_every_embedded_schema_loads_in_foxglove(tmp_path: Path) -> None:
+    path = tmp_path / "ep.mcap"
+    _full_episode(path)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        channels = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
+        messages = [(ch.topic, json.loads(m.data)) for _, ch, m in reader.iter_messages()]
+    assert set(channels) == set(sc.TOPIC_NAMES) == set(sc.TOPICS)
+    for topic, schema in channels.items():
+        assert schema.encoding == "jsonschema"
+        types = foxglove_datatypes(json.loads(schema.data), schema.name)
+        assert schema.name in types, topic
+    layout_types = foxglove_datatypes(sc.SCENE_LAYOUT, "hyplan.SceneLayout")
+    assert "hyplan.SceneLayout.scene" in layout_types  # the scene's parameters are described
+    # Messages agree with their schemas (Foxglove does not check: we do).
+    seen = set()
+    for topic, msg in messages:
+        assert conforms(msg, sc.TOPICS[topic].schema, topic) == []
+        seen.add(topic)
+    assert seen == set(sc.TOPIC_NAMES)
+
+
+@pytest.mark.parametrize("field", [
+    {"type": ["number", "null"]},                             # format 1 summary: ttg_s
+    {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},  # rects
+    {"type": "array", "items": {"type": ["integer", "string"]}},               # kinds
+    {"type": ["object", "null"]},                             # planner_means
+    {"type": "array"},                                        # no items
+    {"oneOf": [{"type": "number"}, {"type": "string"}]},
+    {"type": "object"},                                       # no properties
+])
+def test_foxglove_rules_reject_what_format_1_used(field: dict[str, Any]) -> None:
+    with pytest.raises(FoxgloveSchemaError):
+        foxglove_datatypes({"type": "object", "properties": {"f": field}}, "T")
+
+
+def test_scene_parameters_say_what_the_file_was(tmp_path: Path) -> None:
+    from envs import parse_scene_id
+
+    params = scene_parameters(parse_scene_id("S3/test/0412"))
+    # 412 = 8 * 46 + 44: speed 0.25 + 0.8 m/s, distance 4.75 + 44 m (the scene grid)
+    assert params["ped_speed_mps"] == pytest.approx(1.05)
+    assert params["crossing_distance_m"] == pytest.approx(48.75)
+    assert (params["split"], params["index"], params["family"]) == ("test", 412, "S3")
+    assert (params["ped_along_m"], params["ped_lateral_m"]) == (67.0, -6.0)
+    assert (params["parked_along_m"], params["parked_lateral_m"]) == ([64.0], [-4.0])
+    assert params["route_length_m"] == 120.0 and "turn_radius_m" not in params
+    assert set(params) <= set(sc.SCENE_PARAMS)
+    assert conforms(params, sc.SCENE_LAYOUT["properties"]["scene"]) == []
+    s9 = scene_parameters(parse_scene_id("S9/train/0000"))
+    assert s9["turn_radius_m"] == 6.0 and s9["crossing_distance_m"] == 0.0
+    path = tmp_path / "ep.mcap"
+    _full_episode(path)
+    ep = read_episode(path)
+    assert ep.scene_params == params
+    assert ep.ego_size == (4.5, 1.8)
+    assert ep.layout is not None and ep.layout["extra"] == {"family": "S3"}
+    assert ep.layout["kinds"].tolist() == ["ROAD", "PARKED_CAR"]  # ints mapped to names
+    np.testing.assert_array_equal(ep.layout["route"], [[0.0, 0.0], [120.0, 0.0]])
+
+
+def test_a_layout_without_scene_or_ego_size_reads_with_the_default_ego(tmp_path: Path) -> None:
+    from envs.config import EgoConfig
+
+    assert (EgoConfig().length_m, EgoConfig().width_m) == DEFAULT_EGO_SIZE_M
+    with EpisodeWriter(tmp_path / "ep.mcap", META) as w:
+        w.write_scene(LAYOUT)
+    ep = read_episode(tmp_path / "ep.mcap")
+    assert ep.scene_params is None and ep.ego_size == DEFAULT_EGO_SIZE_M
+    with EpisodeWriter(tmp_path / "bad.mcap", META) as w, \
+            pytest.raises(ValueError, match="scene parameter 'nested'"):
+        w.write_scene({**LAYOUT, "scene": {"nested": {"a": 1}}})
+    with EpisodeWriter(tmp_path / "bad2.mcap", META) as w, \
+            pytest.raises(ValueError, match="ego_size"):
+        w.write_scene({**LAYOUT, "ego_size": (4.5, -1.0)})
+
+
+def test_summary_leaves_absent_values_out(tmp_path: Path) -> None:
+    rng = np.random.default_rng(12)
+    with EpisodeWriter(tmp_path / "ep.mcap", META) as w:
+        w.write_step(0.0, _step(0, rng, visible=False, exec_ms=float("nan")))
+        w.write_step(0.25, _step(1, rng, visible=False, events={"timeout": True},
+                                 exec_ms=float("nan")))
+    s = read_episode(tmp_path / "ep.mcap").summary
+    assert s is not None and s["outcome"] == "timeout"
+    for absent in ("ttg_s", "exec_ms_mean", "exec_ms_visible", "planner_means"):
+        assert absent not in s
+    assert None not in s.values()
+
+
+def test_exo_kinds_are_integers(tmp_path: Path) -> None:
+    rng = np.random.default_rng(13)
+    step = _step(0, rng)
+    step["exo"]["kind"] = ["pedestrian", "car"]
+    with EpisodeWriter(tmp_path / "ep.mcap", META) as w, \
+            pytest.raises(ValueError, match="exo kind must be integers"):
+        w.write_step(0.0, step)
+
+
+def test_reads_format_1_files(tmp_path: Path) -> None:
+    """A file in the old form (nested-list layout, int kinds with names, string exo kinds,
+    ego_size under extra, a null ttg) reads into the same Episode."""
+    path = tmp_path / "v1.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        ids = {t: w.register_channel(t, "json", w.register_schema(
+                   sc.TOPICS[t].schema_name, "jsonschema", b"{}"))
+               for t in (sc.TOPIC_META, sc.TOPIC_LAYOUT, sc.TOPIC_STEP, sc.TOPIC_SUMMARY)}
+        meta = {**META, "schema_version": "hyplan.recording/1"}
+        w.add_message(ids[sc.TOPIC_META], 0, json.dumps(meta).encode(), 0)
+        layout = {"rects": LAYOUT["rects"], "kinds": [0, "CURB"], "kind_names": ["ROAD"],
+                  "route": LAYOUT["route"], "goal": [120.0, 0.0],
+                  "extra": {"ego_size": [4.0, 1.9]}}
+        w.add_message(ids[sc.TOPIC_LAYOUT], 0, json.dumps(layout).encode(), 0)
+        step = {"index": 0, "t_s": 0.0, "ego": dict.fromkeys(sc.EGO_FIELDS, 0.0),
+                "exo": {"x": [1.0], "y": [2.0], "yaw": [0.0], "speed": [1.0],
+                        "kind": ["pedestrian"], "present": [True], "visible": [True]},
+                "action": {"acc": 1, "steer": 0.0}, "reward": {"total": -1.0},
+                "events": {"timeout": True}, "exec_ms": 3.0}
+        w.add_message(ids[sc.TOPIC_STEP], 0, json.dumps(step).encode(), 0)
+        summary = {"outcome": "timeout", "crash": False, "near_miss": False, "goal": False,
+                   "timeout": True, "steps": 1, "ttg_s": None, "end_s": 0.25,
+                   "planner_means": None}
+        w.add_message(ids[sc.TOPIC_SUMMARY], 0, json.dumps(summary).encode(), 0)
+        w.finish()
+    ep = read_episode(path)
+    assert ep.complete and ep.ego_size == (4.0, 1.9) and ep.scene_params is None
+    assert ep.layout is not None and ep.layout["rects"].shape == (2, 5)
+    assert ep.layout["kinds"].tolist() == ["ROAD", "CURB"]
+    assert ep.steps.exo_kind[0, 0] == "pedestrian"
+
+
+def test_cut_inside_a_message_index_is_a_truncation(tmp_path: Path) -> None:
+    """mcap reads a message index field by field: a cut there is a short read at the end of
+    the file, not corruption; every chunk before it still counts."""
+    rng = np.random.default_rng(14)
+    path = tmp_path / "ep.mcap"
+    with EpisodeWriter(path, META) as w:
+        for i in range(5):
+            w.write_step(0.25 * i, _step(i, rng, events={"goal": i == 4}))
+    end, n_steps = _steps_per_complete_chunk(path)[-1]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: end + 12])  # opcode, length and a bit of the index
+    ep = read_episode(cut)
+    assert len(ep.steps) == 5 == n_steps and not ep.recovery.mcap_complete
+    assert ep.complete  # the summary message was in the last chunk

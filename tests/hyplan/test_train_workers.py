@@ -15,8 +15,8 @@ import pytest
 import torch
 
 from envs.actions import Action
+from hyplan.learning import TrainConfig, make_collector, make_policy, scene_order
 from hyplan.models.navppo import make_navppo
-from hyplan.train import TrainConfig, _make_collector, make_policy, scene_order
 
 pytestmark = pytest.mark.slow
 
@@ -34,7 +34,9 @@ def _check_backend(backend: str, tmp_path) -> None:
                       out_dir=str(tmp_path), families=("S1",), seed=3)  # fmt: skip
     torch.manual_seed(0)
     modules = make_navppo(cfg.net)
-    collector = _make_collector(cfg, modules, make_policy(cfg, modules), scene_order(cfg))
+    collector = make_collector(cfg, modules, make_policy(cfg, modules), scene_order(cfg))
+    if backend == "process":
+        assert collector.num_sub_threads == cfg.threads == 1  # one torch thread per worker
     try:
         it = iter(collector)
         first = next(it)
@@ -43,21 +45,27 @@ def _check_backend(backend: str, tmp_path) -> None:
         assert len(acts) >= 2, f"the untrained actor should sample several actions, got {acts}"
         _force_decelerate(modules)
         collector.update_policy_weights_()
-        # Episodes already in flight on the other worker used the old weights; after one
-        # more per worker, every worker runs the new ones.
-        later = [next(it) for _ in range(3)]
+        # Episodes already in flight (or queued, on a loaded machine) used the old weights;
+        # within a few more batches both workers run the new ones: two batches in a row
+        # that hold DECELERATE only (the untrained actor samples all three actions).
+        braking = []
+        for _ in range(8):
+            batch = next(it)
+            braking.append(set(batch["acc"].reshape(-1).tolist()) == {int(Action.DECELERATE)}
+                           and int(batch.numel()) >= 2)  # fmt: skip
+            if braking[-2:] == [True, True]:
+                break
     finally:
         collector.shutdown()
-    last = later[-1]
-    assert set(last["acc"].reshape(-1).tolist()) == {int(Action.DECELERATE)}
-    assert int(last.numel()) >= 2  # a whole episode, not a single frame
+    assert braking[-2:] == [True, True], braking
 
 
 def test_process_workers_receive_weights(tmp_path) -> None:
     _check_backend("process", tmp_path)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None,
-                    reason="Ray is optional: pip install 'hyplan[ray]'")
+@pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="Ray is optional: pip install 'hyplan[ray]'"
+)
 def test_ray_workers_receive_weights(tmp_path) -> None:
     _check_backend("ray", tmp_path)

@@ -1,4 +1,4 @@
-"""Tests of the generic IS-DESPOT* search (planners.despot) against numbers.
+"""Tests of the generic IS-DESPOT* search (planners.search) against numbers.
 
 The planner is checked against the exactly solvable Tiger POMDP (finite-horizon value
 iteration over beliefs), its selection rules (WEU, blocking, importance weights) against
@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from planners.despot import (
+from planners.model import BoundQuery, DespotModel, ScenarioBatch, StepBatch
+from planners.search import (
     DespotConfig,
     SearchResult,
     StopReason,
@@ -25,7 +26,6 @@ from planners.despot import (
     vertical_pruning_lower,
     weu,
 )
-from planners.model import BoundQuery, DespotModel, ScenarioBatch, StepBatch
 from tests.planners.tiger import (
     LISTEN,
     OBS_LEFT,

@@ -1,11 +1,12 @@
-"""The compiled bookkeeping of IS-DESPOT* (planners._despot_kernels) against its reference.
+"""The compiled bookkeeping of IS-DESPOT* (planners.search._kernels) against its reference.
 
-Each kernel is checked against the numpy function or ``_Search`` method it replaces, and
-whole searches with the kernels are checked to build the identical tree (every field of
-``TreeArrays``, the result and the statistics except wall times) as the numpy/Python
-reference methods (``despot._COMPILED = False``), on Tiger, on a random chain model with
-many observation keys and importance weights, and on the driving model through the
-IS-DESPOTp agent.
+Each kernel is checked against the numpy function it reproduces, each bookkeeping function
+of ``_kernels`` against its twin in ``_reference`` on the same tree, and whole searches on
+the ``"numba"`` backend are checked to build the identical tree (every field of
+``TreeArrays``, the result and the statistics except wall times) as on the ``"numpy"``
+backend (``envs.backend.use_backend``), on Tiger, on a random chain model with many
+observation keys and importance weights, and on the driving model (its simulator pinned
+to one backend, so that only the search's bookkeeping differs).
 """
 
 from __future__ import annotations
@@ -17,20 +18,28 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from envs import parse_scene_id
-from planners import _despot_kernels as k
-from planners import despot, isdespotp
-from planners.despot import (
+from envs import Simulator, parse_scene_id, use_backend
+from envs.control import pure_pursuit
+from envs.scenarios import layout
+from planners.belief import IntentionBelief
+from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.model import BoundQuery, ScenarioBatch, StepBatch
+from planners.search import (
     DespotConfig,
     SearchResult,
+    _numpy_order,
+    _reference,
     is_blocked,
+    loop,
     propagate_weights,
     search,
     vertical_pruning_lower,
     weu,
 )
-from planners.isdespotp import IsDespotPAgent, IsDespotPConfig, run_episode
-from planners.model import BoundQuery, ScenarioBatch, StepBatch
+from planners.search import _kernels as kern
+from planners.search import tree as tree_mod
+from planners.search.config import SearchConstants
+from planners.search.tree import ROOT_INDEX, Counter, NodeFloat, NodeInt, TreeStorage
 from tests.planners.tiger import TigerModel, TigerParams
 
 # --------------------------------------------------------------------------- helpers
@@ -39,19 +48,15 @@ from tests.planners.tiger import TigerModel, TigerParams
 @pytest.fixture
 def fresh_pool() -> Iterator[None]:
     """Empty scenario-buffer pool, so that capacity growths do not depend on earlier tests."""
-    despot._POOL.buffers = {}
+    tree_mod._POOL.buffers = {}
     yield
-    despot._POOL.buffers = {}
+    tree_mod._POOL.buffers = {}
 
 
-def _run(compiled: bool, fn: Callable[[], SearchResult]) -> SearchResult:
-    saved = despot._COMPILED
-    despot._COMPILED = compiled
-    despot._POOL.buffers = {}  # the same buffer sizes, hence the same growths, for both
-    try:
+def _run(backend: str, fn: Callable[[], SearchResult]) -> SearchResult:
+    with use_backend(backend):
+        tree_mod._POOL.buffers = {}  # the same buffer sizes, hence the same growths, for both
         return fn()
-    finally:
-        despot._COMPILED = saved
 
 
 def assert_same_search(a: SearchResult, b: SearchResult) -> None:
@@ -70,9 +75,31 @@ def assert_same_search(a: SearchResult, b: SearchResult) -> None:
 
 
 def _compare(fn: Callable[[], SearchResult]) -> SearchResult:
-    compiled = _run(True, fn)
-    assert_same_search(compiled, _run(False, fn))
+    compiled = _run("numba", fn)
+    assert_same_search(compiled, _run("numpy", fn))
     return compiled
+
+
+def assert_same_tree(a: TreeStorage, b: TreeStorage) -> None:
+    assert (a.size, a.entries) == (b.size, b.entries)
+    for name, arr in a.blocks.items():
+        np.testing.assert_array_equal(arr, b.blocks[name], err_msg=name)
+    for name in ("weight_buf", "sid_buf"):
+        np.testing.assert_array_equal(
+            getattr(a, name)[: a.entries], getattr(b, name)[: b.entries], err_msg=name
+        )
+
+
+def test_the_switch_picks_the_bookkeeping() -> None:
+    assert loop.bookkeeping() is kern
+    with use_backend("numpy"):
+        assert loop.bookkeeping() is _reference
+        with use_backend("numba"):
+            assert loop.bookkeeping() is kern
+        assert loop.bookkeeping() is _reference
+    assert loop.bookkeeping() is kern
+    with pytest.raises(ValueError, match="unknown backend"), use_backend("cuda"):
+        pass
 
 
 # --------------------------------------------------------------------------- summation
@@ -85,14 +112,15 @@ def test_numpy_sum_follows_numpy_order() -> None:
     rng = np.random.default_rng(0)
     for n in LENGTHS:
         x = rng.random(n + 5) * 10.0 ** rng.integers(-6, 6, n + 5)
-        assert k.numpy_sum(x, 3, n) == x[3 : 3 + n].sum(), n
+        assert _numpy_order.numpy_sum(x, 3, n) == x[3 : 3 + n].sum(), n
         if n >= 1:
-            assert k.numpy_reduceat_sum(x, 3, n) == np.add.reduceat(x[3 : 3 + n], [0])[0], n
+            got = _numpy_order.numpy_reduceat_sum(x, 3, n)
+            assert got == np.add.reduceat(x[3 : 3 + n], [0])[0], n
     for n in (5, 9, 130, 500, 2000, 9001):  # row sums of an [A, n] array
         x = rng.random((3, n)) * 10.0 ** rng.integers(-6, 6, (3, n))
         sums = x.sum(axis=1)
         for row in range(3):
-            assert k.numpy_sum(x.ravel(), row * n, n) == sums[row]
+            assert _numpy_order.numpy_sum(x.ravel(), row * n, n) == sums[row]
 
 
 def test_segment_sort_equals_lexsort() -> None:
@@ -101,7 +129,7 @@ def test_segment_sort_equals_lexsort() -> None:
         for n in (0, 1, 2, 7, 40, 500):
             keys = rng.integers(-(10**12), 10**12, distinct)[rng.integers(0, distinct, n + 4)]
             order = np.arange(n + 4, dtype=np.int64)
-            k._sort_segment_by_key(order, 2, n + 2, keys)
+            _numpy_order.sort_segment_by_key(order, 2, n + 2, keys)
             ref = 2 + np.lexsort((keys[2 : n + 2],))
             np.testing.assert_array_equal(order[2 : n + 2], ref)
             np.testing.assert_array_equal(order[[0, 1, n + 2, n + 3]], [0, 1, n + 2, n + 3])
@@ -112,80 +140,91 @@ def test_segment_sort_equals_lexsort() -> None:
 
 def _node_block(m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Float and int node blocks of a root (row 0) and m random nodes."""
-    fl = np.zeros((k.NUM_F, m + 1))
-    it = np.zeros((k.NUM_I, m + 1), dtype=np.int64)
-    fl[k.F_LOWER] = rng.normal(size=m + 1)
-    fl[k.F_UPPER] = fl[k.F_LOWER] + rng.exponential(size=m + 1) * (rng.random(m + 1) < 0.9)
-    fl[k.F_WEIGHT] = rng.random(m + 1)
-    fl[k.F_WEIGHT, 0] = 1.0
-    it[k.I_DEPTH] = rng.integers(0, 21, m + 1)
-    it[k.I_DEPTH, 0] = 0
+    fl = np.zeros((len(NodeFloat), m + 1))
+    it = np.zeros((len(NodeInt), m + 1), dtype=np.int64)
+    fl[NodeFloat.LOWER] = rng.normal(size=m + 1)
+    fl[NodeFloat.UPPER] = fl[NodeFloat.LOWER] + rng.exponential(size=m + 1) * (
+        rng.random(m + 1) < 0.9
+    )
+    fl[NodeFloat.WEIGHT] = rng.random(m + 1)
+    fl[NodeFloat.WEIGHT, ROOT_INDEX] = 1.0
+    it[NodeInt.DEPTH] = rng.integers(0, 21, m + 1)
+    it[NodeInt.DEPTH, ROOT_INDEX] = 0
     return fl, it
 
 
 @pytest.mark.parametrize("discount", [1.0, 0.98, 0.95, 0.9])
 def test_weu_child_equals_weu(discount: float) -> None:
     rng = np.random.default_rng(2)
-    table = np.power(discount, np.arange(22, dtype=np.float64))
+    table = SearchConstants.of(DespotConfig(max_depth=20, discount=discount), 3, -1.0).weu_pow
     for m in (1, 2, 3, 8, 17, 40):
         for _ in range(20):
             fl, it = _node_block(m, rng)
             xi = float(rng.uniform(0.05, 1.0))
             values = weu(
-                fl[k.F_UPPER, 1:] - fl[k.F_LOWER, 1:],
-                fl[k.F_WEIGHT, 1:],
-                it[k.I_DEPTH, 1:],
-                float(fl[k.F_UPPER, 0] - fl[k.F_LOWER, 0]),
+                fl[NodeFloat.UPPER, 1:] - fl[NodeFloat.LOWER, 1:],
+                fl[NodeFloat.WEIGHT, 1:],
+                it[NodeInt.DEPTH, 1:],
+                float(fl[NodeFloat.UPPER, 0] - fl[NodeFloat.LOWER, 0]),
                 1.0,
                 xi,
                 discount,
             )
-            row, value = k.weu_child(1, m + 1, fl, it, xi, table)
+            row, value = kern._weu_child(1, m + 1, fl, it, xi, table)
             assert row == 1 + int(values.argmax())
             assert value == values.max()
 
 
 def test_store_bounds_repairs_and_blocks_as_reference() -> None:
-    """Fallbacks, clipping and blocking at birth on hand-made raw bounds."""
+    """Fallbacks, clipping and blocking at birth on hand-made raw bounds, both twins."""
     lower_raw = np.array([0.0, np.nan, 1.0, 2.0, -np.inf, 0.5])
     upper_raw = np.array([1.0, 3.0, np.inf, 2.0 - 1e-12, 5.0, 0.5 + 0.05])
     penalty = np.array([0.1, 0.1, 0.1, 0.1, 0.1, 0.1])
-    fl = np.zeros((k.NUM_F, 7))
-    bl = np.zeros((k.NUM_B, 7), dtype=bool)
-    fl[k.F_PENALTY, 1:] = penalty
-    counts = np.zeros(k.NUM_C, dtype=np.int64)
-    k.store_bounds(fl, bl, 1, 6, lower_raw, upper_raw, -50.0, 0.1, counts)
+    consts = SearchConstants.of(DespotConfig(regularization=0.1), 3, -50.0)
+    trees, counts = [], []
+    for ops in (kern, _reference):
+        t = TreeStorage(7, 3, np.zeros((4, 2)), 16)
+        t.size = 7
+        t.penalty[1:] = penalty
+        c = np.zeros(len(Counter), dtype=np.int64)
+        ops.store_bounds(t, 1, 6, lower_raw, upper_raw, consts, c)
+        trees.append(t)
+        counts.append(c)
+    assert_same_tree(*trees)
+    np.testing.assert_array_equal(*counts)
+    t = trees[0]
     lower = np.where(np.isfinite(lower_raw), lower_raw, -50.0)
     upper = np.where(np.isfinite(upper_raw), upper_raw, lower)
     upper = np.maximum(upper, lower)
     block = is_blocked(upper, lower, penalty)
-    np.testing.assert_array_equal(fl[k.F_DEFAULT_LOWER, 1:], lower)
-    np.testing.assert_array_equal(fl[k.F_INITIAL_UPPER, 1:], upper)
-    np.testing.assert_array_equal(fl[k.F_UPPER, 1:], np.where(block, lower, upper))
-    np.testing.assert_array_equal(bl[k.B_BLOCKED, 1:], block)
+    np.testing.assert_array_equal(t.default_lower[1:], lower)
+    np.testing.assert_array_equal(t.initial_upper[1:], upper)
+    np.testing.assert_array_equal(t.upper[1:], np.where(block, lower, upper))
+    np.testing.assert_array_equal(t.blocked[1:], block)
     # 2 fallbacks each; no real clip (2 - 1e-12 < 2 is noise); blocked: the U = L node,
     # the 0.05 gap below the 0.1 penalty, the upper fallback (U = L).
-    np.testing.assert_array_equal(counts, [2, 1, 0, 3])
-    assert bl[k.B_BLOCKED, 1:].tolist() == [False, False, True, True, False, True]
+    np.testing.assert_array_equal(counts[0], [2, 1, 0, 3])
+    assert t.blocked[1:].tolist() == [False, False, True, True, False, True]
+
+
+def _expanded_tiger_root(cfg: DespotConfig, seed: int = 0) -> loop._Run:
+    """A search run on Tiger whose root is expanded (numpy bookkeeping)."""
+    model = TigerModel(TigerParams(horizon=5, reset_on_open=True))
+    with use_backend("numpy"):
+        run = loop._start(
+            model, model.lower_bound, model.upper_bound, cfg, np.random.default_rng(seed), 0.0
+        )
+        loop._expand(run, ROOT_INDEX)
+    return run
 
 
 @pytest.mark.parametrize("regularization", [0.0, 0.02])
 def test_update_node_and_backup_equal_reference(regularization: float) -> None:
-    """Random child bounds under an expanded Tiger root: kernel == _Search.update_node."""
+    """Random child bounds under an expanded Tiger root: kernel == reference."""
     rng = np.random.default_rng(3)
-    model = TigerModel(TigerParams(horizon=5, reset_on_open=True))
     cfg = DespotConfig(num_scenarios=300, max_depth=5, discount=0.95, regularization=regularization)
     for _ in range(30):
-        run = despot._Search(
-            model,
-            model.lower_bound,
-            model.upper_bound,
-            cfg,
-            np.random.default_rng(0),
-            0.0,
-            compiled=False,
-        )
-        run.expand(0)
+        run = _expanded_tiger_root(cfg)
         t = run.tree
         n = t.size
         t.lower[1:n] = rng.normal(size=n - 1) * 5
@@ -193,25 +232,13 @@ def test_update_node_and_backup_equal_reference(regularization: float) -> None:
         t.util_upper[1:n] = t.upper[1:n] + rng.exponential(size=n - 1)
         t.lower[0] = rng.normal() * 5
         t.upper[0] = t.lower[0] + rng.exponential() * 10
-        blocks = {name: arr.copy() for name, arr in t.blocks.items()}
+        other = t.copy()
         counts = run.counts.copy()
-        path = [0, 1 + int(rng.integers(0, n - 1))]
-        blocked = run.backup(path)
-        t.visits[path] += 1
-        got = k.backup_path(
-            np.array(path),
-            2,
-            blocks["fl"],
-            blocks["it"],
-            blocks["bl"],
-            blocks["qf"],
-            cfg.discount,
-            regularization,
-            counts,
-        )
+        path = np.array([ROOT_INDEX, 1 + int(rng.integers(0, n - 1)), 0])
+        blocked = _reference.backup_path(t, path, 2, run.consts, run.counts)
+        got = kern.backup_path(other, path, 2, run.consts, counts)
         assert got == blocked
-        for name, arr in t.blocks.items():
-            np.testing.assert_array_equal(blocks[name], arr, err_msg=name)
+        assert_same_tree(other, t)
         np.testing.assert_array_equal(counts, run.counts)
 
 
@@ -222,7 +249,7 @@ def test_expansion_weights_equal_propagate_weights(normalize: bool, fresh_pool: 
     cfg = DespotConfig(
         num_scenarios=257, max_depth=3, discount=0.95, normalize_importance=normalize
     )
-    run = despot._Search(
+    run = loop._start(
         model, model.lower_bound, model.upper_bound, cfg, np.random.default_rng(5), 0.0
     )
     t = run.tree
@@ -232,13 +259,39 @@ def test_expansion_weights_equal_propagate_weights(normalize: bool, fresh_pool: 
     unif = np.concatenate([run.uniforms[t.sid_buf[:n], 0]] * 3)
     ratio = model.step(states, acts, unif, 0).importance
     expected = propagate_weights(t.weight_buf[:n].copy(), ratio.reshape(3, n), normalize)
-    run._expand_compiled(0)
+    loop._expand(run, ROOT_INDEX)
     for c in range(1, t.size):
         a = int(t.action[c])
         s0, s1 = int(t.scen_start[c]), int(t.scen_start[c]) + int(t.scen_len[c])
         rows = t.sid_buf[s0:s1]  # root scenario ids: row index within the action
         np.testing.assert_array_equal(t.weight_buf[s0:s1], expected[a, rows])
         assert t.weight[c] == np.add.reduceat(expected[a, rows], [0])[0]
+
+
+def test_expansion_bookkeeping_equal_reference() -> None:
+    """One expansion of a chain node with keys, terminals and zero factors: both twins
+    write the same rows, entries and query arrays."""
+    model = ChainModel()
+    cfg = DespotConfig(num_scenarios=300, max_depth=model.horizon, discount=0.97)
+    with use_backend("numpy"):
+        run = loop._start(model, model.lower, model.upper, cfg, np.random.default_rng(4), 0.0)
+    results = []
+    for ops in (kern, _reference):
+        t = run.tree.copy()
+        states, actions, unif = ops.step_inputs(t, ROOT_INDEX, run.uniforms, run.consts)
+        out = model.step(states, actions, unif, 0)
+        new = ops.expand_children(
+            t, ROOT_INDEX, out.rewards, out.terminal, out.obs_keys, out.importance, run.consts
+        )
+        results.append((t, new, states, actions, unif))
+    (ta, a, *inputs_a), (tb, b, *inputs_b) = results
+    for x, y in zip(inputs_a, inputs_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert_same_tree(ta, tb)
+    assert a is not None and b is not None and a.num_nodes > 20
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+        assert np.asarray(x).dtype == np.asarray(y).dtype, name
 
 
 # --------------------------------------------------------------------------- whole searches
@@ -388,22 +441,44 @@ def test_chain_search_identical_to_reference(overrides: dict[str, object]) -> No
         assert result.stats.bnn > 50
 
 
-def test_driving_search_identical_to_reference(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A few IS-DESPOTp decisions of S3/test/0400: every search run both ways."""
-    compared: list[SearchResult] = []
+def _driving_decisions(
+    scene_id: str, steps: int, config: DespotConfig, compare: Callable[..., SearchResult]
+) -> list[SearchResult]:
+    """A few decisions of the driving model on one scene: observe, update the belief,
+    search (through ``compare``), act with pure pursuit along the route."""
+    sim = Simulator(backend="numba")  # the model's twin pinned: only the bookkeeping varies
+    family = scene_id.split("/")[0]
+    route = layout(family).route
+    state = sim.reset([parse_scene_id(scene_id)])
+    belief = IntentionBelief(sim.config.max_exo)
+    rng = np.random.default_rng(0)
+    results = []
+    for _ in range(steps):
+        obs = sim.observe(state)
+        belief.update(obs.exo_pos[0], obs.visible[0])
+        world = DrivingWorld.from_layout(family, state.ego[0], float(state.time_s[0]))
+        model = DrivingModel(world, belief, DrivingModelConfig(), sim, config.discount)
+        result = compare(model, model.lower_tr, model.upper_heuristic, config, rng)
+        results.append(result)
+        steer = pure_pursuit(state.ego, route, sim.config.ego)
+        state = sim.step(state, np.array([result.action]), steer).state
+        if state.done[0]:
+            break
+    return results
+
+
+def test_driving_search_identical_to_reference() -> None:
+    """A few driving decisions of S3/test/0400: every search run on both backends."""
 
     def both(model, lower, upper, config, rng):  # type: ignore[no-untyped-def]
         ref_rng = copy.deepcopy(rng)
-        reference = _run(False, lambda: search(model, lower, upper, config, ref_rng))
-        result = _run(True, lambda: search(model, lower, upper, config, rng))
+        reference = _run("numpy", lambda: search(model, lower, upper, config, ref_rng))
+        result = _run("numba", lambda: search(model, lower, upper, config, rng))
         assert_same_search(result, reference)
         assert rng.bit_generator.state == ref_rng.bit_generator.state
-        compared.append(result)
         return result
 
-    monkeypatch.setattr(isdespotp, "search", both)
-    search_cfg = DespotConfig(num_scenarios=200, time_budget_s=60.0, max_trials=25)
-    agent = IsDespotPAgent(dataclasses.replace(IsDespotPConfig(), search=search_cfg, seed=0))
-    run_episode(parse_scene_id("S3/test/0400"), agent, max_steps=6)
+    config = DespotConfig(num_scenarios=200, time_budget_s=60.0, max_trials=25)
+    compared = _driving_decisions("S3/test/0400", 6, config, both)
     assert len(compared) == 6
     assert max(r.stats.bnn for r in compared) > 50

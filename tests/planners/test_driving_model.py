@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from envs import Action, Ego, Exo, Phase, ReactiveAgent, Simulator, layout, parse_scene_id
+from envs import Action, Ego, Exo, Phase, Simulator, layout, parse_scene_id
+from envs.config import DISCOUNT
 from envs.control import pure_pursuit
+from hyplan.agents.reactive import ReactiveConfig, reactive_action
 from planners.belief import IntentionBelief
 from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld, obs_keys
 from planners.model import DespotModel
@@ -22,7 +24,8 @@ def _model(family: str = "S1", ego: np.ndarray | None = None, **cfg: object) -> 
     if ego is None:
         ego = sim.reset([parse_scene_id(f"{family}/test/0000")]).ego[0]
     world = DrivingWorld.from_layout(family, ego, 0.0)
-    return DrivingModel(world, None, DrivingModelConfig(**cfg), sim)  # type: ignore[arg-type]
+    config = DrivingModelConfig(**cfg)  # type: ignore[arg-type]
+    return DrivingModel(world, None, config, sim, discount=GAMMA)
 
 
 def test_protocol() -> None:
@@ -30,6 +33,20 @@ def test_protocol() -> None:
     assert isinstance(m, DespotModel)
     assert m.num_actions == 3 and m.num_random == 5
     assert math.isfinite(m.fallback_lower) and m.fallback_lower < -2.0
+
+
+def test_discount_is_the_one_value_and_is_required() -> None:
+    assert GAMMA == DISCOUNT
+    m = _model()
+    assert m.discount == GAMMA and m.bound_params().discount == GAMMA
+    assert not hasattr(DrivingModelConfig(), "discount")
+    with pytest.raises(TypeError):
+        DrivingModel(m.world, None, None, None)  # type: ignore[call-arg]
+    with pytest.raises(ValueError, match="discount"):
+        DrivingModel(m.world, None, None, None, discount=1.0)
+    # The fallback value counts the worst step forever at this discount.
+    half = DrivingModel(m.world, None, None, None, discount=0.5)
+    assert half.fallback_lower > m.fallback_lower
 
 
 def test_step_matches_simulator() -> None:
@@ -127,13 +144,14 @@ def test_lower_without_collision_is_keep_speed_value() -> None:
 def test_upper_bound_dominates_realised_returns(scene_id: str) -> None:
     sim = Simulator()
     st = sim.reset([parse_scene_id(scene_id)])
-    agent = ReactiveAgent(sim)
     m = _model(scene_id.split("/")[0], st.ego[0])
     uppers, rewards = [], []
     obs = sim.observe(st)
     while not st.done[0]:
         uppers.append(m.upper_heuristic_states(m.pack(st))[0])
-        acc, steer = agent.act(st, obs)
+        acc, steer = reactive_action(
+            sim, ReactiveConfig(), st.ego, st.route, obs.exo_pos, obs.visible
+        )
         res = sim.step(st, acc, steer)
         rewards.append(float(res.reward[0]))
         st = res.state
@@ -158,18 +176,6 @@ def test_obs_keys_share_bins() -> None:
     assert absent[0] != k[0]
 
 
-def test_default_policy() -> None:
-    sim = Simulator()
-    m = _model()
-    empty = m.pack(open_road_state(sim, speed=8.0))
-    ahead = m.pack(place_pedestrian(open_road_state(sim, speed=8.0), 9.0, 0.0))
-    aside = m.pack(place_pedestrian(open_road_state(sim, speed=0.0), 1.0, 2.5))
-    acts = m.default_actions(np.concatenate([empty, ahead, aside]))
-    np.testing.assert_array_equal(acts, [Action.MAINTAIN, Action.DECELERATE, Action.DECELERATE])
-    roll = m.rollout_lower_states(np.concatenate([empty, ahead]), horizon=8)
-    assert np.isfinite(roll).all() and roll[0] > roll[1] - 1e-9
-
-
 def test_sampled_scenarios_follow_the_belief_and_hide_pedestrians() -> None:
     sim = Simulator()
     st = sim.reset([parse_scene_id("S3/test/0100")])
@@ -179,7 +185,7 @@ def test_sampled_scenarios_follow_the_belief_and_hide_pedestrians() -> None:
     belief.update(np.array([[60.0, -6.0], [0.0, 0.0]]), np.array([True, False]))
     belief.update(np.array([[60.0, -6.3], [0.0, 0.0]]), np.array([True, False]))
     world = DrivingWorld.from_layout("S3", st.ego[0], 0.0)
-    m = DrivingModel(world, belief, DrivingModelConfig(), sim)
+    m = DrivingModel(world, belief, DrivingModelConfig(), sim, GAMMA)
     assert m.hidden.count >= 1
     batch = m.sample_scenarios(400, np.random.default_rng(1))
     exo = m.layout.exo_view(batch.states)

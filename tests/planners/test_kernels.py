@@ -1,12 +1,22 @@
-"""The driving model's compiled kernels equal their numpy references."""
+"""The driving model's compiled kernels equal their numpy references (planners._driving_kernels
+against planners.driving_bounds and the model's numpy step), and the backend switch picks
+the reference."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from envs import Ego, Exo, Simulator, scene
-from planners.driving_model import DrivingModel
+from envs import Ego, Exo, Simulator, scene, use_backend
+from planners import _driving_kernels as kern
+from planners.driving_bounds import (
+    BoundParams,
+    collision_step_numpy,
+    remaining_m,
+    steps_left,
+)
+from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.driving_state import obs_keys, obs_keys_numpy
 
 
 def test_collision_step_kernel_matches_numpy() -> None:
@@ -22,36 +32,32 @@ def test_collision_step_kernel_matches_numpy() -> None:
     exo[:, 0, Exo.VY] = rng.uniform(-2.5, 2.5, len(ego))
     exo[::7, 0, Exo.VX] = exo[::7, 0, Exo.VY] = 0.0  # standing pedestrians
     exo[::11, 0, Exo.PRESENT] = 0.0
-    model = DrivingModel.__new__(DrivingModel)  # only the configs are needed
-    from planners.driving_model import DrivingModelConfig
-
-    model.config = DrivingModelConfig()
-    model.sim_config = sim.config
-    fast = model._collision_step(ego, exo)
-    slow = model._collision_step_numpy(ego, exo)
+    params = BoundParams.of(sim.config, 0.98, DrivingModelConfig().ltr_horizon_s, 100.0, 0.0)
+    fast = kern.collision_step_kernel(ego, exo, tuple(params))
+    slow = collision_step_numpy(ego, exo, params)
     np.testing.assert_array_equal(fast, slow)
     assert np.isfinite(fast).sum() > 20 and (~np.isfinite(fast)).sum() > 20
 
 
 def test_obs_keys_kernel_matches_numpy() -> None:
-    from planners.driving_model import obs_keys, obs_keys_numpy
-
     rng = np.random.default_rng(2)
     speed = rng.uniform(0, 13.89, 500)
     xy = rng.uniform(-80, 80, (500, 2, 2))
     present = rng.random((500, 2)) < 0.7
-    np.testing.assert_array_equal(obs_keys(speed, xy, present), obs_keys_numpy(speed, xy, present))
-    assert len(np.unique(obs_keys(speed, xy, present))) > 450
+    fast = obs_keys(speed, xy, present)
+    np.testing.assert_array_equal(fast, obs_keys_numpy(speed, xy, present))
+    with use_backend("numpy"):
+        np.testing.assert_array_equal(fast, obs_keys(speed, xy, present))
+    np.testing.assert_array_equal(fast, obs_keys(speed, xy, present, backend="numpy"))
+    assert len(np.unique(fast)) > 450
 
 
 def _s3_model(**cfg: object) -> DrivingModel:
     """A model of family S3 (a parked car to crash into), root ego at the route start."""
-    from planners.driving_model import DrivingModelConfig, DrivingWorld
-
     sim = Simulator()
     ego = sim.reset([scene("S3", "test", 100)]).ego[0]
     world = DrivingWorld.from_layout("S3", ego, 0.0)
-    return DrivingModel(world, None, DrivingModelConfig(**cfg), sim)  # type: ignore[arg-type]
+    return DrivingModel(world, None, DrivingModelConfig(**cfg), sim, 0.98)  # type: ignore[arg-type]
 
 
 def _varied_rows(model: DrivingModel, rng: np.random.Generator, n: int = 3000) -> np.ndarray:
@@ -159,7 +165,9 @@ def test_model_step_kernel_matches_numpy(cfg: dict, monkeypatch: pytest.MonkeyPa
         return captured["res"]
 
     monkeypatch.setattr(model.sim, "step", spy)
-    slow = model.step_numpy(states.copy(), actions, uniforms, 0)
+    # The model's numpy code around the simulator's compiled step: equal to the last bits
+    # the simulator's two twins share.
+    slow = model._step_numpy(states.copy(), actions, uniforms)
     np.testing.assert_allclose(fast.next_states, slow.next_states, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(fast.rewards, slow.rewards, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(fast.importance, slow.importance, rtol=1e-12)
@@ -193,43 +201,48 @@ def test_model_step_kernel_matches_numpy(cfg: dict, monkeypatch: pytest.MonkeyPa
     assert not np.allclose(slow.importance, 1.0)
 
 
-def test_model_step_numpy_backend_takes_the_reference() -> None:
-    from planners.driving_model import DrivingModelConfig
-
-    fast = _s3_model()
-    slow = DrivingModel(fast.world, None, DrivingModelConfig(), Simulator(backend="numpy"))
+def test_numpy_backend_steps_the_reference() -> None:
+    """On the numpy backend the model takes its reference and the simulator's numpy step;
+    a simulator pinned to a backend overrides the switch."""
+    model = _s3_model()
     rng = np.random.default_rng(4)
-    states = _varied_rows(fast, rng, 200)
+    states = _varied_rows(model, rng, 200)
     actions = rng.integers(0, 3, 200).astype(np.int64)
-    uniforms = rng.random((200, fast.num_random))
-    a = slow.step(states, actions, uniforms, 0)
-    b = slow.step_numpy(states, actions, uniforms, 0)
+    uniforms = rng.random((200, model.num_random))
+    with use_backend("numpy"):
+        assert model.backend == "numpy" and model.sim.active_backend == "numpy"
+        a = model.step(states, actions, uniforms, 0)
+        b = model._step_numpy(states, actions, uniforms)
     np.testing.assert_array_equal(a.next_states, b.next_states)
-    c = fast.step(states, actions, uniforms, 0)
+    c = model.step(states, actions, uniforms, 0)
     np.testing.assert_allclose(c.next_states, a.next_states, rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(c.terminal, a.terminal)
+    pinned = DrivingModel(model.world, None, model.config, Simulator(backend="numba"), 0.98)
+    with use_backend("numpy"):
+        assert pinned.backend == "numba"
+        d = pinned.step(states, actions, uniforms, 0)
+    np.testing.assert_array_equal(c.next_states, d.next_states)
 
 
 def test_bound_kernels_match_numpy() -> None:
     model = _s3_model()
     states = _varied_rows(model, np.random.default_rng(5))
+    with use_backend("numpy"):
+        lower_ref = model.lower_tr_states(states)
+        upper_ref = model.upper_heuristic_states(states)
+    np.testing.assert_allclose(model.lower_tr_states(states), lower_ref, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(
-        model.lower_tr_states(states), model.lower_tr_states_numpy(states), rtol=1e-12, atol=1e-15
-    )
-    np.testing.assert_allclose(
-        model.upper_heuristic_states(states),
-        model.upper_heuristic_states_numpy(states),
-        rtol=1e-12,
-        atol=1e-15,
+        model.upper_heuristic_states(states), upper_ref, rtol=1e-12, atol=1e-15
     )
     # Branches: collision first, goal first, neither; standing egos; reachable goal or not,
     # on the acceleration ramp or beyond it.
     lay = model.layout
     ego = states[:, lay.ego]
     v = ego[:, Ego.SPEED]
-    steps = model._steps_left(states[:, lay.time])
-    k_col = model._collision_step(ego, lay.exo_view(states))
-    rem = np.maximum(model._remaining(ego) - 3.0, 0.0)
+    params = model.bound_params()
+    steps = steps_left(states[:, lay.time], params)
+    k_col = collision_step_numpy(ego, lay.exo_view(states), params)
+    rem = np.maximum(remaining_m(ego, params) - 3.0, 0.0)
     with np.errstate(divide="ignore"):
         k_goal = np.where(v > 1e-3, np.maximum(np.ceil(rem / (v * 0.25)), 1.0), np.inf)
     crash_first = k_col <= np.minimum(k_goal, steps)

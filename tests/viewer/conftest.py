@@ -1,9 +1,11 @@
 """Recorded episodes for the viewer tests, written with the real EpisodeWriter.
 
-``run_dir`` holds: a 100-step goal episode with a near miss (HyPlan, S1), a 40-step crash
-episode (IS-DESPOTp, S3), a truncated copy of the first (replayable, no summary), a file of
-random bytes and an MCAP file that HyPlan did not write. Each step carries a distinctive
-intention image (its colour encodes the step) and a hand-built 15-node planner tree.
+``run_dir`` holds: a 100-step goal episode with a near miss (HyPlan, S1; its layout
+records a 4 x 2 m ego and the scene's parameters), a 40-step crash episode (IS-DESPOTp, S3;
+a layout without either, as training recordings may be), a truncated copy of the first
+(cut inside its last chunk: replayable, no summary), a file of random bytes and an MCAP
+file that HyPlan did not write. Each step carries a distinctive intention image (its colour
+encodes the step) and a hand-built 15-node planner tree.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from hyplan.recording import EpisodeWriter, episode_filename
@@ -38,6 +41,13 @@ LAYOUT: dict[str, Any] = {
     "kind_names": ["ROAD", "SIDEWALK", "OBSTACLE"],
     "route": [[float(x), -1.75] for x in range(0, 301, 10)],
     "goal": [250.0, -1.75],
+}
+EGO_SIZE_M = (4.0, 2.0)  # not the default ego: the viewer must draw the recorded size
+SCENE_PARAMS: dict[str, Any] = {
+    "scene_id": "S1/test/0000", "family": "S1", "split": "test", "index": 0,
+    "ped_speed_mps": 1.2, "crossing_distance_m": 30.75, "ped_along_m": PED_X_M,
+    "ped_lateral_m": -6.0, "route_length_m": 300.0, "n_parked": 1,
+    "parked_along_m": [110.0], "parked_lateral_m": [2.6],
 }
 
 
@@ -64,10 +74,10 @@ def tree_for(i: int) -> dict[str, np.ndarray]:
 
 
 def write_episode(path: Path, meta: dict[str, Any], n_steps: int, end_event: str,
-                  near_miss_at: int | None = None) -> Path:
+                  near_miss_at: int | None = None, layout: dict[str, Any] | None = None) -> Path:
     """An ego at 10 m/s along +x, a pedestrian crossing at x = 120 m, one parked car."""
     with EpisodeWriter(path, meta) as w:
-        w.write_scene(LAYOUT)
+        w.write_scene(LAYOUT if layout is None else layout)
         for i in range(n_steps):
             t = i * DT_S
             ex = EGO_SPEED_MPS * t
@@ -106,11 +116,15 @@ def _meta(method: str, scene_id: str, seed: int) -> dict[str, Any]:
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("viewer_run")
     goal = write_episode(d / episode_filename("HyPlan", "S1/test/0000", 0),
-                         _meta("HyPlan", "S1/test/0000", 0), 100, "goal", near_miss_at=50)
+                         _meta("HyPlan", "S1/test/0000", 0), 100, "goal", near_miss_at=50,
+                         layout={**LAYOUT, "ego_size": EGO_SIZE_M, "scene": SCENE_PARAMS})
     write_episode(d / episode_filename("IS-DESPOTp", "S3/test/0001", 1),
                   _meta("IS-DESPOTp", "S3/test/0001", 1), 40, "crash")
     data = goal.read_bytes()
-    (d / episode_filename("HyPlan", "S1/test/0002", 2)).write_bytes(data[: len(data) * 2 // 3])
+    with open(goal, "rb") as f:
+        last = make_reader(f).get_summary().chunk_indexes[-1]  # type: ignore[union-attr]
+    cut = last.chunk_start_offset + last.chunk_length // 2  # inside the last chunk
+    (d / episode_filename("HyPlan", "S1/test/0002", 2)).write_bytes(data[:cut])
     rng = np.random.default_rng(0)
     (d / "garbage.mcap").write_bytes(rng.integers(0, 256, 5000, dtype=np.uint8).tobytes())
     with open(d / "foreign.mcap", "wb") as f:

@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 import viewer
+from hyplan.recording import DEFAULT_EGO_SIZE_M
 from tests.viewer.conftest import (
     DT_S,
+    EGO_SIZE_M,
     EGO_SPEED_MPS,
     N_TREE_NODES,
     TREE_PARENT,
@@ -62,13 +64,33 @@ def test_serve_binds_localhost_and_reports_the_port_it_got(goal_file: Path,
         second = viewer.serve(goal_file, port=first.port)  # taken: viser moves on
         try:
             assert first.host == second.host == "127.0.0.1"
-            assert second.port != first.port
+            assert second.port != first.port and second.requested_port == first.port
             assert second.port == second.server.get_port()
             assert second.url == f"http://127.0.0.1:{second.port}/"
         finally:
             second.stop()
     finally:
         first.stop()
+
+
+def test_ego_has_the_recorded_size_and_the_scene_panel_its_parameters(
+        run_app: ViewerApp) -> None:
+    run_app.filter_method.value = "HyPlan"
+    run_app.filter_outcome.value = "goal"
+    ego = run_app.ego_handle
+    assert ego is not None
+    np.testing.assert_allclose(ego.dimensions[:2], EGO_SIZE_M)
+    text = run_app.scene_markdown.content
+    assert "`S1/test/0000` · ego 4 x 2 m" in text
+    assert "| ped_speed_mps | 1.2 |" in text and "| crossing_distance_m | 30.75 |" in text
+    assert "| parked_along_m | 110 |" in text
+    # A file whose layout has no ego size (a training recording) gets envs' default ego.
+    run_app.filter_method.value = "IS-DESPOTp"
+    run_app.filter_outcome.value = "all"
+    ego = run_app.ego_handle
+    assert ego is not None and run_app.n_steps == 40
+    np.testing.assert_allclose(ego.dimensions[:2], DEFAULT_EGO_SIZE_M)
+    assert "records no scene parameters" in run_app.scene_markdown.content
 
 
 def test_slider_moves_ego_and_changes_image(app: ViewerApp) -> None:
@@ -224,3 +246,15 @@ def test_colormap_and_normalise() -> None:
                                         [128, 128, 128]])
     assert geo.kind_name(2, geo.KIND_NAMES_DEFAULT) == "OBSTACLE"
     assert geo.kind_name("parked_car", ()) == "PARKED_CAR"
+
+
+def test_method_filter_lists_methods_in_the_registry_order(tmp_path: Path) -> None:
+    from viewer.catalog import EpisodeEntry
+
+    def entry(method: str) -> EpisodeEntry:
+        return EpisodeEntry(tmp_path / f"{method}.mcap", method, "S1", "S1/test/0000", 0,
+                            "goal", False, 10)  # fmt: skip
+
+    names = ["reactive", "zzz-custom", "hyplan", "navppo-train", "isdespotp"]
+    cat = Catalog(tmp_path, [entry(m) for m in names])
+    assert cat.methods == ["hyplan", "isdespotp", "reactive", "navppo-train", "zzz-custom"]

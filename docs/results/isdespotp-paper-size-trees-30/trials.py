@@ -9,19 +9,22 @@ With a trial cap the runs are deterministic (the same action sequences on every 
 import sys
 from dataclasses import replace
 
-from envs import scenes
-from planners.despot import DespotConfig
-from planners.isdespotp import IsDespotPAgent, IsDespotPConfig, run_episode
+from envs import Simulator, scenes
+from hyplan.agents import run_episode
+from hyplan.agents.despot import DespotAgent, DespotAgentConfig
+from planners.search import DespotConfig
 
 
 def crashes(max_trials: int) -> tuple[int, float]:
     search = DespotConfig(num_scenarios=500, max_trials=max_trials, time_budget_s=30.0)
-    agent = IsDespotPAgent(replace(IsDespotPConfig(), search=search))
+    agent = DespotAgent("isdespotp", replace(DespotAgentConfig(), search=search))
+    sim = Simulator()
     n, bnn = 0, []
     for sc in scenes(["S5", "S6"], "test", 30):
-        run = run_episode(sc, agent)
-        n += int(run.outcome.crash)
-        bnn += [float(r["stats"]["bnn"]) for r in run.records if isinstance(r.get("stats"), dict)]
+        steps = []
+        out = run_episode(sim, sc, agent, on_step=lambda rec, dec, s=steps: s.append(dec))
+        n += int(out.crash)
+        bnn += [float(d.planner.stats["BNN"]) for d in steps if d.planner is not None]
     return n, sum(bnn) / max(len(bnn), 1)
 
 

@@ -1,10 +1,17 @@
 """Compiled (numba) twins of the driving model's hot numpy functions.
 
-Each kernel computes exactly what its numpy reference in :mod:`planners.driving_model`
-computes (``tests/planners/test_kernels.py`` holds them equal); the reference stays as the
-readable definition. The transition kernel calls the simulator's own kernels
+Each kernel computes what its numpy reference computes (``tests/planners/test_kernels.py``
+holds them equal); the reference stays as the readable definition, and
+:class:`planners.driving_model.DrivingModel` picks one by the backend switch of
+:mod:`envs.backend`. The transition kernel calls the simulator's own kernels
 (``envs._kernels.step_kernel``, ``pure_pursuit_kernel``), so kinematics, collisions and
-rewards keep one source of truth.
+rewards keep one source of truth. Constants are typed records: :class:`TransitionParams`
+(here, as only the compiled transition reads it; the numpy one reads the config),
+:class:`planners.driving_bounds.BoundParams` and the simulator's
+:class:`envs.params.StepParams` / :class:`envs.params.RewardParams`. A kernel takes each as a
+plain tuple (``tuple(record)``) and rebuilds the record in its first lines: numba
+dispatches a plain tuple through its C fast path, a namedtuple argument through a Python
+one (about 7 us a call, a few times per expansion).
 """
 
 from __future__ import annotations
@@ -12,13 +19,30 @@ from __future__ import annotations
 import hashlib
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numba import njit
 
 from envs._kernels import pure_pursuit_kernel, step_kernel
+from envs.actions import Action
+from envs.config import SimConfig
+from envs.control import PurePursuitConfig
+from envs.params import StepParams
 from envs.state import Ego, Exo, Phase
+from planners.driving_bounds import BoundParams
+
+if TYPE_CHECKING:
+    from planners.driving_model import DrivingModelConfig
+
+__all__ = [
+    "TransitionParams",
+    "collision_step_kernel",
+    "lower_tr_kernel",
+    "model_step_kernel",
+    "obs_keys_kernel",
+    "upper_heuristic_kernel",
+]
 
 _EX, _EY, _EYAW, _ESPEED = int(Ego.X), int(Ego.Y), int(Ego.YAW), int(Ego.SPEED)
 _ES = int(Ego.S)
@@ -29,49 +53,67 @@ _P_CROSS = float(Phase.CROSS)
 _NE, _NX = len(Ego), len(Exo)
 _PP_CACHE = 8  # steering of the last few distinct ego states kept by model_step_kernel
 
-# Columns of the transition kernel's ``mparams`` (built by DrivingModel._step_params).
-(
-    MP_SPEED_RATIO,  # 1.0: weight the speed failure by p/q (proposal differs from p)
-    MP_Q_FAIL,  # chance of a failed speed change the sample is drawn with
-    MP_W_FAIL,  # p/q of a failed change
-    MP_W_OK,  # (1 - p)/(1 - q) of a successful change
-    MP_HEADING_NOISE,  # s
-    MP_USE_PROPOSALS,  # 1.0: the heading proposal is on
-    MP_RADIUS,  # proposal radius
-    MP_MAX_BIAS,  # largest heading bias
-    MP_ACTION_CHANGE,  # action-change weight of the reward
-    MP_SPEED_BIN,
-    MP_POSITION_BIN,
-    MP_REAR_TO_CG,  # pure pursuit: rear axle offset, wheelbase, steering bound,
-    MP_WHEELBASE,
-    MP_MAX_STEER,
-    MP_MIN_LOOKAHEAD,  # minimum look-ahead, look-ahead per m/s
-    MP_LOOKAHEAD_PER_MPS,
-    MP_MAINTAIN,  # the MAINTAIN action index
-) = range(17)
-NUM_MPARAMS = 17
 
-# Columns of the bound kernels' ``bparams`` (built by DrivingModel._bound_params).
-(
-    BP_DISCOUNT,
-    BP_DECISION_DT,
-    BP_TIMEOUT,
-    BP_V_MAX,
-    BP_ROOT_REMAINING,  # route left at the root
-    BP_ROOT_S,  # ego S at the root
-    BP_GOAL_RADIUS,
-    BP_GOAL,  # goal reward
-    BP_SPEED,  # speed weight
-    BP_CRASH,  # crash weight, base, offset, exponent
-    BP_CRASH_BASE,
-    BP_CRASH_OFFSET,
-    BP_CRASH_EXPONENT,
-    BP_EGO_LENGTH,
-    BP_EGO_WIDTH,
-    BP_LTR_HORIZON,
-    BP_ACCEL,  # full acceleration (upper bound)
-) = range(17)
-NUM_BPARAMS = 17
+class TransitionParams(NamedTuple):
+    """Constants of the compiled transition (a numba-compatible record), from the
+    :class:`DrivingModelConfig` and the ego's :class:`~envs.config.EgoConfig`.
+
+    Attributes:
+        speed_ratio: weight the speed-change outcome by p/q (the proposal differs from p).
+        q_fail: chance of a failed speed change that the sample is drawn with.
+        w_fail: p/q of a failed change; w_ok: (1 - p)/(1 - q) of a successful one.
+        heading_noise_rad: s; use_proposals: the heading proposal is on;
+            proposal_radius_m, proposal_max_bias_rad: its reach and largest bias.
+        action_change: the reward's action-change weight (paid for the command).
+        speed_bin_mps, position_bin_m: observation bins.
+        rear_to_cg_m, wheelbase_m, max_steer_rad, min_lookahead_m, lookahead_per_mps:
+            pure pursuit.
+        maintain: the MAINTAIN action index.
+    """
+
+    speed_ratio: bool
+    q_fail: float
+    w_fail: float
+    w_ok: float
+    heading_noise_rad: float
+    use_proposals: bool
+    proposal_radius_m: float
+    proposal_max_bias_rad: float
+    action_change: float
+    speed_bin_mps: float
+    position_bin_m: float
+    rear_to_cg_m: float
+    wheelbase_m: float
+    max_steer_rad: float
+    min_lookahead_m: float
+    lookahead_per_mps: float
+    maintain: int
+
+    @staticmethod
+    def of(config: DrivingModelConfig, sim_config: SimConfig) -> TransitionParams:
+        cfg, ec = config, sim_config.ego
+        pp = PurePursuitConfig()
+        p_fail = cfg.speed_fail_prob
+        q_fail = cfg.speed_fail_proposal if cfg.use_proposals else p_fail
+        return TransitionParams(
+            speed_ratio=bool(cfg.use_proposals and p_fail != q_fail),
+            q_fail=float(q_fail),
+            w_fail=float(p_fail / q_fail if q_fail > 0 else 1.0),
+            w_ok=float((1.0 - p_fail) / (1.0 - q_fail)),
+            heading_noise_rad=float(cfg.heading_noise_rad),
+            use_proposals=bool(cfg.use_proposals),
+            proposal_radius_m=float(cfg.proposal_radius_m),
+            proposal_max_bias_rad=float(cfg.proposal_max_bias_rad),
+            action_change=float(sim_config.reward.action_change),
+            speed_bin_mps=float(cfg.speed_bin_mps),
+            position_bin_m=float(cfg.position_bin_m),
+            rear_to_cg_m=float(ec.rear_to_cg_m),
+            wheelbase_m=float(ec.wheelbase_m),
+            max_steer_rad=float(ec.max_steer_rad),
+            min_lookahead_m=float(pp.min_lookahead_m),
+            lookahead_per_mps=float(pp.lookahead_per_mps),
+            maintain=int(Action.MAINTAIN),
+        )
 
 
 @njit(cache=True, inline="always")
@@ -109,17 +151,19 @@ def _collision_step_row(ego, exo, ego_length, ego_width, horizon_s, dt_s):
 
 
 @njit(cache=True)
-def collision_step_kernel(ego, exo, ego_length, ego_width, horizon_s, dt_s):
-    """First decision (1-based) of a constant-velocity collision, inf if none.
+def collision_step_kernel(ego, exo, bounds):
+    """First decision (1-based) of a constant-velocity collision, inf if none: the twin of
+    ``driving_bounds.collision_step_numpy`` (``bounds``: ``tuple`` of a ``BoundParams``).
 
-    Same rule as ``DrivingModel._collision_step``: pedestrians closing in on the ego, the
-    footprints' Minkowski sum, the slab test over ``[0, horizon_s]``.
     ``ego``: ``[n, len(Ego)]``; ``exo``: ``[n, N, len(Exo)]``; returns ``[n]``.
     """
     n = ego.shape[0]
     out = np.empty(n)
+    p = BoundParams(*bounds)
     for i in range(n):
-        out[i] = _collision_step_row(ego[i], exo[i], ego_length, ego_width, horizon_s, dt_s)
+        out[i] = _collision_step_row(
+            ego[i], exo[i], p.ego_length_m, p.ego_width_m, p.ltr_horizon_s, p.decision_dt_s
+        )
     return out
 
 
@@ -129,7 +173,8 @@ _ABSENT = np.int64(np.iinfo(np.int64).min // 2)
 
 @njit(cache=True)
 def obs_keys_kernel(ego_speed, exo_xy, exo_present, speed_bin, position_bin):
-    """The same hash as ``driving_model.obs_keys`` (speed bin, then x and y cell per agent)."""
+    """The same hash as ``driving_model.obs_keys_numpy`` (speed bin, then x and y cell per
+    agent)."""
     n, m = exo_xy.shape[0], exo_xy.shape[1]
     out = np.empty(n, dtype=np.uint64)
     shift = np.uint64(29)
@@ -171,22 +216,23 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
 
     @njit(cache=True)
     def model_step_kernel(
-        states, actions, uniforms, n_exo, mparams, accel_table, path, obstacles,
-        obstacle_present, roads, road_present, goal, params, rparams,
+        states, actions, uniforms, n_exo, transition, accel_table, path, obstacles,
+        obstacle_present, roads, road_present, goal, step_params, reward_params,
     ):  # fmt: skip
-        """One decision of n packed scenario rows: the twin of ``DrivingModel.step_numpy``.
+        """One decision of n packed scenario rows: the twin of ``DrivingModel._step_numpy``.
 
         Speed-failure sampling and its p/q, the walking pedestrians' heading noise and
         proposal (as ``DrivingModel._walk_headings``), pure-pursuit steering along ``path``
         (``[1, P, 2]``; computed once per distinct ego among the last few), the simulator's
-        ``step_kernel`` (static arrays with batch dimension 1, ``params`` / ``rparams`` the
-        simulator's) and the observation hash (``obs_keys_kernel``).
+        ``step_kernel`` (static arrays with batch dimension 1; ``step_params`` /
+        ``reward_params`` the simulator's ``kernel_params``) and the observation hash
+        (``obs_keys_kernel``).
 
         Args:
             states: ``[n, C]`` packed rows (``StateLayout(n_exo)``); actions ``[n]`` int64;
                 uniforms ``[n, 1 + 2 n_exo]``.
-            mparams: ``[NUM_MPARAMS]`` model parameters (the ``MP_*`` columns).
-            accel_table: ``[A]`` acceleration of each action.
+            transition: ``tuple`` of the model's ``TransitionParams``.
+            accel_table: ``[A]`` m/s^2 acceleration of each action.
         Returns:
             ``(next_states [n, C], rewards [n], terminal [n], obs_keys [n], importance [n])``.
         """
@@ -195,12 +241,13 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
         eo, xo = 0, _NE
         go = _NE + n_exo * _NX
         to = go + n_exo
-        maintain = int(mparams[MP_MAINTAIN])
-        q_fail = mparams[MP_Q_FAIL]
-        speed_ratio = mparams[MP_SPEED_RATIO] > 0.5
-        s = mparams[MP_HEADING_NOISE]
-        use_prop = mparams[MP_USE_PROPOSALS] > 0.5
-        radius, max_bias = mparams[MP_RADIUS], mparams[MP_MAX_BIAS]
+        tp = TransitionParams(*transition)
+        maintain = tp.maintain
+        q_fail = tp.q_fail
+        speed_ratio = tp.speed_ratio
+        s = tp.heading_noise_rad
+        use_prop = tp.use_proposals
+        radius, max_bias = tp.proposal_radius_m, tp.proposal_max_bias_rad
         ego = np.empty((n, _NE))
         exo = np.empty((n, n_exo, _NX))
         time_s = np.empty(n)
@@ -227,7 +274,7 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
             failed = change and uniforms[i, 0] < q_fail
             r = 1.0
             if speed_ratio and change:
-                r = mparams[MP_W_FAIL] if failed else mparams[MP_W_OK]
+                r = tp.w_fail if failed else tp.w_ok
             executed[i] = maintain if failed else a
             accel[i] = accel_table[executed[i]]
             changes[i] = change
@@ -271,8 +318,8 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
                 steer[i] = cached_steer[hit]
             else:
                 steer[i] = pure_pursuit_kernel(
-                    ego[i : i + 1], path, mparams[MP_REAR_TO_CG], mparams[MP_WHEELBASE],
-                    mparams[MP_MAX_STEER], mparams[MP_MIN_LOOKAHEAD], mparams[MP_LOOKAHEAD_PER_MPS],
+                    ego[i : i + 1], path, tp.rear_to_cg_m, tp.wheelbase_m, tp.max_steer_rad,
+                    tp.min_lookahead_m, tp.lookahead_per_mps,
                 )[0]  # fmt: skip
                 slot = next_slot % _PP_CACHE
                 next_slot += 1
@@ -282,7 +329,7 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
                 cached[slot, 2] = ego[i, _EYAW]
                 cached[slot, 3] = ego[i, _ESPEED]
                 cached_steer[slot] = steer[i]
-        ns = int(params[1])
+        ns = StepParams(*step_params).substeps
         ego_k = np.empty((1, ns, _NE))
         exo_k = np.empty((1, n_exo, ns, _NX))
         last = np.empty(n, np.int64)
@@ -300,15 +347,15 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
         comps = np.empty((n, 6))
         step_kernel(
             ego, exo, obstacles, obstacle_present, roads, road_present, goal, done, accel, steer,
-            params, ego_k, exo_k, last, crash, near, goal_hit, off_road, impact, time_s, executed,
-            rparams, new_ego, new_exo, new_time, new_done, term, trunc, comps,
+            step_params, ego_k, exo_k, last, crash, near, goal_hit, off_road, impact, time_s,
+            executed, reward_params, new_ego, new_exo, new_time, new_done, term, trunc, comps,
         )  # fmt: skip
         nxt = states.copy()
         rewards = np.empty(n)
         terminal = np.empty(n, np.bool_)
         exo_xy = np.empty((n, n_exo, 2))
         present = np.empty((n, n_exo), np.bool_)
-        ac = mparams[MP_ACTION_CHANGE]
+        ac = tp.action_change
         for i in range(n):
             for c in range(_NE):
                 nxt[i, eo + c] = new_ego[i, c]
@@ -327,7 +374,7 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
             rewards[i] = (total - comps[i, 4]) - ac * (1.0 if changes[i] else 0.0)
             terminal[i] = term[i] or trunc[i]
         keys = obs_keys_kernel(
-            new_ego[:, _ESPEED], exo_xy, present, mparams[MP_SPEED_BIN], mparams[MP_POSITION_BIN]
+            new_ego[:, _ESPEED], exo_xy, present, tp.speed_bin_mps, tp.position_bin_m
         )
         return nxt, rewards, terminal, keys, ratio
 
@@ -338,50 +385,45 @@ model_step_kernel = _make_model_step_kernel(_envs_stamp())
 
 
 @njit(cache=True, inline="always")
-def _steps_left(time_s, bparams):
-    dt = bparams[BP_DECISION_DT]
-    return max(math.ceil((bparams[BP_TIMEOUT] - time_s) / dt - 1e-9), 0.0)
+def _steps_left(time_s, p):
+    return max(math.ceil((p.timeout_s - time_s) / p.decision_dt_s - 1e-9), 0.0)
 
 
 @njit(cache=True, inline="always")
-def _remaining(ego_s, bparams):
-    return max(bparams[BP_ROOT_REMAINING] - (ego_s - bparams[BP_ROOT_S]), 0.0)
+def _remaining(ego_s, p):
+    return max(p.root_remaining_m - (ego_s - p.root_s_m), 0.0)
 
 
 @njit(cache=True)
-def lower_tr_kernel(states, n_exo, bparams):
+def lower_tr_kernel(states, n_exo, bounds):
     """L_tr of each packed scenario row ``[n]``: the twin of
-    ``DrivingModel.lower_tr_states_numpy`` (``bparams``: the ``BP_*`` columns)."""
+    ``driving_bounds.lower_tr_numpy`` (``bounds``: ``tuple`` of a ``BoundParams``)."""
+    p = BoundParams(*bounds)
     n = states.shape[0]
     out = np.empty(n)
-    gamma, dt, v_max = bparams[BP_DISCOUNT], bparams[BP_DECISION_DT], bparams[BP_V_MAX]
+    gamma, dt, v_max = p.discount, p.decision_dt_s, p.max_speed_mps
     to = _NE + n_exo * _NX + n_exo
     for i in range(n):
         row = states[i]
         ego = row[:_NE]
         exo = row[_NE : _NE + n_exo * _NX].reshape((n_exo, _NX))
         v = ego[_ESPEED]
-        steps_left = _steps_left(row[to], bparams)
-        k_col = _collision_step_row(
-            ego, exo, bparams[BP_EGO_LENGTH], bparams[BP_EGO_WIDTH], bparams[BP_LTR_HORIZON], dt
-        )
-        remaining = max(_remaining(ego[_ES], bparams) - bparams[BP_GOAL_RADIUS], 0.0)
+        steps_left = _steps_left(row[to], p)
+        k_col = _collision_step_row(ego, exo, p.ego_length_m, p.ego_width_m, p.ltr_horizon_s, dt)
+        remaining = max(_remaining(ego[_ES], p) - p.goal_radius_m, 0.0)
         if v > 1e-3:
             k_goal = max(math.ceil(remaining / (v * dt)), 1.0)
         else:
             k_goal = np.inf
-        r_speed = bparams[BP_SPEED] * (v - v_max) / v_max
+        r_speed = p.speed_weight * (v - v_max) / v_max
         if k_col <= min(k_goal, steps_left):
-            crash = -bparams[BP_CRASH] * (
-                bparams[BP_CRASH_BASE]
-                + (bparams[BP_CRASH_OFFSET] + v / v_max) ** bparams[BP_CRASH_EXPONENT]
-            )
+            crash = -p.crash * (p.crash_base + (p.crash_offset + v / v_max) ** p.crash_exponent)
             m = k_col - 1.0
             out[i] = r_speed * ((1.0 - gamma**m) / (1.0 - gamma)) + gamma**m * crash
         elif k_goal <= steps_left:
             out[i] = (
                 r_speed * ((1.0 - gamma**k_goal) / (1.0 - gamma))
-                + gamma ** (k_goal - 1.0) * bparams[BP_GOAL]
+                + gamma ** (k_goal - 1.0) * p.goal_reward
             )
         else:
             out[i] = r_speed * ((1.0 - gamma**steps_left) / (1.0 - gamma))
@@ -389,17 +431,18 @@ def lower_tr_kernel(states, n_exo, bparams):
 
 
 @njit(cache=True)
-def upper_heuristic_kernel(states, n_exo, bparams):
+def upper_heuristic_kernel(states, n_exo, bounds):
     """Goal-reward upper bound of each packed scenario row ``[n]``: the twin of
-    ``DrivingModel.upper_heuristic_states_numpy`` (``bparams``: the ``BP_*`` columns)."""
+    ``driving_bounds.upper_heuristic_numpy`` (``bounds``: ``tuple`` of a ``BoundParams``)."""
+    p = BoundParams(*bounds)
     n = states.shape[0]
     out = np.empty(n)
-    dt, v_max, a = bparams[BP_DECISION_DT], bparams[BP_V_MAX], bparams[BP_ACCEL]
+    dt, v_max, a = p.decision_dt_s, p.max_speed_mps, p.accel_mps2
     to = _NE + n_exo * _NX + n_exo
     for i in range(n):
         row = states[i]
         v = min(row[_ESPEED], v_max)
-        rem = max(_remaining(row[_ES], bparams) - bparams[BP_GOAL_RADIUS], 0.0)
+        rem = max(_remaining(row[_ES], p) - p.goal_radius_m, 0.0)
         t1 = (v_max - v) / a
         d1 = v * t1 + 0.5 * a * t1**2
         if rem <= d1:
@@ -407,8 +450,8 @@ def upper_heuristic_kernel(states, n_exo, bparams):
         else:
             t_goal = t1 + (rem - d1) / v_max
         k_min = max(math.ceil(t_goal / dt - 1e-9), 1.0)
-        if k_min <= _steps_left(row[to], bparams):
-            out[i] = bparams[BP_DISCOUNT] ** (k_min - 1.0) * bparams[BP_GOAL]
+        if k_min <= _steps_left(row[to], p):
+            out[i] = p.discount ** (k_min - 1.0) * p.goal_reward
         else:
             out[i] = 0.0
     return out

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from envs import DEFAULT_CONFIG, Ego, Simulator, parse_scene_id, pure_pursuit, scenes
-from envs.runner import reference_act
-from envs.runner import run_episode as _run
+from hyplan.agents import make_agent
+from hyplan.agents import run_episode as _run
 
 
 def run_episode(sim, scene, agent: str):
-    return _run(sim, scene, reference_act(sim, agent))
+    return _run(sim, scene, make_agent(agent, sim))
 
 
 def test_pure_pursuit_steers_towards_the_path_and_wraps_angles() -> None:
@@ -50,3 +50,16 @@ def test_oracle_is_at_least_as_safe_on_a_sample() -> None:
     o = [run_episode(sim, s, "oracle") for s in sample]
     assert sum(x.crash for x in o) <= sum(x.crash for x in r)
     assert all(x.goal for x in o if not x.crash)
+
+
+def test_oracle_refuses_to_act_without_the_world_state() -> None:
+    from hyplan.agents import AgentObservation
+    from hyplan.agents.oracle import OracleAgent
+
+    sim = Simulator()
+    st = sim.reset([parse_scene_id("S1/test/0000")])
+    o = sim.observe(st)
+    obs = AgentObservation("S1", st.ego[0], o.exo_pos[0], o.visible[0],
+                           np.zeros((8, 2, 2)), np.zeros((8, 2), bool), 0.0)  # fmt: skip
+    with pytest.raises(ValueError, match="privileged"):
+        OracleAgent(sim).act(obs)

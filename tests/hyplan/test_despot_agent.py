@@ -1,4 +1,5 @@
-"""IS-DESPOTp agent: decisions, fallbacks, the TorchRL policy, a whole episode."""
+"""The IS-DESPOT* driving agent (IS-DESPOTp's bounds): decisions, fallbacks, the TorchRL
+policy, a whole episode through the one loop."""
 
 from __future__ import annotations
 
@@ -7,21 +8,17 @@ import pytest
 import torch
 
 from envs import Action, CTS2Env, Ego, Simulator, parse_scene_id
-from planners.despot import DespotConfig, StopReason
-from planners.isdespotp import (
-    STATS_KEYS,
-    AgentObservation,
-    IsDespotPAgent,
-    IsDespotPConfig,
-    IsDespotPPolicy,
-    run_episode,
-)
+from hyplan.agents import AgentObservation, run_episode
+from hyplan.agents.despot import DespotAgent, DespotAgentConfig
+from hyplan.agents.policy import AgentPolicy
+from hyplan.keys import PLANNER_STATS
 from planners.model import BoundQuery
+from planners.search import DespotConfig, StopReason
 from tests.envs.helpers import open_road_state, place_pedestrian
 
 
-def _config(k: int = 64, trials: int | None = 20, budget: float = 100.0) -> IsDespotPConfig:
-    return IsDespotPConfig(
+def _config(k: int = 64, trials: int | None = 20, budget: float = 100.0) -> DespotAgentConfig:
+    return DespotAgentConfig(
         search=DespotConfig(num_scenarios=k, max_trials=trials, time_budget_s=budget)
     )
 
@@ -39,10 +36,10 @@ def _obs(speed: float, pedestrian_ahead_m: float | None) -> AgentObservation:
 
 
 def test_brakes_for_pedestrian_standing_in_lane() -> None:
-    agent = IsDespotPAgent(_config())
+    agent = DespotAgent(config=_config())
     obs = _obs(10.0, 15.0)
     assert obs.exo_visible[0]
-    decisions = [agent.act(obs) for _ in range(3)]
+    decisions = [agent.plan(obs) for _ in range(3)]
     acc, steer, rec = decisions[-1]
     assert acc == Action.DECELERATE
     assert rec["fallbacks"] == []
@@ -54,82 +51,85 @@ def test_brakes_for_pedestrian_standing_in_lane() -> None:
 
 
 def test_accelerates_on_empty_road() -> None:
-    agent = IsDespotPAgent(_config())
-    acc, _, rec = agent.act(_obs(5.0, None))
+    agent = DespotAgent(config=_config())
+    acc, _, rec = agent.plan(_obs(5.0, None))
     assert acc == Action.ACCELERATE
     assert rec["path_source"] == "hybrid_astar"
 
 
 def test_deterministic_with_trial_cap() -> None:
-    a = IsDespotPAgent(_config())
-    b = IsDespotPAgent(_config())
-    ra, rb = a.act(_obs(8.0, 20.0))[2], b.act(_obs(8.0, 20.0))[2]
+    a = DespotAgent(config=_config())
+    b = DespotAgent(config=_config())
+    ra, rb = a.plan(_obs(8.0, 20.0))[2], b.plan(_obs(8.0, 20.0))[2]
     np.testing.assert_array_equal(ra["q_lower"], rb["q_lower"])
 
 
 def test_exception_in_planning_gives_safe_action() -> None:
-    def broken(model: object) -> object:
+    def broken(model, ctx):
         def bound(query: BoundQuery) -> np.ndarray:
             raise ZeroDivisionError("bound bug")
 
-        return bound
+        return bound, model.upper_heuristic
 
-    agent = IsDespotPAgent(_config(), lower_bound=broken)
-    acc, steer, rec = agent.act(_obs(5.0, None))
+    agent = DespotAgent(config=_config(), bounds=broken)
+    acc, steer, rec = agent.plan(_obs(5.0, None))
     assert acc == Action.DECELERATE and np.isfinite(steer)
     assert any("bound bug" in r for r in rec["fallbacks"])
     assert rec["stats"] is None and (np.asarray(rec["pi"]) > 0).all()
 
 
 def test_nan_bound_is_replaced_and_recorded() -> None:
-    def nan_lower(model: object) -> object:
-        return lambda query: np.full(query.num_nodes, np.nan)
+    def nan_lower(model, ctx):
+        return (lambda query: np.full(query.num_nodes, np.nan)), model.upper_heuristic
 
-    agent = IsDespotPAgent(_config(), lower_bound=nan_lower)
-    acc, _, rec = agent.act(_obs(5.0, None))
-    assert acc in (0, 1, 2)
+    agent = DespotAgent(config=_config(), bounds=nan_lower)
+    dec = agent.act(_obs(5.0, None))
+    rec = dec.info
     assert rec["stats"]["lower_fallbacks"] > 0
+    assert "non-finite bounds" in dec.fallback
     assert any("non-finite bounds" in r for r in rec["fallbacks"])
 
 
 def test_degenerate_belief_is_reseeded() -> None:
-    agent = IsDespotPAgent(_config())
+    agent = DespotAgent(config=_config())
     obs = _obs(8.0, 20.0)
-    agent.act(obs)
+    agent.plan(obs)
     agent.belief.probs[:] = np.nan
-    acc, _, rec = agent.act(obs)
-    assert acc in (0, 1, 2) and rec["belief_reseeds"] >= 1
+    _, _, rec = agent.plan(obs)
+    assert rec["belief_reseeds"] >= 1
     assert any("degenerate" in r for r in rec["fallbacks"])
     assert np.isfinite(agent.belief.probs).all()
 
 
 def test_time_budget_stops_search() -> None:
-    agent = IsDespotPAgent(_config(k=64, trials=None, budget=1e-4))
-    acc, _, rec = agent.act(_obs(8.0, 20.0))
-    assert acc in (0, 1, 2)
+    agent = DespotAgent(config=_config(k=64, trials=None, budget=1e-4))
+    _, _, rec = agent.plan(_obs(8.0, 20.0))
+    assert rec["stats"]["ptn"] >= 0
     assert rec["stats"]["stop_reason"] == str(StopReason.TIME_BUDGET)
 
 
 def test_torchrl_policy_runs_in_env() -> None:
     env = CTS2Env(scene_pool=["S1/test/0100"], seed=0)
-    policy = IsDespotPPolicy(_config(k=32, trials=5))
+    policy = AgentPolicy(lambda i: DespotAgent(config=_config(k=32, trials=5)))
     td = env.rollout(4, policy)
     assert td.batch_size == torch.Size([4])
     assert td["acc"].dtype == torch.int64
     assert td["steer"].shape == (4, 1) and td["steer"].dtype == torch.float32
     assert td["planner_pi"].shape == (4, 3)
     torch.testing.assert_close(td["planner_pi"].sum(-1), torch.ones(4))
-    for k in STATS_KEYS:
+    for k in PLANNER_STATS.values():
         assert td[f"planner_{k}"].shape == (4, 1)
     assert (td["planner_bnn"] > 1).all()
-    assert len(policy.last_records) == 1
+    assert len(policy.last_decisions) == 1 and len(policy.agents) == 1
+    # The policy's agent is the loop's agent: the same decision for the same observation.
+    assert policy.agents[0].decisions == 4
 
 
 def test_torchrl_policy_in_collector() -> None:
     from torchrl.collectors import Collector
 
     env = CTS2Env(scene_pool=["S1/test/0100"], seed=0)
-    policy = IsDespotPPolicy(_config(k=16, trials=3))
+    policy = AgentPolicy(lambda i: DespotAgent(config=_config(k=16, trials=3)))
     collector = Collector(
         env, policy, frames_per_batch=3, total_frames=3, auto_register_policy_transforms=False
     )
@@ -141,16 +141,17 @@ def test_torchrl_policy_in_collector() -> None:
 def test_episode_on_easy_scene_reaches_goal() -> None:
     # Fast pedestrian, crossing triggered far ahead: it is gone before the ego arrives.
     scene = parse_scene_id("S1/test/1287")
-    agent = IsDespotPAgent(_config(k=32, trials=6))
-    run = run_episode(scene, agent)
-    assert run.outcome.goal and not run.outcome.crash
-    assert run.outcome.steps == len(run.records)
-    assert all(r["fallbacks"] == [] for r in run.records)
-    assert run.records[-1]["events"]["goal"]
+    agent = DespotAgent(config=_config(k=32, trials=6))
+    steps = []
+    out = run_episode(Simulator(), scene, agent, on_step=lambda rec, dec: steps.append((rec, dec)))
+    assert out.goal and not out.crash
+    assert out.steps == len(steps) and out.method == "isdespotp"
+    assert all(dec.fallback is None and dec.info["fallbacks"] == [] for _, dec in steps)
+    assert steps[-1][0].events["goal"] and not any(r.events["goal"] for r, _ in steps[:-1])
 
 
 def test_bench_planner_reports_every_figure() -> None:
-    from planners.bench import bench_planner
+    from hyplan.bench import bench_planner
 
     r = bench_planner(n_decisions=3, scenes=("S1/test/0400",), num_scenarios=16, max_trials=3)
     assert r["decisions"] == 3

@@ -14,12 +14,15 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
 from envs.scenarios import parse_scene_id
-from planners.despot import DespotConfig
-from planners.isdespotp import EpisodeRun, IsDespotPAgent, IsDespotPConfig, run_episode
+from envs.sim import Simulator
+from hyplan.agents.despot import DespotAgent, DespotAgentConfig
+from hyplan.agents.loop import run_episode
+from planners.search import DespotConfig
 
 __all__ = ["DEFAULT_BENCH_SCENES", "bench_paper_trees", "bench_planner"]
 
@@ -32,14 +35,18 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def _episodes(
-    agent: IsDespotPAgent, scenes: tuple[str, ...], rounds: int, enough: Callable[[], bool]
-) -> Iterator[EpisodeRun]:
-    """Episodes of ``scenes`` in turn (at most ``rounds`` times each), until ``enough()``
-    holds before the next one."""
+    agent: DespotAgent, scenes: tuple[str, ...], rounds: int, enough: Callable[[], bool]
+) -> Iterator[list[dict[str, Any]]]:
+    """The search records of episodes of ``scenes`` in turn (at most ``rounds`` times
+    each, through the one episode loop), until ``enough()`` holds before the next one."""
+    sim = Simulator(agent.sim.config)
     for sid in scenes * max(1, rounds):
         if enough():
             return
-        yield run_episode(parse_scene_id(sid), agent)
+        records: list[dict[str, Any]] = []
+        run_episode(sim, parse_scene_id(sid), agent,
+                    on_step=lambda rec, dec, r=records: r.append(dec.info))  # fmt: skip
+        yield records
 
 
 def bench_planner(
@@ -72,7 +79,7 @@ def bench_planner(
         ``big_tree_decisions`` (BNN >= 543) and ``pt_ms_per_paper_tree_p50`` (their PT
         scaled to 543 nodes).
     """
-    base = IsDespotPConfig()
+    base = DespotAgentConfig()
     cfg = replace(
         base,
         search=DespotConfig(
@@ -80,11 +87,11 @@ def bench_planner(
         ),
         seed=seed,
     )
-    agent = IsDespotPAgent(cfg)
+    agent = DespotAgent("isdespotp", cfg)
     pt, dec, bnn, ptn, ptd, obf, astar, bel = [], [], [], [], [], [], [], []
     t_search = t_bounds = t_belief = t_path = t_total = 0.0
-    for run in _episodes(agent, scenes, n_decisions, lambda: len(pt) >= n_decisions):
-        for rec in run.records:
+    for records in _episodes(agent, scenes, n_decisions, lambda: len(pt) >= n_decisions):
+        for rec in records:
             stats = rec.get("stats")
             timings = rec.get("perception_ms") or {}
             assert isinstance(timings, dict)
@@ -154,14 +161,14 @@ def bench_paper_trees(
         ``paper_tree_decisions``, ``paper_tree_pt_ms_p50`` / ``_p95``, ``paper_tree_bnn_mean``,
         ``paper_tree_ptn_mean``, ``paper_tree_ptd_mean``, ``paper_tree_nnet_ms_p50``.
     """
-    base = IsDespotPConfig()
+    base = DespotAgentConfig()
     search_cfg = DespotConfig(
         num_scenarios=num_scenarios, time_budget_s=10.0, max_belief_nodes=num_nodes
     )
-    agent = IsDespotPAgent(replace(base, search=search_cfg, seed=seed))
+    agent = DespotAgent("isdespotp", replace(base, search=search_cfg, seed=seed))
     pt, bnn, ptn, ptd, nnet = [], [], [], [], []
-    for run in _episodes(agent, scenes, n_decisions, lambda: len(pt) >= n_decisions):
-        for rec in run.records:
+    for records in _episodes(agent, scenes, n_decisions, lambda: len(pt) >= n_decisions):
+        for rec in records:
             stats = rec.get("stats")
             if not isinstance(stats, dict) or len(pt) >= n_decisions:
                 continue

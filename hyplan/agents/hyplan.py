@@ -1,0 +1,308 @@
+"""HyPlan's agent: IS-DESPOT* bounded by the NavPPO critic (paper Alg. 2, 3, 4).
+
+:class:`HyPlanAgent` is the IS-DESPOT* driving agent (:class:`hyplan.agents.despot.DespotAgent`)
+with the critic's bounds (:class:`hyplan.agents.critic.NodeCritic`: ``L = L_tr``, or the
+confidence blend at deployment, and ``U = max(V_theta, L_tr)``) and HyPlan's choice of the
+action: *sampled* from the planner's policy ``pi^{IS-DESPOT*}`` in training (Alg. 2; also
+the denominator of the planner-ratio PPO loss), the argmax of the root Q lower bounds in
+evaluation (``sample_action=False``).
+
+The critic's root input is ``x_in = (r_{t-1}, acc_{t-1}, v_t)`` and the LSTM state
+``s_{t-1}``. In the TorchRL collector (:class:`HyPlanTrainingPolicy`) they come from the
+env's tensordict (``prev_reward``, ``prev_acc``, NavPPO's recurrent-state keys); in the
+episode loop the agent carries them itself: the state after the root's evaluation, and
+``r_{t-1}`` as far as the ego observes it (:func:`hyplan.agents.learners.observed_prev_reward`,
+the speed term and the action-change cost; 0 at an episode's start, as in the env).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch.nn import functional as F
+
+from envs.actions import NUM_ACTIONS, Action
+from envs.config import DEFAULT_CONFIG, DISCOUNT, SimConfig
+from envs.scenarios import Scene
+from envs.sim import Simulator
+from hyplan.agents.base import AgentObservation, Decision
+from hyplan.agents.critic import ConfidenceFn, CriticContext, NodeCritic
+from hyplan.agents.despot import DecisionContext, DespotAgent, DespotAgentConfig
+from hyplan.agents.learners import load_network, observed_prev_reward
+from hyplan.agents.policy import AgentPolicy
+from hyplan.keys import PLANNER_VALUE_KEY
+from hyplan.models.navppo import CELL_KEY, HIDDEN_KEY, LOG_PROB_KEY, LOGITS_KEY, NavPPO, build_x_in
+from hyplan.perception import PLANNED_STEER_KEY
+from planners.driving_model import DrivingModel
+from planners.model import BoundFn
+from planners.pipeline import PipelineConfig
+from planners.search import DespotConfig
+
+__all__ = ["HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy", "make_hyplan"]
+
+
+@dataclass(frozen=True)
+class HyPlanConfig:
+    """HyPlan's agent: IS-DESPOT* settings plus how the action is chosen.
+
+    Attributes:
+        agent: search (K, D, gamma, budget), driving model, belief and pipeline settings;
+            the pipeline must render the intention image (the root node's input).
+        sample_action: sample acc from pi (training, Alg. 2) or take the search's argmax
+            of the root Q lower bounds (deployment).
+        mc_passes: ``F`` MC-dropout passes when a confidence function is used.
+        seed: seed of the action sampling and of the per-episode search seeds.
+    """
+
+    agent: DespotAgentConfig = field(
+        default_factory=lambda: DespotAgentConfig(pipeline=PipelineConfig(render_image=True))
+    )
+    sample_action: bool = True
+    mc_passes: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.agent.pipeline.render_image:
+            raise ValueError("HyPlan's pipeline must render the intention image")
+
+    @staticmethod
+    def for_training(
+        num_scenarios: int = 100,
+        time_budget_s: float = 0.075,
+        max_trials: int | None = None,
+        max_depth: int = 20,
+        discount: float = DISCOUNT,
+        seed: int = 0,
+        sample_action: bool = True,
+    ) -> HyPlanConfig:
+        """Training settings: small K and budget (CPU), pruning off (L = L_tr)."""
+        search = DespotConfig(
+            num_scenarios=num_scenarios,
+            max_depth=max_depth,
+            discount=discount,
+            time_budget_s=time_budget_s,
+            max_trials=max_trials,
+        )
+        agent = DespotAgentConfig(
+            search=search, pipeline=PipelineConfig(render_image=True), seed=seed
+        )
+        return HyPlanConfig(agent=agent, sample_action=sample_action, seed=seed)
+
+
+class HyPlanAgent(DespotAgent):
+    """IS-DESPOT* with the NavPPO critic's bounds and HyPlan's action choice.
+
+    Args:
+        net: the NavPPO network (its weights may change between decisions).
+        config: agent settings.
+        sim_config: the simulator's configuration.
+        confidence: deployment confidence ``phi``; None (training) gives ``L = L_tr``.
+        name: the method's name in the results.
+
+    Attributes:
+        action_rng: the generator the executed action is sampled with (not reset per
+            episode; saved with a training checkpoint).
+        training_days: the wall time of the network's training (Table I), if known.
+    """
+
+    def __init__(
+        self,
+        net: NavPPO,
+        config: HyPlanConfig | None = None,
+        sim_config: SimConfig = DEFAULT_CONFIG,
+        confidence: ConfidenceFn | None = None,
+        name: str = "hyplan",
+    ) -> None:
+        self.hyplan_config = config or HyPlanConfig()
+        super().__init__(name, self.hyplan_config.agent, sim_config)
+        self.net = net
+        self.critic = NodeCritic(net, sim_config, confidence, self.hyplan_config.mc_passes)
+        self.action_rng = np.random.default_rng(self.hyplan_config.seed)
+        self.training_days: float | None = getattr(net, "training_days", None)
+        self._start_episode()
+
+    def _start_episode(self) -> None:
+        self.steps = 0
+        self.prev_acc = int(Action.MAINTAIN)
+        h, c = self.net.initial_state(1)
+        self.hidden: tuple[torch.Tensor, torch.Tensor] = (h[0], c[0])
+
+    def reset(self, scene: Scene | None = None, seed: int | None = None) -> None:
+        """Start an episode (belief, kept path, past, LSTM state; the search seed)."""
+        super().reset(scene, seed)
+        self._start_episode()
+
+    def _critic_bounds(
+        self, x_in: np.ndarray, hidden: tuple[torch.Tensor, torch.Tensor],
+        model: DrivingModel, ctx: DecisionContext,
+    ) -> tuple[BoundFn, BoundFn]:  # fmt: skip
+        p = ctx.perception
+        if p.image is None:
+            raise RuntimeError("no intention image for this decision")
+        self.critic.bind(model)
+        self.critic.begin(
+            CriticContext(
+                family=ctx.obs.family,
+                root_image=p.image,
+                root_x_in=x_in,
+                root_hidden=hidden,
+                ego_past=ctx.ego_past,
+                plan=p.planned_path[:, :2],
+            )
+        )
+        return self.critic.lower, self.critic.upper
+
+    @torch.no_grad()
+    def act(self, obs: AgentObservation) -> Decision:
+        """Plan one decision; never raises (a failed search gives the safe action).
+
+        ``obs.prev_reward``, ``obs.prev_acc`` and ``obs.recurrent`` (``s_{t-1}``) are used
+        where given; otherwise the agent's own (see the module docstring).
+        """
+        speed = obs.speed_mps
+        if obs.prev_reward is not None:
+            prev_reward = float(obs.prev_reward)
+        elif self.steps == 0:
+            prev_reward = 0.0
+        else:
+            prev_reward = observed_prev_reward(self.sim.config, speed, self.prev_acc)
+        prev_acc = int(self.prev_acc if obs.prev_acc is None else obs.prev_acc)
+        hidden = self.hidden if obs.recurrent is None else obs.recurrent
+        x_in = build_x_in(
+            torch.tensor([prev_reward], dtype=torch.float32),
+            torch.tensor([prev_acc]),
+            torch.tensor([speed], dtype=torch.float32),
+        )
+        self.critic.forget()
+        greedy, steer, rec = self.plan(
+            obs, lambda model, ctx: self._critic_bounds(x_in[0].numpy(), hidden, model, ctx)
+        )
+        pi = np.asarray(rec.get("pi"), np.float64)
+        state = self.critic.root_state()
+        if state is None:  # the search failed before the root's evaluation
+            state = self._root_state_directly(rec.get("image"), x_in, hidden)
+        if self.hyplan_config.sample_action:
+            acc = int(self.action_rng.choice(NUM_ACTIONS, p=pi / pi.sum()))
+        else:
+            acc = int(greedy)
+        self.hidden = state
+        self.prev_acc = acc
+        self.steps += 1
+        dec = self.decision(acc, steer, rec)
+        dec.value = self.critic.root_value
+        dec.info["greedy_acc"] = int(greedy)
+        return dec
+
+    def _root_state_directly(
+        self, image: np.ndarray | None, x_in: torch.Tensor,
+        hidden: tuple[torch.Tensor, torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        """``s_t`` from the root's input alone (the image, zeros if perception failed)."""
+        if image is None:
+            image = np.zeros((84, 84, 3), np.uint8)
+        _, (h1, c1) = self.net.evaluate_nodes_with_state(
+            torch.from_numpy(np.ascontiguousarray(image))[None], x_in,
+            (hidden[0][None], hidden[1][None]), 1,
+        )  # fmt: skip
+        return h1[0], c1[0]
+
+
+def make_hyplan(sim: Simulator) -> HyPlanAgent:
+    """The registry's factory: the shipped critic, K = 100, 0.1 s, argmax action."""
+    cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
+    return HyPlanAgent(load_network("hyplan"), cfg, sim.config)
+
+
+class HyPlanTrainingPolicy(AgentPolicy):
+    """HyPlan as the collector policy of ``hyplan train`` (paper Alg. 2 and 3).
+
+    Per env step: runs the NavPPO actor (trunk + actor head; writes ``"logits"`` and the
+    next LSTM state ``("next", "recurrent_state_*")``), then one :class:`HyPlanAgent`
+    decision per batch slot (the slot's ``s_{t-1}``, ``r_{t-1}`` and ``acc_{t-1}`` read
+    from the tensordict), and writes
+
+    * ``"acc"`` (int64) sampled from ``pi^{IS-DESPOT*}`` and ``"acc_log_prob"``, the
+      actor's log-probability of that action;
+    * ``"steer"`` ``[1]`` from the perception transform (``"planned_steer"``);
+    * ``"planner_pi"`` ``[3]``, ``"planner_<stat>"`` ``[1]`` (:mod:`hyplan.keys`) and
+      ``"planner_value"`` ``[1]`` (the critic's root value).
+
+    Args:
+        net: the NavPPO network (shared with ``actor``; updated in place by the learner).
+        actor: NavPPO's TorchRL actor (``make_navppo(...).actor``).
+        config: agent settings (slot ``i`` gets seed ``config.seed + 7919 (i + 1)``).
+        confidence: optional deployment ``phi`` (default: training bounds, ``L = L_tr``).
+    """
+
+    def __init__(
+        self,
+        net: NavPPO,
+        actor: Any,
+        config: HyPlanConfig | None = None,
+        sim_config: SimConfig = DEFAULT_CONFIG,
+        confidence: ConfidenceFn | None = None,
+    ) -> None:
+        cfg = config or HyPlanConfig()
+
+        def make(i: int) -> HyPlanAgent:
+            return HyPlanAgent(net, replace(cfg, seed=cfg.seed + 7919 * (i + 1)), sim_config,
+                               confidence)  # fmt: skip
+
+        super().__init__(make, planner=True, sim_config=sim_config)
+        self.config = cfg
+        self.net = net
+        self.actor = actor
+        self.confidence = confidence
+        self.rng = np.random.default_rng(cfg.seed)
+        self.in_keys = list(dict.fromkeys([*actor.in_keys, *self.in_keys, PLANNED_STEER_KEY]))
+        self.out_keys = list(dict.fromkeys([*actor.out_keys, *self.out_keys, LOG_PROB_KEY,
+                                            PLANNER_VALUE_KEY]))  # fmt: skip
+
+    def rng_state(self) -> dict[str, Any]:
+        """The sampling generators' states (saved with a training checkpoint)."""
+        return {
+            "policy": self.rng.bit_generator.state,
+            "planners": [a.action_rng.bit_generator.state for a in self.agents],
+        }
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`rng_state`'s output."""
+        self.rng.bit_generator.state = state["policy"]
+        for i, s in enumerate(state.get("planners", [])):
+            self._ensure(i + 1)
+            self.agents[i].action_rng.bit_generator.state = s  # type: ignore[attr-defined]
+
+    def episode_seed(self, slot: int) -> int | None:
+        return int(self.rng.integers(2**31))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = self.actor(tensordict)
+        bs = td.batch_size
+        b = int(math.prod(bs)) if len(bs) else 1
+        prev_r = td["prev_reward"].reshape(b).double().numpy()
+        prev_a = td["prev_acc"].reshape(b).numpy()
+        starts = self.episode_starts(td, b)
+        hid = td[HIDDEN_KEY].reshape(b, -1)
+        cel = td[CELL_KEY].reshape(b, -1)
+        obs = []
+        for i, o in enumerate(self.observations(td)):
+            hidden = (hid[i].clone(), cel[i].clone())
+            if starts[i]:
+                hidden = (torch.zeros_like(hidden[0]), torch.zeros_like(hidden[1]))
+            obs.append(replace(o, prev_reward=float(prev_r[i]), prev_acc=int(prev_a[i]),
+                               recurrent=hidden))  # fmt: skip
+        decisions = self.act_all(td, obs)
+        self.write(td, decisions)
+        acc_t = td["acc"]
+        logp = F.log_softmax(td[LOGITS_KEY], -1).gather(-1, acc_t.unsqueeze(-1)).squeeze(-1)
+        td.set(LOG_PROB_KEY, logp)
+        if PLANNED_STEER_KEY in td:
+            td.set("steer", td[PLANNED_STEER_KEY].reshape(*bs, 1).clone())
+        values = np.array([np.nan if d.value is None else d.value for d in decisions], np.float32)
+        td.set(PLANNER_VALUE_KEY, torch.as_tensor(values).reshape(*bs, 1))
+        return td

@@ -1,0 +1,226 @@
+"""The one episode loop: every method, every caller (evaluation, demo, validation, benches).
+
+``run_episode`` steps the simulator with an :class:`~hyplan.agents.base.Agent`'s decisions
+until the episode ends, keeps the exo observation history exactly as :class:`envs.CTS2Env`
+does, turns a failing or invalid decision into the safe action (decelerate, steer along the
+route) with the reason recorded, and writes every decision to an MCAP
+:class:`~hyplan.recording.EpisodeWriter` when given one. ``run_scenes`` does that for a list
+of scenes into a run folder with its manifest (config, code version, methods, split).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from envs.actions import NUM_ACTIONS, Action
+from envs.control import pure_pursuit
+from envs.scenarios import Scene, layout
+from envs.sim import EVENT_NAMES, Simulator, counted_near_miss
+from envs.state import AgentKind, Exo, WorldState
+from hyplan.agents.base import (
+    Agent,
+    AgentObservation,
+    Decision,
+    EpisodeOutcome,
+    ObservationHistory,
+    StepRecord,
+)
+from hyplan.keys import PLANNER_STATS
+from hyplan.recording import EpisodeWriter, RunWriter, load_manifest, scene_parameters
+from hyplan.version import code_version
+
+__all__ = [
+    "default_run_dir",
+    "layout_record",
+    "run_episode",
+    "run_scenes",
+    "safe_action",
+]
+
+StepCallback = Callable[[StepRecord, Decision], None]
+
+
+def safe_action(state: WorldState, sim: Simulator) -> tuple[int, float]:
+    """Decelerate and steer along the route: the fallback when a decision fails."""
+    steer = pure_pursuit(state.ego, state.route, sim.config.ego)
+    return int(Action.DECELERATE), float(steer[0])
+
+
+def layout_record(scene: Scene, sim: Simulator) -> dict[str, Any]:
+    """The static scene as the recorder's ``write_scene`` takes it, with the scene's
+    parameters (what the file holds) and the ego's size."""
+    lay = layout(scene.family)
+    return {
+        "rects": lay.rects,
+        "kinds": [n.upper() for n in lay.names],
+        "route": lay.route,
+        "goal": lay.goal,
+        "ego_size": (sim.config.ego.length_m, sim.config.ego.width_m),
+        "family": scene.family,
+        "scene": scene_parameters(scene),
+    }
+
+
+def _decide(agent: Agent, obs: AgentObservation, state: WorldState, sim: Simulator) -> Decision:
+    """The agent's decision, or the safe action with the reason when it fails."""
+    max_steer = sim.config.ego.max_steer_rad
+    try:
+        dec = agent.act(obs)
+        acc, steer = int(dec.acc), float(dec.steer)
+        if not 0 <= acc < NUM_ACTIONS or not np.isfinite(steer):
+            raise ValueError(f"invalid action acc={acc} steer={steer}")
+        dec.acc, dec.steer = acc, float(np.clip(steer, -max_steer, max_steer))
+        return dec
+    except Exception as exc:
+        acc, steer = safe_action(state, sim)
+        return Decision(
+            acc, steer, fallback=f"{type(exc).__name__}: {exc}",
+            info={"traceback": traceback.format_exc(limit=3)},
+        )  # fmt: skip
+
+
+def run_episode(
+    sim: Simulator,
+    scene: Scene,
+    agent: Agent,
+    writer: EpisodeWriter | None = None,
+    on_step: StepCallback | None = None,
+    max_steps: int | None = None,
+    seed: int | None = None,
+) -> EpisodeOutcome:
+    """Drive one episode of ``scene`` with ``agent``; see the module docstring.
+
+    Args:
+        writer: records the scene and every decision, and is closed at the end.
+        on_step: called with each decision's record and the agent's decision.
+        max_steps: stop after this many decisions (default: the 25 s timeout's count).
+        seed: the agent's seed for this episode (default: its own).
+    """
+    cfg = sim.config
+    agent.reset(scene, seed)
+    state = sim.reset([scene])
+    obs = sim.observe(state)
+    hist = ObservationHistory(cfg.perception.history_len, cfg.max_exo)
+    hist.push(obs)
+    if writer is not None:
+        writer.write_scene(layout_record(scene, sim))
+    flags = dict.fromkeys(EVENT_NAMES, False)
+    effort: dict[str, list[float]] = {name: [] for name in PLANNER_STATS}
+    ret, steps, fallbacks = 0.0, 0, 0
+    exec_all: list[float] = []
+    exec_seen: list[float] = []
+    limit = cfg.timing.max_decisions if max_steps is None else max_steps
+    while not state.done[0] and steps < limit:
+        t0 = time.perf_counter()
+        view = AgentObservation.from_history(scene.family, state, obs, hist)
+        dec = _decide(agent, view, state, sim)
+        exec_ms = 1e3 * (time.perf_counter() - t0)
+        fallbacks += bool(dec.fallback)
+        if dec.planner is not None:
+            for name in effort:
+                if name in dec.planner.stats:
+                    effort[name].append(float(dec.planner.stats[name]))
+        seen = bool((obs.visible[0] & (state.exo[0, :, Exo.KIND] == AgentKind.PEDESTRIAN)).any())
+        exec_all.append(exec_ms)
+        if seen:
+            exec_seen.append(exec_ms)
+        res = sim.step(state, np.array([dec.acc], np.int64), np.array([dec.steer]))
+        if writer is not None or on_step is not None:
+            rec = StepRecord.from_step(
+                float(state.time_s[0]), dec, res.state, obs.visible[0], res.components,
+                res.events, exec_ms, seen,
+            )  # fmt: skip
+            if writer is not None:
+                writer.write_step(rec.t_s, rec.as_mapping())
+            if on_step is not None:
+                on_step(rec, dec)
+        for k in flags:
+            flags[k] |= bool(res.events[k][0])
+        ret += float(res.reward[0])
+        steps += 1
+        state = res.state
+        obs = sim.observe(state)
+        hist.push(obs)
+    flags["near_miss"] = counted_near_miss(flags["crash"], flags["near_miss"])
+    out = EpisodeOutcome(
+        scene_id=scene.scene_id,
+        family=scene.family,
+        ttg_s=float(state.time_s[0]) if flags["goal"] else None,
+        steps=steps,
+        ret=ret,
+        exec_ms=float(np.mean(exec_seen or exec_all or [0.0])),
+        fallbacks=fallbacks,
+        method=agent.name,
+        effort={k: float(np.mean(v)) for k, v in effort.items() if v},
+        **flags,
+    )
+    if writer is not None:
+        out.path = str(writer.path)
+        writer.close({"fallbacks": out.fallbacks})
+    return out
+
+
+def default_run_dir(prefix: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{prefix}-{stamp}"
+
+
+def run_scenes(
+    scenes: Iterable[Scene],
+    agent: Agent,
+    sim: Simulator,
+    run_dir: Path | None = None,
+    seed: int = 0,
+    split: str = "test",
+    progress: Callable[[EpisodeOutcome], None] | None = None,
+) -> list[EpisodeOutcome]:
+    """Run and record every scene; a run folder gets a manifest with config and version."""
+    scenes = list(scenes)
+    run = None
+    if run_dir is not None:
+        # Several methods may share a run folder (the demo): keep the others' entries.
+        old = load_manifest(run_dir) or {}
+        methods = [m for m in old.get("methods", []) if m != agent.name] + [agent.name]
+        days = dict(old.get("training_days") or {})
+        if getattr(agent, "training_days", None) is not None:
+            days[agent.name] = agent.training_days  # type: ignore[attr-defined]
+        run = RunWriter(
+            run_dir,
+            {
+                "code_version": code_version(),
+                "config": dataclasses.asdict(sim.config),
+                "methods": methods,
+                "split": split,
+                **({"training_days": days} if days else {}),
+                "seed": seed,
+                "scenes": len(scenes),
+            },
+            exist_ok=True,
+            pedestrian_kinds={int(AgentKind.PEDESTRIAN)},
+        )
+    out = []
+    for sc in scenes:
+        writer = None
+        if run is not None:
+            writer = run.episode(
+                {"method": agent.name, "scene_id": sc.scene_id, "scenario": sc.family,
+                 "split": sc.split, "seed": seed},
+                overwrite=True,
+            )  # fmt: skip
+        try:
+            r = run_episode(sim, sc, agent, writer)
+        except BaseException:
+            if writer is not None:
+                writer.abort("run interrupted")
+            raise
+        out.append(r)
+        if progress is not None:
+            progress(r)
+    return out

@@ -1,0 +1,54 @@
+"""The one registry of agents: name -> factory, read by the CLI, the evaluation and the demo.
+
+A factory takes the evaluation's :class:`envs.Simulator` and returns an
+:class:`~hyplan.agents.base.Agent`. Factories are named by ``"module:function"`` and
+imported on first use, so listing the names imports no method (and no torch), and the
+registry imports nothing that imports it. Adding a method is one module under
+``hyplan/agents/`` and one line here (``docs/adding-an-agent.md``).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+
+from envs.sim import Simulator
+from hyplan.agents.base import Agent
+
+__all__ = ["AGENTS", "UnknownAgentError", "agent_factory", "agent_names", "make_agent"]
+
+AGENTS: dict[str, str] = {
+    "hyplan": "hyplan.agents.hyplan:make_hyplan",
+    "isdespotp": "hyplan.agents.isdespotp:make_isdespotp",
+    "navppo": "hyplan.agents.learners:make_navppo",
+    "nava2c": "hyplan.agents.learners:make_nava2c",
+    "reactive": "hyplan.agents.reactive:ReactiveAgent",
+    "oracle": "hyplan.agents.oracle:OracleAgent",
+}
+"""Every method's factory, in the order the tables list them."""
+
+
+class UnknownAgentError(ValueError):
+    """An agent name that is not in the registry; the message lists the allowed names."""
+
+
+def agent_names() -> list[str]:
+    """The registered names, in table order."""
+    return list(AGENTS)
+
+
+def agent_factory(name: str) -> Callable[[Simulator], Agent]:
+    """The factory of ``name``; raises :class:`UnknownAgentError` naming the allowed ones."""
+    try:
+        target = AGENTS[name]
+    except KeyError:
+        raise UnknownAgentError(
+            f"unknown agent {name!r}; allowed: {', '.join(AGENTS)}"
+        ) from None
+    module, attr = target.split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def make_agent(name: str, sim: Simulator) -> Agent:
+    """A fresh agent ``name`` for ``sim`` (learned ones load their shipped weights)."""
+    return agent_factory(name)(sim)

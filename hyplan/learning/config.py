@@ -1,0 +1,120 @@
+"""The one config of a training run (paper Alg. 3; REFERENCE.md sections 4 and 7).
+
+:class:`TrainConfig` is flat except for the network sizes (``net``, a
+:class:`~hyplan.models.navppo.NavPPOConfig`). It is also the command line: ``hyplan
+train`` derives one option per field from the annotations and the ``Attributes`` section
+below (:mod:`hyplan.learning.cli`), so a field documented here is a flag there.
+"""
+
+from __future__ import annotations
+
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from envs.config import DISCOUNT
+from hyplan.checkpoint import config_to_dict
+from hyplan.models.navppo import NavPPOConfig
+
+__all__ = ["BACKENDS", "METHODS", "RESUMABLE_FIELDS", "Backend", "Method", "TrainConfig"]
+
+Method = Literal["hyplan", "navppo", "nava2c"]
+Backend = Literal["direct", "process", "ray"]
+METHODS: tuple[str, ...] = typing.get_args(Method)
+BACKENDS: tuple[str, ...] = typing.get_args(Backend)
+RESUMABLE_FIELDS: tuple[str, ...] = (
+    "episodes", "out_dir", "checkpoint_every", "max_wall_s", "record", "threads",
+)  # fmt: skip
+"""Fields that may change between a run and its resumption (not part of its identity)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run.
+
+    Attributes:
+        method: ``hyplan`` (IS-DESPOT* drives, planner-ratio PPO), ``navppo`` (ClipPPO)
+            or ``nava2c`` (A2C).
+        episodes: episodes to train in total (a resumed run continues to this count).
+        lr: Adam learning rate.
+        gamma: discount of GAE and of the planner (paper: 0.98).
+        gae_lambda: GAE lambda of HyPlan and NavPPO (NavA2C uses Monte-Carlo returns).
+        ppo_epochs: epochs over each update's episodes (HyPlan and NavPPO; NavA2C: 1).
+        update_every: episodes per update (1 = after every episode, as in Alg. 3).
+        entropy_coef: entropy bonus of the baselines (reference: 0.01); HyPlan has none.
+        normalize_advantage: NavPPO: standardise the advantages of each update (as most
+            PPO implementations do); off reproduces the reference's raw advantages.
+        max_grad_norm: gradient norm clip per update step.
+        num_collectors: collector workers (> 1: one process each, or Ray actors).
+        backend: ``direct`` (in-process), ``process`` or ``ray``.
+        threads: torch threads of each collecting process (the worker processes, or this
+            process with backend ``direct``); the learner process of the worker backends
+            keeps TorchRL's choice.
+        seed: seeds torch, the scene order and the planner.
+        split: scene split to train on.
+        families: scenario families (None = all).
+        num_scenarios: K of IS-DESPOT* during HyPlan training.
+        time_budget_s: planning budget per decision during HyPlan training, s.
+        max_trials: trial cap of the search (None = budget only).
+        max_depth: D of the search.
+        checkpoint_every: write the checkpoint every this many episodes (and at the end).
+        max_wall_s: stop (with a checkpoint) after this much wall time in this call, s.
+        out_dir: the run folder (checkpoint, log, curves, episodes).
+        record: write every training episode to MCAP under ``out_dir/episodes`` (one
+            collector only: with several workers the scene of an episode is not known here).
+        net: NavPPO sizes.
+    """
+
+    method: Method = "navppo"
+    episodes: int = 200
+    lr: float = 3e-4
+    gamma: float = DISCOUNT
+    gae_lambda: float = 0.9
+    ppo_epochs: int = 4
+    update_every: int = 1
+    entropy_coef: float = 0.01
+    normalize_advantage: bool = False
+    max_grad_norm: float = 1.0
+    num_collectors: int = 1
+    backend: Backend = "direct"
+    threads: int = 1
+    seed: int = 0
+    split: str = "train"
+    families: tuple[str, ...] | None = None
+    num_scenarios: int = 100
+    time_budget_s: float = 0.075
+    max_trials: int | None = None
+    max_depth: int = 20
+    checkpoint_every: int = 10
+    max_wall_s: float | None = None
+    out_dir: str = "runs/train"
+    record: bool = True
+    net: NavPPOConfig = field(default_factory=NavPPOConfig)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.episodes < 0 or self.ppo_epochs < 1 or self.update_every < 1:
+            raise ValueError("episodes >= 0, ppo_epochs >= 1 and update_every >= 1 required")
+        if self.num_collectors < 1 or self.threads < 1:
+            raise ValueError("num_collectors >= 1 and threads >= 1 required")
+        if self.backend == "direct" and self.num_collectors > 1:
+            raise ValueError("backend='direct' runs one collector; use 'process' or 'ray'")
+        if not (0.0 < self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
+            raise ValueError("gamma in (0, 1] and gae_lambda in [0, 1] required")
+        if self.lr <= 0.0 or self.checkpoint_every < 1:
+            raise ValueError("lr > 0 and checkpoint_every >= 1 required")
+
+    @property
+    def epochs(self) -> int:
+        """Epochs per update: one for A2C, ``ppo_epochs`` otherwise."""
+        return 1 if self.method == "nava2c" else self.ppo_epochs
+
+    def identity(self) -> dict[str, Any]:
+        """The fields a resumed run must share with the stopped one."""
+        d = config_to_dict(self)
+        for k in RESUMABLE_FIELDS:
+            d.pop(k)
+        return d

@@ -1,0 +1,376 @@
+"""The training loop of HyPlan and of the NavPPO / NavA2C learners (paper Alg. 3, Sect. III-B).
+
+``train(TrainConfig(method=...))`` collects whole episodes over the training scenes in a
+seeded order (:mod:`hyplan.learning.factories`) and updates NavPPO after every
+``update_every`` episodes:
+
+* ``"hyplan"`` (Alg. 3): IS-DESPOT* drives (``L = L_tr``, the NavPPO critic as ``U``);
+  the action is sampled from the planner's ``pi^{IS-DESPOT*}``; NavPPO minimises the
+  planner-ratio PPO loss (:class:`hyplan.loss.PlannerRatioPPOLoss`) for ``ppo_epochs``.
+* ``"navppo"`` / ``"nava2c"`` (REFERENCE.md section 7): the NavPPO actor drives (speed
+  only, steering from the pipeline); TorchRL's ``ClipPPOLoss`` (GAE) or ``A2CLoss``.
+
+A run folder holds ``checkpoint.pt`` (weights, optimizer, counters, RNG states; see
+:mod:`hyplan.checkpoint`), ``log.jsonl`` (one :class:`EpisodeLog` per line), ``curves.png``
+and, when recording, ``episodes/``. A folder that already holds a run is refused unless
+the call resumes it or overwrites it. ``resume=True`` continues a stopped run: the scene
+order is a fixed permutation (the next scene is a function of the episodes done) and the
+torch / planner RNG states and counters are restored, so for the learners on one
+collector the continuation is bit-exact (tested). A HyPlan run with a binding wall-clock
+budget is not bit-reproducible in the first place (the tree depends on timing).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from envs.sim import counted_near_miss
+from hyplan.checkpoint import (
+    CheckpointMismatchError,
+    config_from_dict,
+    config_to_dict,
+    load_checkpoint,
+    save_checkpoint,
+)
+from hyplan.keys import PLANNER_PI_KEY, PLANNER_VALUE_KEY, planner_stat_key
+from hyplan.learning.config import TrainConfig
+from hyplan.learning.factories import (
+    make_collector,
+    make_loss,
+    make_policy,
+    scene_order,
+    torch_threads,
+)
+from hyplan.learning.plots import plot_curves
+from hyplan.learning.recording import _episode_recorder, _record_episode
+from hyplan.loss import compute_advantage, total_loss
+from hyplan.models.navppo import NavPPOConfig, NavPPOModules, make_navppo
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "LOG_NAME",
+    "PLOT_NAME",
+    "EpisodeLog",
+    "RunExistsError",
+    "TrainResult",
+    "check_run_dir",
+    "checkpoint_kind",
+    "export_checkpoint",
+    "train",
+    "update",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+LOG_NAME = "log.jsonl"
+PLOT_NAME = "curves.png"
+EPISODES_DIR = "episodes"
+_PLANNER_PREFIX = planner_stat_key("")
+
+
+@dataclass(frozen=True)
+class EpisodeLog:
+    """One line of ``log.jsonl``: an episode's outcome, the update's losses, planner stats."""
+
+    episode: int
+    scene_id: str
+    ret: float
+    length: int
+    crash: bool
+    near_miss: bool
+    goal: bool
+    wall_s: float
+    losses: dict[str, float]
+    planner: dict[str, float]
+    value_mean: float | None = None
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` returns."""
+
+    run_dir: Path
+    checkpoint: Path
+    log: Path
+    counters: dict[str, int]
+    episodes: list[EpisodeLog]
+
+
+class RunExistsError(FileExistsError):
+    """The run folder already holds a run, and the call neither resumes nor overwrites it.
+
+    Attributes:
+        run_dir: the folder.
+        found: the run's files found there (e.g. ``["checkpoint.pt", "log.jsonl"]``).
+    """
+
+    def __init__(self, run_dir: Path, found: list[str]) -> None:
+        self.run_dir = run_dir
+        self.found = found
+        super().__init__(f"{run_dir} already holds a training run ({', '.join(found)})")
+
+
+def checkpoint_kind(method: str) -> str:
+    """Checkpoint ``kind`` of a method's NavPPO weights, e.g. ``"navppo/hyplan"``."""
+    return f"navppo/{method}"
+
+
+def _episode_stats(ep: TensorDictBase) -> dict[str, Any]:
+    nxt = ep.get("next")
+    ev = nxt.get("events")
+    crash = bool(ev.get("crash").any())
+    return {
+        "ret": float(nxt.get("reward").sum()),
+        "length": int(ep.batch_size[0]),
+        "crash": crash,
+        "near_miss": counted_near_miss(crash, bool(ev.get("near_miss").any())),
+        "goal": bool(ev.get("goal").any()),
+    }
+
+
+def _planner_stats(ep: TensorDictBase) -> dict[str, float]:
+    """Episode means of the planner's per-decision outputs, ``pi`` excepted."""
+    out: dict[str, float] = {}
+    for key in ep.keys():  # noqa: SIM118 (a TensorDict's top-level keys)
+        if isinstance(key, str) and key.startswith(_PLANNER_PREFIX) and key != PLANNER_PI_KEY:
+            out[key.removeprefix(_PLANNER_PREFIX)] = float(ep.get(key).float().mean())
+    return out
+
+
+def update(
+    config: TrainConfig,
+    loss_module: Any,
+    optimizer: torch.optim.Optimizer,
+    params: list[torch.nn.Parameter],
+    episodes: list[TensorDictBase],
+) -> dict[str, float]:
+    """``config.epochs`` gradient steps over the episodes (advantages fixed before the first).
+
+    Returns:
+        The loss module's outputs averaged over the episodes and the steps.
+    """
+    for ep in episodes:
+        compute_advantage(ep, loss_module.value_estimator)
+    sums: dict[str, float] = {}
+    steps = 0
+    for _ in range(config.epochs):
+        optimizer.zero_grad(set_to_none=True)
+        total = torch.zeros(())
+        for ep in episodes:
+            out = loss_module(ep)
+            total = total + total_loss(out) / len(episodes)
+            for k, v in out.items():
+                if isinstance(k, str):
+                    sums[k] = sums.get(k, 0.0) + float(v.detach()) / len(episodes)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+        optimizer.step()
+        steps += 1
+    return {k: v / steps for k, v in sums.items()}
+
+
+def _rng_state(policy: Any) -> dict[str, Any]:
+    state: dict[str, Any] = {"torch": torch.get_rng_state()}
+    if hasattr(policy, "rng_state"):
+        state["policy"] = policy.rng_state()
+    return state
+
+
+def check_run_dir(run_dir: Path, resume: bool = False, overwrite: bool = False) -> None:
+    """Raise if a run in ``run_dir`` cannot start as asked; changes nothing.
+
+    Raises:
+        RunExistsError: ``run_dir`` holds a checkpoint or a log, and neither ``resume``
+            nor ``overwrite`` is set.
+        FileNotFoundError: ``resume`` without a checkpoint.
+        ValueError: both ``resume`` and ``overwrite``.
+    """
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other")
+    if resume:
+        if not (run_dir / CHECKPOINT_NAME).exists():
+            raise FileNotFoundError(f"no checkpoint {run_dir / CHECKPOINT_NAME} to resume")
+        return
+    found = [n for n in (CHECKPOINT_NAME, LOG_NAME) if (run_dir / n).exists()]
+    if found and not overwrite:
+        raise RunExistsError(run_dir, found)
+
+
+def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    """Check ``run_dir`` (:func:`check_run_dir`); with ``overwrite`` remove its run."""
+    check_run_dir(run_dir, resume, overwrite)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        for name in (CHECKPOINT_NAME, LOG_NAME, PLOT_NAME):
+            (run_dir / name).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / EPISODES_DIR, ignore_errors=True)
+
+
+def _load_run(
+    run_dir: Path, config: TrainConfig, modules: NavPPOModules, optimizer: torch.optim.Optimizer
+) -> tuple[dict[str, int], dict[str, Any]]:
+    path = run_dir / CHECKPOINT_NAME
+    ckpt = load_checkpoint(
+        path, config=config.net, kind=checkpoint_kind(config.method), model=modules.net,
+        optimizer=optimizer,
+    )  # fmt: skip
+    saved = ckpt.extra.get("train_identity", {})
+    if saved != config.identity():
+        diffs = [
+            (f"train.{k}", saved.get(k, "<missing>"), v)
+            for k, v in config.identity().items()
+            if saved.get(k, "<missing>") != v
+        ]
+        raise CheckpointMismatchError(path, diffs or [("train", saved, config.identity())])
+    return dict(ckpt.counters), dict(ckpt.extra.get("rng", {}))
+
+
+def train(
+    config: TrainConfig,
+    progress: Callable[[EpisodeLog], None] | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+) -> TrainResult:
+    """Train NavPPO by ``config.method`` for ``config.episodes`` episodes (paper Alg. 3).
+
+    Args:
+        config: the run.
+        progress: called with each episode's log line (the CLI draws a progress bar).
+        resume: continue the run in ``config.out_dir`` from its checkpoint.
+        overwrite: start afresh in a folder that holds a run (its checkpoint, log, curves
+            and recorded episodes are deleted first).
+
+    Returns:
+        The run folder, checkpoint and log paths, the counters and this call's episodes.
+
+    Raises:
+        RunExistsError: ``config.out_dir`` holds a checkpoint or a log and neither
+            ``resume`` nor ``overwrite`` is set (nothing is changed).
+        FileNotFoundError: ``resume`` without a checkpoint.
+        CheckpointMismatchError: resuming a run of another config, kind or code version.
+        ValueError: both ``resume`` and ``overwrite``.
+    """
+    run_dir = Path(config.out_dir)
+    _prepare_run_dir(run_dir, resume, overwrite)
+    # The direct backend collects in this process: it gets the collectors' thread count.
+    threads = config.threads if config.backend == "direct" else None
+    with torch_threads(threads):
+        return _train(config, run_dir, progress, resume)
+
+
+def _train(
+    config: TrainConfig,
+    run_dir: Path,
+    progress: Callable[[EpisodeLog], None] | None,
+    resume: bool,
+) -> TrainResult:
+    torch.manual_seed(config.seed)
+    modules = make_navppo(config.net)
+    optimizer = torch.optim.Adam(modules.net.parameters(), lr=config.lr)
+    counters = {"episodes": 0, "frames": 0, "updates": 0, "wall_ms": 0}
+    rng: dict[str, Any] = {}
+    if resume:
+        counters, rng = _load_run(run_dir, config, modules, optimizer)
+    pool = scene_order(config)
+    start = counters["episodes"] % len(pool)
+    pool = pool[start:] + pool[:start]
+
+    policy = make_policy(config, modules)
+    loss_module = make_loss(config, modules)
+    params = list(modules.net.parameters())
+    collector = make_collector(config, modules, policy, pool)
+    # Restore the RNG streams after the collector's construction, which draws from them.
+    if "torch" in rng:
+        torch.set_rng_state(rng["torch"])
+    if "policy" in rng and hasattr(policy, "set_rng_state"):
+        policy.set_rng_state(rng["policy"])
+
+    logs: list[EpisodeLog] = []
+    pending: list[TensorDictBase] = []
+    recorder = _episode_recorder(config, run_dir)
+    t_run = time.perf_counter()
+    wall0 = counters["wall_ms"]
+
+    def save() -> None:
+        counters["wall_ms"] = wall0 + int(1e3 * (time.perf_counter() - t_run))
+        save_checkpoint(
+            run_dir / CHECKPOINT_NAME, modules.net, config.net,
+            kind=checkpoint_kind(config.method), optimizer=optimizer, counters=counters,
+            extra={
+                "train_identity": config.identity(),
+                "train_config": config_to_dict(config),
+                "rng": _rng_state(policy),
+            },
+        )  # fmt: skip
+
+    result = TrainResult(run_dir, run_dir / CHECKPOINT_NAME, run_dir / LOG_NAME, counters, logs)
+    try:
+        if counters["episodes"] >= config.episodes:
+            return result
+        t_ep = time.perf_counter()
+        for batch in collector:
+            ep = batch.reshape(-1) if batch.batch_dims > 1 else batch
+            stats = _episode_stats(ep)
+            scene = pool[int(ep.get("scene_index")[0])] if config.num_collectors == 1 else None
+            scene_id = scene.scene_id if scene is not None else "?"  # workers: own slices
+            pending.append(ep)
+            if recorder is not None and scene is not None:
+                _record_episode(recorder, ep, scene, config)
+            losses: dict[str, float] = {}
+            if len(pending) >= config.update_every:
+                losses = update(config, loss_module, optimizer, params, pending)
+                counters["updates"] += 1
+                pending = []
+                if config.backend != "direct":
+                    collector.update_policy_weights_()
+            counters["episodes"] += 1
+            counters["frames"] += stats["length"]
+            value = ep.get(PLANNER_VALUE_KEY, None)
+            log = EpisodeLog(
+                episode=counters["episodes"], scene_id=scene_id, wall_s=time.perf_counter() - t_ep,
+                losses=losses, planner=_planner_stats(ep),
+                value_mean=float(value.nanmean()) if value is not None else None, **stats,
+            )  # fmt: skip
+            t_ep = time.perf_counter()
+            logs.append(log)
+            with (run_dir / LOG_NAME).open("a") as fh:
+                fh.write(json.dumps(dataclasses.asdict(log)) + "\n")
+            if progress is not None:
+                progress(log)
+            done = counters["episodes"] >= config.episodes or (
+                config.max_wall_s is not None and time.perf_counter() - t_run >= config.max_wall_s
+            )
+            if done or counters["episodes"] % config.checkpoint_every == 0:
+                save()
+            if done:
+                break
+    finally:
+        collector.shutdown()
+    if (run_dir / LOG_NAME).exists():
+        plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
+    return result
+
+
+def export_checkpoint(run_checkpoint: str | Path, out_path: str | Path) -> Path:
+    """Write a run's weights without the optimizer state (the shipped form, ~2.5 MB).
+
+    The config, kind, counters and the run's training config travel along; the code
+    version is the running one (the weights are the same bits).
+    """
+    ckpt = load_checkpoint(run_checkpoint, allow_version_mismatch=True)
+    net_config = config_from_dict(NavPPOConfig, ckpt.config)
+    modules = make_navppo(net_config)
+    modules.net.load_state_dict(ckpt.model, strict=True)
+    extra = {k: v for k, v in ckpt.extra.items() if k != "rng"}
+    return save_checkpoint(
+        out_path, modules.net, net_config, kind=ckpt.kind, counters=ckpt.counters, extra=extra
+    )

@@ -1,0 +1,135 @@
+"""Parameters of one IS-DESPOT* search and the reasons it stops (paper Sec. III-B, III-C)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import NamedTuple
+
+import numpy as np
+
+from envs.config import DISCOUNT
+
+__all__ = ["DespotConfig", "SearchConstants", "StopReason"]
+
+
+@dataclass(frozen=True)
+class DespotConfig:
+    """Parameters of one IS-DESPOT* search (defaults: the HyPlan reference, REFERENCE.md §3).
+
+    Attributes:
+        num_scenarios: K, scenarios sampled from the root belief.
+        max_depth: D, depth cap of the tree (nodes at depth D are never expanded).
+        xi: WEU rate in (0, 1]: a trial stops where the node's gap is below xi times its
+            share of the root gap.
+        regularization: lambda >= 0, R-DESPOT's penalty per policy-tree node, in global
+            (root-weighted, discounted) value units; 0 switches regularisation off.
+        discount: gamma in (0, 1], per decision step (0.25 s); default
+            :data:`envs.config.DISCOUNT`, the project's one value.
+        time_budget_s: wall-clock budget of one search [s] (``time.perf_counter``).
+        max_trials: trial cap (``None`` = unlimited; set it with a large budget for
+            deterministic runs).
+        target_gap: stop once the root's U - L is at most this (value units).
+        prune_gap: epsilon of vertical pruning: a trial ends at a node with U - L <= epsilon.
+        pi_temperature: temperature of the softmax over root Q lower bounds that forms pi.
+        pi_floor: floor mixed into pi so that every entry is strictly positive.
+        normalize_importance: renormalise the children of each (node, action) to the
+            parent's weight after the p/q factors (self-normalised IS-DESPOT).
+        max_nodes: initial node capacity of the tree (doubled when full).
+        max_belief_nodes: stop once the tree holds this many belief nodes (``None`` = no
+            limit); a trial stops expanding there, so BNN exceeds it by at most one
+            expansion's children. Benchmarks use it to time trees of a given size.
+    """
+
+    num_scenarios: int = 500
+    max_depth: int = 20
+    xi: float = 0.95
+    regularization: float = 0.0
+    discount: float = DISCOUNT
+    time_budget_s: float = 0.25
+    max_trials: int | None = None
+    target_gap: float = 1e-6
+    prune_gap: float = 1e-9
+    pi_temperature: float = 0.1
+    pi_floor: float = 1e-6
+    normalize_importance: bool = True
+    max_nodes: int = 1024
+    max_belief_nodes: int | None = None
+
+    def __post_init__(self) -> None:
+        checks = {
+            "num_scenarios >= 1": self.num_scenarios >= 1,
+            "max_depth >= 1": self.max_depth >= 1,
+            "0 < xi <= 1": 0.0 < self.xi <= 1.0,
+            "regularization >= 0": self.regularization >= 0.0,
+            "0 < discount <= 1": 0.0 < self.discount <= 1.0,
+            "time_budget_s >= 0": self.time_budget_s >= 0.0,
+            "max_trials is None or >= 1": self.max_trials is None or self.max_trials >= 1,
+            "target_gap >= 0": self.target_gap >= 0.0,
+            "prune_gap >= 0": self.prune_gap >= 0.0,
+            "pi_temperature > 0": self.pi_temperature > 0.0,
+            "pi_floor >= 0": self.pi_floor >= 0.0,
+            "max_nodes >= 1": self.max_nodes >= 1,
+            "max_belief_nodes is None or >= 1": self.max_belief_nodes is None
+            or self.max_belief_nodes >= 1,
+        }
+        failed = [name for name, ok in checks.items() if not ok]
+        if failed:
+            raise ValueError(f"invalid DespotConfig: {', '.join(failed)}")
+
+
+class StopReason(StrEnum):
+    """Why the search stopped (the first condition met after a trial)."""
+
+    TARGET_GAP = "target_gap"
+    MAX_TRIALS = "max_trials"
+    NODE_LIMIT = "node_limit"
+    TIME_BUDGET = "time_budget"
+    # The last trial expanded and blocked nothing, so every further trial would repeat it.
+    STALLED = "stalled"
+
+
+class SearchConstants(NamedTuple):
+    """What the bookkeeping of one search reads, fixed for the search (both backends).
+
+    Attributes:
+        num_actions: A.
+        gamma: the discount.
+        lam: lambda, the regularisation penalty (0: off).
+        xi: WEU rate.
+        max_depth: D.
+        prune_gap: vertical pruning's epsilon.
+        normalize: self-normalised importance weights.
+        fallback_lower: the model's replacement of a non-finite lower bound.
+        weu_pow: ``[D + 2]`` ``gamma**d`` by numpy's power, as :func:`~.rules.weu` takes it.
+        penalty_pow: ``[D + 2]`` ``gamma**d`` by Python's float power, as the lambda
+            penalty takes it (the two can differ in the last bit).
+    """
+
+    num_actions: int
+    gamma: float
+    lam: float
+    xi: float
+    max_depth: int
+    prune_gap: float
+    normalize: bool
+    fallback_lower: float
+    weu_pow: np.ndarray
+    penalty_pow: np.ndarray
+
+    @staticmethod
+    def of(config: DespotConfig, num_actions: int, fallback_lower: float) -> SearchConstants:
+        gamma = config.discount
+        depths = np.arange(config.max_depth + 2)
+        return SearchConstants(
+            num_actions=int(num_actions),
+            gamma=float(gamma),
+            lam=float(config.regularization),
+            xi=float(config.xi),
+            max_depth=int(config.max_depth),
+            prune_gap=float(config.prune_gap),
+            normalize=bool(config.normalize_importance),
+            fallback_lower=float(fallback_lower),
+            weu_pow=np.power(float(gamma), depths.astype(np.float64)),
+            penalty_pow=np.array([gamma ** int(d) for d in depths], dtype=np.float64),
+        )

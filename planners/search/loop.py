@@ -1,0 +1,481 @@
+"""IS-DESPOT*: the search loop of HyPlan (paper Sec. III-B, III-C; Alg. 2, 4).
+
+A DESPOT (Somani et al. 2013; Ye et al. 2017) is a sparse belief tree over K sampled
+scenarios. Each *trial* descends from the root: at a belief node it takes the action with
+the highest Q upper bound and then the observation child with the highest weighted excess
+uncertainty (WEU); it stops at the depth cap D, when the WEU of the reached node is not
+positive, or when the node's bound gap has closed; then the lower and upper bounds are
+backed up to the root. Trials repeat until a trial cap, a wall-clock budget, a target root
+gap, or until a trial can change nothing more. The chosen action is the argmax of the
+root's Q lower bounds; the planner policy pi (the PPO ratio's denominator, Sec. III-B) is a
+tempered softmax of the same Q lower bounds.
+
+IS-DESPOT (Luo et al. 2018) weights scenarios by p/q; IS-DESPOT* (HyPlan) takes both
+bounds from callbacks that see all new nodes of an expansion at once (one network batch);
+in deployment the lower one is the confidence-blended L of vertical pruning. The rules are
+in :mod:`planners.search.rules`, the storage in :mod:`planners.search.tree`.
+
+As in mctx, the search is a few functions over preallocated arrays: :func:`search` starts
+a :class:`_Run` (the tree, the random numbers, the counters), runs :func:`_trial` until
+:func:`_stop_reason` says stop, and reads the result off the tree. The bookkeeping on the
+tree (children of an expansion, bound storage, backups, the descent) is one of two
+interchangeable modules, picked once per search by the switch of :mod:`envs.backend`: the
+compiled :mod:`planners.search._kernels` (``"numba"``, default) or the numpy reference
+:mod:`planners.search._reference` (``"numpy"``); both build the same tree bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from types import ModuleType
+
+import numpy as np
+
+from envs.backend import resolve_backend
+from planners.model import BoundFn, BoundQuery, DespotModel, StepBatch
+from planners.search import _kernels, _reference
+from planners.search.config import DespotConfig, SearchConstants, StopReason
+from planners.search.rules import planner_policy
+from planners.search.tree import (
+    NO_ACTION,
+    NO_OBS_KEY,
+    NO_PARENT,
+    ROOT_INDEX,
+    ROOT_WEIGHT,
+    Counter,
+    Descent,
+    Expansion,
+    TreeArrays,
+    TreeStorage,
+)
+
+__all__ = ["SearchResult", "SearchStats", "bookkeeping", "search"]
+
+
+@dataclass(frozen=True)
+class SearchStats:
+    """Planning-effort statistics of one search (the paper's Table II) and diagnostics.
+
+    Attributes:
+        pt_ms: PT, wall time of the whole search [ms].
+        ptn: PTN, number of trials.
+        ptd: PTD, mean over trials of the depth of the node where the trial ended.
+        bnn: BNN, number of belief nodes in the tree (root included).
+        obf: OBF, observation branching factor: the number of non-root belief nodes divided
+            by the number of action nodes of expanded belief nodes (expansions x A), i.e.
+            the mean number of observation children per expanded action node; an action
+            node whose scenarios all terminate counts with 0 children, so OBF can be < 1.
+            0 when nothing was expanded.
+        nnet_ms: NNET, wall time spent inside the bound callbacks [ms].
+        num_expansions: belief nodes expanded.
+        num_bound_calls: calls of each bound callback (root included).
+        lower_fallbacks: nodes whose lower bound was non-finite (set to the model's
+            ``fallback_lower``).
+        upper_fallbacks: nodes whose upper bound was non-finite (set to their lower bound).
+        bound_clips: times U < L was found (at creation or after a backup) and U raised to L.
+        blocked_nodes: nodes blocked by regularisation.
+        capacity_growths: times the preallocated storage was doubled.
+        timed_out_in_trial: the budget ran out inside a trial (it was cut short).
+        stop_reason: why the search stopped.
+    """
+
+    pt_ms: float
+    ptn: int
+    ptd: float
+    bnn: int
+    obf: float
+    nnet_ms: float
+    num_expansions: int
+    num_bound_calls: int
+    lower_fallbacks: int
+    upper_fallbacks: int
+    bound_clips: int
+    blocked_nodes: int
+    capacity_growths: int
+    timed_out_in_trial: bool
+    stop_reason: StopReason
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Outcome of one IS-DESPOT* search.
+
+    Attributes:
+        action: chosen action, argmax of the root Q lower bounds (ties: lowest index).
+        pi: ``[A]`` planner policy, tempered softmax of the root Q lower bounds with a
+            floor; sums to 1, every entry > 0.
+        q_lower: ``[A]`` root Q lower bounds.
+        q_upper: ``[A]`` root Q upper bounds.
+        root_lower: L(root) after the search.
+        root_upper: U(root) after the search.
+        path_nodes: ``[P]`` int64 rows of the greedy path: from the root, the argmax-Q-lower
+            action and then its heaviest observation child, down to an unexpanded node.
+        path_actions: int64 action taken at each node of the path (``path_actions[0] ==
+            action``); ``P - 1`` entries, or ``P`` when the last action ends every scenario.
+        tree: the tree arrays, trimmed to the used nodes.
+        stats: planning statistics and diagnostics.
+    """
+
+    action: int
+    pi: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    root_lower: float
+    root_upper: float
+    path_nodes: np.ndarray
+    path_actions: np.ndarray
+    tree: TreeArrays
+    stats: SearchStats
+
+
+def bookkeeping(backend: str | None = None) -> ModuleType:
+    """The bookkeeping module of a backend (default: the switch of :mod:`envs.backend`):
+    :mod:`planners.search._kernels` for ``"numba"``, :mod:`._reference` for ``"numpy"``."""
+    return _kernels if resolve_backend(backend) == "numba" else _reference
+
+
+@dataclass
+class _Run:
+    """What one search carries between its functions (private to this module).
+
+    Attributes:
+        uniforms: ``[K, D, R]`` the scenarios' random numbers, drawn once per search.
+        counts: ``[len(Counter)]`` int64 statistics counters the bookkeeping adds to.
+        path: ``[D + 2]`` int64 rows of the current trial's path.
+    """
+
+    model: DespotModel
+    lower_fn: BoundFn
+    upper_fn: BoundFn
+    cfg: DespotConfig
+    consts: SearchConstants
+    ops: ModuleType
+    t_start: float
+    tree: TreeStorage
+    uniforms: np.ndarray
+    counts: np.ndarray = field(default_factory=lambda: np.zeros(len(Counter), dtype=np.int64))
+    path: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    nnet_s: float = 0.0
+    bound_calls: int = 0
+    expansions: int = 0
+    timed_out_in_trial: bool = False
+
+    def over_budget(self) -> bool:
+        return time.perf_counter() - self.t_start >= self.cfg.time_budget_s
+
+    def node_limit_reached(self) -> bool:
+        limit = self.cfg.max_belief_nodes
+        return limit is not None and self.tree.size >= limit
+
+
+def _check_root(states: np.ndarray, weights: np.ndarray) -> None:
+    if states.ndim == 0 or states.shape[0] == 0:
+        raise ValueError("the belief produced 0 scenarios; re-seed the belief")
+    if weights.shape != (states.shape[0],):
+        raise ValueError(
+            f"scenario weights have shape {weights.shape}, expected ({states.shape[0]},)"
+        )
+    if not np.all(np.isfinite(weights)) or np.any(weights < 0):
+        raise ValueError("scenario weights must be finite and non-negative")
+    if not weights.sum() > 0:
+        raise ValueError("all scenario weights are zero; re-seed the belief")
+
+
+def _start(
+    model: DespotModel,
+    lower_bound: BoundFn,
+    upper_bound: BoundFn,
+    config: DespotConfig,
+    rng: np.random.Generator,
+    t_start: float,
+) -> _Run:
+    """Sample the root's scenarios and their random numbers, store and bound the root."""
+    num_actions = int(model.num_actions)
+    if num_actions < 1:
+        raise ValueError(f"model.num_actions must be >= 1, got {num_actions}")
+    fallback_lower = float(model.fallback_lower)
+    if not np.isfinite(fallback_lower):
+        raise ValueError("model.fallback_lower must be finite")
+    consts = SearchConstants.of(config, num_actions, fallback_lower)
+
+    batch = model.sample_scenarios(config.num_scenarios, rng)
+    states = np.asarray(batch.states)
+    weights = np.asarray(batch.weights, dtype=np.float64)
+    _check_root(states, weights)
+    k = states.shape[0]
+    weights = weights / weights.sum()
+    # One random stream per scenario: the same numbers at a depth for every action.
+    uniforms = rng.random((k, config.max_depth, int(model.num_random)))
+
+    entry_cap = max(k * (1 + 4 * num_actions), 16)
+    tree = TreeStorage(config.max_nodes, num_actions, states, entry_cap)
+    tree.state_buf[:k] = states
+    tree.weight_buf[:k] = weights
+    tree.sid_buf[:k] = np.arange(k)
+    tree.entries = k
+    tree.size = 1
+    root = ROOT_INDEX
+    tree.weight[root] = ROOT_WEIGHT
+    tree.scen_start[root] = 0
+    tree.scen_len[root] = k
+    tree.penalty[root] = consts.lam
+
+    run = _Run(
+        model, lower_bound, upper_bound, config, consts, bookkeeping(), t_start, tree,
+        uniforms, path=np.zeros(config.max_depth + 2, dtype=np.int64),
+    )  # fmt: skip
+    one = np.array([root], dtype=np.int64)
+    _evaluate(
+        run,
+        Expansion(
+            first_row=root,
+            first_entry=0,
+            order=np.arange(k),
+            node_ids=one.copy(),
+            parent_ids=np.array([NO_PARENT], dtype=np.int64),
+            actions=np.array([NO_ACTION], dtype=np.int64),
+            obs_keys=np.array([NO_OBS_KEY], dtype=np.int64),
+            depth=np.zeros(1, dtype=np.int64),
+            scenario_offsets=np.array([0, k], dtype=np.int64),
+            node_of_scenario=np.zeros(k, dtype=np.int64),
+            node_weights=np.ones(1),
+        ),
+    )
+    return run
+
+
+# --------------------------------------------------------------------------- bounds
+
+
+def _read_only(arr: np.ndarray) -> np.ndarray:
+    view = arr.view()
+    view.flags.writeable = False
+    return view
+
+
+def _as_values(values: object, num_nodes: int, name: str) -> np.ndarray:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(num_nodes, float(arr))
+    if arr.shape != (num_nodes,):
+        raise ValueError(f"{name} returned shape {arr.shape}, expected ({num_nodes},)")
+    return arr
+
+
+def _evaluate(run: _Run, new: Expansion) -> None:
+    """Call the upper, then the lower bound callback once for the new nodes; store them."""
+    t = run.tree
+    m = new.num_nodes
+    ents = slice(new.first_entry, new.first_entry + int(new.scenario_offsets[-1]))
+    states = _read_only(t.state_buf[ents])
+    weights = _read_only(t.weight_buf[ents])
+    scenario_ids = _read_only(t.sid_buf[ents])
+
+    def query(upper: np.ndarray | None) -> BoundQuery:
+        return BoundQuery(
+            states, weights, scenario_ids, new.node_of_scenario, new.scenario_offsets,
+            new.node_ids, new.parent_ids, new.actions, new.obs_keys, new.depth,
+            new.node_weights, upper,
+        )  # fmt: skip
+
+    t0 = time.perf_counter()
+    # Upper first: a pruning lower bound L = (1 - phi) L_tr + phi U reuses it.
+    upper_raw = _as_values(run.upper_fn(query(None)), m, "upper_bound")
+    lower_raw = _as_values(run.lower_fn(query(upper_raw.copy())), m, "lower_bound")
+    run.nnet_s += time.perf_counter() - t0
+    run.bound_calls += 1
+    run.ops.store_bounds(t, new.first_row, m, lower_raw, upper_raw, run.consts, run.counts)
+
+
+# --------------------------------------------------------------------------- expansion
+
+
+def _step_arrays(
+    out: StepBatch, states_shape: tuple[int, ...], n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The model's step arrays with their shapes checked (a wrong shape is a model bug).
+
+    Returns (next_states, rewards [n], terminal [n], obs_keys [n], p/q factors [n] or
+    None); the values of rewards and factors are checked by the bookkeeping.
+    """
+    next_states = np.asarray(out.next_states)
+    rewards = np.asarray(out.rewards, dtype=np.float64)
+    terminal = np.asarray(out.terminal, dtype=bool)
+    obs = np.asarray(out.obs_keys, dtype=np.int64)
+    if next_states.shape != states_shape:
+        raise ValueError(f"step: next_states shape {next_states.shape} != {states_shape}")
+    for name, arr in (("rewards", rewards), ("terminal", terminal), ("obs_keys", obs)):
+        if arr.shape != (n,):
+            raise ValueError(f"step: {name} has shape {arr.shape}, expected ({n},)")
+    ratio = None
+    if out.importance is not None:
+        ratio = np.asarray(out.importance, dtype=np.float64)
+        if ratio.shape != (n,):
+            if not np.all(np.isfinite(rewards)):  # the value checks test rewards first
+                raise ValueError("step: rewards must be finite")
+            raise ValueError("step: importance must be [n], finite and non-negative")
+    return next_states, rewards, terminal, obs, ratio
+
+
+def _expand(run: _Run, b: int) -> None:
+    """Step all scenarios of node b under all A actions; create and bound the children,
+    then back b's Q values up from them."""
+    t, ops, c = run.tree, run.ops, run.consts
+    states, actions, uniforms = ops.step_inputs(t, b, run.uniforms, c)
+    out: StepBatch = run.model.step(states, actions, uniforms, int(t.depth[b]))
+    next_states, rewards, terminal, obs, ratio = _step_arrays(out, states.shape, actions.shape[0])
+    new = ops.expand_children(t, b, rewards, terminal, obs, ratio, c)
+    run.expansions += 1
+    if new is not None:
+        total = new.order.shape[0]
+        dst = t.state_buf[new.first_entry : new.first_entry + total]
+        if next_states.dtype == dst.dtype:
+            np.take(next_states, new.order, axis=0, out=dst, mode="clip")
+        else:
+            dst[...] = next_states[new.order]
+        _evaluate(run, new)
+    ops.update_node(t, b, c, run.counts)
+
+
+# --------------------------------------------------------------------------- trials
+
+
+def _trial(run: _Run) -> tuple[int, bool]:
+    """Run one trial; return (depth where it ended, whether it changed the tree).
+
+    The descent and the backup are the bookkeeping's; the budget, the node limit and the
+    expansions (model and callbacks) are here.
+    """
+    t, ops, c = run.tree, run.ops, run.consts
+    path = run.path
+    path[0] = ROOT_INDEX
+    cur, plen = ROOT_INDEX, 1
+    fresh = changed = False
+    while True:
+        code, cur, plen = ops.descend(t, cur, plen, fresh, path, c)
+        if code == Descent.TRIAL_END:
+            break
+        # The root is always expanded, so every search has Q values to act on.
+        if cur != ROOT_INDEX and run.over_budget():
+            run.timed_out_in_trial = True
+            break
+        if cur != ROOT_INDEX and run.node_limit_reached():
+            break
+        _expand(run, cur)
+        changed = fresh = True
+    blocked = ops.backup_path(t, path, plen, c, run.counts)
+    return int(t.depth[cur]), changed or blocked
+
+
+def _stop_reason(run: _Run, trials: int, last_changed: bool) -> StopReason | None:
+    t, cfg = run.tree, run.cfg
+    if t.upper[ROOT_INDEX] - t.lower[ROOT_INDEX] <= cfg.target_gap:
+        return StopReason.TARGET_GAP
+    if cfg.max_trials is not None and trials >= cfg.max_trials:
+        return StopReason.MAX_TRIALS
+    if run.node_limit_reached():
+        return StopReason.NODE_LIMIT
+    if run.over_budget():
+        return StopReason.TIME_BUDGET
+    if not last_changed:
+        return StopReason.STALLED
+    return None
+
+
+def _greedy_path(t: TreeStorage) -> tuple[np.ndarray, np.ndarray]:
+    """From the root: the argmax-Q-lower action, then its heaviest observation child."""
+    nodes = [ROOT_INDEX]
+    actions: list[int] = []
+    cur = ROOT_INDEX
+    while t.expanded[cur]:
+        a = int(np.argmax(t.q_lower[cur]))
+        actions.append(a)
+        r0, r1 = int(t.q_cstart[cur, a]), int(t.q_cend[cur, a])
+        if r1 == r0:
+            break
+        cur = r0 + int(np.argmax(t.weight[r0:r1]))
+        nodes.append(cur)
+    return np.asarray(nodes, dtype=np.int64), np.asarray(actions, dtype=np.int64)
+
+
+def search(
+    model: DespotModel,
+    lower_bound: BoundFn,
+    upper_bound: BoundFn,
+    config: DespotConfig,
+    rng: np.random.Generator,
+) -> SearchResult:
+    """Run one IS-DESPOT* search from the model's current belief.
+
+    Args:
+        model: the POMDP (scenario sampling and batched steps).
+        lower_bound: callback ``lower_bound(query) -> [m]`` for the m new nodes of one
+            expansion; ``query.upper`` holds the upper callback's raw values for the same
+            nodes. Pass L_tr in training, :func:`~planners.search.rules.vertical_pruning_lower`
+            of it in deployment.
+        upper_bound: callback ``upper_bound(query) -> [m]`` (called first; ``query.upper``
+            is None).
+        config: search parameters.
+        rng: generator for the scenarios and their random streams; the same seed,
+            model and ``max_trials`` (with a budget that does not bind) give the same tree,
+            on either backend.
+
+    Returns:
+        The chosen action, pi, root bounds, greedy path, the tree and the statistics.
+
+    Raises:
+        ValueError: the belief gives 0 scenarios or only zero weights, or the model or a
+            callback returns arrays of the wrong shape, or non-finite rewards/importance.
+    """
+    t_start = time.perf_counter()
+    run = _start(model, lower_bound, upper_bound, config, rng, t_start)
+    trials = 0
+    depths: list[int] = []
+    reason: StopReason | None = None
+    while reason is None:
+        depth, changed = _trial(run)
+        trials += 1
+        depths.append(depth)
+        reason = _stop_reason(run, trials, changed)
+    elapsed_ms = (time.perf_counter() - t_start) * 1e3
+
+    t = run.tree
+    root = ROOT_INDEX
+    q_lower = t.q_lower[root].copy()
+    q_upper = t.q_upper[root].copy()
+    path_nodes, path_actions = _greedy_path(t)
+    bnn = t.size
+    action_nodes = run.expansions * run.consts.num_actions
+    counts = run.counts
+    stats = SearchStats(
+        pt_ms=elapsed_ms,
+        ptn=trials,
+        ptd=float(np.mean(depths)),
+        bnn=bnn,
+        obf=(bnn - 1) / action_nodes if action_nodes else 0.0,
+        nnet_ms=run.nnet_s * 1e3,
+        num_expansions=run.expansions,
+        num_bound_calls=run.bound_calls,
+        lower_fallbacks=int(counts[Counter.LOWER_FALLBACKS]),
+        upper_fallbacks=int(counts[Counter.UPPER_FALLBACKS]),
+        bound_clips=int(counts[Counter.CLIPS]),
+        blocked_nodes=int(counts[Counter.BLOCKED]),
+        capacity_growths=t.growths,
+        timed_out_in_trial=run.timed_out_in_trial,
+        stop_reason=reason,
+    )
+    tree = t.trimmed()
+    t.release()
+    return SearchResult(
+        action=int(np.argmax(q_lower)),
+        pi=planner_policy(q_lower, config.pi_temperature, config.pi_floor),
+        q_lower=q_lower,
+        q_upper=q_upper,
+        root_lower=float(t.lower[root]),
+        root_upper=float(t.upper[root]),
+        path_nodes=path_nodes,
+        path_actions=path_actions,
+        tree=tree,
+        stats=stats,
+    )

@@ -1,0 +1,435 @@
+"""Storage of the IS-DESPOT* belief tree: preallocated arrays, node = row (as mctx's ``Tree``).
+
+Node fields are rows of three blocks, ``node_float`` ``[NodeFloat, cap]``, ``node_int``
+``[NodeInt, cap]`` and ``node_bool`` ``[NodeBool, cap]``; per-(node, action) fields are
+rows of ``action_float`` ``[ActionFloat, cap, A]`` and ``action_int`` ``[ActionInt, cap, A]``.
+The IntEnums name the rows; every field is also bound as a view attribute
+(``tree.lower``, ``tree.q_upper``), so the numpy reference reads like the algorithm and
+the compiled kernels take the whole tree in five arrays. The scenarios of a node are the
+contiguous rows ``scen_start:scen_start + scen_len`` of a scenario buffer (states, weights,
+root scenario ids). Arrays double when full.
+
+Values are *local* (see :mod:`planners.search.rules`). Row :data:`ROOT_INDEX` is the root;
+the children of an expanded node are contiguous rows sorted by (action, observation key).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "NO_ACTION",
+    "NO_CHILDREN",
+    "NO_OBS_KEY",
+    "NO_PARENT",
+    "ROOT_INDEX",
+    "ROOT_WEIGHT",
+    "ActionFloat",
+    "ActionInt",
+    "Counter",
+    "Descent",
+    "Expansion",
+    "NodeBool",
+    "NodeFloat",
+    "NodeInt",
+    "QueryRow",
+    "TreeArrays",
+    "TreeStorage",
+]
+
+ROOT_INDEX = 0  # row of the root
+ROOT_WEIGHT = 1.0  # total scenario weight of the root (its scenario weights are normalised)
+NO_PARENT = -1  # parent of the root
+NO_ACTION = -1  # action that led to the root
+NO_OBS_KEY = -1  # observation key of the root
+NO_CHILDREN = -1  # child_start / child_end of a node not expanded yet
+
+
+class NodeFloat(IntEnum):
+    """Rows of ``node_float`` (float64 per node)."""
+
+    WEIGHT = 0  # total scenario weight w(b)
+    LOWER = 1  # backed-up lower bound L(b)
+    UPPER = 2  # backed-up upper bound U(b)
+    UTIL_UPPER = 3  # unregularised upper bound (R-DESPOT)
+    DEFAULT_LOWER = 4  # the lower bound at creation (R-DESPOT's default value)
+    INITIAL_UPPER = 5  # the upper bound at creation (after repair and clipping)
+    PENALTY = 6  # lambda in local units: lambda / (w(b) gamma**depth)
+
+
+class NodeInt(IntEnum):
+    """Rows of ``node_int`` (int64 per node)."""
+
+    PARENT = 0
+    ACTION = 1
+    OBS_KEY = 2
+    DEPTH = 3
+    VISITS = 4
+    SCEN_START = 5  # first row of the node's scenarios in the scenario buffer
+    SCEN_LEN = 6
+    CHILD_START = 7  # first child row (NO_CHILDREN if not expanded)
+    CHILD_END = 8  # one past the last child row
+
+
+class NodeBool(IntEnum):
+    """Rows of ``node_bool``."""
+
+    BLOCKED = 0
+    EXPANDED = 1
+
+
+class ActionFloat(IntEnum):
+    """Rows of ``action_float`` (float64 per node and action)."""
+
+    Q_LOWER = 0
+    Q_UPPER = 1
+    Q_REWARD = 2  # weighted mean immediate reward
+
+
+class ActionInt(IntEnum):
+    """Rows of ``action_int``: the children of (node, action) are rows CHILD_START:CHILD_END."""
+
+    CHILD_START = 0
+    CHILD_END = 1
+
+
+class Counter(IntEnum):
+    """Entries of a search's statistics counters (an int64 array the bookkeeping adds to)."""
+
+    LOWER_FALLBACKS = 0
+    UPPER_FALLBACKS = 1
+    CLIPS = 2
+    BLOCKED = 3
+
+
+class QueryRow(IntEnum):
+    """Rows of the ``[QueryRow, m]`` int64 block in which the compiled expansion returns
+    the new nodes' query arrays (one array to hand back instead of five: numba boxes each
+    returned array for about a microsecond)."""
+
+    NODE_ID = 0
+    PARENT = 1
+    ACTION = 2
+    OBS_KEY = 3
+    DEPTH = 4
+
+
+class Descent(IntEnum):
+    """What a trial's descent asks of the search loop."""
+
+    TRIAL_END = 0  # the trial is over: back it up
+    NEED_EXPANSION = 1  # expand the current node, then descend on
+
+
+# Field name -> (block, row, fill of a new row).
+_NODE_FIELDS: dict[str, tuple[str, int, float]] = {
+    "parent": ("node_int", NodeInt.PARENT, NO_PARENT),
+    "action": ("node_int", NodeInt.ACTION, NO_ACTION),
+    "obs_key": ("node_int", NodeInt.OBS_KEY, NO_OBS_KEY),
+    "depth": ("node_int", NodeInt.DEPTH, 0),
+    "weight": ("node_float", NodeFloat.WEIGHT, 0.0),
+    "lower": ("node_float", NodeFloat.LOWER, 0.0),
+    "upper": ("node_float", NodeFloat.UPPER, 0.0),
+    "util_upper": ("node_float", NodeFloat.UTIL_UPPER, 0.0),
+    "default_lower": ("node_float", NodeFloat.DEFAULT_LOWER, 0.0),
+    "initial_upper": ("node_float", NodeFloat.INITIAL_UPPER, 0.0),
+    "penalty": ("node_float", NodeFloat.PENALTY, 0.0),
+    "visits": ("node_int", NodeInt.VISITS, 0),
+    "blocked": ("node_bool", NodeBool.BLOCKED, False),
+    "expanded": ("node_bool", NodeBool.EXPANDED, False),
+    "scen_start": ("node_int", NodeInt.SCEN_START, 0),
+    "scen_len": ("node_int", NodeInt.SCEN_LEN, 0),
+    "child_start": ("node_int", NodeInt.CHILD_START, NO_CHILDREN),
+    "child_end": ("node_int", NodeInt.CHILD_END, NO_CHILDREN),
+    "q_lower": ("action_float", ActionFloat.Q_LOWER, 0.0),
+    "q_upper": ("action_float", ActionFloat.Q_UPPER, 0.0),
+    "q_reward": ("action_float", ActionFloat.Q_REWARD, 0.0),
+    "q_cstart": ("action_int", ActionInt.CHILD_START, 0),
+    "q_cend": ("action_int", ActionInt.CHILD_END, 0),
+}
+# Block name -> (dtype, rows, per action).
+_BLOCKS: dict[str, tuple[type, int, bool]] = {
+    "node_float": (np.float64, len(NodeFloat), False),
+    "node_int": (np.int64, len(NodeInt), False),
+    "node_bool": (np.bool_, len(NodeBool), False),
+    "action_float": (np.float64, len(ActionFloat), True),
+    "action_int": (np.int64, len(ActionInt), True),
+}
+
+
+@dataclass(frozen=True)
+class TreeArrays:
+    """The belief tree of one search, trimmed to its n used nodes (row 0 = root).
+
+    Values are local (see :mod:`planners.search.rules`). Children of an expanded node are
+    the contiguous rows ``child_start[b]:child_end[b]``, sorted by (action, observation key).
+
+    Attributes:
+        parent: ``[n]`` int64 parent row (:data:`NO_PARENT` = -1 for the root).
+        action: ``[n]`` int64 action from the parent (:data:`NO_ACTION` = -1 for the root).
+        obs_key: ``[n]`` int64 observation key from the parent (:data:`NO_OBS_KEY` = -1
+            for the root).
+        depth: ``[n]`` int64 depth (root = 0).
+        weight: ``[n]`` float total scenario weight (root = 1).
+        num_scenarios: ``[n]`` int64 scenarios that reach the node.
+        lower: ``[n]`` float backed-up lower bound L(b).
+        upper: ``[n]`` float backed-up upper bound U(b) (>= lower).
+        default_lower: ``[n]`` float lower bound given by the callback at creation (the
+            default value of R-DESPOT).
+        initial_upper: ``[n]`` float upper bound at creation (after repair and clipping).
+        visits: ``[n]`` int64 trials that passed through the node.
+        blocked: ``[n]`` bool, pruned by regularisation (bounds set to the default value).
+        expanded: ``[n]`` bool, the node has been expanded.
+        child_start: ``[n]`` int64 first child row (:data:`NO_CHILDREN` = -1 if not
+            expanded).
+        child_end: ``[n]`` int64 one past the last child row (-1 if not expanded).
+        q_lower: ``[n, A]`` float Q lower bounds (meaningful where ``expanded``).
+        q_upper: ``[n, A]`` float Q upper bounds.
+        q_reward: ``[n, A]`` float weighted mean immediate reward of each action.
+        q_num_children: ``[n, A]`` int64 observation children of each action node.
+    """
+
+    parent: np.ndarray
+    action: np.ndarray
+    obs_key: np.ndarray
+    depth: np.ndarray
+    weight: np.ndarray
+    num_scenarios: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    default_lower: np.ndarray
+    initial_upper: np.ndarray
+    visits: np.ndarray
+    blocked: np.ndarray
+    expanded: np.ndarray
+    child_start: np.ndarray
+    child_end: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    q_reward: np.ndarray
+    q_num_children: np.ndarray
+
+    @property
+    def num_nodes(self) -> int:
+        """Number n of belief nodes."""
+        return int(self.parent.shape[0])
+
+
+class Expansion(NamedTuple):
+    """The m new nodes of one expansion (or the root), as stored, for one bound query.
+
+    The children's scenario rows are ``first_entry .. first_entry + total - 1`` of the
+    scenario buffer, grouped by node; the query's arrays are those of
+    :class:`planners.model.BoundQuery`.
+
+    Attributes:
+        first_row: tree row of the first new node (the m nodes are contiguous rows).
+        first_entry: first scenario-buffer row of their scenarios.
+        order: ``[total]`` int64 rows of the stepped batch kept, in child order (the loop
+            copies the successor states in this order).
+        node_ids, parent_ids, actions, obs_keys, depth: ``[m]`` int64.
+        scenario_offsets: ``[m + 1]`` int64 offsets of the nodes' scenario groups.
+        node_of_scenario: ``[total]`` int64 node (0..m-1) of each scenario row.
+        node_weights: ``[m]`` float total scenario weight of each node.
+    """
+
+    first_row: int
+    first_entry: int
+    order: np.ndarray
+    node_ids: np.ndarray
+    parent_ids: np.ndarray
+    actions: np.ndarray
+    obs_keys: np.ndarray
+    depth: np.ndarray
+    scenario_offsets: np.ndarray
+    node_of_scenario: np.ndarray
+    node_weights: np.ndarray
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.node_ids.shape[0])
+
+
+_POOL = threading.local()  # scenario buffers kept between searches, per thread
+
+
+def _pooled_buffers(
+    row_shape: tuple[int, ...], dtype: np.dtype, capacity: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scenario buffers of at least ``capacity`` rows, reused from the previous search.
+
+    A large tree holds hundreds of thousands of scenario rows; allocating and growing them
+    anew in every search cost more than the search's own work (profiled: ~1 s per episode).
+    Bound callbacks must therefore not keep views of ``BoundQuery.states`` after returning.
+    """
+    pool: dict[tuple[object, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = getattr(
+        _POOL, "buffers", {}
+    )
+    _POOL.buffers = pool
+    key = (row_shape, np.dtype(dtype).str)
+    bufs = pool.pop(key, None)
+    if bufs is not None and bufs[1].shape[0] >= capacity:
+        return bufs
+    return (
+        np.empty((capacity, *row_shape), dtype),
+        np.empty(capacity, dtype=np.float64),
+        np.empty(capacity, dtype=np.int64),
+    )
+
+
+class TreeStorage:
+    """The growing tree of one search: node blocks, per-action blocks, scenario buffer.
+
+    Args:
+        capacity: initial node rows.
+        num_actions: A.
+        root_states: ``[K, ...]`` the root's scenario states (their row shape and dtype
+            size the scenario buffer).
+        entry_capacity: initial scenario-buffer rows.
+
+    ``size`` nodes and ``entries`` scenario rows are in use; ``growths`` counts the
+    doublings.
+    """
+
+    def __init__(
+        self, capacity: int, num_actions: int, root_states: np.ndarray, entry_capacity: int
+    ) -> None:
+        self.num_actions = num_actions
+        self.size = 0
+        self.growths = 0
+        self.blocks = self._new_blocks(capacity)
+        self._bind()
+        self.entries = 0
+        self.state_buf, self.weight_buf, self.sid_buf = _pooled_buffers(
+            tuple(root_states.shape[1:]), root_states.dtype, entry_capacity
+        )
+
+    def _new_blocks(self, capacity: int) -> dict[str, np.ndarray]:
+        blocks: dict[str, np.ndarray] = {}
+        for name, (dtype, rows, per_action) in _BLOCKS.items():
+            shape = (rows, capacity, self.num_actions) if per_action else (rows, capacity)
+            blocks[name] = np.zeros(shape, dtype=dtype)
+        for block, row, fill in _NODE_FIELDS.values():
+            if fill:
+                blocks[block][row] = fill
+        return blocks
+
+    def _bind(self) -> None:
+        # Attributes, not dict look-ups, in the hot path.
+        b = self.blocks
+        self.node_float, self.node_int, self.node_bool = (
+            b["node_float"], b["node_int"], b["node_bool"],
+        )  # fmt: skip
+        self.action_float, self.action_int = b["action_float"], b["action_int"]
+        self.arrays: dict[str, np.ndarray] = {}
+        for name, (block, row, _) in _NODE_FIELDS.items():
+            self.arrays[name] = b[block][row]
+            setattr(self, name, b[block][row])
+
+    def release(self) -> None:
+        """Hand the scenario buffers back to the pool for the next search."""
+        key = (tuple(self.state_buf.shape[1:]), self.state_buf.dtype.str)
+        _POOL.buffers[key] = (self.state_buf, self.weight_buf, self.sid_buf)
+
+    def copy(self) -> TreeStorage:
+        """An independent copy (blocks and scenario buffers), not pooled."""
+        new = object.__new__(TreeStorage)
+        new.num_actions, new.size, new.growths = self.num_actions, self.size, self.growths
+        new.blocks = {name: arr.copy() for name, arr in self.blocks.items()}
+        new._bind()
+        new.entries = self.entries
+        new.state_buf = self.state_buf.copy()
+        new.weight_buf = self.weight_buf.copy()
+        new.sid_buf = self.sid_buf.copy()
+        return new
+
+    @property
+    def capacity(self) -> int:
+        return int(self.node_float.shape[1])
+
+    def reserve(self, nodes: int, entries: int) -> None:
+        """Make room for ``nodes`` more nodes and ``entries`` more scenario rows."""
+        need = self.size + nodes
+        if need > self.capacity:
+            new_cap = self.capacity
+            while new_cap < need:
+                new_cap *= 2
+            grown = self._new_blocks(new_cap)
+            for name, arr in self.blocks.items():
+                grown[name][:, : self.size] = arr[:, : self.size]
+            self.blocks = grown
+            self._bind()
+            self.growths += 1
+        need = self.entries + entries
+        if need > self.weight_buf.shape[0]:
+            new_cap = self.weight_buf.shape[0]
+            while new_cap < need:
+                new_cap *= 2
+            for name in ("state_buf", "weight_buf", "sid_buf"):
+                old = getattr(self, name)
+                grown_buf = np.empty((new_cap, *old.shape[1:]), dtype=old.dtype)
+                grown_buf[: self.entries] = old[: self.entries]
+                setattr(self, name, grown_buf)
+            self.growths += 1
+
+    def trimmed(self) -> TreeArrays:
+        """Copies of the used rows, as the search returns them."""
+        n = self.size
+        a = self.arrays
+        return TreeArrays(
+            parent=a["parent"][:n].copy(),
+            action=a["action"][:n].copy(),
+            obs_key=a["obs_key"][:n].copy(),
+            depth=a["depth"][:n].copy(),
+            weight=a["weight"][:n].copy(),
+            num_scenarios=a["scen_len"][:n].copy(),
+            lower=a["lower"][:n].copy(),
+            upper=a["upper"][:n].copy(),
+            default_lower=a["default_lower"][:n].copy(),
+            initial_upper=a["initial_upper"][:n].copy(),
+            visits=a["visits"][:n].copy(),
+            blocked=a["blocked"][:n].copy(),
+            expanded=a["expanded"][:n].copy(),
+            child_start=a["child_start"][:n].copy(),
+            child_end=a["child_end"][:n].copy(),
+            q_lower=a["q_lower"][:n].copy(),
+            q_upper=a["q_upper"][:n].copy(),
+            q_reward=a["q_reward"][:n].copy(),
+            q_num_children=(a["q_cend"][:n] - a["q_cstart"][:n]).copy(),
+        )
+
+    # Views bound by _bind (declared for readers and type checkers): [cap] per node,
+    # [cap, A] per node and action.
+    parent: np.ndarray
+    action: np.ndarray
+    obs_key: np.ndarray
+    depth: np.ndarray
+    weight: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    util_upper: np.ndarray
+    default_lower: np.ndarray
+    initial_upper: np.ndarray
+    penalty: np.ndarray
+    visits: np.ndarray
+    blocked: np.ndarray
+    expanded: np.ndarray
+    scen_start: np.ndarray
+    scen_len: np.ndarray
+    child_start: np.ndarray
+    child_end: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    q_reward: np.ndarray
+    q_cstart: np.ndarray
+    q_cend: np.ndarray
+    node_float: np.ndarray
+    node_int: np.ndarray
+    node_bool: np.ndarray
+    action_float: np.ndarray
+    action_int: np.ndarray

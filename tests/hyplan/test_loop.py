@@ -1,0 +1,95 @@
+"""The one episode loop: recorded planner episodes, the safe fallback, the outcome rule."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from envs import Simulator, parse_scene_id
+from hyplan.agents import Decision, make_agent, run_episode, run_scenes
+from hyplan.recording import read_episode
+
+
+def test_isdespotp_episode_records_trees_and_stats(tmp_path: Path) -> None:
+    sim = Simulator()
+    agent = make_agent("isdespotp", sim)
+    [res] = run_scenes([parse_scene_id("S9/test/0600")], agent, sim, tmp_path)
+    ep = read_episode(res.path)
+    assert ep.summary is not None and ep.summary["steps"] == res.steps
+    assert ep.steps.has_planner.all()
+    assert len(ep.tree_indices) == res.steps and len(ep.image_indices) == res.steps
+    i = len(ep.steps) // 2
+    tree = ep.tree(i)
+    n = len(tree["parent"])
+    assert n == int(ep.steps.planner["BNN"][i])
+    assert tree["parent"][0] == -1 and tree["on_chosen_path"][0]
+    assert (np.asarray(tree["U"]) >= np.asarray(tree["L"]) - 1e-6).all()
+    chosen = np.flatnonzero(tree["on_chosen_path"])
+    assert all(tree["parent"][c] in chosen for c in chosen[1:])  # a connected path
+    pi = ep.steps.pi[i]
+    assert (pi > 0).all() and abs(pi.sum() - 1.0) < 1e-6
+    assert ep.image(i).shape == (84, 84, 3)
+    paths = ep.paths(i)
+    assert paths["ego"].shape[1] == 2 and paths["exo"].shape[-1] == 2
+    # The outcome's planning effort is the mean of the recorded per-decision statistics.
+    for name in ("PT", "BNN", "PTN", "PTD", "OBF", "NNET"):
+        col = ep.steps.planner[name]
+        assert res.effort[name] == np.float64(col[np.isfinite(col)].mean()).item()
+    assert res.effort["BNN"] >= 1.0
+
+
+def test_agents_without_planner_have_no_effort() -> None:
+    sim = Simulator()
+    [res] = run_scenes([parse_scene_id("S1/test/0010")], make_agent("reactive", sim), sim, None)
+    assert res.effort == {} and res.method == "reactive"
+
+
+class _Scripted:
+    """Accelerates, except at the decisions named in ``fail`` (raises) or ``bad`` (acc 7)."""
+
+    name = "scripted"
+
+    def __init__(self, fail=(), bad=(), steer=0.0) -> None:
+        self.fail, self.bad, self.steer, self.t = set(fail), set(bad), steer, 0
+
+    def reset(self, scene=None, seed=None) -> None:
+        self.t = 0
+
+    def act(self, obs) -> Decision:
+        self.t += 1
+        if self.t in self.fail:
+            raise ZeroDivisionError("agent bug")
+        return Decision(7 if self.t in self.bad else 2, self.steer)
+
+
+def test_a_failing_agent_gets_the_safe_action_and_the_reason() -> None:
+    sim = Simulator()
+    steps = []
+    out = run_episode(sim, parse_scene_id("S1/test/0010"), _Scripted(fail={2}, bad={3}),
+                      on_step=lambda rec, dec: steps.append(rec), max_steps=5)  # fmt: skip
+    assert out.steps == 5 and out.fallbacks == 2
+    assert [r.acc for r in steps] == [2, 0, 0, 2, 2]  # DECELERATE where it failed
+    assert "ZeroDivisionError: agent bug" in steps[1].fallback
+    assert "invalid action acc=7" in steps[2].fallback
+    assert steps[0].fallback is None and steps[3].fallback is None
+
+
+def test_steering_is_clipped_to_the_ego_bound() -> None:
+    sim = Simulator()
+    steps = []
+    run_episode(sim, parse_scene_id("S1/test/0010"), _Scripted(steer=3.0),
+                on_step=lambda rec, dec: steps.append(rec), max_steps=2)  # fmt: skip
+    assert steps[0].steer == sim.config.ego.max_steer_rad
+
+
+def test_near_miss_counts_only_without_a_crash() -> None:
+    from envs.sim import counted_near_miss
+
+    assert counted_near_miss(False, True) is True
+    assert counted_near_miss(True, True) is False
+    assert counted_near_miss(False, False) is False
+    np.testing.assert_array_equal(
+        counted_near_miss(np.array([0, 1, 0, 1], bool), np.array([1, 1, 0, 0], bool)),
+        [True, False, False, False],
+    )
