@@ -3,7 +3,9 @@
 - :mod:`planners.search` / :mod:`planners.model`: IS-DESPOT* over any model of the
   :class:`~planners.model.DespotModel` protocol, with bounds evaluated per expansion
   (the function is ``planners.search.search``; ``planners.search`` is the package).
-- :mod:`planners.costmap`, :mod:`planners.hybrid_astar`: the costmap and weighted hybrid A*.
+- :mod:`planners.costmap`, :mod:`planners.hybrid_astar` (with :mod:`planners.dubins`,
+  :mod:`planners.astar_heuristic`, :mod:`planners.motion_primitives`): the costmap and
+  weighted hybrid A*; :mod:`planners.path_planner`: the path kept between decisions.
 - :mod:`planners.prediction`: the trajectory-predictor interface and constant velocity.
 - :mod:`planners.belief`, :mod:`planners.driving_model`: the driving POMDP (particle belief
   over pedestrian intentions, K scenarios stepped by the simulator, L_tr, U, proposals).
@@ -13,14 +15,9 @@
 from planners.belief import BeliefConfig, IntentionBelief
 from planners.costmap import Costmap, CostmapConfig, build_costmap, build_static_costmap
 from planners.driving_model import DrivingModel, DrivingModelConfig
-from planners.hybrid_astar import (
-    HybridAStarConfig,
-    HybridAStarPlanner,
-    PathPlanner,
-    PathPlannerConfig,
-    PlanResult,
-)
+from planners.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanResult
 from planners.model import BoundFn, BoundQuery, DespotModel, ScenarioBatch, StepBatch
+from planners.path_planner import PathPlanner, PathPlannerConfig
 from planners.pipeline import Perception, PerceptionPipeline, PipelineConfig
 from planners.prediction import ConstantVelocityPredictor, TrajectoryPredictor
 from planners.search import (

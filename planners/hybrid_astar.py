@@ -9,21 +9,18 @@ unknown semi-structured environments" (IJRR 2010), the planner the paper cites:
   steering angles, negative (right) and positive (left) alike, precomputed in the car frame
   so that an expansion is one rotate-and-translate of all primitives at once;
 * cost = length x (1 + costmap cost) + steering penalty + steering-change penalty;
-* heuristic = max(Euclidean distance, "holonomic with obstacles" distance): an 8-connected
-  Dijkstra from the goal on a coarse grid of the cells the rear axle can occupy, scaled so
-  that it never exceeds the Euclidean length of a path (see :func:`_holonomic_distance`);
-  the weight ``w >= 1`` of ``f = g + w h`` is the only inflation (weighted A*);
+* heuristic = max(Euclidean distance, "holonomic with obstacles" distance)
+  (:mod:`planners.astar_heuristic`); the weight ``w >= 1`` of ``f = g + w h`` is the only
+  inflation (weighted A*);
 * collision checks of the footprint as a few circles against the costmap's distance
   transform;
-* an analytic expansion: a forward Dubins shot to the goal (Dubins 1957), tried every few
-  expansions and at every expansion near the goal, accepted when collision-free.
+* an analytic expansion: a forward Dubins shot to the goal (:mod:`planners.dubins`), tried
+  every few expansions and at every expansion near the goal, accepted when collision-free.
 
 Poses in and out of the public API are the *footprint centre* ``(x, y, yaw)`` (the
 simulator's ego state, ``envs.state.Ego``); the search converts them to the rear axle, where
-the bicycle model moves on exact circles.
-
-:class:`PathPlanner` wraps the search for the driving loop: it keeps the current path and
-replans only when that path becomes invalid.
+the bicycle model moves on exact circles. :class:`planners.path_planner.PathPlanner` wraps
+the search for the driving loop.
 """
 
 from __future__ import annotations
@@ -38,25 +35,21 @@ from enum import Enum
 import numpy as np
 
 from envs.config import DEFAULT_CONFIG, EgoConfig
+from envs.geometry import wrap_angle
+from planners.astar_heuristic import Heuristic, build_heuristic
 from planners.costmap import Costmap
+from planners.dubins import dubins_shortest, sample_dubins
+from planners.motion_primitives import make_primitives
 
 __all__ = [
     "HybridAStarConfig",
     "HybridAStarPlanner",
-    "PathPlanner",
-    "PathPlannerConfig",
     "PlanResult",
     "PlanStatus",
     "VehicleGeometry",
-    "dubins_shortest",
-    "sample_dubins",
 ]
 
 _TWO_PI = 2.0 * math.pi
-# Worst ratio of the 8-connected grid (octile) distance to the Euclidean one, reached at
-# 22.5 degrees: (sqrt(2) - 1) * sin(22.5 deg) + cos(22.5 deg). Dividing by it keeps the
-# grid heuristic below the straight-line length in open space.
-_OCTILE_RATIO = (math.sqrt(2.0) - 1.0) * math.sin(math.pi / 8) + math.cos(math.pi / 8)
 
 
 @dataclass(frozen=True)
@@ -214,307 +207,9 @@ class PlanResult:
     time_ms: float
 
 
-def _mod2pi(a: float) -> float:
-    return a % _TWO_PI
-
-
-def _wrap(a: np.ndarray | float) -> np.ndarray:
-    return (np.asarray(a) + math.pi) % _TWO_PI - math.pi
-
-
-# --------------------------------------------------------------------------------------------
-# Dubins curves (forward-only analytic expansion)
-# --------------------------------------------------------------------------------------------
-
-# Curvature sign of each segment type: left (+), straight (0), right (-).
-_TURN = {"L": 1.0, "S": 0.0, "R": -1.0}
-
-
-def _advance(
-    pose: tuple[float, float, float], kind: str, length: float, radius: float
-) -> tuple[float, float, float]:
-    x, y, yaw = pose
-    k = _TURN[kind] / radius
-    if k == 0.0:
-        return (x + length * math.cos(yaw), y + length * math.sin(yaw), yaw)
-    yaw1 = yaw + k * length
-    return (
-        x + (math.sin(yaw1) - math.sin(yaw)) / k,
-        y - (math.cos(yaw1) - math.cos(yaw)) / k,
-        yaw1,
-    )
-
-
-def _dubins_words(alpha: float, beta: float, d: float) -> list[tuple[str, float, float, float]]:
-    """Candidate Dubins words ``(name, t, p, q)`` in units of the radius (Shkel & Lumelsky 2001).
-
-    ``alpha``, ``beta`` are the start and goal headings relative to the start->goal line and
-    ``d`` the distance in radii. Infeasible words are left out.
-    """
-    sa, ca, sb, cb = math.sin(alpha), math.cos(alpha), math.sin(beta), math.cos(beta)
-    cab = math.cos(alpha - beta)
-    words: list[tuple[str, float, float, float]] = []
-    p2 = 2.0 + d * d - 2.0 * cab + 2.0 * d * (sa - sb)
-    if p2 >= 0.0:
-        tmp = math.atan2(cb - ca, d + sa - sb)
-        words.append(("LSL", _mod2pi(tmp - alpha), math.sqrt(p2), _mod2pi(beta - tmp)))
-    p2 = 2.0 + d * d - 2.0 * cab + 2.0 * d * (sb - sa)
-    if p2 >= 0.0:
-        tmp = math.atan2(ca - cb, d - sa + sb)
-        words.append(("RSR", _mod2pi(alpha - tmp), math.sqrt(p2), _mod2pi(tmp - beta)))
-    p2 = -2.0 + d * d + 2.0 * cab + 2.0 * d * (sa + sb)
-    if p2 >= 0.0:
-        p = math.sqrt(p2)
-        tmp = math.atan2(-ca - cb, d + sa + sb) - math.atan2(-2.0, p)
-        words.append(("LSR", _mod2pi(tmp - alpha), p, _mod2pi(tmp - beta)))
-    p2 = d * d - 2.0 + 2.0 * cab - 2.0 * d * (sa + sb)
-    if p2 >= 0.0:
-        p = math.sqrt(p2)
-        tmp = math.atan2(ca + cb, d - sa - sb) - math.atan2(2.0, p)
-        words.append(("RSL", _mod2pi(alpha - tmp), p, _mod2pi(beta - tmp)))
-    c = (6.0 - d * d + 2.0 * cab + 2.0 * d * (sa - sb)) / 8.0
-    if abs(c) <= 1.0:
-        p = _mod2pi(_TWO_PI - math.acos(c))
-        t = _mod2pi(alpha - math.atan2(ca - cb, d - sa + sb) + 0.5 * p)
-        words.append(("RLR", t, p, _mod2pi(alpha - beta - t + p)))
-    c = (6.0 - d * d + 2.0 * cab + 2.0 * d * (sb - sa)) / 8.0
-    if abs(c) <= 1.0:
-        p = _mod2pi(_TWO_PI - math.acos(c))
-        t = _mod2pi(-alpha + math.atan2(cb - ca, d + sa - sb) + 0.5 * p)
-        words.append(("LRL", t, p, _mod2pi(beta - alpha - t + p)))
-    return words
-
-
-def dubins_shortest(
-    start: tuple[float, float, float], goal: tuple[float, float, float], radius_m: float
-) -> tuple[float, list[tuple[str, float]]] | None:
-    """Shortest forward Dubins path between two rear-axle poses.
-
-    Each candidate word is integrated to its end and kept only if it lands on the goal, so a
-    numerically degenerate word can never return a wrong path.
-
-    Returns:
-        ``(length m, [(segment kind 'L'|'S'|'R', length m), ...])``, or None.
-    """
-    dx, dy = goal[0] - start[0], goal[1] - start[1]
-    d = math.hypot(dx, dy) / radius_m
-    phi = math.atan2(dy, dx)
-    alpha = _mod2pi(start[2] - phi)
-    beta = _mod2pi(goal[2] - phi)
-    best: tuple[float, list[tuple[str, float]]] | None = None
-    for name, t, p, q in sorted(_dubins_words(alpha, beta, d), key=lambda w: w[1] + w[2] + w[3]):
-        segments = [(kind, u * radius_m) for kind, u in zip(name, (t, p, q)) if u > 1e-9]
-        pose = start
-        for kind, length in segments:
-            pose = _advance(pose, kind, length, radius_m)
-        err = math.hypot(pose[0] - goal[0], pose[1] - goal[1])
-        if err < 1e-3 * max(radius_m, 1.0) and abs(float(_wrap(pose[2] - goal[2]))) < 1e-3:
-            best = (float(sum(s[1] for s in segments)), segments)
-            break
-    return best
-
-
-def sample_dubins(
-    start: tuple[float, float, float],
-    segments: list[tuple[str, float]],
-    radius_m: float,
-    step_m: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Poses along a Dubins path, about ``step_m`` apart, the end included.
-
-    Returns:
-        ``(poses [S, 3] (x m, y m, yaw rad), curvature [S] 1/m of the segment ending there)``.
-    """
-    out: list[np.ndarray] = []
-    curv: list[np.ndarray] = []
-    pose = start
-    for kind, length in segments:
-        n = max(math.ceil(length / step_m), 1)
-        s = np.linspace(length / n, length, n)
-        k = _TURN[kind] / radius_m
-        x, y, yaw = pose
-        if k == 0.0:
-            seg = np.stack([x + s * math.cos(yaw), y + s * math.sin(yaw), np.full(n, yaw)], axis=1)
-        else:
-            yaw_s = yaw + k * s
-            seg = np.stack(
-                [
-                    x + (np.sin(yaw_s) - math.sin(yaw)) / k,
-                    y - (np.cos(yaw_s) - math.cos(yaw)) / k,
-                    yaw_s,
-                ],
-                axis=1,
-            )
-        out.append(seg)
-        curv.append(np.full(n, k))
-        pose = (float(seg[-1, 0]), float(seg[-1, 1]), float(seg[-1, 2]))
-    if not out:
-        return np.asarray([start], dtype=np.float64), np.zeros(1)
-    return np.concatenate(out), np.concatenate(curv)
-
-
-# --------------------------------------------------------------------------------------------
-# Heuristic
-# --------------------------------------------------------------------------------------------
-
-
-def _holonomic_distance(free: np.ndarray, goal_rc: tuple[int, int], cell_m: float) -> np.ndarray:
-    """8-connected Dijkstra distance m from the goal cell over ``free`` cells (inf elsewhere).
-
-    Pure Python on flat indices of a grid padded with a blocked ring, so no bounds checks are
-    needed. The grid is coarse (about 1 m) and only the road cells are free, so this takes a
-    few milliseconds; the planner caches it per (static layer, goal cell).
-    """
-    h, w = free.shape
-    wp = w + 2
-    open_flat = np.zeros((h + 2, wp), dtype=bool)
-    open_flat[1:-1, 1:-1] = free
-    is_free = open_flat.ravel().tolist()
-    dist = [math.inf] * ((h + 2) * wp)
-    start = (goal_rc[0] + 1) * wp + goal_rc[1] + 1
-    result = np.full((h, w), np.inf)
-    if not is_free[start]:
-        return result
-    diag = cell_m * math.sqrt(2.0)
-    steps = (
-        (1, cell_m), (-1, cell_m), (wp, cell_m), (-wp, cell_m),
-        (wp + 1, diag), (wp - 1, diag), (-wp + 1, diag), (-wp - 1, diag),
-    )  # fmt: skip
-    dist[start] = 0.0
-    heap = [(0.0, start)]
-    pop, push = heapq.heappop, heapq.heappush
-    while heap:
-        d, i = pop(heap)
-        if d > dist[i]:
-            continue
-        for off, c in steps:
-            j = i + off
-            nd = d + c
-            if is_free[j] and nd < dist[j]:
-                dist[j] = nd
-                push(heap, (nd, j))
-    result[:] = np.asarray(dist).reshape(h + 2, wp)[1:-1, 1:-1]
-    return result
-
-
-@dataclass(frozen=True)
-class _Heuristic:
-    """Admissible-in-open-space lower bound of the path length to the goal, on a coarse grid."""
-
-    origin_xy: tuple[float, float]
-    cell_m: float
-    distance_m: np.ndarray  # [Hh, Wh] m, inf where the goal cannot be reached
-    slack_m: float
-
-    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        h, w = self.distance_m.shape
-        col = np.clip(((x - self.origin_xy[0]) / self.cell_m).astype(np.intp), 0, w - 1)
-        row = np.clip(((y - self.origin_xy[1]) / self.cell_m).astype(np.intp), 0, h - 1)
-        return self.distance_m[row, col] / _OCTILE_RATIO - self.slack_m
-
-
-def _build_heuristic(
-    costmap: Costmap, goal_xy: tuple[float, float], config: HybridAStarConfig
-) -> _Heuristic:
-    """Holonomic-with-obstacles distance from the goal for the rear-axle point.
-
-    A collision-free pose has its rear axle at least half the car width from every lethal
-    cell (the disc of that radius around the rear axle lies inside the footprint). A coarse
-    cell is free if any fine cell in it satisfies that with one fine cell of tolerance:
-    a permissive free set, so "unreachable" here means unreachable for the car, and the
-    grid distance between cell centres (divided by the octile ratio, minus one coarse cell
-    diagonal: half a diagonal each for the start's and the goal's offset from their cell
-    centres) stays below the length of any car path in open space. Around obstacles the
-    same bound holds up to the grid's corner cutting, which the tests check empirically.
-    """
-    fine = costmap.resolution_m
-    factor = max(round(config.heuristic_resolution_m / fine), 1)
-    cell_m = factor * fine
-    threshold = 0.5 * config.vehicle.width_m - fine
-    ok = costmap.distance_m >= threshold
-    h, w = ok.shape
-    hh, wh = -(-h // factor), -(-w // factor)
-    padded = np.zeros((hh * factor, wh * factor), dtype=bool)
-    padded[:h, :w] = ok
-    coarse_free = padded.reshape(hh, factor, wh, factor).any(axis=(1, 3))
-    goal_rc = (
-        min(max(int((goal_xy[1] - costmap.origin_xy[1]) / cell_m), 0), hh - 1),
-        min(max(int((goal_xy[0] - costmap.origin_xy[0]) / cell_m), 0), wh - 1),
-    )
-    coarse_free[goal_rc] = True
-    distance = _holonomic_distance(coarse_free, goal_rc, cell_m)
-    distance.setflags(write=False)
-    return _Heuristic(costmap.origin_xy, cell_m, distance, math.sqrt(2.0) * cell_m)
-
-
 # --------------------------------------------------------------------------------------------
 # Search
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Primitives:
-    """Motion primitives in the rear-axle frame of the parent pose.
-
-    Attributes:
-        end: ``[K, 3]`` end pose (dx, dy, dyaw) of each steering angle.
-        check_points: ``[K * S * C, 2]`` footprint circle centres at the S check poses,
-            where both the clearance and the cost are read (the cost under the whole
-            footprint matters: the bumper meets a predicted pedestrian first).
-        fine: ``[K, F, 3]`` poses every ~0.25 m for the returned path.
-        base_cost: ``[K]`` length plus steering penalty.
-        change_cost: ``[K, K]`` steering-change penalty from parent angle to child angle.
-    """
-
-    end: np.ndarray
-    check_points: np.ndarray
-    fine: np.ndarray
-    base_cost: np.ndarray
-    change_cost: np.ndarray
-
-
-def _arc_poses(steer: np.ndarray, s: np.ndarray, wheelbase_m: float) -> np.ndarray:
-    """Rear-axle poses ``[K, len(s), 3]`` after driving arc lengths ``s`` at steering ``steer``.
-
-    The curvature ``tan(delta) / L`` keeps its sign, so right turns (negative angles) curve
-    right; the straight case is the limit taken explicitly to avoid 0 / 0.
-    """
-    k = np.tan(steer)[:, None] / wheelbase_m
-    s = s[None, :]
-    dyaw = k * s
-    straight = np.abs(k) < 1e-9
-    safe_k = np.where(straight, 1.0, k)
-    dx = np.where(straight, s, np.sin(dyaw) / safe_k)
-    dy = np.where(straight, 0.0, (1.0 - np.cos(dyaw)) / safe_k)
-    return np.stack([dx, dy, np.broadcast_to(dyaw, dx.shape)], axis=-1)
-
-
-def _make_primitives(config: HybridAStarConfig) -> _Primitives:
-    v = config.vehicle
-    steer = config.steer_angles_rad
-    step = config.step_length_m
-    s_check = step * np.arange(1, config.collision_samples + 1) / config.collision_samples
-    poses = _arc_poses(steer, s_check, v.wheelbase_m)  # [K, S, 3]
-    offsets = v.circle_offsets_m  # [C]
-    cos_y, sin_y = np.cos(poses[..., 2]), np.sin(poses[..., 2])
-    circles = np.stack(
-        [
-            poses[..., None, 0] + cos_y[..., None] * offsets,
-            poses[..., None, 1] + sin_y[..., None] * offsets,
-        ],
-        axis=-1,
-    )  # [K, S, C, 2]
-    n_fine = max(math.ceil(step / 0.25), 1)
-    fine = _arc_poses(steer, step * np.arange(1, n_fine + 1) / n_fine, v.wheelbase_m)
-    base = step * (1.0 + config.steer_penalty * np.abs(steer))
-    change = config.steer_change_penalty * np.abs(steer[None, :] - steer[:, None])
-    return _Primitives(
-        end=poses[:, -1, :].copy(),
-        check_points=circles.reshape(-1, 2),
-        fine=fine,
-        base_cost=base,
-        change_cost=change,
-    )
 
 
 class HybridAStarPlanner:
@@ -528,8 +223,17 @@ class HybridAStarPlanner:
         self.config = config or HybridAStarConfig()
         if self.config.heuristic_weight < 1.0:
             raise ValueError("heuristic_weight must be >= 1")
-        self._prims = _make_primitives(self.config)
-        self._heuristics: OrderedDict[tuple[int, float, int, int], _Heuristic] = OrderedDict()
+        v = self.config.vehicle
+        self._prims = make_primitives(
+            steer_rad=self.config.steer_angles_rad,
+            step_length_m=self.config.step_length_m,
+            collision_samples=self.config.collision_samples,
+            wheelbase_m=v.wheelbase_m,
+            circle_offsets_m=v.circle_offsets_m,
+            steer_penalty=self.config.steer_penalty,
+            steer_change_penalty=self.config.steer_change_penalty,
+        )
+        self._heuristics: OrderedDict[tuple[int, float, int, int], Heuristic] = OrderedDict()
 
     # -- geometry helpers ---------------------------------------------------------------
 
@@ -588,7 +292,7 @@ class HybridAStarPlanner:
             np.hypot(rear[:, 0] - gx, rear[:, 1] - gy), h_grid(rear[:, 0], rear[:, 1])
         )
 
-    def _heuristic_for(self, costmap: Costmap, goal_xy: tuple[float, float]) -> _Heuristic:
+    def _heuristic_for(self, costmap: Costmap, goal_xy: tuple[float, float]) -> Heuristic:
         cell = self.config.heuristic_resolution_m
         key = (
             costmap.static_key,
@@ -598,7 +302,7 @@ class HybridAStarPlanner:
         )
         found = self._heuristics.get(key)
         if found is None:
-            found = _build_heuristic(costmap, goal_xy, self.config)
+            found = build_heuristic(costmap, goal_xy, cell, self.config.vehicle.width_m)
             self._heuristics[key] = found
             if len(self._heuristics) > 16:
                 self._heuristics.popitem(last=False)
@@ -702,7 +406,7 @@ class HybridAStarPlanner:
             return finish(PlanStatus.NO_PATH, start_only, math.inf, 0)
         if (
             math.hypot(gx - s_rear[0], gy - s_rear[1]) <= cfg.goal_tolerance_m
-            and abs(float(_wrap(gyaw - s_rear[2]))) <= cfg.goal_yaw_tolerance_rad
+            and abs(float(wrap_angle(gyaw - s_rear[2]))) <= cfg.goal_yaw_tolerance_rad
         ):
             return finish(PlanStatus.SUCCESS, start_only, 0.0, 0)
 
@@ -812,7 +516,7 @@ class HybridAStarPlanner:
             reached = (
                 keep
                 & (np.hypot(gx - cx, gy - cy) <= cfg.goal_tolerance_m)
-                & (np.abs(_wrap(cyaw - gyaw)) <= cfg.goal_yaw_tolerance_rad)
+                & (np.abs(wrap_angle(cyaw - gyaw)) <= cfg.goal_yaw_tolerance_rad)
             )
             for k in np.flatnonzero(keep).tolist():
                 child = len(xs)
@@ -893,93 +597,5 @@ class HybridAStarPlanner:
             ],
             axis=1,
         )
-        out[:, 2] = _wrap(out[:, 2])
+        out[:, 2] = wrap_angle(out[:, 2])
         return out
-
-
-# --------------------------------------------------------------------------------------------
-# Stateful replanning wrapper
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class PathPlannerConfig:
-    """When :class:`PathPlanner` keeps its path.
-
-    Attributes:
-        search: the hybrid A* parameters.
-        max_drift_m: replan when the ego is farther than this from the path.
-        max_yaw_drift_rad: replan when the ego's heading differs more from the nearest pose.
-        goal_shift_m: replan when the goal moved farther than this from the path's end.
-    """
-
-    search: HybridAStarConfig = field(default_factory=HybridAStarConfig)
-    max_drift_m: float = 1.0
-    max_yaw_drift_rad: float = math.radians(30.0)
-    goal_shift_m: float = 5.0
-
-
-class PathPlanner:
-    """The paper's ``PathPlanner`` module with path reuse between decisions.
-
-    Replanning every 0.25 s would make the path (and the steering) jitter and cost time;
-    the path is kept while it stays valid: it exists and reached its goal, the ego is on it,
-    the goal has not moved away from its end, and its remaining part does not touch a lethal
-    cell of the new costmap. Predicted-path costs are soft, so they alone never force a replan.
-    """
-
-    def __init__(self, config: PathPlannerConfig | None = None) -> None:
-        self.config = config or PathPlannerConfig()
-        self.search = HybridAStarPlanner(self.config.search)
-        self.path: np.ndarray | None = None
-        self.last_result: PlanResult | None = None
-
-    def reset(self) -> None:
-        """Forget the current path (new episode)."""
-        self.path = None
-        self.last_result = None
-
-    def _nearest(self, pose: np.ndarray) -> tuple[int, float]:
-        assert self.path is not None
-        d = np.hypot(self.path[:, 0] - pose[0], self.path[:, 1] - pose[1])
-        i = int(np.argmin(d))
-        return i, float(d[i])
-
-    def is_valid(self, ego_pose: np.ndarray, goal: np.ndarray, costmap: Costmap) -> bool:
-        """Whether the current path can still be followed from ``ego_pose`` to ``goal``."""
-        cfg = self.config
-        if self.path is None or self.last_result is None or not self.last_result.success:
-            return False
-        i, drift = self._nearest(ego_pose)
-        if drift > cfg.max_drift_m:
-            return False
-        if abs(float(_wrap(self.path[i, 2] - ego_pose[2]))) > cfg.max_yaw_drift_rad:
-            return False
-        if math.hypot(self.path[-1, 0] - goal[0], self.path[-1, 1] - goal[1]) > cfg.goal_shift_m:
-            return False
-        return bool(self.search.centers_clear(costmap, self.path[i:]).all())
-
-    def update(
-        self, ego_pose: np.ndarray, goal: np.ndarray, costmap: Costmap
-    ) -> tuple[np.ndarray, bool]:
-        """The path to follow from now on, and whether it was replanned.
-
-        Args:
-            ego_pose: ``[3]`` footprint-centre pose (x m, y m, yaw rad).
-            goal: ``[3]`` footprint-centre goal pose.
-            costmap: this decision's costmap.
-        Returns:
-            ``(path [P, 3] from the pose nearest the ego onward, replanned)``. After a failed
-            search the path is the partial one of :class:`PlanResult` (check
-            ``last_result.success``).
-        """
-        ego_pose = np.asarray(ego_pose, dtype=np.float64)
-        goal = np.asarray(goal, dtype=np.float64)
-        if self.is_valid(ego_pose, goal, costmap):
-            i, _ = self._nearest(ego_pose)
-            assert self.path is not None
-            return self.path[i:], False
-        result = self.search.plan(ego_pose, goal, costmap)
-        self.last_result = result
-        self.path = result.path
-        return result.path, True

@@ -7,7 +7,7 @@ the scene's layout):
    constant velocity now, AutoBots later);
 2. **costmap**: the layout's static layer (built once per layout and cached) plus the
    predicted paths (:meth:`planners.costmap.Costmap.with_predictions`);
-3. **path**: weighted hybrid A* (:class:`planners.hybrid_astar.PathPlanner`, which keeps its
+3. **path**: weighted hybrid A* (:class:`planners.path_planner.PathPlanner`, which keeps its
    path while valid) to a goal on the route 40-60 m ahead (or the route's end); when the
    search fails or raises, the route itself is followed and the reason recorded;
 4. **steer**: pure pursuit on the path (``envs.control.pure_pursuit``);
@@ -36,7 +36,7 @@ from envs.render import IntentionRenderer
 from envs.scenarios import PEDESTRIAN_SIZE_M, layout
 from envs.state import Ego
 from planners.costmap import Costmap, PredictionTimeWindow, build_static_costmap
-from planners.hybrid_astar import PathPlanner, PathPlannerConfig
+from planners.path_planner import PathPlanner, PathPlannerConfig
 from planners.prediction import (
     ConstantVelocityPredictor,
     TrajectoryPredictor,

@@ -13,12 +13,15 @@ handles that change (ego and agent poses, paths, image, text, tree); playback ru
 background thread that moves the timeline slider, so the browser's slider and the player
 drive the same code path. All server-side handles are attributes of :class:`ViewerApp`
 so tests can drive the app without a browser.
+
+The app owns the server, the handles and playback; what it draws comes from
+:mod:`viewer.scene_view` (the road scene), :mod:`viewer.tree_view` (the belief tree) and
+:mod:`viewer.panels` (the side panels' text).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from pathlib import Path
@@ -29,61 +32,17 @@ import viser
 
 from hyplan.recording import Episode, read_episode
 from viewer import geometry as geo
+from viewer import panels
+from viewer import scene_view as sv
+from viewer import tree_view as tv
 from viewer.catalog import ALL, OUTCOME_FILTERS, Catalog, EpisodeEntry
+from viewer.tree_view import COLOR_MODES
 
 log = logging.getLogger(__name__)
 
 NO_EPISODE = "(no episode matches)"
-ACTION_NAMES: tuple[str, ...] = ("DECELERATE", "MAINTAIN", "ACCELERATE")  # envs' Action order
-COLOR_MODES: tuple[str, ...] = ("bound gap U-L", "value (L+U)/2")
 
-# Drawing sizes and colours (display only; the ego's size comes from the recording).
-_PED_SIZE_M = (0.6, 0.6, 1.8)
-_CAR_SIZE_M = (4.5, 1.8, 1.5)
-_EGO_RGB = (230, 50, 50)
-_EXO_RGB = (255, 150, 0)
-_EXO_HIDDEN_RGB = (150, 120, 90)
-_ROUTE_RGB = (255, 215, 25)
-_PLAN_RGB = (50, 230, 230)
-_PRED_RGB = (255, 100, 0)
-_SIGHT_RGB = (120, 255, 120)
-_FAN_RGB = (120, 255, 120)
-_CHOSEN_RGB = (255, 240, 0)
-_PRUNED_RGB = (90, 0, 0)
-_BLOCKED_RGB = (230, 0, 230)
-_SELECTED_RGB = (0, 255, 255)
-_DEFAULT_RANGE_M = 50.0  # perception range when the recorded config does not say
-_FAN_HALF_ANGLE_RAD = math.pi / 2  # the sensor sees agents ahead of the ego
-_TREE_GAP_M = 8.0  # between the road layout and the tree region
-_TREE_HEIGHT_M = 30.0
-_TREE_Z_M = 0.3  # above the translucent sensor fan, which may reach the region
-_LIFT = np.array([0.0, 0.0, 0.01])  # draws the chosen path over the plain edges
 _IMAGE_UPSCALE = 3  # nearest-neighbour: the 84 px image stays crisp in the panel
-
-
-def _perception_range(meta: dict[str, Any]) -> float:
-    """The recorded ``config``'s perception range, or the default when it has none."""
-    cfg = meta.get("config")
-    if isinstance(cfg, dict):
-        per = cfg.get("perception")
-        if isinstance(per, dict) and isinstance(per.get("range_m"), int | float):
-            return float(per["range_m"])
-        sim = cfg.get("sim")
-        if isinstance(sim, dict):
-            return _perception_range({"config": sim})
-    return _DEFAULT_RANGE_M
-
-
-def _fmt(value: Any, digits: int = 3) -> str:
-    if isinstance(value, bool | np.bool_):
-        return str(bool(value))
-    if isinstance(value, int | np.integer):
-        return str(int(value))
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    return "—" if not math.isfinite(v) else f"{v:.{digits}g}"
 
 
 class ViewerApp:
@@ -113,7 +72,7 @@ class ViewerApp:
         self.n_clients_seen = 0
         self._exo_handles: list[viser.BoxHandle] = []
         self._scene_handles: dict[str, Any] = {}
-        self._tree_box = (0.0, 0.0, 40.0, _TREE_HEIGHT_M)  # x0, y0, width, height [m]
+        self._tree_box: tv.TreeBox = (0.0, 0.0, 40.0, tv.TREE_HEIGHT_M)
         self._view = ((0.0, 0.0, 0.0), 50.0)  # look-at point, span [m]
 
         self.server = viser.ViserServer(host=host, port=port, label="HyPlan replay",
@@ -221,21 +180,13 @@ class ViewerApp:
         entries = self.visible_entries()
         self.list_markdown.content = (
             f"{len(entries)} of {len(self.catalog.entries)} episodes in `{self.source.name}`")
-        self.problems_markdown.content = self._problems_text()
+        self.problems_markdown.content = panels.problems_text(self.catalog.problems)
         labels = [e.label for e in entries] or [NO_EPISODE]
         # Assigning options picks the first one when the current episode is filtered out,
         # which loads it through the dropdown's callback.
         self.episode_dropdown.options = labels
         if self.episode is None and labels[0] != NO_EPISODE:
             self._on_episode_chosen()
-
-    def _problems_text(self) -> str:
-        probs = self.catalog.problems
-        if not probs:
-            return "No problem files."
-        lines = [f"**{len(probs)} problem file(s):**"]
-        lines += [f"- `{p.file}` ({p.kind}): {p.reason}" for p in probs]
-        return "\n".join(lines)
 
     def rescan(self) -> None:
         """Read the source again (a run that is still writing adds files)."""
@@ -294,85 +245,35 @@ class ViewerApp:
             handle.remove()
         self._exo_handles = []
 
-        steps = ep.steps
-        pts = [np.stack([steps.ego["x"], steps.ego["y"]], axis=1)]
         layout = ep.layout
-        ego_size = ep.ego_size  # recorded, or the reader's default for files without it
-        self.scene_markdown.content = scene_text(ep)
+        self.scene_markdown.content = panels.scene_text(ep)
         if layout is not None:
-            self._add_layout(layout)
-            pts += [geo.rect_corners(layout["rects"]).reshape(-1, 2), layout["route"]]
-        allpts = np.concatenate([p.reshape(-1, 2) for p in pts])
-        allpts = allpts[np.isfinite(allpts).all(axis=1)]
-        if len(allpts) == 0:
-            allpts = np.zeros((1, 2))
-        (xmin, ymin), (xmax, ymax) = allpts.min(axis=0), allpts.max(axis=0)
-
-        h = self._scene_handles
-        h["ego"] = scene.add_box("/ego", color=_EGO_RGB,
-                                 dimensions=(ego_size[0], ego_size[1], 1.5),
-                                 position=(0.0, 0.0, 0.75))
-        rng = _perception_range(ep.meta)
-        fv, ff = geo.sector_mesh(rng, _FAN_HALF_ANGLE_RAD, -0.7)
-        h["fan"] = scene.add_mesh_simple("/ego/fan", fv, ff, color=_FAN_RGB, opacity=0.12,
-                                         side="double", cast_shadow=False,
-                                         receive_shadow=False)
-        n_exo = steps.exo["x"].shape[1]
-        for j in range(n_exo):
-            kinds = [k for k in steps.exo_kind[:, j] if k is not None]
-            is_car = bool(kinds) and str(kinds[0]).upper() in ("1", "CAR")
-            size = _CAR_SIZE_M if is_car else _PED_SIZE_M
-            self._exo_handles.append(scene.add_box(
-                f"/exo/{j}", color=_EXO_RGB, dimensions=size, visible=False,
-                position=(0.0, 0.0, size[2] / 2)))
+            sv.add_layout(scene, layout, self._scene_handles)
+        (xmin, ymin), (xmax, ymax) = sv.scene_bounds(ep.steps, layout)
+        # The ego's size: recorded, or the reader's default for files without it.
+        sv.add_ego(scene, ep.ego_size, ep.meta, self._scene_handles)
+        sv.add_exo_boxes(scene, ep.steps, self._exo_handles)
 
         # The tree gets its own region below the road so it never hides the traffic;
         # it scales with the layout so it stays readable in the same view.
         width = float(np.clip(0.6 * (xmax - xmin), 30.0, 150.0))
         height = float(np.clip(0.3 * (xmax - xmin), 20.0, 60.0))
-        y_top = ymin - _TREE_GAP_M
+        y_top = ymin - tv.TREE_GAP_M
         self._tree_box = (float(xmin), y_top - height, width, height)
-        h["tree_label"] = scene.add_label(
+        self._scene_handles["tree_label"] = scene.add_label(
             "/tree/label", "belief tree: depth →, branch order ↓",
-            position=(float(xmin), y_top + 1.5, _TREE_Z_M))
+            position=(float(xmin), y_top + 1.5, tv.TREE_Z_M))
         cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymax + y_top - height)
         span = float(max(xmax - xmin, ymax - (y_top - height), 20.0))
         self._view = ((float(cx), float(cy), 0.0), span)
-        self.server.initial_camera.position = self._camera_position()
+        self.server.initial_camera.position = sv.camera_position(self._view)
         self.server.initial_camera.look_at = self._view[0]
         for client in self.server.get_clients().values():
             self._aim_camera(client)
 
-    def _add_layout(self, layout: dict[str, Any]) -> None:
-        scene = self.server.scene
-        rects = np.asarray(layout["rects"], dtype=float).reshape(-1, 5)
-        names = list(layout.get("kind_names") or geo.KIND_NAMES_DEFAULT)
-        kinds = np.array([geo.kind_name(k, names) for k in np.asarray(layout["kinds"]).tolist()])
-        for name in dict.fromkeys(kinds.tolist()):
-            rgb, height, solid = geo.KIND_STYLE.get(name, geo.FALLBACK_STYLE)
-            sel = rects[kinds == name]
-            verts, faces = geo.box_mesh(sel, height) if solid else geo.slab_mesh(sel, height)
-            self._scene_handles[f"layout/{name}"] = scene.add_mesh_simple(
-                f"/layout/{name.lower()}", verts, faces, color=rgb, flat_shading=True,
-                side="double" if not solid else "front")
-        route = geo.polyline_segments(layout["route"], 0.2)
-        if len(route):
-            self._scene_handles["route"] = scene.add_line_segments(
-                "/layout/route", route, _ROUTE_RGB, thickness=2.0, thickness_units="screen")
-        goal = np.asarray(layout["goal"], dtype=float).reshape(-1)
-        if goal.size >= 2 and np.isfinite(goal[:2]).all():
-            self._scene_handles["goal"] = scene.add_icosphere(
-                "/layout/goal", radius=1.0, color=(40, 200, 60),
-                position=(float(goal[0]), float(goal[1]), 0.5))
-
-    def _camera_position(self) -> tuple[float, float, float]:
-        (cx, cy, _), span = self._view
-        # Nearly top-down; a little tilt keeps viser's +z-up orbit camera well defined.
-        return (cx, cy - 0.1 * span, 0.45 * span)
-
     def _aim_camera(self, client: viser.ClientHandle) -> None:
         with client.atomic():
-            client.camera.position = self._camera_position()
+            client.camera.position = sv.camera_position(self._view)
             client.camera.look_at = self._view[0]
 
     # --- playback ---
@@ -440,7 +341,7 @@ class ViewerApp:
                 index = int(ep.steps.index[i])
                 self._render_agents(ep, i, index)
                 self._render_image(ep, index)
-                self.step_markdown.content = self._step_text(ep, i)
+                self.step_markdown.content = panels.step_text(ep, i)
                 self._render_tree()
             except Exception as err:  # one damaged step must not stop the replay
                 log.exception("rendering step %d of %s failed", i, ep.path.name)
@@ -470,22 +371,17 @@ class ViewerApp:
                 box.position = (float(x), float(y), float(box.dimensions[2]) / 2)
                 box.wxyz = geo.yaw_to_wxyz(float(np.nan_to_num(steps.exo["yaw"][i, j])))
                 # Hidden agents stay drawn, faded: the occlusion is the point of the scene.
-                box.color = _EXO_RGB if visible else _EXO_HIDDEN_RGB
+                box.color = sv.EXO_RGB if visible else sv.EXO_HIDDEN_RGB
                 box.opacity = 1.0 if visible else 0.35
                 if visible:
                     sight.append([[ex, ey, 1.0], [float(x), float(y), 1.0]])
             self._set_lines("sight", "/sight", np.array(sight, dtype=np.float32).reshape(-1, 2, 3),
-                            _SIGHT_RGB, 1.5)
+                            sv.SIGHT_RGB, 1.5)
             paths = ep.paths(index) or {}
-            exo_paths = np.asarray(paths.get("exo", np.zeros((0, 0, 2))), dtype=float)
-            segs = [geo.polyline_segments(p, 0.3) for p in exo_paths.reshape(
-                -1, *exo_paths.shape[-2:])] if exo_paths.size else []
-            self._set_lines("pred", "/paths/predicted",
-                            np.concatenate(segs) if segs else np.zeros((0, 2, 3)), _PRED_RGB, 3.0)
-            plan = paths.get("ego")
-            self._set_lines("plan", "/paths/planned",
-                            geo.polyline_segments(plan, 0.35) if plan is not None
-                            else np.zeros((0, 2, 3)), _PLAN_RGB, 4.0)
+            self._set_lines("pred", "/paths/predicted", sv.predicted_segments(paths),
+                            sv.PRED_RGB, 3.0)
+            self._set_lines("plan", "/paths/planned", sv.planned_segments(paths),
+                            sv.PLAN_RGB, 4.0)
 
     def _set_lines(self, key: str, name: str, segments: np.ndarray,
                    rgb: tuple[int, int, int], thickness: float) -> None:
@@ -510,37 +406,6 @@ class ViewerApp:
             img = np.full((84, 84, 3), 40, np.uint8)
         big = np.repeat(np.repeat(img, _IMAGE_UPSCALE, axis=0), _IMAGE_UPSCALE, axis=1)
         self.image_handle.image = big
-
-    def _step_text(self, ep: Episode, i: int) -> str:
-        s = ep.steps
-        acc = int(s.acc[i])
-        act = ACTION_NAMES[acc] if 0 <= acc < len(ACTION_NAMES) else str(acc)
-        events = [name for name, col in s.events.items() if bool(col[i])]
-        lines = [
-            f"**Step {i} / {len(s) - 1}** · t = {_fmt(s.t_s[i])} s · "
-            f"`{ep.method}` `{ep.scene_id}`",
-            "",
-            f"ego speed {_fmt(s.ego['speed'][i])} m/s · steer {_fmt(s.ego['steer'][i])} rad",
-            f"action **{act}** · steer {_fmt(s.steer[i])} rad · exec {_fmt(s.exec_ms[i])} ms",
-            "",
-            "events: " + (", ".join(f"**{e}**" for e in events) if events else "none"),
-            "",
-            "| reward | value |", "|---|---|",
-        ]
-        lines += [f"| {name} | {_fmt(col[i])} |" for name, col in s.reward.items()
-                  if name != "total"]
-        lines.append(f"| **total** | **{_fmt(s.reward['total'][i])}** |")
-        if bool(s.has_planner[i]):
-            stats = " · ".join(f"{k} {_fmt(v[i])}" for k, v in s.planner.items()
-                               if np.isfinite(v[i]))
-            pi = ", ".join(_fmt(p, 2) for p in s.pi[i])
-            lines += ["", f"planner: {stats}", f"pi (dec, keep, acc) = [{pi}]"]
-        if ep.summary is not None:
-            lines += ["", f"episode outcome: **{ep.summary.get('outcome')}**"
-                      + (" (near miss)" if ep.summary.get("near_miss") else "")]
-        else:
-            lines += ["", f"episode incomplete: {ep.recovery.reason}"]
-        return "\n".join(lines)
 
     # --- belief tree ---
 
@@ -575,55 +440,25 @@ class ViewerApp:
     def _draw_tree(self, tree: dict[str, np.ndarray]) -> None:
         lay = geo.layout_tree(tree["parent"], tree.get("depth"))
         self.tree_layout = lay
-        x0, y0, _, height = self._tree_box
         n = lay.n
-        dx, dy, side = self._tree_spacing(lay)
-        pos = np.stack([x0 + lay.depth * dx, y0 + height - lay.order * dy,
-                        np.full(n, _TREE_Z_M)], axis=1)
+        pos, side = tv.node_positions(lay, self._tree_box)
         self.tree_positions = pos
-        lo = np.asarray(tree.get("L", np.full(n, np.nan)), dtype=float).reshape(-1)[:n]
-        up = np.asarray(tree.get("U", np.full(n, np.nan)), dtype=float).reshape(-1)[:n]
-        if self.tree_color.value == COLOR_MODES[0]:
-            colors = geo.colormap(geo.normalise(up - lo))
-        else:
-            colors = geo.colormap(geo.normalise(0.5 * (lo + up)))
-        quad = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32) * side / 2
-        faces = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+        colors = tv.node_colors(tree, n, self.tree_color.value)
         scene, h = self.server.scene, self._scene_handles
         h["tree_nodes"] = nodes = scene.add_batched_meshes_simple(
-            "/tree/nodes", quad, faces,
+            "/tree/nodes", tv.node_quad(side), tv.NODE_FACES,
             batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
-            batched_positions=pos.astype(np.float32), batched_colors=_srgb_to_linear(colors),
+            batched_positions=pos.astype(np.float32), batched_colors=colors,
             side="double", cast_shadow=False, receive_shadow=False, lod="off")
         nodes.on_click(self._on_tree_click)
-        child = np.flatnonzero(lay.parent >= 0)
-        edge_z = np.array([0.0, 0.0, -0.01])
-        edges = np.stack([pos[lay.parent[child]] + edge_z, pos[child] + edge_z], axis=1)
-        self._set_lines("tree_edges", "/tree/edges", edges, (150, 150, 150), 1.5)
-        chosen = np.asarray(tree.get("on_chosen_path", np.zeros(n)), dtype=bool).reshape(-1)[:n]
-        on = child[chosen[child] & chosen[lay.parent[child]]]
-        self._set_lines("tree_chosen", "/tree/chosen",
-                        np.stack([pos[lay.parent[on]], pos[on]], axis=1) + _LIFT,
-                        _CHOSEN_RGB, 4.0)
-        r = side * 0.8
-        pruned = np.flatnonzero(np.asarray(tree.get("pruned", np.zeros(n)),
-                                           dtype=bool).reshape(-1)[:n])
-        cross = np.array([[[-r, -r, 0.02], [r, r, 0.02]], [[-r, r, 0.02], [r, -r, 0.02]]])
-        self._set_lines("tree_pruned", "/tree/pruned",
-                        (pos[pruned][:, None, None] + cross[None]).reshape(-1, 2, 3),
-                        _PRUNED_RGB, 2.0)
-        blocked = np.flatnonzero(np.asarray(tree.get("blocked", np.zeros(n)),
-                                            dtype=bool).reshape(-1)[:n])
+        self._set_lines("tree_edges", "/tree/edges", tv.edge_segments(lay, pos), tv.EDGE_RGB,
+                        1.5)
+        self._set_lines("tree_chosen", "/tree/chosen", tv.chosen_segments(tree, lay, pos),
+                        tv.CHOSEN_RGB, 4.0)
+        self._set_lines("tree_pruned", "/tree/pruned", tv.pruned_segments(tree, n, pos, side),
+                        tv.PRUNED_RGB, 2.0)
         self._set_lines("tree_blocked", "/tree/blocked",
-                        (pos[blocked][:, None, None] + _square(r)[None]).reshape(-1, 2, 3),
-                        _BLOCKED_RGB, 2.0)
-
-    def _tree_spacing(self, lay: geo.TreeLayout) -> tuple[float, float, float]:
-        """Level spacing, branch spacing and node marker side [m] in the tree region."""
-        _, _, width, height = self._tree_box
-        dx = width / max(int(lay.depth.max(initial=0)), 1)
-        dy = height / max(float(lay.order.max(initial=0)), 1.0)
-        return dx, dy, float(np.clip(0.6 * min(dx, dy), 0.15, 3.0))
+                        tv.blocked_segments(tree, n, pos, side), tv.BLOCKED_RGB, 2.0)
 
     def _on_tree_click(self, event: viser.SceneNodePointerEvent[Any]) -> None:
         node = event.instance_index
@@ -634,11 +469,7 @@ class ViewerApp:
 
     def node_at_ray(self, origin: np.ndarray, direction: np.ndarray) -> int | None:
         """Node nearest to where a click ray meets the tree's plane (None if it misses)."""
-        if len(self.tree_positions) == 0 or abs(float(direction[2])) < 1e-9:
-            return None
-        t = (_TREE_Z_M - float(origin[2])) / float(direction[2])
-        hit = origin[:2] + t * direction[:2]
-        return int(np.argmin(np.linalg.norm(self.tree_positions[:, :2] - hit, axis=1)))
+        return tv.node_at_ray(self.tree_positions, origin, direction)
 
     def select_node(self, node: int) -> dict[str, Any] | None:
         """Show node ``node``'s fields (L, U, weight, scenario count, ...); returns them."""
@@ -652,29 +483,15 @@ class ViewerApp:
             if int(self.node_input.value) != node:
                 self.node_input.value = node
             fields = self.node_fields(node)
-            lines = [f"**Node {node}** of {lay.n} (depth {int(lay.depth[node])})", "",
-                     "| field | value |", "|---|---|"]
-            lines += [f"| {k} | {_fmt(v)} |" for k, v in fields.items()]
-            self.node_markdown.content = "\n".join(lines)
-            r = self._tree_spacing(lay)[2]
+            self.node_markdown.content = panels.node_text(node, lay, fields)
+            side = tv.tree_spacing(lay, self._tree_box)[2]
             self._set_lines("tree_selected", "/tree/selected",
-                            self.tree_positions[node] + _square(r), _SELECTED_RGB, 3.0)
+                            self.tree_positions[node] + tv.square(side), tv.SELECTED_RGB, 3.0)
             return fields
 
     def node_fields(self, node: int) -> dict[str, Any]:
         """All recorded fields of a tree node, plus the bound gap."""
-        tree = self.tree or {}
-        out: dict[str, Any] = {}
-        for name, arr in tree.items():
-            flat = np.asarray(arr).reshape(-1)
-            if node < len(flat):
-                out[name] = flat[node].item()
-        if "action" in out:
-            a = int(out["action"])
-            out["action"] = ACTION_NAMES[a] if 0 <= a < len(ACTION_NAMES) else a
-        if "L" in out and "U" in out:
-            out["gap U-L"] = float(out["U"]) - float(out["L"])
-        return out
+        return panels.node_fields(self.tree, node)
 
     # --- lifecycle ---
 
@@ -684,37 +501,6 @@ class ViewerApp:
         self._playing.clear()
         self._player.join(timeout=2.0)
         self.server.stop()
-
-
-def scene_text(ep: Episode) -> str:
-    """The Scene panel: the recorded scene parameters as a table (markdown)."""
-    params = ep.scene_params
-    length, width = ep.ego_size
-    lines = [f"`{ep.scene_id}` · ego {_fmt(length)} x {_fmt(width)} m", ""]
-    if not params:
-        return "\n".join([*lines, "This file records no scene parameters."])
-    lines += ["| parameter | value |", "|---|---|"]
-    for key, value in params.items():
-        # 6 digits: the grid's values (48.75 m) shown as they are, not rounded for display.
-        shown = (", ".join(_fmt(v, 6) for v in value) if isinstance(value, list)
-                 else _fmt(value, 6))
-        lines.append(f"| {key} | {shown or '—'} |")
-    return "\n".join(lines)
-
-
-def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
-    """uint8 sRGB -> uint8 linear: viser's client takes per-instance colours as linear,
-    unlike a mesh's single colour, so without this the tree's colour scale washes out."""
-    c = rgb.astype(float) / 255.0
-    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-    return (lin * 255.0).round().astype(np.uint8)
-
-
-def _square(r: float) -> np.ndarray:
-    """Outline of a square of half side ``r`` as ``[4, 2, 3]`` segments (a node marker)."""
-    c = np.array([[-r, -r], [r, -r], [r, r], [-r, r]])
-    c3 = np.concatenate([c, np.full((4, 1), 0.03)], axis=1)
-    return np.stack([c3, np.roll(c3, -1, axis=0)], axis=1)
 
 
 def serve(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> ViewerApp:

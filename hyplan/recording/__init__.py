@@ -1,13 +1,15 @@
 """Per-episode MCAP recording and reading (DESIGN.md, "Recording").
 
 Topics and schemas: :mod:`hyplan.recording.schemas` (every topic name is defined there
-once; import ``schemas.TOPIC_*``). Writing: :class:`EpisodeWriter` (one file per episode)
-and :class:`RunWriter` (a run folder with ``manifest.json``); :func:`scene_parameters`
-gives the layout's ``scene`` record. Reading: :func:`read_episode` and :func:`iter_run`,
+once; import ``schemas.TOPIC_*``). Writing: :class:`EpisodeWriter` (one file per episode,
+``writer.py``; its Foxglove views: ``foxglove.py``) and :class:`RunWriter` (a run folder with
+``manifest.json``, ``run.py``; file names: ``names.py``); :func:`scene_parameters` gives the
+layout's ``scene`` record. Reading: :func:`read_episode` and :func:`iter_run`,
 robust to truncated, corrupt and foreign files. Depends on numpy, cv2 and mcap only (envs
 only inside the writer's summary and ``scene_parameters``), so the viewer needs no torch.
 """
 
+from hyplan.recording.names import episode_filename, parse_episode_filename, split_scene_id
 from hyplan.recording.reader import (
     CorruptEpisodeError,
     Episode,
@@ -23,16 +25,10 @@ from hyplan.recording.reader import (
     read_episode,
     read_run,
 )
+from hyplan.recording.run import RunWriter
 from hyplan.recording.scene_params import scene_parameters
 from hyplan.recording.schemas import DEFAULT_EGO_SIZE_M, SCHEMA_VERSION, TOPIC_NAMES, TOPICS
-from hyplan.recording.writer import (
-    EpisodeWriter,
-    RunWriter,
-    bench_recording,
-    episode_filename,
-    parse_episode_filename,
-    split_scene_id,
-)
+from hyplan.recording.writer import EpisodeWriter, bench_recording
 
 __all__ = [
     "DEFAULT_EGO_SIZE_M",

@@ -1,4 +1,4 @@
-"""Write one MCAP file per episode, and a run folder of them (DESIGN.md, "Recording").
+"""Write one MCAP file per episode (DESIGN.md, "Recording"); run folders: ``run.py``.
 
 Contract with the simulator and the agents (topics and fields: ``schemas.py``):
 
@@ -35,19 +35,13 @@ mid-episode leaves a file that the reader can read up to its last complete chunk
 
 from __future__ import annotations
 
-import base64
-import functools
 import json
 import math
 import os
-import shlex
-import sys
 import tempfile
 import time
-import urllib.parse
 import warnings
 from collections.abc import Collection, Mapping
-from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -56,23 +50,13 @@ import cv2
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from hyplan.recording import foxglove as fg
 from hyplan.recording import schemas as sc
+from hyplan.recording.foxglove import JSON_ENCODER
+from hyplan.recording.names import split_scene_id
 
 DEFAULT_CHUNK_BYTES = 256 * 1024
 """Small enough that a crash loses little, large enough that zstd still compresses well."""
-
-_EXO_SIZE_M = 0.6  # drawing only: pedestrian box side [m]
-_MAX_LINE_POINTS = 16  # drawing only: points per Foxglove line strip (formatting costs ~1 µs each)
-
-# Drawing styles for the Foxglove 3D panel: (r, g, b, a) and box height [m], by kind name.
-_KIND_STYLE: dict[str, tuple[tuple[float, float, float, float], float]] = {
-    "ROAD": ((0.35, 0.35, 0.38, 1.0), 0.02),
-    "SIDEWALK": ((0.70, 0.70, 0.65, 1.0), 0.15),
-    "CURB": ((0.80, 0.80, 0.75, 1.0), 0.20),
-    "PARKED_CAR": ((0.20, 0.35, 0.80, 1.0), 1.50),
-    "BUILDING": ((0.55, 0.45, 0.40, 1.0), 4.00),
-}
-_DEFAULT_STYLE: tuple[tuple[float, float, float, float], float] = ((0.6, 0.3, 0.6, 1.0), 0.5)
 
 
 class _FlushingFile:
@@ -154,74 +138,8 @@ def _jsonable(obj: Any) -> Any:
     return str(obj)
 
 
-# One encoder for the whole process: json.dumps with options builds a new one per call.
-_ENCODER = json.JSONEncoder(separators=(",", ":"), check_circular=False)
-
-
 def _dumps(obj: Any) -> bytes:
-    return _ENCODER.encode(obj).encode()
-
-
-def _stamp(log_ns: int) -> dict[str, int]:
-    return {"sec": log_ns // 1_000_000_000, "nsec": log_ns % 1_000_000_000}
-
-
-def _pose(x: float, y: float, z: float, yaw: float) -> dict[str, Any]:
-    return {"position": {"x": x, "y": y, "z": z},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
-
-
-def _color(rgba: tuple[float, float, float, float]) -> dict[str, float]:
-    return {"r": rgba[0], "g": rgba[1], "b": rgba[2], "a": rgba[3]}
-
-
-_LINE = ('{{"type":0,"pose":{{"position":{{"x":0,"y":0,"z":0}},"orientation":{{"x":0,"y":0,'
-         '"z":0,"w":1}}}},"thickness":{:g},"scale_invariant":false,"points":[{}],'
-         '"color":{{"r":{:g},"g":{:g},"b":{:g},"a":{:g}}},"colors":[],"indices":[]}}').format
-
-
-def _line_json(points: Any, rgba: tuple[float, float, float, float], z: float,
-               thickness: float = 0.15) -> str:
-    """A Foxglove LinePrimitive (line strip) as JSON text.
-
-    Formatted by hand because paths are the bulk of a step's scene message, and formatting
-    [P,2] points to mm is ~4x faster than JSON-encoding a list of point dicts.
-    """
-    pts = np.asarray(points, dtype=float).reshape(-1, 2)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    if len(pts) > _MAX_LINE_POINTS:
-        # Display only: the full path is on /predictions; keep both ends exactly.
-        keep = np.unique(np.linspace(0, len(pts) - 1, _MAX_LINE_POINTS).round().astype(int))
-        pts = pts[keep]
-    body = _points_template(len(pts), f"{z:.3f}") % tuple(pts.ravel().tolist())
-    return _LINE(thickness, body, *rgba)
-
-
-@functools.lru_cache(maxsize=256)
-def _points_template(n: int, z: str) -> str:
-    # One printf-style pass over all points runs in C: ~3x faster than a format per point.
-    return ",".join(['{"x":%.3f,"y":%.3f,"z":' + z + "}"] * n)
-
-
-def _scene_update_json(entity: dict[str, Any], lines: list[str]) -> bytes:
-    """SceneUpdate with one entity whose ``lines`` are JSON text already.
-
-    The entity is encoded without ``lines`` and the lines are spliced in before its closing
-    brace, so no string search in user data is needed.
-    """
-    head = _ENCODER.encode(entity)
-    return f'{{"deletions":[],"entities":[{head[:-1]},"lines":[{",".join(lines)}]}}]}}'.encode()
-
-
-def _entity(log_ns: int, entity_id: str, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
-    """A Foxglove SceneEntity without ``lines`` (see :func:`_scene_update_json`)."""
-    out: dict[str, Any] = {
-        "timestamp": _stamp(log_ns), "frame_id": sc.FRAME_ID, "id": entity_id,
-        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
-    }
-    for key in ("arrows", "cubes", "spheres", "cylinders", "triangles", "texts", "models"):
-        out[key] = primitives.get(key, [])
-    return out
+    return JSON_ENCODER.encode(obj).encode()
 
 
 def _validate_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
@@ -356,18 +274,7 @@ class EpisodeWriter:
             msg["scene"] = _flat_params(layout["scene"])
         msg["extra"] = _jsonable({k: v for k, v in layout.items() if k not in known})
         self._emit(sc.TOPIC_LAYOUT, 0, msg)
-        cubes = []
-        for (cx, cy, yaw, length, width), name in zip(rects.tolist(), kinds, strict=True):
-            rgba, height = _KIND_STYLE.get(name.upper(), _DEFAULT_STYLE)
-            cubes.append({"pose": _pose(cx, cy, height / 2, yaw),
-                          "size": {"x": length, "y": width, "z": height},
-                          "color": _color(rgba)})
-        goal_sphere = {"pose": _pose(float(goal[0]), float(goal[1]), 0.5, 0.0),
-                       "size": {"x": 6.0, "y": 6.0, "z": 0.2},  # the 3 m goal radius
-                       "color": _color((0.1, 0.8, 0.2, 0.5))}
-        self._emit_raw(sc.TOPIC_STATIC, 0, _scene_update_json(
-            _entity(0, "layout", cubes=cubes, spheres=[goal_sphere]),
-            [_line_json(route, (1.0, 0.85, 0.1, 1.0), 0.05)]))
+        self._emit_raw(sc.TOPIC_STATIC, 0, fg.layout_scene(rects, kinds, route, goal))
 
     # --- steps ---
 
@@ -407,10 +314,11 @@ class EpisodeWriter:
                    else {}),
                 **({"ego_path": sc.encode_ndarray(paths["ego"], "<f4")} if "ego" in paths
                    else {})})
-        self._write_dynamic(log_ns, ego, exo, paths)
+        self._emit_raw(sc.TOPIC_DYNAMIC, log_ns,
+                       fg.dynamic_scene(log_ns, ego, exo, paths, self._ego_size))
         image = step.get("image")
         if image is not None:
-            self._write_image(log_ns, image)
+            self._emit(sc.TOPIC_IMAGE, log_ns, fg.compressed_image(log_ns, image))
         self._emit(sc.TOPIC_STEP, log_ns, {
             "index": index, "t_s": t_s, "t_end_s": t_end, "ego": ego, "exo": exo,
             "action": action, "reward": reward, "events": events,
@@ -460,44 +368,6 @@ class EpisodeWriter:
                 if v is not None:
                     self._planner_sums[k] = self._planner_sums.get(k, 0.0) + v
                     self._planner_counts[k] = self._planner_counts.get(k, 0) + 1
-
-    def _write_dynamic(self, log_ns: int, ego: Mapping[str, float | None],
-                       exo: Mapping[str, list[Any]], paths: Mapping[str, Any] | None) -> None:
-        ex, ey, eyaw = (ego["x"] or 0.0), (ego["y"] or 0.0), (ego["yaw"] or 0.0)
-        length, width = self._ego_size
-        cubes = [{"pose": _pose(ex, ey, 0.75, eyaw), "size": {"x": length, "y": width, "z": 1.5},
-                  "color": _color((0.9, 0.2, 0.2, 1.0))}]
-        for x, y, yaw, present, visible in zip(exo["x"], exo["y"], exo["yaw"], exo["present"],
-                                               exo["visible"]):
-            if not present or x is None or y is None:
-                continue
-            # Hidden agents are drawn faint so occlusions are visible in replay.
-            cubes.append({"pose": _pose(x, y, 0.9, yaw or 0.0),
-                          "size": {"x": _EXO_SIZE_M, "y": _EXO_SIZE_M, "z": 1.8},
-                          "color": _color((1.0, 0.6, 0.0, 1.0 if visible else 0.3))})
-        lines = []
-        if paths is not None:
-            if "ego" in paths:
-                lines.append(_line_json(paths["ego"], (0.2, 0.9, 0.9, 1.0), 0.1))
-            if "exo" in paths:
-                for path in np.asarray(paths["exo"], dtype=float).reshape(-1, *np.shape(
-                        paths["exo"])[-2:]):
-                    lines.append(_line_json(path, (1.0, 0.4, 0.0, 0.8), 0.1, 0.1))
-        self._emit_raw(sc.TOPIC_DYNAMIC, log_ns,
-                       _scene_update_json(_entity(log_ns, "dynamic", cubes=cubes), lines))
-
-    def _write_image(self, log_ns: int, image: Any) -> None:
-        img = np.asarray(image)
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise ValueError(f"image must be uint8 [H,W,3], got {img.dtype} {img.shape}")
-        # cv2 encodes BGR; swap so the PNG (and Foxglove) shows the RGB image as drawn.
-        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
-                               [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        if not ok:
-            raise ValueError("PNG encoding failed")
-        self._emit(sc.TOPIC_IMAGE, log_ns, {
-            "timestamp": _stamp(log_ns), "frame_id": "intention", "format": "png",
-            "data": base64.b64encode(png.tobytes()).decode("ascii")})
 
     def _accumulate(self, t_end: float, reward: Mapping[str, float],
                     events: Mapping[str, bool], exec_ms: float, ped_visible: bool) -> None:
@@ -599,110 +469,6 @@ class EpisodeWriter:
             self._mcap.finish()
         finally:
             self._file.close()
-
-
-# --- run folders ---
-
-_SAFE = "-.+_"  # characters besides alphanumerics that stay as they are in file names
-
-
-def split_scene_id(scene_id: str) -> tuple[str, str, int]:
-    """``"S3/test/0412"`` -> ``("S3", "test", 412)``; ValueError for another shape."""
-    parts = scene_id.split("/")
-    if len(parts) != 3 or not parts[2].isdigit() or not parts[0] or not parts[1]:
-        raise ValueError(f"scene_id must be 'scenario/split/index', got {scene_id!r}")
-    return parts[0], parts[1], int(parts[2])
-
-
-def episode_filename(method: str, scene_id: str, seed: int) -> str:
-    """``{method}__{scenario}-{split}-{index:04d}__seed{seed}.mcap``, reversible.
-
-    Characters outside ``[A-Za-z0-9-.+_]`` are percent-encoded (and ``_`` outside the
-    method, ``-`` inside the split), so :func:`parse_episode_filename` can always split the
-    name back.
-    """
-    scenario, split, index = split_scene_id(scene_id)
-    q = urllib.parse.quote
-    # "_" is escaped right of the method so that the last two "__" always separate fields,
-    # and "-" inside the split so that the last two "-" of the scene part do.
-    # (quote never escapes "_" itself, hence the replace.)
-    scen = q(scenario, safe="-.+").replace("_", "%5F")
-    spl = q(split, safe=".+").replace("_", "%5F").replace("-", "%2D")
-    return f"{q(method, safe=_SAFE)}__{scen}-{spl}-{index:04d}__seed{int(seed)}.mcap"
-
-
-def parse_episode_filename(name: str) -> tuple[str, str, int]:
-    """Inverse of :func:`episode_filename`: ``(method, scene_id, seed)``; ValueError if foreign."""
-    base = os.path.basename(name)
-    if not base.endswith(".mcap"):
-        raise ValueError(f"not an episode file name: {name!r}")
-    try:
-        method_q, scene_q, seed_q = base[: -len(".mcap")].rsplit("__", 2)
-        scenario_q, split_q, index_q = scene_q.rsplit("-", 2)
-        if not seed_q.startswith("seed") or not index_q.isdigit():
-            raise ValueError
-        seed = int(seed_q[len("seed"):])
-    except ValueError:
-        raise ValueError(f"not an episode file name: {name!r}") from None
-    uq = urllib.parse.unquote
-    return uq(method_q), f"{uq(scenario_q)}/{uq(split_q)}/{index_q}", seed
-
-
-class RunWriter:
-    """A run folder: ``manifest.json`` plus one MCAP file per episode.
-
-    Args:
-        run_dir: folder to create.
-        manifest: what made the run (config, code_version, methods, split, ...; optional
-            ``training_days`` {method: days}); ``created`` (UTC, ISO 8601), ``command`` and
-            ``schema_version`` are added when absent.
-        exist_ok: allow a folder that exists (to add episodes to a run); the manifest is
-            then updated, not replaced.
-    """
-
-    MANIFEST = "manifest.json"
-
-    def __init__(self, run_dir: str | os.PathLike[str], manifest: Mapping[str, Any], *,
-                 exist_ok: bool = False, **writer_options: Any) -> None:
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=exist_ok)
-        old: dict[str, Any] = {}
-        if (self.run_dir / self.MANIFEST).exists():
-            old = json.loads((self.run_dir / self.MANIFEST).read_text())
-        self.manifest: dict[str, Any] = {
-            "schema_version": sc.SCHEMA_VERSION,
-            "created": datetime.now(UTC).isoformat(timespec="seconds"),
-            "command": shlex.join(sys.argv),
-            **old, **_jsonable(dict(manifest)),
-        }
-        self._writer_options = writer_options
-        self._write_manifest()
-
-    def _write_manifest(self) -> None:
-        # Write then rename, so a reader never sees half a manifest.
-        tmp = self.run_dir / (self.MANIFEST + ".tmp")
-        tmp.write_text(json.dumps(self.manifest, indent=2, sort_keys=True))
-        os.replace(tmp, self.run_dir / self.MANIFEST)
-
-    def update_manifest(self, updates: Mapping[str, Any]) -> None:
-        """Add or replace manifest keys (e.g. ``training_days`` once known)."""
-        self.manifest.update(_jsonable(dict(updates)))
-        self._write_manifest()
-
-    def path_for(self, method: str, scene_id: str, seed: int) -> Path:
-        return self.run_dir / episode_filename(method, scene_id, seed)
-
-    def episode(self, meta: Mapping[str, Any], *, overwrite: bool = False) -> EpisodeWriter:
-        """An :class:`EpisodeWriter` for ``meta`` in this run; the file name comes from meta.
-
-        ``code_version`` and ``config`` default to the manifest's.
-        """
-        full = {"code_version": self.manifest.get("code_version", "unknown"),
-                "config": self.manifest.get("config", {}), **meta}
-        path = self.path_for(str(full["method"]), str(full["scene_id"]), int(full["seed"]))
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists")
-        return EpisodeWriter(path, full, **self._writer_options)
 
 
 # --- cost of recording ---

@@ -8,16 +8,10 @@ import numpy as np
 import pytest
 
 from planners.costmap import Costmap, LayoutKind, build_static_costmap
-from planners.hybrid_astar import (
-    HybridAStarConfig,
-    HybridAStarPlanner,
-    PathPlanner,
-    PlanStatus,
-    VehicleGeometry,
-    _arc_poses,
-    dubins_shortest,
-    sample_dubins,
-)
+from planners.dubins import dubins_shortest, sample_dubins
+from planners.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanStatus, VehicleGeometry
+from planners.motion_primitives import _arc_poses
+from planners.path_planner import PathPlanner
 
 ROAD, SIDEWALK, OBSTACLE = LayoutKind.ROAD, LayoutKind.SIDEWALK, LayoutKind.OBSTACLE
 CAR = VehicleGeometry()

@@ -23,7 +23,8 @@ import pytest
 import viewer
 from tests.viewer.conftest import step_image
 from viewer import geometry as geo
-from viewer.app import _EGO_RGB, ViewerApp
+from viewer.app import ViewerApp
+from viewer.scene_view import EGO_RGB
 
 from ._cdp import Chromium
 
@@ -56,7 +57,7 @@ def _looks_right(img: np.ndarray, image_rgb: tuple[int, int, int]) -> dict[str, 
     return {
         "scene_std": float(scene.std()),
         "road_px": _count_near(scene, road_rgb, 14),
-        "ego_px": _count_near(scene, _EGO_RGB, 20),
+        "ego_px": _count_near(scene, EGO_RGB, 20),
         "image_px": _count_near(panel, image_rgb, 8),
         "panel_white_px": _count_near(panel[:60], (255, 255, 255), 3),
     }

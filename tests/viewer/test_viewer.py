@@ -21,8 +21,9 @@ from tests.viewer.conftest import (
     tree_for,
 )
 from viewer import geometry as geo
-from viewer.app import COLOR_MODES, NO_EPISODE, ViewerApp
+from viewer.app import NO_EPISODE, ViewerApp
 from viewer.catalog import Catalog
+from viewer.tree_view import COLOR_MODES
 
 
 @pytest.fixture()

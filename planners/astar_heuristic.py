@@ -1,0 +1,123 @@
+"""The "holonomic with obstacles" heuristic of hybrid A* (paper Alg. 1, ``HybridAstar``).
+
+Dolgov et al. (IJRR 2010) take the larger of the Euclidean distance and the shortest
+obstacle-avoiding path of a point that ignores the car's kinematics. Here that path is an
+8-connected Dijkstra from the goal on a coarse grid of the cells the rear axle can occupy,
+scaled so that it never exceeds the Euclidean length of a path in open space (see
+:func:`build_heuristic`). :class:`planners.hybrid_astar.HybridAStarPlanner` caches one grid
+per (static costmap layer, goal cell).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planners.costmap import Costmap
+
+__all__ = ["Heuristic", "build_heuristic"]
+
+# Worst ratio of the 8-connected grid (octile) distance to the Euclidean one, reached at
+# 22.5 degrees: (sqrt(2) - 1) * sin(22.5 deg) + cos(22.5 deg). Dividing by it keeps the
+# grid heuristic below the straight-line length in open space.
+_OCTILE_RATIO = (math.sqrt(2.0) - 1.0) * math.sin(math.pi / 8) + math.cos(math.pi / 8)
+
+
+def _holonomic_distance(free: np.ndarray, goal_rc: tuple[int, int], cell_m: float) -> np.ndarray:
+    """8-connected Dijkstra distance m from the goal cell over ``free`` cells (inf elsewhere).
+
+    Pure Python on flat indices of a grid padded with a blocked ring, so no bounds checks are
+    needed. The grid is coarse (about 1 m) and only the road cells are free, so this takes a
+    few milliseconds; the planner caches it per (static layer, goal cell).
+    """
+    h, w = free.shape
+    wp = w + 2
+    open_flat = np.zeros((h + 2, wp), dtype=bool)
+    open_flat[1:-1, 1:-1] = free
+    is_free = open_flat.ravel().tolist()
+    dist = [math.inf] * ((h + 2) * wp)
+    start = (goal_rc[0] + 1) * wp + goal_rc[1] + 1
+    result = np.full((h, w), np.inf)
+    if not is_free[start]:
+        return result
+    diag = cell_m * math.sqrt(2.0)
+    steps = (
+        (1, cell_m), (-1, cell_m), (wp, cell_m), (-wp, cell_m),
+        (wp + 1, diag), (wp - 1, diag), (-wp + 1, diag), (-wp - 1, diag),
+    )  # fmt: skip
+    dist[start] = 0.0
+    heap = [(0.0, start)]
+    pop, push = heapq.heappop, heapq.heappush
+    while heap:
+        d, i = pop(heap)
+        if d > dist[i]:
+            continue
+        for off, c in steps:
+            j = i + off
+            nd = d + c
+            if is_free[j] and nd < dist[j]:
+                dist[j] = nd
+                push(heap, (nd, j))
+    result[:] = np.asarray(dist).reshape(h + 2, wp)[1:-1, 1:-1]
+    return result
+
+
+@dataclass(frozen=True)
+class Heuristic:
+    """Admissible-in-open-space lower bound of the path length to the goal, on a coarse grid."""
+
+    origin_xy: tuple[float, float]
+    cell_m: float
+    distance_m: np.ndarray  # [Hh, Wh] m, inf where the goal cannot be reached
+    slack_m: float
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Heuristic m ``[P]`` of rear-axle positions ``x, y`` ``[P]`` m."""
+        h, w = self.distance_m.shape
+        col = np.clip(((x - self.origin_xy[0]) / self.cell_m).astype(np.intp), 0, w - 1)
+        row = np.clip(((y - self.origin_xy[1]) / self.cell_m).astype(np.intp), 0, h - 1)
+        return self.distance_m[row, col] / _OCTILE_RATIO - self.slack_m
+
+
+def build_heuristic(
+    costmap: Costmap, goal_xy: tuple[float, float], resolution_m: float, vehicle_width_m: float
+) -> Heuristic:
+    """Holonomic-with-obstacles distance from the goal for the rear-axle point.
+
+    A collision-free pose has its rear axle at least half the car width from every lethal
+    cell (the disc of that radius around the rear axle lies inside the footprint). A coarse
+    cell is free if any fine cell in it satisfies that with one fine cell of tolerance:
+    a permissive free set, so "unreachable" here means unreachable for the car, and the
+    grid distance between cell centres (divided by the octile ratio, minus one coarse cell
+    diagonal: half a diagonal each for the start's and the goal's offset from their cell
+    centres) stays below the length of any car path in open space. Around obstacles the
+    same bound holds up to the grid's corner cutting, which the tests check empirically.
+
+    Args:
+        costmap: the map; only its lethal-cell distance transform is read.
+        goal_xy: the goal's rear-axle position m.
+        resolution_m: cell edge of the heuristic grid (rounded to a multiple of the
+            costmap's cell).
+        vehicle_width_m: the car's width.
+    """
+    fine = costmap.resolution_m
+    factor = max(round(resolution_m / fine), 1)
+    cell_m = factor * fine
+    threshold = 0.5 * vehicle_width_m - fine
+    ok = costmap.distance_m >= threshold
+    h, w = ok.shape
+    hh, wh = -(-h // factor), -(-w // factor)
+    padded = np.zeros((hh * factor, wh * factor), dtype=bool)
+    padded[:h, :w] = ok
+    coarse_free = padded.reshape(hh, factor, wh, factor).any(axis=(1, 3))
+    goal_rc = (
+        min(max(int((goal_xy[1] - costmap.origin_xy[1]) / cell_m), 0), hh - 1),
+        min(max(int((goal_xy[0] - costmap.origin_xy[0]) / cell_m), 0), wh - 1),
+    )
+    coarse_free[goal_rc] = True
+    distance = _holonomic_distance(coarse_free, goal_rc, cell_m)
+    distance.setflags(write=False)
+    return Heuristic(costmap.origin_xy, cell_m, distance, math.sqrt(2.0) * cell_m)

@@ -1,0 +1,102 @@
+"""The paper's ``PathPlanner`` module (Alg. 1): hybrid A* with path reuse between decisions.
+
+The driving loop asks for a path every decision (0.25 s); :class:`PathPlanner` keeps the
+current path of :class:`planners.hybrid_astar.HybridAStarPlanner` while it stays valid and
+replans only when it does not, so that the path and the steering do not jitter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from envs.geometry import wrap_angle
+from planners.costmap import Costmap
+from planners.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanResult
+
+__all__ = ["PathPlanner", "PathPlannerConfig"]
+
+
+@dataclass(frozen=True)
+class PathPlannerConfig:
+    """When :class:`PathPlanner` keeps its path.
+
+    Attributes:
+        search: the hybrid A* parameters.
+        max_drift_m: replan when the ego is farther than this from the path.
+        max_yaw_drift_rad: replan when the ego's heading differs more from the nearest pose.
+        goal_shift_m: replan when the goal moved farther than this from the path's end.
+    """
+
+    search: HybridAStarConfig = field(default_factory=HybridAStarConfig)
+    max_drift_m: float = 1.0
+    max_yaw_drift_rad: float = math.radians(30.0)
+    goal_shift_m: float = 5.0
+
+
+class PathPlanner:
+    """The paper's ``PathPlanner`` module with path reuse between decisions.
+
+    Replanning every 0.25 s would make the path (and the steering) jitter and cost time;
+    the path is kept while it stays valid: it exists and reached its goal, the ego is on it,
+    the goal has not moved away from its end, and its remaining part does not touch a lethal
+    cell of the new costmap. Predicted-path costs are soft, so they alone never force a replan.
+    """
+
+    def __init__(self, config: PathPlannerConfig | None = None) -> None:
+        self.config = config or PathPlannerConfig()
+        self.search = HybridAStarPlanner(self.config.search)
+        self.path: np.ndarray | None = None
+        self.last_result: PlanResult | None = None
+
+    def reset(self) -> None:
+        """Forget the current path (new episode)."""
+        self.path = None
+        self.last_result = None
+
+    def _nearest(self, pose: np.ndarray) -> tuple[int, float]:
+        assert self.path is not None
+        d = np.hypot(self.path[:, 0] - pose[0], self.path[:, 1] - pose[1])
+        i = int(np.argmin(d))
+        return i, float(d[i])
+
+    def is_valid(self, ego_pose: np.ndarray, goal: np.ndarray, costmap: Costmap) -> bool:
+        """Whether the current path can still be followed from ``ego_pose`` to ``goal``."""
+        cfg = self.config
+        if self.path is None or self.last_result is None or not self.last_result.success:
+            return False
+        i, drift = self._nearest(ego_pose)
+        if drift > cfg.max_drift_m:
+            return False
+        if abs(float(wrap_angle(self.path[i, 2] - ego_pose[2]))) > cfg.max_yaw_drift_rad:
+            return False
+        if math.hypot(self.path[-1, 0] - goal[0], self.path[-1, 1] - goal[1]) > cfg.goal_shift_m:
+            return False
+        return bool(self.search.centers_clear(costmap, self.path[i:]).all())
+
+    def update(
+        self, ego_pose: np.ndarray, goal: np.ndarray, costmap: Costmap
+    ) -> tuple[np.ndarray, bool]:
+        """The path to follow from now on, and whether it was replanned.
+
+        Args:
+            ego_pose: ``[3]`` footprint-centre pose (x m, y m, yaw rad).
+            goal: ``[3]`` footprint-centre goal pose.
+            costmap: this decision's costmap.
+        Returns:
+            ``(path [P, 3] from the pose nearest the ego onward, replanned)``. After a failed
+            search the path is the partial one of :class:`PlanResult` (check
+            ``last_result.success``).
+        """
+        ego_pose = np.asarray(ego_pose, dtype=np.float64)
+        goal = np.asarray(goal, dtype=np.float64)
+        if self.is_valid(ego_pose, goal, costmap):
+            i, _ = self._nearest(ego_pose)
+            assert self.path is not None
+            return self.path[i:], False
+        result = self.search.plan(ego_pose, goal, costmap)
+        self.last_result = result
+        self.path = result.path
+        return result.path, True
