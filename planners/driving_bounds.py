@@ -1,21 +1,25 @@
-"""The hand-made bounds of the driving POMDP in numpy (IS-DESPOTp; REFERENCE.md 3 and 8).
+"""The hand-made bounds of the driving POMDP in numpy (IS-DESPOTp; REFERENCE.md 2, 3 and 8).
 
 The readable references of the compiled bound kernels in :mod:`planners._driving_kernels`
 (``tests/planners/test_kernels.py`` holds them equal); :class:`DrivingModel
 <planners.driving_model.DrivingModel>` picks one by the backend switch of
 :mod:`envs.backend`. Both read one typed record, :class:`BoundParams`.
 
-* :func:`lower_tr_numpy`, L_tr: with constant velocities (ego along its heading at its
-  speed, pedestrians at their current velocity), the first collision of the ego and a
-  pedestrian moving towards each other happens at decision k_c; the value is then the speed
-  terms of the k_c - 1 steps before plus gamma**(k_c - 1) times the crash penalty at the
-  current speed. Without a collision the ego keeps its speed to the goal: the speed terms
-  until then plus the discounted goal reward, if it gets there before the timeout.
+* :func:`lower_paper_numpy`, the paper's L_tr (Sec. III-C, "the collision penalty
+  discounted by the number of steps until an exo-agent and ego-car moving towards each
+  other collide first"), as the reference's particle lower bound computes it: a
+  pessimistic head-on collision with the nearest approaching agent, never a goal reward
+  (the definition is in the function's docstring). The default.
+* :func:`lower_tr_numpy`, the "crossing" variant kept as an option: a crash only where the
+  constant-velocity paths actually meet, else the value of keeping the speed to the goal,
+  goal reward included (optimistic: at top speed it equals the upper bound).
 * :func:`upper_heuristic_numpy`, U: gamma**(k_min - 1) R_goal, k_min the fewest decisions
   to the goal at full acceleration (0 if the goal cannot be reached before the timeout);
   every other reward component is <= 0, so this bounds the value from above.
 
-All values are per-scenario *local* values (from the scenario's own time on).
+Reward terms are the simulator's (:class:`envs.config.RewardConfig` through
+:meth:`BoundParams.of`). All values are per-scenario *local* values (from the scenario's
+own time on).
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Same actions and same recorded trees before and after a restructuring (issue 8).
 
 Records every method on the same stratified test scenes in deterministic mode (every
-IS-DESPOT* search stops at a trial cap, under a wall-clock budget that never binds; one
-torch thread), through the public command line (``hyplan evaluate``), and reduces each
-MCAP file to what must not change: the action sequence, the steering angles, the planner
+IS-DESPOT* search stops at a trial cap, under a wall-clock budget that never binds; hybrid
+A* runs to its expansion cap, not its wall-clock cap; one torch thread), through the
+public command line (``hyplan evaluate``), and reduces each MCAP file to what must not change: the action sequence, the steering angles, the planner
 policy pi, the deterministic search statistics (BNN, PTN, PTD, OBF) and every recorded
 belief tree (structure, bounds, weights). Timings are left out: they are the only part of
 a recording that a faithful restructuring may change.
@@ -34,8 +34,27 @@ TREE_FIELDS = ("parent", "action", "obs", "depth", "L", "U", "weight", "n_scenar
 STATS = ("BNN", "PTN", "PTD", "OBF")
 
 
+def _force_no_wall_clock(cls: type, **fields: object) -> None:
+    """Every instance of the frozen dataclass ``cls`` made from now on has ``fields``."""
+    if getattr(cls, "_fields_forced", False):
+        return
+    orig = cls.__init__
+
+    def init(self, *args, _orig=orig, **kwargs) -> None:
+        _orig(self, *args, **kwargs)
+        for k, v in fields.items():
+            object.__setattr__(self, k, v)
+
+    cls.__init__ = init
+    cls._fields_forced = True
+
+
 def _force_trial_cap(trials: int) -> None:
-    """Every ``DespotConfig`` made from now on stops at ``trials`` trials, never on time."""
+    """Every ``DespotConfig`` made from now on stops at ``trials`` trials, never on time,
+    and every hybrid A* search runs to its expansion cap, not to its wall-clock cap."""
+    from planners.hybrid_astar import HybridAStarConfig
+
+    _force_no_wall_clock(HybridAStarConfig, max_time_ms=1e7)
     for mod in ("planners.search", "planners.search.config", "planners.despot"):
         try:
             cls = importlib.import_module(mod).DespotConfig
