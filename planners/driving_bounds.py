@@ -30,16 +30,31 @@ import numpy as np
 
 from envs.actions import Action
 from envs.config import SimConfig
-from envs.state import Ego, Exo
+from envs.state import Ego, Exo, Phase
 
 __all__ = [
+    "AWAY_TOLERANCE",
+    "HEAD_ON_CONTACT_M",
+    "HEAD_ON_MARGIN_MPS",
     "BoundParams",
     "collision_step_numpy",
+    "head_on_steps_numpy",
+    "lower_paper_numpy",
     "lower_tr_numpy",
     "remaining_m",
     "steps_left",
     "upper_heuristic_numpy",
 ]
+
+
+HEAD_ON_CONTACT_M = 3.25
+"""[m] the reference's head-on contact distance (about half the car plus half a person)."""
+HEAD_ON_MARGIN_MPS = 0.3
+"""[m/s] added to the closing speed of the head-on approach (the reference's margin)."""
+AWAY_TOLERANCE = 1e-6
+"""An agent moves away when its direction's component along the ego heading exceeds this:
+a crossing exactly perpendicular to the ego (the belief's -90 / +90 degree headings, whose
+cosine is +-6e-17) counts as approaching, whatever the rounding."""
 
 
 class BoundParams(NamedTuple):
@@ -55,8 +70,10 @@ class BoundParams(NamedTuple):
         goal_reward, speed_weight: reward weights; crash, crash_base, crash_offset,
             crash_exponent: crash penalty -crash (base + (offset + v / v_max) ** exponent).
         ego_length_m, ego_width_m: the ego footprint.
-        ltr_horizon_s: look-ahead of L_tr's collision test.
+        ltr_horizon_s: look-ahead of the "crossing" L_tr's collision test.
         accel_mps2: full acceleration (the upper bound's ramp).
+        paper_lower: L_tr is the paper's head-on bound (else the "crossing" variant).
+        contact_m, closing_margin_mps: the head-on bound's contact distance and speed margin.
     """
 
     discount: float
@@ -76,6 +93,9 @@ class BoundParams(NamedTuple):
     ego_width_m: float
     ltr_horizon_s: float
     accel_mps2: float
+    paper_lower: bool = True
+    contact_m: float = HEAD_ON_CONTACT_M
+    closing_margin_mps: float = HEAD_ON_MARGIN_MPS
 
     @staticmethod
     def of(
@@ -84,6 +104,9 @@ class BoundParams(NamedTuple):
         ltr_horizon_s: float,
         root_remaining_m: float,
         root_s_m: float,
+        paper_lower: bool = True,
+        contact_m: float = HEAD_ON_CONTACT_M,
+        closing_margin_mps: float = HEAD_ON_MARGIN_MPS,
     ) -> BoundParams:
         sc, rw = sim_config, sim_config.reward
         return BoundParams(
@@ -104,6 +127,9 @@ class BoundParams(NamedTuple):
             ego_width_m=float(sc.ego.width_m),
             ltr_horizon_s=float(ltr_horizon_s),
             accel_mps2=float(sc.ego.accel_mps2[int(Action.ACCELERATE)]),
+            paper_lower=bool(paper_lower),
+            contact_m=float(contact_m),
+            closing_margin_mps=float(closing_margin_mps),
         )
 
 
