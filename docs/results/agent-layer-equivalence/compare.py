@@ -4,9 +4,10 @@ Records every method on the same stratified test scenes in deterministic mode (e
 IS-DESPOT* search stops at a trial cap, under a wall-clock budget that never binds; hybrid
 A* runs to its expansion cap, not its wall-clock cap; one torch thread), through the
 public command line (``hyplan evaluate``), and reduces each MCAP file to what must not
-change: the action sequence, the steering angles, the planner policy pi, the deterministic search statistics (BNN, PTN, PTD, OBF) and every recorded
-belief tree (structure, bounds, weights). Timings are left out: they are the only part of
-a recording that a faithful restructuring may change.
+change: the action sequence, the steering angles, the planner policy pi, the deterministic
+search statistics (BNN, PTN, PTD, OBF) and every recorded belief tree (structure, bounds,
+weights). Timings are left out: they are the only part of a recording that a faithful
+restructuring may change.
 
     python compare.py record OUT.json [--per-family 7] [--trials 3] [--methods a,b]
     python compare.py diff BEFORE.json AFTER.json
