@@ -1,25 +1,21 @@
-"""The hand-made bounds of the driving POMDP in numpy (IS-DESPOTp; REFERENCE.md 2, 3 and 8).
+"""The hand-made bounds of the driving POMDP in numpy (IS-DESPOTp; REFERENCE.md 3 and 8).
 
 The readable references of the compiled bound kernels in :mod:`planners._driving_kernels`
 (``tests/planners/test_kernels.py`` holds them equal); :class:`DrivingModel
 <planners.driving_model.DrivingModel>` picks one by the backend switch of
 :mod:`envs.backend`. Both read one typed record, :class:`BoundParams`.
 
-* :func:`lower_paper_numpy`, the paper's L_tr (Sec. III-C, "the collision penalty
-  discounted by the number of steps until an exo-agent and ego-car moving towards each
-  other collide first"), as the reference's particle lower bound computes it: a
-  pessimistic head-on collision with the nearest approaching agent, never a goal reward
-  (the definition is in the function's docstring). The default.
-* :func:`lower_tr_numpy`, the "crossing" variant kept as an option: a crash only where the
-  constant-velocity paths actually meet, else the value of keeping the speed to the goal,
-  goal reward included (optimistic: at top speed it equals the upper bound).
+* :func:`lower_tr_numpy`, L_tr: with constant velocities (ego along its heading at its
+  speed, pedestrians at their current velocity), the first collision of the ego and a
+  pedestrian moving towards each other happens at decision k_c; the value is then the speed
+  terms of the k_c - 1 steps before plus gamma**(k_c - 1) times the crash penalty at the
+  current speed. Without a collision the ego keeps its speed to the goal: the speed terms
+  until then plus the discounted goal reward, if it gets there before the timeout.
 * :func:`upper_heuristic_numpy`, U: gamma**(k_min - 1) R_goal, k_min the fewest decisions
   to the goal at full acceleration (0 if the goal cannot be reached before the timeout);
   every other reward component is <= 0, so this bounds the value from above.
 
-Reward terms are the simulator's (:class:`envs.config.RewardConfig` through
-:meth:`BoundParams.of`). All values are per-scenario *local* values (from the scenario's
-own time on).
+All values are per-scenario *local* values (from the scenario's own time on).
 """
 
 from __future__ import annotations
@@ -30,31 +26,16 @@ import numpy as np
 
 from envs.actions import Action
 from envs.config import SimConfig
-from envs.state import Ego, Exo, Phase
+from envs.state import Ego, Exo
 
 __all__ = [
-    "AWAY_TOLERANCE",
-    "HEAD_ON_CONTACT_M",
-    "HEAD_ON_MARGIN_MPS",
     "BoundParams",
     "collision_step_numpy",
-    "head_on_steps_numpy",
-    "lower_paper_numpy",
     "lower_tr_numpy",
     "remaining_m",
     "steps_left",
     "upper_heuristic_numpy",
 ]
-
-
-HEAD_ON_CONTACT_M = 3.25
-"""[m] the reference's head-on contact distance (about half the car plus half a person)."""
-HEAD_ON_MARGIN_MPS = 0.3
-"""[m/s] added to the closing speed of the head-on approach (the reference's margin)."""
-AWAY_TOLERANCE = 1e-6
-"""An agent moves away when its direction's component along the ego heading exceeds this:
-a crossing exactly perpendicular to the ego (the belief's -90 / +90 degree headings, whose
-cosine is +-6e-17) counts as approaching, whatever the rounding."""
 
 
 class BoundParams(NamedTuple):
@@ -70,10 +51,8 @@ class BoundParams(NamedTuple):
         goal_reward, speed_weight: reward weights; crash, crash_base, crash_offset,
             crash_exponent: crash penalty -crash (base + (offset + v / v_max) ** exponent).
         ego_length_m, ego_width_m: the ego footprint.
-        ltr_horizon_s: look-ahead of the "crossing" L_tr's collision test.
+        ltr_horizon_s: look-ahead of L_tr's collision test.
         accel_mps2: full acceleration (the upper bound's ramp).
-        paper_lower: L_tr is the paper's head-on bound (else the "crossing" variant).
-        contact_m, closing_margin_mps: the head-on bound's contact distance and speed margin.
     """
 
     discount: float
@@ -93,9 +72,6 @@ class BoundParams(NamedTuple):
     ego_width_m: float
     ltr_horizon_s: float
     accel_mps2: float
-    paper_lower: bool = True
-    contact_m: float = HEAD_ON_CONTACT_M
-    closing_margin_mps: float = HEAD_ON_MARGIN_MPS
 
     @staticmethod
     def of(
@@ -104,9 +80,6 @@ class BoundParams(NamedTuple):
         ltr_horizon_s: float,
         root_remaining_m: float,
         root_s_m: float,
-        paper_lower: bool = True,
-        contact_m: float = HEAD_ON_CONTACT_M,
-        closing_margin_mps: float = HEAD_ON_MARGIN_MPS,
     ) -> BoundParams:
         sc, rw = sim_config, sim_config.reward
         return BoundParams(
@@ -127,9 +100,6 @@ class BoundParams(NamedTuple):
             ego_width_m=float(sc.ego.width_m),
             ltr_horizon_s=float(ltr_horizon_s),
             accel_mps2=float(sc.ego.accel_mps2[int(Action.ACCELERATE)]),
-            paper_lower=bool(paper_lower),
-            contact_m=float(contact_m),
-            closing_margin_mps=float(closing_margin_mps),
         )
 
 
