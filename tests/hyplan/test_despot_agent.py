@@ -12,14 +12,21 @@ from hyplan.agents import AgentObservation, run_episode
 from hyplan.agents.despot import DespotAgent, DespotAgentConfig
 from hyplan.agents.policy import AgentPolicy
 from hyplan.keys import PLANNER_STATS
+from planners.hybrid_astar import HybridAStarConfig
 from planners.model import BoundQuery
+from planners.path_planner import PathPlannerConfig
+from planners.pipeline import PipelineConfig
 from planners.search import DespotConfig, StopReason
 from tests.envs.helpers import open_road_state, place_pedestrian
 
 
 def _config(k: int = 64, trials: int | None = 20, budget: float = 100.0) -> DespotAgentConfig:
+    # Hybrid A* without its 50 ms wall-clock cap: on a loaded machine the cap makes the path
+    # (and a "following the route" fallback) depend on timing.
+    path = PathPlannerConfig(search=HybridAStarConfig(max_time_ms=1e5))
     return DespotAgentConfig(
-        search=DespotConfig(num_scenarios=k, max_trials=trials, time_budget_s=budget)
+        search=DespotConfig(num_scenarios=k, max_trials=trials, time_budget_s=budget),
+        pipeline=PipelineConfig(render_image=False, path=path),
     )
 
 
