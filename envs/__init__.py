@@ -1,7 +1,8 @@
 """The CTS2 scenario simulator (a 2D rebuild of CARLA-CTS2) and its TorchRL environment.
 
 Public API: the action enum, the configuration, the scenario families and scenes, the
-batched :class:`Simulator`, the :class:`CTS2Env` TorchRL environment (imported on first
+batched :class:`Simulator`, where the visibility rule in force can hide a pedestrian
+(:func:`hidden_pedestrian_zone`), the :class:`CTS2Env` TorchRL environment (imported on first
 use), the intention-image renderer, and the one switch between compiled kernels and numpy
 references (:func:`get_backend`, :func:`use_backend`; :mod:`envs.backend`).
 """
@@ -23,7 +24,15 @@ from envs.scenarios import (
     scene,
     scenes,
 )
-from envs.sim import EVENT_NAMES, REWARD_NAMES, InvalidActionError, Simulator, StepResult
+from envs.sim import (
+    EVENT_NAMES,
+    REWARD_NAMES,
+    HiddenZone,
+    InvalidActionError,
+    Simulator,
+    StepResult,
+    hidden_pedestrian_zone,
+)
 from envs.state import AgentKind, Box, Ego, Exo, Phase, WorldState
 
 
@@ -52,6 +61,7 @@ __all__ = [
     "CTS2Env",
     "Ego",
     "Exo",
+    "HiddenZone",
     "ImageConfig",
     "IntentionRenderer",
     "InvalidActionError",
@@ -64,6 +74,7 @@ __all__ = [
     "WorldState",
     "get_backend",
     "get_family",
+    "hidden_pedestrian_zone",
     "layout",
     "parse_scene_id",
     "pure_pursuit",

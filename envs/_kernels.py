@@ -132,7 +132,10 @@ def step_kernel(
     Then, as Simulator.step's numpy path: the new dynamic state, terminated / truncated,
     and the reward components ``comps [B, 6]`` in the order of ``REWARD_NAMES``.
     ``reward_params``: ``tuple`` of an :class:`envs.params.RewardParams` (timeout [s], the
-    reward weights of :class:`envs.config.RewardConfig`, the MAINTAIN action index).
+    reward weights and the reward's near-miss box of :class:`envs.config.RewardConfig`, the
+    action costs and indices).
+    The ego's motion caps the path curvature at ``max_lateral_accel / v_hi^2`` per substep
+    (grip), as :func:`envs.kinematics.bicycle_substeps`.
 
     Work done once instead of per pair: box radii and axes (the ego's per substep, the
     obstacles' and roads' per call, an exo agent's per yaw), and the ego's motion with its
@@ -146,6 +149,7 @@ def step_kernel(
     dt = p.substep_dt_s
     ns = p.substeps
     v_max, lr, wb = p.max_speed_mps, p.rear_to_cg_m, p.wheelbase_m
+    a_lat_max = p.max_lateral_accel_mps2
     length, width = p.length_m, p.width_m
     goal_r = p.goal_radius_m
     nm_front, nm_back, nm_side = p.near_miss_front_m, p.near_miss_back_m, p.near_miss_side_m
@@ -162,6 +166,13 @@ def step_kernel(
     hl_e, hw_e, hl_g, hw_g = 0.5 * length, 0.5 * width, 0.5 * gl, 0.5 * gw
     ra_e = 0.5 * math.hypot(length, width)
     ra_g = 0.5 * math.hypot(gl, gw)
+    # The reward's near-miss box (RewardConfig; larger than the event's).
+    r_shift = 0.5 * (rp.near_miss_front_m - rp.near_miss_back_m)
+    rl = length + rp.near_miss_front_m + rp.near_miss_back_m
+    rw_ = width + 2.0 * rp.near_miss_side_m
+    hl_r, hw_r = 0.5 * rl, 0.5 * rw_
+    ra_r = 0.5 * math.hypot(rl, rw_)
+    r_min_speed = rp.near_miss_min_speed_mps
     # Axes (cos, sin) and circumscribed radius of every obstacle, axes of every road.
     ob_ax = np.empty((obstacles.shape[0], n_obs, 3))
     for i in range(obstacles.shape[0]):
@@ -182,13 +193,13 @@ def step_kernel(
     c_idx = np.empty((_EGO_CACHE, 3), np.int64)
     c_ego = np.empty((_EGO_CACHE, ns, n_e))
     c_s0 = np.empty((_EGO_CACHE, ns))
-    c_trig = np.empty((_EGO_CACHE, ns, 4))
+    c_trig = np.empty((_EGO_CACHE, ns, 6))
     c_static = np.empty((_EGO_CACHE, ns, 3), np.bool_)
     c_first = np.empty(_EGO_CACHE, np.int64)
     n_cached, next_slot = 0, 0
     # Per exo slot: last box size and its radius terms, last yaw and its cos / sin.
     x_size = np.full((n_exo, 2), np.nan)
-    x_rad = np.empty((n_exo, 4))  # crash and near-miss radius thresholds, half sizes
+    x_rad = np.empty((n_exo, 5))  # crash, near-miss radius thresholds, half sizes, reward's
     x_yaw = np.full(n_exo, np.nan)
     x_cs = np.empty((n_exo, 2))
     for b in range(b_n):
@@ -251,12 +262,11 @@ def step_kernel(
                 v_lim = 0.0
                 t_sat = np.inf
                 finite = False
-            beta = math.atan(lr / wb * math.tan(st))
-            yaw_per_m = math.sin(beta) / lr
+            beta_cmd = math.atan(lr / wb * math.tan(st))
+            kappa_cmd = math.sin(beta_cmd) / lr
             x, y, yaw, s = ego[b, EX], ego[b, EY], ego[b, EYAW], ego[b, ES]
-            yaw0 = yaw
             dist_prev = 0.0
-            # Ego substeps (closed form per substep, as bicycle_substeps).
+            # Ego substeps (closed form per substep with the grip limit, as bicycle_substeps).
             for k in range(ns):
                 c_s0[slot, k] = s if k == 0 else c_ego[slot, k - 1, ES]
                 t = (k + 1) * dt
@@ -266,18 +276,27 @@ def step_kernel(
                     dist += (t - t_sat) * v_lim
                 ds = dist - dist_prev
                 dist_prev = dist
-                new_yaw = yaw0 + yaw_per_m * dist
-                dyaw = yaw_per_m * ds
+                v_k = min(max(v0 + a * t, 0.0), v_max)
+                v_start = min(max(v0 + a * (t - dt), 0.0), v_max)
+                v_hi = max(v_start, v_k)
+                kappa, beta = kappa_cmd, beta_cmd
+                if v_hi > 0.0:
+                    kappa_max = a_lat_max / (v_hi * v_hi)
+                    if abs(kappa_cmd) > kappa_max:
+                        kappa = math.copysign(kappa_max, kappa_cmd)
+                        beta = math.asin(min(max(lr * kappa, -1.0), 1.0))
+                dyaw = kappa * ds
+                yaw += dyaw
                 half = 0.5 * dyaw
                 sinc = 1.0 if abs(half) < 1e-12 else math.sin(half) / half
                 chord = ds * sinc
-                mid = new_yaw - half + beta
+                mid = yaw - half + beta
                 x += chord * math.cos(mid)
                 y += chord * math.sin(mid)
                 c_ego[slot, k, EX] = x
                 c_ego[slot, k, EY] = y
-                c_ego[slot, k, EYAW] = new_yaw
-                c_ego[slot, k, ESPEED] = min(max(v0 + a * t, 0.0), v_max)
+                c_ego[slot, k, EYAW] = yaw
+                c_ego[slot, k, ESPEED] = v_k
                 c_ego[slot, k, ESTEER] = st
                 c_ego[slot, k, ES] = s + dist
             # Static events at every substep, up to the first that ends the decision.
@@ -289,6 +308,8 @@ def step_kernel(
                 c_trig[slot, k, 1] = se
                 c_trig[slot, k, 2] = ex + shift * ce
                 c_trig[slot, k, 3] = ey + shift * se
+                c_trig[slot, k, 4] = ex + r_shift * ce
+                c_trig[slot, k, 5] = ey + r_shift * se
                 ob_hit = False
                 for m in range(n_obs):
                     if not obstacle_present[bo, m]:
@@ -419,13 +440,20 @@ def step_kernel(
                 x_rad[j, 1] = (ra_g + rb) * (ra_g + rb)
                 x_rad[j, 2] = 0.5 * bl
                 x_rad[j, 3] = 0.5 * bw
+                x_rad[j, 4] = (ra_r + rb) * (ra_r + rb)
         # Events at every substep, stopping at the first terminal one (a crash makes the
-        # near-miss flag moot, so the first hit ends the search).
+        # near-miss flags moot, so the first hit ends the search). r_near: the reward's
+        # near-miss box was entered above its minimum speed, at speed r_speed.
         k_static = c_first[slot]
+        r_near = False
+        r_speed = 0.0
         for k in range(ns):
             ex, ey = c_ego[slot, k, EX], c_ego[slot, k, EY]
             ce, se = c_trig[slot, k, 0], c_trig[slot, k, 1]
             gx, gy = c_trig[slot, k, 2], c_trig[slot, k, 3]
+            rx, ry = c_trig[slot, k, 4], c_trig[slot, k, 5]
+            v_k = c_ego[slot, k, ESPEED]
+            check_r = v_k > r_min_speed
             hit = False
             for j in range(n_exo):
                 if exo_k[bb, j, k, XPRESENT] <= 0.5:
@@ -444,17 +472,28 @@ def step_kernel(
                     ):  # fmt: skip
                         hit = True
                         break
-                if near[b]:
-                    continue
-                dx, dy = bx - gx, by - gy
-                if dx * dx + dy * dy > x_rad[j, 1]:
-                    continue
-                if not have_axes:
-                    cb, sb, uu, un, nu, nn = _exo_axes(x_yaw, x_cs, j, byaw, ce, se)
-                if not _separated(
-                    dx, dy, ce, se, hl_g, hw_g, cb, sb, x_rad[j, 2], x_rad[j, 3], uu, un, nu, nn
-                ):
-                    near[b] = True
+                if not near[b]:
+                    dx, dy = bx - gx, by - gy
+                    if not dx * dx + dy * dy > x_rad[j, 1]:
+                        if not have_axes:
+                            cb, sb, uu, un, nu, nn = _exo_axes(x_yaw, x_cs, j, byaw, ce, se)
+                            have_axes = True
+                        if not _separated(
+                            dx, dy, ce, se, hl_g, hw_g, cb, sb, x_rad[j, 2], x_rad[j, 3],
+                            uu, un, nu, nn,
+                        ):  # fmt: skip
+                            near[b] = True
+                if check_r and not r_near:
+                    dx, dy = bx - rx, by - ry
+                    if not dx * dx + dy * dy > x_rad[j, 4]:
+                        if not have_axes:
+                            cb, sb, uu, un, nu, nn = _exo_axes(x_yaw, x_cs, j, byaw, ce, se)
+                        if not _separated(
+                            dx, dy, ce, se, hl_r, hw_r, cb, sb, x_rad[j, 2], x_rad[j, 3],
+                            uu, un, nu, nn,
+                        ):  # fmt: skip
+                            r_near = True
+                            r_speed = v_k
             if hit or k == k_static:
                 hit = hit or c_static[slot, k, 0]
                 on = c_static[slot, k, 1]
@@ -483,9 +522,18 @@ def step_kernel(
             comps[b, 1] = -rp.crash * (
                 rp.crash_base + (rp.crash_offset + impact[b] / v_max) ** rp.crash_exponent
             )
-        comps[b, 2] = -rp.near_miss if near[b] else 0.0
+        elif r_near:
+            if rp.near_miss_as_crash:
+                comps[b, 2] = -rp.near_miss * (
+                    rp.crash_base + (rp.crash_offset + r_speed / v_max) ** rp.crash_exponent
+                )
+            else:
+                comps[b, 2] = -rp.near_miss
         comps[b, 3] = rp.speed * (new_ego[b, ESPEED] - v_max) / v_max
-        comps[b, 4] = -rp.action_change if acc[b] != rp.maintain else 0.0
+        if acc[b] == rp.accelerate:
+            comps[b, 4] = -rp.accelerate_cost
+        elif acc[b] == rp.decelerate:
+            comps[b, 4] = -rp.decelerate_cost
         comps[b, 5] = -rp.off_road if off_road[b] else 0.0
 
 

@@ -72,3 +72,59 @@ def pure_pursuit_numpy(
     ld_eff = np.maximum(np.hypot(tgt[:, 0], tgt[:, 1]), 1e-3)
     delta = np.arctan2(2.0 * cfg_ego.wheelbase_m * np.sin(alpha), ld_eff)
     return np.clip(delta, -cfg_ego.max_steer_rad, cfg_ego.max_steer_rad)
+
+
+def path_curvature(path: np.ndarray) -> np.ndarray:
+    """Signed curvature ``[B, P]`` (1/m, > 0 turning left) at the points of ``path [B, P, 2]``
+    (or ``[P, 2]``, giving ``[P]``): the heading change between the neighbouring segments
+    over their mean length; 0 at the ends and where a segment has no length (a route padded
+    with its last point)."""
+    single = path.ndim == 2
+    if single:
+        path = path[None]
+    d = np.diff(path, axis=1)  # [B, P-1, 2]
+    seg = np.hypot(d[..., 0], d[..., 1])
+    heading = np.arctan2(d[..., 1], d[..., 0])
+    turn = wrap_angle(heading[:, 1:] - heading[:, :-1])
+    mean = 0.5 * (seg[:, 1:] + seg[:, :-1])
+    ok = (seg[:, 1:] > 1e-9) & (seg[:, :-1] > 1e-9)
+    kappa = np.zeros(path.shape[:2])
+    kappa[:, 1:-1] = np.where(ok, turn / np.where(ok, mean, 1.0), 0.0)
+    return kappa[0] if single else kappa
+
+
+def curve_speed_limit(
+    ego: np.ndarray,
+    path: np.ndarray,
+    cfg_ego: EgoConfig,
+    brake_mps2: float,
+    grip_fraction: float = 1.0,
+    lead_m: np.ndarray | float = 0.0,
+) -> np.ndarray:
+    """``[B]`` m/s: the highest speed from which the car, braking at ``brake_mps2`` after
+    covering ``lead_m`` more metres, is at every point of ``path`` ahead no faster than
+    that point's grip speed ``sqrt(grip_fraction * a_lat_max / |kappa|)``
+    (:func:`path_curvature`, ``EgoConfig.max_lateral_accel_mps2``): REFERENCE.md 1,
+    "Grip". ``inf`` where nothing ahead binds (a straight path, or no grip limit).
+
+    Args:
+        ego: ``[B, len(Ego)]``; path ``[B, P, 2]`` or ``[P, 2]`` m.
+        grip_fraction: the share of the grip limit to plan with (< 1 leaves a margin for
+            the path follower's overshoot).
+        lead_m: ``[B]`` or a float: distance covered before braking (a decision's travel).
+    """
+    if path.ndim == 2:
+        path = path[None]
+    a_max = grip_fraction * cfg_ego.max_lateral_accel_mps2
+    d = path - ego[:, None, [Ego.X, Ego.Y]]
+    nearest = np.hypot(d[..., 0], d[..., 1]).argmin(axis=1)  # [B]
+    seg = np.hypot(*np.diff(path, axis=1).transpose(2, 0, 1))  # [B or 1, P-1]
+    s = np.concatenate([np.zeros((seg.shape[0], 1)), np.cumsum(seg, axis=1)], axis=1)
+    s = np.broadcast_to(s, (ego.shape[0], s.shape[1]))
+    ahead = s - np.take_along_axis(s, nearest[:, None], axis=1)  # [B, P] m along the path
+    kappa = np.abs(path_curvature(path))
+    with np.errstate(divide="ignore"):
+        v_grip_sq = np.where(kappa > 1e-9, a_max / np.maximum(kappa, 1e-12), np.inf)
+    gap = np.maximum(ahead - np.asarray(lead_m, dtype=np.float64).reshape(-1, 1), 0.0)
+    limit_sq = np.where(ahead >= 0.0, v_grip_sq + 2.0 * brake_mps2 * gap, np.inf)
+    return np.sqrt(limit_sq.min(axis=1))

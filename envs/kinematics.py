@@ -23,18 +23,24 @@ def bicycle_substeps(
     substeps: int,
     cfg: EgoConfig,
 ) -> np.ndarray:
-    """Integrate the kinematic bicycle model (centre of gravity reference, Kong et al. 2015).
+    """Integrate the kinematic bicycle model (centre of gravity reference, Kong et al. 2015)
+    with a grip limit.
 
     ``beta = atan(l_r / L * tan(delta))``, ``x' = v cos(psi + beta)``, ``y' = v sin(psi + beta)``,
-    ``psi' = v / l_r * sin(beta)``, ``v' = a`` with ``v`` clipped to ``[0, v_max]``. The
-    speed is piecewise linear and integrated exactly; over a substep the position moves along
-    the chord of the arc (length ``ds * sinc(dpsi / 2)``, direction ``psi_mid + beta``), which
-    is exact for constant speed and steering.
+    ``psi' = v / l_r * sin(beta)``, ``v' = a`` with ``v`` clipped to ``[0, v_max]``. The path
+    curvature is ``kappa = sin(beta) / l_r`` and the lateral acceleration ``v^2 kappa``; the
+    grip limit (``cfg.max_lateral_accel_mps2``, REFERENCE.md 1 "Grip") caps the curvature the
+    car achieves in a substep at ``a_lat_max / v_hi^2``, ``v_hi`` the substep's highest speed,
+    and ``beta`` follows (``sin(beta) = l_r kappa``): a car too fast for its steering runs
+    wide. The speed is piecewise linear and integrated exactly; over a substep the position
+    moves along the chord of the arc (length ``ds * sinc(dpsi / 2)``, direction
+    ``psi_mid + beta``), which is exact for constant speed and steering.
 
     Args:
         ego: ``[B, len(Ego)]`` at the start of the decision.
         accel_mps2: ``[B]`` longitudinal acceleration.
-        steer_rad: ``[B]`` front-wheel angle, assumed already within bounds.
+        steer_rad: ``[B]`` front-wheel angle, assumed already within bounds; the state's
+            STEER column keeps this command.
     Returns:
         ``[B, substeps, len(Ego)]``: the state after each substep.
     """
@@ -59,10 +65,18 @@ def bicycle_substeps(
     dist_prev = np.concatenate([np.zeros((b, 1)), dist[:, :-1]], axis=1)
     ds = dist - dist_prev
 
-    beta = np.arctan(cfg.rear_to_cg_m / cfg.wheelbase_m * np.tan(steer_rad))[:, None]
-    yaw_rate_per_m = np.sin(beta) / cfg.rear_to_cg_m
-    yaw = ego[:, Ego.YAW, None] + yaw_rate_per_m * dist
-    dyaw = yaw_rate_per_m * ds
+    beta_cmd = np.arctan(cfg.rear_to_cg_m / cfg.wheelbase_m * np.tan(steer_rad))[:, None]
+    kappa_cmd = np.sin(beta_cmd) / cfg.rear_to_cg_m  # [B, 1] 1/m
+    # The speed is monotone within a substep: its highest value is at one end.
+    v_start = np.clip(v0 + a * (t - dt_s), 0.0, cfg.max_speed_mps)
+    v_hi = np.maximum(v_start, speed)  # [B, S]
+    with np.errstate(divide="ignore"):
+        kappa_max = cfg.max_lateral_accel_mps2 / (v_hi * v_hi)
+    limited = np.abs(kappa_cmd) > kappa_max
+    kappa = np.where(limited, np.copysign(kappa_max, kappa_cmd), kappa_cmd)
+    beta = np.where(limited, np.arcsin(np.clip(cfg.rear_to_cg_m * kappa, -1.0, 1.0)), beta_cmd)
+    dyaw = kappa * ds
+    yaw = ego[:, Ego.YAW, None] + np.cumsum(dyaw, axis=1)
     yaw_mid = yaw - 0.5 * dyaw
     chord = ds * np.sinc(dyaw / (2.0 * np.pi))
     x = ego[:, Ego.X, None] + np.cumsum(chord * np.cos(yaw_mid + beta), axis=1)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import re
+import zlib
 from dataclasses import dataclass, field
 from enum import IntEnum
 from functools import cache
@@ -292,13 +293,23 @@ def parse_scene_id(scene_id: str) -> Scene:
     return scene(m["family"], m["split"], int(m["index"]))
 
 
+SCENE_SAMPLE_SEED = 0
+"""Default seed of :func:`scenes`'s ``limit`` sample: every method gets the same scenes."""
+
+
 def scenes(
-    families: str | list[str] | None = None, split: str = "test", limit: int | None = None
+    families: str | list[str] | None = None,
+    split: str = "test",
+    limit: int | None = None,
+    seed: int = SCENE_SAMPLE_SEED,
 ) -> list[Scene]:
     """All scenes of ``split`` for ``families`` (default: the nine benchmark families).
 
-    With ``limit``, at most ``limit`` scenes per family, spread evenly over the grid (every
-    k-th scene) so that a small run still covers all speeds and distances.
+    With ``limit``, at most ``limit`` scenes per family: a seeded, stratified sample of the
+    family's speed x distance grid (:func:`sample_grid_cells`, Latin-hypercube-like: both
+    axes are split into ``limit`` strata and every speed stratum and every distance stratum
+    gets exactly one scene), listed in index order. The same ``seed`` gives the same scenes;
+    ``limit`` >= the split's size gives the whole split.
     """
     if families is None:
         names = list(BENCHMARK_FAMILIES)
@@ -308,10 +319,48 @@ def scenes(
         names = list(families)
     out: list[Scene] = []
     for name in names:
-        n = get_family(name).split_size(split)
-        idx = np.arange(n) if limit is None or limit >= n else np.linspace(0, n - 1, limit)
-        out.extend(scene(name, split, round(float(i))) for i in idx)
+        grid = get_family(name).grids[_check_split(split)]
+        if limit is None or limit >= grid.size:
+            idx = list(range(grid.size))
+        else:
+            rng = np.random.default_rng([seed, zlib.crc32(f"{name}/{split}".encode())])
+            idx = sample_grid_cells(len(grid.speeds_mps), len(grid.distances_m), limit, rng)
+        out.extend(scene(name, split, i) for i in idx)
     return out
+
+
+def sample_grid_cells(
+    n_speeds: int, n_dists: int, n: int, rng: np.random.Generator
+) -> list[int]:
+    """``n`` distinct speed-major cell indices of an ``n_speeds x n_dists`` grid, sorted.
+
+    Latin-hypercube-like: stratum ``k`` of each axis covers the index range
+    ``[k * size / n, (k + 1) * size / n)``; speed stratum ``k`` is paired with distance
+    stratum ``perm[k]`` (a seeded permutation) and a uniformly drawn index within each
+    stratum. So the lowest and highest strata of both axes are always sampled (never only
+    the corners: the pairing is random). Where ``n`` exceeds an axis's size, strata share
+    indices; a cell drawn twice moves to the nearest free cell (the extreme strata are
+    placed first, so they never move).
+    """
+    size = n_speeds * n_dists
+    if n >= size:
+        return list(range(size))
+    perm = rng.permutation(n)
+    u_s, u_d = rng.random(n), rng.random(n)
+    order = [0, n - 1, int(np.argmin(perm)), int(np.argmax(perm))]
+    order = list(dict.fromkeys([*order, *range(n)]))
+    taken: set[int] = set()
+    for k in order:
+        si = min(int((k + u_s[k]) * n_speeds / n), n_speeds - 1)
+        di = min(int((perm[k] + u_d[k]) * n_dists / n), n_dists - 1)
+        cell = si * n_dists + di
+        if cell in taken:  # nearest free cell in normalised (speed, distance) index space
+            free = np.setdiff1d(np.arange(size), np.fromiter(taken, int))
+            fs, fd = np.divmod(free, n_dists)
+            d2 = ((fs - si) / n_speeds) ** 2 + ((fd - di) / n_dists) ** 2
+            cell = int(free[np.argmin(d2)])
+        taken.add(cell)
+    return sorted(taken)
 
 
 # ---------------------------------------------------------------------------------------
@@ -326,6 +375,15 @@ class Layout:
         rects: ``[K, len(Box)]`` rectangles; ``kinds [K]`` their :class:`SurfaceKind`.
         route: ``[P, 2]`` ego centre line sampled every 0.5 m; ``route_yaw [P]``.
         goal: ``[2]`` end of the route.
+        occluder_planes: ``[Z, 3]`` ``(n_x, n_y, c)``, one row per parked car on the
+            pedestrian's side of the road: the benchmark's visibility rule ("cts2",
+            REFERENCE.md 1) hides a pedestrian at ``p`` while ``n . p >= c``, i.e. while it
+            is laterally beyond the car's centre (``n`` points away from the lane centre
+            towards the pedestrian's side); no rows where nothing is occluded.
+        occluder_lateral_m: ``[Z]`` the same threshold in the route frame: the car's
+            lateral position (negative = left); a pedestrian is hidden while
+            ``side * lateral >= side * threshold``, ``side`` the sign of the threshold.
+        occluder_along_m: ``[Z]`` the car's position along the route.
     """
 
     family: str
@@ -335,6 +393,9 @@ class Layout:
     route_yaw: np.ndarray
     goal: np.ndarray
     names: tuple[str, ...] = ()  # what each rect is: road, sidewalk, parked_car, building
+    occluder_planes: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    occluder_lateral_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    occluder_along_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def roads(self) -> np.ndarray:
@@ -424,14 +485,31 @@ def layout(name: str) -> Layout:
             kinds.append(SurfaceKind.OBSTACLE)
             names.append("building")
     lay = Layout(name, np.zeros((0, 5)), np.zeros(0, int), route, route_yaw, route[-1].copy())
+    planes: list[list[float]] = []
+    occ_lat: list[float] = []
+    occ_along: list[float] = []
     for along, lateral in fam.parked:
         p, yaw = lay.to_world(along, lateral)
         rects.append([p[0], p[1], yaw, CAR_LENGTH_M, CAR_WIDTH_M])
         kinds.append(SurfaceKind.OBSTACLE)
         names.append("parked_car")
+        if lateral * fam.ped_lateral_m > 0.0:  # on the pedestrian's side: it occludes
+            # Unit vector from the lane centre towards the car's side (lateral > 0: right).
+            side = math.copysign(1.0, lateral)
+            n = side * np.array([math.sin(yaw), -math.cos(yaw)])
+            planes.append([n[0], n[1], float(n @ p)])
+            occ_lat.append(lateral)
+            occ_along.append(along)
     arr = np.asarray(rects, dtype=np.float64).reshape(-1, len(Box))
     arr.setflags(write=False)
     k = np.asarray(kinds, dtype=np.int64)
     k.setflags(write=False)
     route.setflags(write=False)
-    return Layout(name, arr, k, route, route_yaw, route[-1].copy(), tuple(names))
+    occ = (
+        np.asarray(planes, dtype=np.float64).reshape(-1, 3),
+        np.asarray(occ_lat, dtype=np.float64),
+        np.asarray(occ_along, dtype=np.float64),
+    )
+    for a in occ:
+        a.setflags(write=False)
+    return Layout(name, arr, k, route, route_yaw, route[-1].copy(), tuple(names), *occ)

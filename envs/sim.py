@@ -1,9 +1,11 @@
 """The batched CTS2 simulator: reset scenes, step decisions, detect events, perceive.
 
 One :class:`Simulator` steps ``B`` scenes at once. A decision (0.25 s) is integrated in
-substeps (0.05 s); kinematics, collision and near-miss checks run for all substeps in one
-vectorised pass, and the decision is cut at the first terminal substep (crash, off-road or
-goal). Events and reward components follow REFERENCE.md section 1-2 and DESIGN.md.
+substeps (0.05 s); kinematics (with the grip limit), collision and near-miss checks run for
+all substeps in one vectorised pass, and the decision is cut at the first terminal substep
+(crash, off-road or goal). Events follow REFERENCE.md section 1, the reward components the
+reference's hybrid reward (section 2; :class:`envs.config.RewardConfig`), the observation
+the benchmark's visibility rule (:func:`hidden_pedestrian_zone`).
 The planner's scenario model reuses :meth:`Simulator.step` with ``B = K`` particles.
 """
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from envs.actions import NUM_ACTIONS, Action
 from envs.backend import Backend, check_backend, get_backend, resolve_backend
-from envs.config import DEFAULT_CONFIG, SimConfig
+from envs.config import DEFAULT_CONFIG, SimConfig, Visibility
 from envs.geometry import boxes_overlap_pruned, grown_boxes, points_in_boxes, segments_hit_boxes
 from envs.kinematics import bicycle_substeps, exo_substeps
 from envs.params import RewardParams, StepParams
@@ -71,7 +73,8 @@ class Observation:
     """What the ego perceives at the end of a decision.
 
     Attributes:
-        visible: ``[B, N]`` bool: present, ahead, within range and in line of sight.
+        visible: ``[B, N]`` bool: present, ahead, within range and not hidden by the
+            visibility rule in force (``PerceptionConfig.visibility``).
         exo_pos: ``[B, N, 2]`` m, zero where not visible.
         exo_kind: ``[B, N]`` :class:`AgentKind` of the visible agents, -1 elsewhere.
         exo_size: ``[B, N, 2]`` m length and width of the visible agents, 0 elsewhere.
@@ -302,8 +305,8 @@ class Simulator:
         accel = self._accel[acc]
         if resolve_backend(backend if backend is not None else self.backend) == "numba":
             return self._kernel_step(state, acc, accel, steer, keep_substeps)
-        ego_k, exo_k, last, crash, near_miss, goal, off_road, impact = self._numpy_events(
-            state, accel, steer
+        ego_k, exo_k, last, crash, near_miss, goal, off_road, impact, r_near, r_speed = (
+            self._numpy_events(state, accel, steer)
         )
         rows = np.arange(b)
         active = ~state.done
@@ -317,14 +320,13 @@ class Simulator:
 
         rw = cfg.reward
         v_max = cfg.ego.max_speed_mps
+        near_cost = rw.crash_penalty(r_speed, v_max) if rw.near_miss_as_crash else 1.0
         components = {
             "goal": rw.goal * goal,
-            "crash": -rw.crash
-            * crash
-            * (rw.crash_base + (rw.crash_offset + impact / v_max) ** rw.crash_exponent),
-            "near_miss": -rw.near_miss * near_miss,
-            "speed": rw.speed * (new.ego[:, Ego.SPEED] - v_max) / v_max,
-            "action_change": -rw.action_change * (acc != Action.MAINTAIN),
+            "crash": -rw.crash * crash * rw.crash_penalty(impact, v_max),
+            "near_miss": -rw.near_miss * (r_near & ~crash) * near_cost,
+            "speed": rw.speed_term(new.ego[:, Ego.SPEED], v_max),
+            "action_change": -self._reward_params.action_cost(acc),
             "off_road": -rw.off_road * off_road,
         }
         components = {k: np.where(active, v, 0.0).astype(np.float64) for k, v in components.items()}
@@ -397,9 +399,13 @@ class Simulator:
             ebox[:, :, None, :], state.obstacles[:, None], state.obstacle_present[:, None, :]
         )
         crash_k = hit_exo.any(-1) | hit_obs.any(-1)  # [B, S]
-        ev = cfg.events
+        ev, rw = cfg.events, cfg.reward
         grown = grown_boxes(ebox, ev.near_miss_front_m, ev.near_miss_back_m, ev.near_miss_side_m)
         near_k = boxes_overlap_pruned(grown[:, :, None, :], xbox, present).any(-1)
+        # The reward's near-miss box (RewardConfig), above its minimum speed.
+        r_box = grown_boxes(ebox, rw.near_miss_front_m, rw.near_miss_back_m, rw.near_miss_side_m)
+        r_near_k = boxes_overlap_pruned(r_box[:, :, None, :], xbox, present).any(-1)
+        r_near_k &= ego_k[..., Ego.SPEED] > rw.near_miss_min_speed_mps
         on_road = (
             points_in_boxes(ego_k[:, :, None, [Ego.X, Ego.Y]], state.roads[:, None])
             & state.road_present[:, None, :]
@@ -422,14 +428,21 @@ class Simulator:
         goal = goal_k[rows, last] & ~crash & ~off_road
         near_miss = counted_near_miss(crash, (near_k & ran).any(axis=1))
         impact = ego_k[rows, last, Ego.SPEED]
-        return ego_k, exo_k, last, crash, near_miss, goal, off_road, impact
+        r_near_ran = r_near_k & ran
+        r_near = r_near_ran.any(axis=1)
+        r_speed = np.where(r_near, ego_k[rows, r_near_ran.argmax(axis=1), Ego.SPEED], 0.0)
+        return ego_k, exo_k, last, crash, near_miss, goal, off_road, impact, r_near, r_speed
 
-    # -- perception --------------------------------------------------------------------
+    # -- perception ----------------------------------------------------------------------
     def observe(self, state: WorldState) -> Observation:
-        """Exo agents the ego sees: ahead, within range, line of sight not blocked.
+        """Exo agents the ego sees: present, ahead of the sensor, within range, not hidden.
 
-        Occluders are the static obstacles and the other cars; the line of sight runs from
-        the sensor to the agent's centre. The test is geometric for every scenario.
+        Hidden by the rule of ``config.perception.visibility`` (REFERENCE.md 1):
+        ``"cts2"``, the benchmark's: a pedestrian behind a parked car on its side of the road
+        while it is laterally beyond the car's centre (the layout's ``occluder_planes``,
+        looked up by ``state.layout_id``), nothing else; ``"geometric"``: the line of sight
+        from the sensor to the agent's centre crosses a static obstacle or another car.
+        :func:`hidden_pedestrian_zone` describes the same rules for the planners.
         """
         pc = self.config.perception
         ego = state.ego
@@ -440,22 +453,11 @@ class Simulator:
         ahead = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None] > 0.0
         near = np.hypot(rel[..., 0], rel[..., 1]) <= pc.range_m
         present = state.exo[..., Exo.PRESENT] > 0.5
-        # Occluders: obstacles [B, M] and exo cars [B, N] (never the target itself).
-        blocked_obs = (
-            segments_hit_boxes(
-                sensor[:, None, None, :], pos[:, :, None, :], state.obstacles[:, None]
-            )
-            & state.obstacle_present[:, None, :]
-        ).any(-1)
-        n = pos.shape[1]
-        is_car = present & (state.exo[..., Exo.KIND] == AgentKind.CAR)
-        cars = _exo_boxes(state.exo)
-        blocked_car = (
-            segments_hit_boxes(sensor[:, None, None, :], pos[:, :, None, :], cars[:, None])
-            & is_car[:, None, :]
-            & ~np.eye(n, dtype=bool)[None]
-        ).any(-1)
-        visible = present & ahead & near & ~blocked_obs & ~blocked_car
+        if pc.visibility == "cts2":
+            hidden = _cts2_hidden(state, pos)
+        else:
+            hidden = _line_of_sight_blocked(state, sensor, pos, present)
+        visible = present & ahead & near & ~hidden
         kind = np.where(visible, state.exo[..., Exo.KIND], -1).astype(np.int64)
         size = np.where(visible[..., None], state.exo[..., [Exo.LENGTH, Exo.WIDTH]], 0.0)
         return Observation(
@@ -464,6 +466,127 @@ class Simulator:
             exo_kind=kind,
             exo_size=size,
         )
+
+
+@dataclass(frozen=True)
+class HiddenZone:
+    """Where the visibility rule in force can hide a pedestrian in one scenario family.
+
+    The contract with the planners' hidden-pedestrian prior: :meth:`hides` is exactly the
+    occlusion part of :meth:`Simulator.observe` for a pedestrian (the range and "ahead"
+    tests come on top).
+
+    Attributes:
+        family: the scenario family.
+        rule: the ``PerceptionConfig.visibility`` in force.
+        planes: ``[Z, 3]`` ``(n_x, n_y, c)`` world frame. Under ``"cts2"``: a pedestrian at
+            ``p`` is hidden, at every distance and from every ego position, iff
+            ``n . p >= c`` for some row: behind a parked car on the pedestrian's side of the
+            road, laterally beyond the car's centre (S3, S7, S8: one row each); no rows,
+            so nowhere hidden, in the other families (S9's corner building does not
+            hide). Empty under ``"geometric"``.
+        lateral_threshold_m: ``[Z]`` the rows in the route frame: the parked car's lateral
+            position (negative = left of the ego lane centre); hidden iff
+            ``sign(t) * lateral >= |t|``. ``along_m``: ``[Z]`` the car's position along
+            the route (for information; the rule does not depend on it).
+        occluders: ``[M, len(Box)]`` under ``"geometric"``: the static obstacles (parked cars,
+            the S9 building) that block a line of sight; empty under ``"cts2"``. The
+            incoming car (S1C) also blocks, as a moving occluder not listed here.
+    """
+
+    family: str
+    rule: Visibility
+    planes: np.ndarray
+    lateral_threshold_m: np.ndarray
+    along_m: np.ndarray
+    occluders: np.ndarray
+
+    @property
+    def empty(self) -> bool:
+        """No pedestrian can ever be hidden in this family under this rule."""
+        return len(self.planes) == 0 and len(self.occluders) == 0
+
+    def hides(self, points: np.ndarray, sensor_xy: np.ndarray | None = None) -> np.ndarray:
+        """Whether a pedestrian at ``points [..., 2]`` m is hidden: under ``"cts2"`` from any
+        ego position; under ``"geometric"`` from the sensor at ``sensor_xy [..., 2]`` m
+        (broadcast against ``points``; required there) by the static occluders."""
+        points = np.asarray(points, dtype=np.float64)
+        if self.rule == "cts2":
+            return _in_planes(points, self.planes)
+        if sensor_xy is None:
+            raise ValueError("HiddenZone.hides: the geometric rule needs sensor_xy")
+        sensor = np.broadcast_to(np.asarray(sensor_xy, dtype=np.float64), points.shape)
+        if len(self.occluders) == 0:
+            return np.zeros(points.shape[:-1], bool)
+        return segments_hit_boxes(sensor[..., None, :], points[..., None, :], self.occluders).any(
+            -1
+        )
+
+
+def hidden_pedestrian_zone(family: str, config: SimConfig = DEFAULT_CONFIG) -> HiddenZone:
+    """Where ``config.perception.visibility`` can hide a pedestrian in ``family`` (see
+    :class:`HiddenZone`): under ``"cts2"`` only behind a parked car on the pedestrian's
+    side, laterally beyond the car (S3, S7, S8), nowhere else; under ``"geometric"``
+    wherever the line of sight from the sensor is blocked by an obstacle or another car."""
+    lay = layout(family)
+    rule = config.perception.visibility
+    if rule == "cts2":
+        return HiddenZone(
+            family, rule, lay.occluder_planes, lay.occluder_lateral_m, lay.occluder_along_m,
+            np.zeros((0, len(Box))),
+        )  # fmt: skip
+    return HiddenZone(family, rule, np.zeros((0, 3)), np.zeros(0), np.zeros(0), lay.obstacles)
+
+
+def _in_planes(points: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """``[...]`` whether ``points [..., 2]`` lie in one of the half-planes ``[..., Z, 3]``
+    (``n . p >= c``; ``planes`` broadcast against ``points[..., None, :]``)."""
+    if planes.shape[-2] == 0:
+        return np.zeros(np.broadcast_shapes(points.shape[:-1], planes.shape[:-2]), bool)
+    side = points[..., None, 0] * planes[..., 0] + points[..., None, 1] * planes[..., 1]
+    return (side >= planes[..., 2]).any(-1)
+
+
+def _cts2_hidden(state: WorldState, pos: np.ndarray) -> np.ndarray:
+    """``[B, N]`` the benchmark's occlusion rule: pedestrians inside their scene layout's
+    occluder half-planes."""
+    planes = _occluder_plane_table()[state.layout_id]  # [B or 1, Z, 3]
+    is_ped = state.exo[..., Exo.KIND] == AgentKind.PEDESTRIAN
+    return is_ped & _in_planes(pos, planes[:, None])
+
+
+def _line_of_sight_blocked(
+    state: WorldState, sensor: np.ndarray, pos: np.ndarray, present: np.ndarray
+) -> np.ndarray:
+    """``[B, N]`` the geometric rule: the sensor-to-agent segment crosses a static obstacle
+    or another present car (never the agent itself)."""
+    blocked_obs = (
+        segments_hit_boxes(sensor[:, None, None, :], pos[:, :, None, :], state.obstacles[:, None])
+        & state.obstacle_present[:, None, :]
+    ).any(-1)
+    n = pos.shape[1]
+    is_car = present & (state.exo[..., Exo.KIND] == AgentKind.CAR)
+    cars = _exo_boxes(state.exo)
+    blocked_car = (
+        segments_hit_boxes(sensor[:, None, None, :], pos[:, :, None, :], cars[:, None])
+        & is_car[:, None, :]
+        & ~np.eye(n, dtype=bool)[None]
+    ).any(-1)
+    return blocked_obs | blocked_car
+
+
+@cache
+def _occluder_plane_table() -> np.ndarray:
+    """``[L, Z, 3]`` every layout's occluder half-planes (by ``LAYOUT_IDS``), padded with
+    rows no point lies in."""
+    lays = [layout(name) for name in FAMILIES]
+    z = max(1, max(len(lay.occluder_planes) for lay in lays))
+    table = np.zeros((len(lays), z, 3))
+    table[..., 2] = np.inf
+    for i, lay in enumerate(lays):
+        table[i, : len(lay.occluder_planes)] = lay.occluder_planes
+    table.setflags(write=False)
+    return table
 
 
 @cache

@@ -109,8 +109,8 @@ def bench_planner(
             ptd.append(float(stats["ptd"]))
             obf.append(float(stats["obf"]))
             bel.append(float(rec["belief_ms"]))  # type: ignore[arg-type]
-            t_bounds += float(stats["nnet_ms"])
-            t_search += float(stats["pt_ms"]) - float(stats["nnet_ms"])
+            t_bounds += float(stats["bounds_ms"])
+            t_search += float(stats["pt_ms"]) - float(stats["bounds_ms"])
             t_belief += float(rec["belief_ms"])  # type: ignore[arg-type]
             t_path += float(timings.get("path", 0.0))
             t_total += float(rec["decision_ms"])  # type: ignore[arg-type]
@@ -178,7 +178,7 @@ def bench_paper_trees(
             bnn.append(float(stats["bnn"]))
             ptn.append(float(stats["ptn"]))
             ptd.append(float(stats["ptd"]))
-            nnet.append(float(stats["nnet_ms"]))
+            nnet.append(float(stats["bounds_ms"]))  # time in the bound callbacks
     return {
         "paper_tree_decisions": float(len(pt)),
         "paper_tree_pt_ms_p50": _pct(pt, 50),

@@ -166,7 +166,7 @@ def _select_scenes(args: argparse.Namespace) -> list:
     if getattr(args, "scene", None):
         return [parse_scene_id(s) for s in args.scene]
     fams = args.scenario if args.scenario else list(BENCHMARK_FAMILIES)
-    return scenes(fams, args.split, args.limit)
+    return scenes(fams, args.split, args.limit, seed=args.scene_seed)
 
 
 def _print_table(results: list) -> None:
@@ -456,8 +456,33 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 # -- demo --------------------------------------------------------------------------------
+DEMO_CROSSING_SCENES: tuple[str, ...] = (
+    "S1/test/0853", "S2/test/0848", "S3/test/0853", "S4/test/0853", "S5/test/0853",
+    "S6/test/0848", "S7/test/0858", "S8/test/1037", "S9/test/0848",
+)
+"""One test scene per family in which the pedestrian crosses in front of the ego: a fast
+pedestrian (2.05 m/s; 2.45 in S8) and a mid crossing distance (24.75-34.75 m). Checked with
+the reactive agent: the pedestrian is in the ego's lane (|lateral| < 1.5 m) 0-25 m ahead of
+it at some step (tests/hyplan/test_cli.py)."""
+
+
+def demo_scenes(limit: int, scene_seed: int = 0) -> list:
+    """The demo's scenes: the stratified ``limit`` sample of each family's test split plus
+    :data:`DEMO_CROSSING_SCENES` (a scene in both counts once), grouped by family."""
+    from envs import BENCHMARK_FAMILIES, parse_scene_id, scenes
+
+    out = []
+    for fam in BENCHMARK_FAMILIES:
+        chosen = scenes(fam, "test", limit, seed=scene_seed)
+        ids = {s.scene_id for s in chosen}
+        chosen += [parse_scene_id(c) for c in DEMO_CROSSING_SCENES
+                   if c.startswith(f"{fam}/") and c not in ids]  # fmt: skip
+        out += chosen
+    return out
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    from envs import BENCHMARK_FAMILIES, Simulator, scenes
+    from envs import Simulator
     from hyplan.agents import agent_names, default_run_dir, make_agent, run_scenes
     from hyplan.metrics import metrics_from_run
 
@@ -469,7 +494,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # Every agent first: a missing checkpoint fails now, not after the other methods ran.
     agents = {m: make_agent(m, sim) for m in methods}
     run_dir = Path(args.out or default_run_dir("demo"))
-    chosen = scenes(list(BENCHMARK_FAMILIES), "test", args.limit)
+    chosen = demo_scenes(args.limit, args.scene_seed)
     _warn_if_compiling()
     for m, agent in agents.items():
         bar = _progress(len(chosen), m)
@@ -482,6 +507,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"\nrecorded {len(chosen) * len(methods)} episodes to {run_dir}")
     print(f"replay in a browser:  hyplan view {run_dir}")
     return 0
+
+
+def _add_scene_seed(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--scene-seed", type=int, default=0,
+                   help="seed of the --limit sample (default 0: every method and run gets "
+                        "the same scenes; --seed is the agent's, not the scenes')")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -506,8 +537,10 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--scene", action="append", help="scene id such as S3/test/0412")
         s.add_argument("--split", default="test", choices=["train", "calibration", "test"])
         s.add_argument("--limit", type=positive_int,
-                       help="at most N scenes per family, spread evenly")
-        s.add_argument("--seed", type=int, default=0)
+                       help="at most N scenes per family: a seeded stratified sample of the "
+                            "speed x distance grid (see --scene-seed)")
+        s.add_argument("--seed", type=int, default=0, help="the agent's seed per episode")
+        _add_scene_seed(s)
         s.add_argument("--out", help="run folder (default: a new folder under runs/)")
         s.add_argument("--no-record", action="store_true", help="do not write MCAP files")
         s.add_argument("--json", help="also write per-episode results to this JSON file")
@@ -552,8 +585,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated agent names (default: every registered agent; the learned ones "
              "use the shipped checkpoints)",
     )
-    s.add_argument("--limit", type=positive_int, default=2, help="test scenes per scenario")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--limit", type=positive_int, default=2,
+                   help="sampled test scenes per scenario (plus one where the pedestrian "
+                        "crosses in front of the ego)")
+    s.add_argument("--seed", type=int, default=0, help="the agents' seed per episode")
+    _add_scene_seed(s)
     s.add_argument("--out", help="run folder (default: a new folder under runs/)")
     _add_threads(s)
     s.set_defaults(fn=cmd_demo)

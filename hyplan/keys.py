@@ -18,6 +18,9 @@ PLANNER_STATS: dict[str, str] = {
 """Table II name -> field of ``planners`` ``SearchStats``: planning time [ms], policy-tree
 nodes, policy-tree depth, belief nodes, observation branching factor, network time [ms]."""
 
+PI_ENTROPY_KEY = "pi_entropy"
+"""Recorded planner statistic beside Table II: the entropy of pi [nats] per decision."""
+
 PLANNER_PI_KEY = "planner_pi"  # float32 [*B, 3]: pi^{IS-DESPOT*}, every entry > 0
 PLANNER_VALUE_KEY = "planner_value"  # float32 [*B, 1]: the critic's value of the root
 

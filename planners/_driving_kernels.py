@@ -28,9 +28,9 @@ from envs._kernels import pure_pursuit_kernel, step_kernel
 from envs.actions import Action
 from envs.config import SimConfig
 from envs.control import PurePursuitConfig
-from envs.params import StepParams
+from envs.params import RewardParams, StepParams
 from envs.state import Ego, Exo, Phase
-from planners.driving_bounds import BoundParams
+from planners.driving_bounds import AWAY_TOLERANCE, BoundParams
 
 if TYPE_CHECKING:
     from planners.driving_model import DrivingModelConfig
@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 __all__ = [
     "TransitionParams",
     "collision_step_kernel",
+    "head_on_steps_kernel",
     "lower_tr_kernel",
     "model_step_kernel",
     "obs_keys_kernel",
@@ -49,7 +50,9 @@ _ES = int(Ego.S)
 _XX, _XY, _XVX, _XVY = int(Exo.X), int(Exo.Y), int(Exo.VX), int(Exo.VY)
 _XLEN, _XWID, _XPRESENT = int(Exo.LENGTH), int(Exo.WIDTH), int(Exo.PRESENT)
 _XPHASE, _XCDX, _XCDY = int(Exo.PHASE), int(Exo.CROSS_DX), int(Exo.CROSS_DY)
-_P_CROSS = float(Phase.CROSS)
+_XPDX, _XPDY, _XPSPEED = int(Exo.PRE_DX), int(Exo.PRE_DY), int(Exo.PRE_SPEED)
+_XSPEED = int(Exo.SPEED)
+_P_PRE, _P_CROSS, _P_DONE = float(Phase.PRE), float(Phase.CROSS), float(Phase.DONE)
 _NE, _NX = len(Ego), len(Exo)
 _PP_CACHE = 8  # steering of the last few distinct ego states kept by model_step_kernel
 
@@ -64,7 +67,6 @@ class TransitionParams(NamedTuple):
         w_fail: p/q of a failed change; w_ok: (1 - p)/(1 - q) of a successful one.
         heading_noise_rad: s; use_proposals: the heading proposal is on;
             proposal_radius_m, proposal_max_bias_rad: its reach and largest bias.
-        action_change: the reward's action-change weight (paid for the command).
         speed_bin_mps, position_bin_m: observation bins.
         rear_to_cg_m, wheelbase_m, max_steer_rad, min_lookahead_m, lookahead_per_mps:
             pure pursuit.
@@ -79,7 +81,6 @@ class TransitionParams(NamedTuple):
     use_proposals: bool
     proposal_radius_m: float
     proposal_max_bias_rad: float
-    action_change: float
     speed_bin_mps: float
     position_bin_m: float
     rear_to_cg_m: float
@@ -104,7 +105,6 @@ class TransitionParams(NamedTuple):
             use_proposals=bool(cfg.use_proposals),
             proposal_radius_m=float(cfg.proposal_radius_m),
             proposal_max_bias_rad=float(cfg.proposal_max_bias_rad),
-            action_change=float(sim_config.reward.action_change),
             speed_bin_mps=float(cfg.speed_bin_mps),
             position_bin_m=float(cfg.position_bin_m),
             rear_to_cg_m=float(ec.rear_to_cg_m),
@@ -256,7 +256,6 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
         accel = np.empty(n)
         steer = np.empty(n)
         ratio = np.empty(n)
-        changes = np.empty(n, dtype=np.bool_)
         cached = np.empty((_PP_CACHE, 4))  # X, Y, YAW, SPEED of recent distinct egos
         cached_steer = np.empty(_PP_CACHE)
         n_cached, next_slot = 0, 0
@@ -277,7 +276,6 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
                 r = tp.w_fail if failed else tp.w_ok
             executed[i] = maintain if failed else a
             accel[i] = accel_table[executed[i]]
-            changes[i] = change
             # Heading of every walking pedestrian (proposal near the car), in place.
             h = 1.0
             if s > 0.0:
@@ -355,7 +353,7 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
         terminal = np.empty(n, np.bool_)
         exo_xy = np.empty((n, n_exo, 2))
         present = np.empty((n, n_exo), np.bool_)
-        ac = tp.action_change
+        rp = RewardParams(*reward_params)
         for i in range(n):
             for c in range(_NE):
                 nxt[i, eo + c] = new_ego[i, c]
@@ -366,12 +364,17 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
                 exo_xy[i, j, 1] = new_exo[i, j, _XY]
                 present[i, j] = new_exo[i, j, _XPRESENT] > 0.5
             nxt[i, to] = new_time[i]
-            # The simulator's reward (components summed in order), with the action cost paid
-            # for the command, also when the change fails.
+            # The simulator's reward (components summed in order), with the action cost (the
+            # simulator's, per action) paid for the command, also when the change fails.
             total = 0.0
             for c in range(comps.shape[1]):
                 total += comps[i, c]
-            rewards[i] = (total - comps[i, 4]) - ac * (1.0 if changes[i] else 0.0)
+            cost = 0.0
+            if actions[i] == rp.accelerate:
+                cost = rp.accelerate_cost
+            elif actions[i] == rp.decelerate:
+                cost = rp.decelerate_cost
+            rewards[i] = (total - comps[i, 4]) - cost
             terminal[i] = term[i] or trunc[i]
         keys = obs_keys_kernel(
             new_ego[:, _ESPEED], exo_xy, present, tp.speed_bin_mps, tp.position_bin_m
@@ -394,30 +397,90 @@ def _remaining(ego_s, p):
     return max(p.root_remaining_m - (ego_s - p.root_s_m), 0.0)
 
 
+@njit(cache=True, inline="always")
+def _head_on_steps_row(ego, exo, goal_heading, p):
+    """``head_on_steps_kernel`` for one scenario: ``ego [len(Ego)]``, ``exo [N, len(Exo)]``,
+    ``goal_heading [N]``; ``p`` a ``BoundParams``."""
+    out = np.inf
+    hx, hy = math.cos(ego[_EYAW]), math.sin(ego[_EYAW])
+    v = ego[_ESPEED]
+    for j in range(exo.shape[0]):
+        o = exo[j]
+        if o[_XPRESENT] <= 0.5:
+            continue
+        dx, dy = o[_XX] - ego[_EX], o[_XY] - ego[_EY]
+        if not dx * hx + dy * hy > 0.0:
+            continue
+        if o[_XPHASE] == _P_PRE and o[_XPSPEED] > 0.0:
+            ux, uy = o[_XPDX], o[_XPDY]
+        else:
+            g = goal_heading[j]
+            ux, uy = math.cos(g), math.sin(g)
+        stopped = o[_XPHASE] == _P_DONE or not o[_XSPEED] > 0.0
+        speed = 0.0 if stopped else o[_XSPEED]
+        along_u = ux * hx + uy * hy
+        approaching = not stopped and not along_u > AWAY_TOLERANCE
+        in_path = (
+            p.in_path
+            and abs(dy * hx - dx * hy) <= 0.5 * (p.ego_width_m + o[_XWID])
+            and v > along_u * speed
+        )
+        if not (approaching or in_path):
+            continue
+        gap = max(math.hypot(dx, dy) - p.contact_m, 0.0)
+        closing = speed + v + p.closing_margin_mps
+        out = min(out, float(math.ceil(gap / (closing * p.decision_dt_s))))
+    return out
+
+
+@njit(cache=True)
+def head_on_steps_kernel(states, n_exo, bounds):
+    """Fewest decisions to a head-on collision of each packed row ``[n]`` (inf if none):
+    the twin of ``driving_bounds.head_on_steps_numpy``."""
+    p = BoundParams(*bounds)
+    n = states.shape[0]
+    out = np.empty(n)
+    go = _NE + n_exo * _NX
+    for i in range(n):
+        row = states[i]
+        exo = row[_NE:go].reshape((n_exo, _NX))
+        out[i] = _head_on_steps_row(row[:_NE], exo, row[go : go + n_exo], p)
+    return out
+
+
 @njit(cache=True)
 def lower_tr_kernel(states, n_exo, bounds):
     """L_tr of each packed scenario row ``[n]``: the twin of
-    ``driving_bounds.lower_tr_numpy`` (``bounds``: ``tuple`` of a ``BoundParams``)."""
+    ``driving_bounds.lower_tr_numpy`` (``bounds``: ``tuple`` of a ``BoundParams``), the
+    paper's head-on bound if ``paper_lower`` else the "crossing" one."""
     p = BoundParams(*bounds)
     n = states.shape[0]
     out = np.empty(n)
     gamma, dt, v_max = p.discount, p.decision_dt_s, p.max_speed_mps
-    to = _NE + n_exo * _NX + n_exo
+    go = _NE + n_exo * _NX
+    to = go + n_exo
     for i in range(n):
         row = states[i]
         ego = row[:_NE]
-        exo = row[_NE : _NE + n_exo * _NX].reshape((n_exo, _NX))
+        exo = row[_NE:go].reshape((n_exo, _NX))
         v = ego[_ESPEED]
         steps_left = _steps_left(row[to], p)
+        r_speed = p.speed_weight * (v - v_max) / v_max
+        crash = -p.crash * (p.crash_base + (p.crash_offset + v / v_max) ** p.crash_exponent)
+        if p.paper_lower:
+            m = _head_on_steps_row(ego, exo, row[go:to], p)
+            if m < np.inf:
+                out[i] = r_speed * ((1.0 - gamma**m) / (1.0 - gamma)) + gamma**m * crash
+            else:
+                out[i] = r_speed * ((1.0 - gamma**steps_left) / (1.0 - gamma))
+            continue
         k_col = _collision_step_row(ego, exo, p.ego_length_m, p.ego_width_m, p.ltr_horizon_s, dt)
         remaining = max(_remaining(ego[_ES], p) - p.goal_radius_m, 0.0)
         if v > 1e-3:
             k_goal = max(math.ceil(remaining / (v * dt)), 1.0)
         else:
             k_goal = np.inf
-        r_speed = p.speed_weight * (v - v_max) / v_max
         if k_col <= min(k_goal, steps_left):
-            crash = -p.crash * (p.crash_base + (p.crash_offset + v / v_max) ** p.crash_exponent)
             m = k_col - 1.0
             out[i] = r_speed * ((1.0 - gamma**m) / (1.0 - gamma)) + gamma**m * crash
         elif k_goal <= steps_left:

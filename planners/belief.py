@@ -5,21 +5,31 @@ The driving POMDP's hidden state is each pedestrian's *intention*: a goal headin
 positions only (no sensing noise, paper Sec. II), so each decision the displacement of a
 pedestrian since it was last seen gives an observed heading and speed:
 
-* intentions are a weighted particle set over the 181 hypotheses ``[N, 181]`` (one row per
-  exo slot); the update multiplies each hypothesis by a Gaussian likelihood of the observed
-  heading plus a floor of 0.001, normalises, and mixes in 5 % of the uniform prior
-  (smoothing), so the belief can always recover when a pedestrian changes its mind;
-* a standing pedestrian (observed speed below ``stop_speed_mps``) is evidence for "stop";
+* intentions are a weighted particle set over the 182 hypotheses ``[N, 182]`` (one row per
+  exo slot): 180 goal headings, "stop" and "trigger"; the update multiplies each hypothesis
+  by a Gaussian likelihood of the observed heading plus a floor of 0.001, normalises, and
+  mixes in 5 % of the prior (smoothing), so the belief can always recover when a
+  pedestrian changes its mind;
+* a standing pedestrian (observed speed below ``stop_speed_mps``) is evidence for "stop"
+  and for "trigger", the benchmark's own pedestrian (REFERENCE.md 1): it waits, then
+  crosses once the ego's route gap falls below an unknown crossing distance d. Each slot
+  keeps a distribution over d ``[N, G]`` on the benchmark's grid distances; seeing it still
+  waiting at gap g (:meth:`IntentionBelief.observe_gaps`) rules out every d > g (such a
+  pedestrian would have started) and scales the hypothesis by the prior mass of d <= g.
+  Once a track has been seen walking, the hypothesis has fired and gets the floor only;
 * the speed is an exponential average ``v <- alpha v_obs + (1 - alpha) v`` with alpha 0.8;
 * a row whose hypotheses all disagree with an observation (normaliser below
   ``reseed_below``, non-finite numbers, or an implausible jump) is re-seeded from the prior
   and the event counted in :attr:`IntentionBelief.reseeds` (never an exception).
 
-Pedestrians the ego cannot see yet: a parked car or building may hide one. :func:`occluded_spots`
-lists candidate spots just behind each occluder (seen from the ego sensor, tested with
-:func:`envs.geometry.segments_hit_boxes`); the driving model places a hypothetical pedestrian
-there with probability ``hidden_prob``, walking out towards the road (DESIGN.md "What the
-system does": pedestrians "some hidden behind parked cars").
+Pedestrians the ego cannot see yet: :func:`hidden_spots` lists where the visibility rule in
+force (``PerceptionConfig.visibility``, described by :func:`envs.hidden_pedestrian_zone`)
+can hide one: under "cts2", the benchmark's rule, only laterally beyond a parked car on
+the pedestrian's side (S3, S7, S8), nowhere else; under "geometric", just behind each
+occluder where the line of sight from the sensor is blocked (:func:`occluded_spots`). The
+driving model places a hypothetical pedestrian there with probability ``hidden_prob``,
+waiting and then crossing as the trigger hypothesis does (DESIGN.md "What the system does":
+pedestrians "some hidden behind parked cars").
 
 Everything is vectorised over slots and hypotheses; one update costs a few tens of us.
 """
@@ -29,19 +39,37 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from envs.geometry import segments_hit_boxes
+from envs.scenarios import CAR_LENGTH_M, CAR_WIDTH_M, GRIDS, PEDESTRIAN_SIZE_M, layout
 from envs.state import Box
 
+if TYPE_CHECKING:
+    from envs.sim import HiddenZone
+
 __all__ = [
+    "BENCHMARK_TRIGGER_DISTANCES_M",
+    "BENCHMARK_TRIGGER_SPEEDS_MPS",
     "BeliefConfig",
     "IntentionBelief",
     "OccludedSpots",
+    "hidden_spots",
     "intention_headings",
     "occluded_spots",
 ]
+
+BENCHMARK_TRIGGER_DISTANCES_M: tuple[float, ...] = tuple(
+    sorted({d for g in GRIDS.values() for d in g.distances_m})
+)
+"""Every crossing distance of the benchmark's scene grids (all splits; ``envs.GRIDS``): the
+support of the trigger hypothesis's prior, the same for every scene (never its own)."""
+BENCHMARK_TRIGGER_SPEEDS_MPS: tuple[float, ...] = tuple(
+    sorted({v for g in GRIDS.values() for v in g.speeds_mps})
+)
+"""Every pedestrian speed of the benchmark's scene grids (all splits)."""
 
 
 @dataclass(frozen=True)
@@ -62,17 +90,29 @@ class BeliefConfig:
             the row is re-seeded.
         reseed_below: a normaliser sum_i p_i L_i below this means every hypothesis with mass
             disagrees with the observation (all at the floor): re-seed from the prior.
-        prior_stop: prior probability of "stop" (the rest is uniform over the headings).
+        prior_stop: prior probability of "stop".
+        prior_trigger: prior probability of "trigger" (waits, then crosses when the ego
+            comes within d). The rest is uniform over the headings. 0.2, as "stop": a
+            pedestrian standing at the kerb is a priori as likely to wait for a gap as to
+            stay; standing observations favour both alike, and the gaps it is seen waiting
+            at then shift mass from "trigger" to "stop" (each g keeps the prior mass of
+            d <= g), so the hypothesis fades as the ego comes close without a start.
+        trigger_distances_m: support of the uniform prior of d (the benchmark's grids).
+        trigger_speeds_mps: support of the uniform prior of the speed a triggered (or
+            hidden) pedestrian crosses at (the benchmark's grids).
         prior_speed_mps: ``(low, high)`` uniform prior of the walking speed for walking
             hypotheses while the speed estimate is below ``min_walk_speed_mps``.
         min_walk_speed_mps: below this the speed estimate is not used for walking hypotheses.
         memory_s: a tracked pedestrian that has not been seen for longer is dropped.
         dt_s: time between updates (one decision).
-        hidden_prob: probability that a scenario holds a pedestrian behind an occluder.
-        hidden_speed_mps: ``(low, high)`` uniform speed of a hidden pedestrian.
-        hidden_trigger_m: ``(low, high)`` uniform crossing distance of a hidden pedestrian
-            (it steps out when the ego's route gap falls below it, as the benchmark's do).
-        hidden_gap_m: distance of a hidden spot beyond the occluder's far side.
+        hidden_prob: probability that a scenario holds a pedestrian behind an occluder; it
+            waits and steps out when the ego's route gap falls below its crossing distance,
+            drawn as the trigger hypothesis's (as the benchmark's do).
+        hidden_gap_m: distance of a hidden spot beyond the occluder (its far side under
+            "geometric", its lateral position or far side under "cts2").
+        hidden_ahead_m: under "cts2", spot positions along the route relative to the parked
+            car's centre (the zone does not end along the road; these cover the car and
+            the few metres past it where a pedestrian waiting to cross would stand).
         hidden_range_m: occluders farther ahead than this are ignored (perception range).
     """
 
@@ -86,31 +126,53 @@ class BeliefConfig:
     max_speed_mps: float = 4.0
     reseed_below: float = 0.002
     prior_stop: float = 0.2
+    prior_trigger: float = 0.2
+    trigger_distances_m: tuple[float, ...] = BENCHMARK_TRIGGER_DISTANCES_M
+    trigger_speeds_mps: tuple[float, ...] = BENCHMARK_TRIGGER_SPEEDS_MPS
     prior_speed_mps: tuple[float, float] = (0.6, 2.0)
     min_walk_speed_mps: float = 0.3
     memory_s: float = 2.0
     dt_s: float = 0.25
     hidden_prob: float = 0.3
-    hidden_speed_mps: tuple[float, float] = (0.6, 2.0)
-    hidden_trigger_m: tuple[float, float] = (5.0, 40.0)
     hidden_gap_m: float = 0.6
+    hidden_ahead_m: tuple[float, ...] = (-2.0, 0.0, 2.0, 4.0, 6.0)
     hidden_range_m: float = 50.0
+
+    def __post_init__(self) -> None:
+        if not (self.prior_stop >= 0 and self.prior_trigger >= 0) or (
+            self.prior_stop + self.prior_trigger >= 1.0
+        ):
+            raise ValueError("BeliefConfig: prior_stop + prior_trigger must lie in [0, 1)")
+        if not self.trigger_distances_m or not self.trigger_speeds_mps:
+            raise ValueError("BeliefConfig: the trigger priors need at least one value")
 
     @property
     def num_intentions(self) -> int:
-        """Headings plus "stop" (181)."""
-        return self.num_headings + 1
+        """Headings plus "stop" plus "trigger" (182)."""
+        return self.num_headings + 2
 
     @property
     def stop_index(self) -> int:
-        """Index of the "stop" intention (the last one)."""
+        """Index of the "stop" intention (after the headings)."""
         return self.num_headings
+
+    @property
+    def trigger_index(self) -> int:
+        """Index of the "trigger" intention (the last one)."""
+        return self.num_headings + 1
 
     def prior(self) -> np.ndarray:
         """``[num_intentions]`` prior over intentions."""
-        p = np.full(self.num_intentions, (1.0 - self.prior_stop) / self.num_headings)
+        walk = 1.0 - self.prior_stop - self.prior_trigger
+        p = np.full(self.num_intentions, walk / self.num_headings)
         p[self.stop_index] = self.prior_stop
+        p[self.trigger_index] = self.prior_trigger
         return p
+
+    def trigger_prior(self) -> np.ndarray:
+        """``[G]`` uniform prior over :attr:`trigger_distances_m`."""
+        g = len(self.trigger_distances_m)
+        return np.full(g, 1.0 / g)
 
 
 def intention_headings(num_headings: int = 180) -> np.ndarray:
@@ -134,6 +196,11 @@ class IntentionBelief:
         last_pos: ``[N, 2]`` m, position when last seen.
         last_seen: ``[N]`` int, update index of the last sighting (-1: never).
         tracked: ``[N]`` bool, the slot holds a pedestrian seen within ``memory_s``.
+        trigger_probs: ``[N, G]`` distribution of the trigger distance d over
+            ``config.trigger_distances_m`` (given the "trigger" intention).
+        standing: ``[N]`` bool, the latest update saw the slot standing.
+        walked: ``[N]`` bool, the track has been seen walking (a trigger has fired).
+        waiting_gap_m: ``[N]`` m, the smallest route gap the track was seen waiting at.
         reseeds: total number of re-seeding events (all slots, whole episode).
         reseeded: ``[N]`` bool, re-seeded by the latest update.
         reseed_reasons: reasons of the latest update's re-seeds (for the recorder).
@@ -156,6 +223,11 @@ class IntentionBelief:
         self.last_pos = np.zeros((n, 2))
         self.last_seen = np.full(n, -1, dtype=np.int64)
         self.tracked = np.zeros(n, dtype=bool)
+        self._trigger_prior = self.config.trigger_prior()
+        self.trigger_probs = np.tile(self._trigger_prior, (n, 1))
+        self.standing = np.zeros(n, dtype=bool)
+        self.walked = np.zeros(n, dtype=bool)
+        self.waiting_gap_m = np.full(n, np.inf)
         self.reseeds = 0
         self.reseeded = np.zeros(n, dtype=bool)
         self.reseed_reasons: list[str] = []
@@ -164,19 +236,24 @@ class IntentionBelief:
         assert self.probs.shape == (n, i)
 
     # ------------------------------------------------------------------ update
-    def _likelihood(self, heading: np.ndarray, standing: np.ndarray) -> np.ndarray:
-        """``[n, I]`` likelihood of each intention for n observations."""
+    def _likelihood(
+        self, heading: np.ndarray, standing: np.ndarray, walked: np.ndarray
+    ) -> np.ndarray:
+        """``[n, I]`` likelihood of each intention for n observations (``walked``: the
+        track was seen walking before, so its trigger has fired)."""
         cfg = self.config
         d = _wrap(heading[:, None] - self.headings[None, :])
         walk = np.exp(-0.5 * (d / cfg.heading_sigma_rad) ** 2)
         walk = np.where(standing[:, None], cfg.standing_walk_likelihood, walk)
         stop = np.where(standing, 1.0, 0.0)[:, None]
-        return np.concatenate([walk, stop], axis=1) + cfg.likelihood_floor
+        trigger = np.where(standing & ~walked, 1.0, 0.0)[:, None]
+        return np.concatenate([walk, stop, trigger], axis=1) + cfg.likelihood_floor
 
     def _reseed(self, rows: np.ndarray, reason: str) -> None:
         if rows.size == 0:
             return
         self.probs[rows] = self._prior
+        self.trigger_probs[rows] = self._trigger_prior
         self.reseeded[rows] = True
         self.reseeds += int(rows.size)
         self.reseed_reasons.extend(f"slot {int(r)}: {reason}" for r in rows)
@@ -210,6 +287,10 @@ class IntentionBelief:
         new = vis & ~self.tracked
         self.probs[new] = self._prior
         self.speed_mps[new] = np.nan
+        self.trigger_probs[new] = self._trigger_prior
+        self.walked[new] = False
+        self.waiting_gap_m[new] = np.inf
+        self.standing[:] = False
 
         self._repair()
         upd = np.flatnonzero(vis & self.tracked)
@@ -220,7 +301,7 @@ class IntentionBelief:
             heading = np.arctan2(disp[:, 1], disp[:, 0])
             jump = ~np.isfinite(v_obs) | (v_obs > cfg.max_speed_mps)
             standing = v_obs < cfg.stop_speed_mps
-            lik = self._likelihood(np.nan_to_num(heading), standing)
+            lik = self._likelihood(np.nan_to_num(heading), standing, self.walked[upd])
             post = self.probs[upd] * lik
             z = post.sum(axis=1)
             bad = ~np.isfinite(z) | (z < cfg.reseed_below) | jump
@@ -228,6 +309,10 @@ class IntentionBelief:
             post[ok] /= z[ok, None]
             post[ok] = (1.0 - cfg.smoothing) * post[ok] + cfg.smoothing * self._prior
             self.probs[upd[ok]] = post[ok]
+            self.walked[upd[bad & jump]] = False
+            self.waiting_gap_m[upd[bad & jump]] = np.inf
+            self.walked[upd] |= ~standing & ~jump
+            self.standing[upd] = standing & ~jump
             self._reseed(upd[bad & jump], "observed jump (new agent in the slot)")
             self._reseed(upd[bad & ~jump], "every intention disagrees with the observation")
             v_ok = np.where(jump, np.nan, v_obs)
@@ -240,6 +325,35 @@ class IntentionBelief:
         self.last_pos[vis] = pos[vis]
         self.last_seen[vis] = self.step
         self.update_ms = (time.perf_counter() - t0) * 1e3
+
+    def observe_gaps(self, gaps_m: np.ndarray) -> None:
+        """Fold in the ego's route gap to each slot's pedestrian at the latest update.
+
+        A slot seen standing by the latest update, still waiting at gap g, rules out every
+        trigger distance d > g (a pedestrian with such a d would have started): d keeps
+        the distribution restricted to d <= g, and "trigger" is scaled by the mass kept
+        (the likelihood of still waiting), then the row is normalised. Idempotent for one
+        update (a second call with the same gaps keeps everything).
+
+        Args:
+            gaps_m: ``[N]`` m, ALONG of each slot's pedestrian minus the ego's, along the
+                ego's route (NaN: unknown, skipped).
+        """
+        cfg = self.config
+        gaps = np.asarray(gaps_m, dtype=np.float64).reshape(self.num_slots)
+        now = self.tracked & self.standing & (self.last_seen == self.step)
+        rows = np.flatnonzero(now & np.isfinite(gaps))
+        if rows.size == 0:
+            return
+        keep = np.asarray(cfg.trigger_distances_m)[None, :] <= gaps[rows, None]
+        w = self.trigger_probs[rows] * keep
+        f = w.sum(axis=1)
+        ok = f > 0.0
+        self.trigger_probs[rows[ok]] = w[ok] / f[ok, None]
+        self.probs[rows, cfg.trigger_index] *= f
+        self.probs[rows] /= self.probs[rows].sum(axis=1, keepdims=True)
+        self.waiting_gap_m[rows] = np.minimum(self.waiting_gap_m[rows], gaps[rows])
+        self._repair()
 
     # ------------------------------------------------------------------ queries
     def active_slots(self) -> np.ndarray:
@@ -262,9 +376,12 @@ class IntentionBelief:
 
         Returns:
             ``(intention [K, N] int, heading [K, N] rad, speed [K, N] m/s)``; heading is NaN
-            for "stop". Walking speeds come from the estimate when it is at least
+            for "stop" and "trigger" (its crossing depends on the road: the driving model's).
+            Walking speeds come from the estimate when it is at least
             ``min_walk_speed_mps``, else from the uniform prior (a pedestrian seen standing
-            still walks at an unknown speed once it goes).
+            still walks at an unknown speed once it goes); a "trigger" draw crosses at a
+            speed of ``trigger_speeds_mps``. Trigger distances:
+            :meth:`sample_trigger_distances`.
         """
         cfg = self.config
         self._repair()
@@ -278,13 +395,32 @@ class IntentionBelief:
                 np.searchsorted(cdf[j], u[:, j], side="right"), cdf.shape[1] - 1
             )
         stop = intent == cfg.stop_index
-        heading = np.where(stop, np.nan, self.headings[np.minimum(intent, cfg.num_headings - 1)])
+        trigger = intent == cfg.trigger_index
+        heading = np.where(
+            stop | trigger, np.nan, self.headings[np.minimum(intent, cfg.num_headings - 1)]
+        )
         est = self.speed_mps
         use_est = np.isfinite(est) & (est >= cfg.min_walk_speed_mps)
         lo, hi = cfg.prior_speed_mps
         prior_v = rng.uniform(lo, hi, size=(k, n))
         speed = np.where(use_est[None, :], np.nan_to_num(est)[None, :], prior_v)
+        grid_v = rng.choice(np.asarray(cfg.trigger_speeds_mps), size=(k, n))
+        speed = np.where(trigger, grid_v, speed)
         return intent, heading, np.where(stop, 0.0, speed)
+
+    def sample_trigger_distances(self, intent: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``[K, N]`` m trigger distances of the "trigger" draws of ``intent [K, N]`` (from
+        each slot's :attr:`trigger_probs`; NaN where the intention is another)."""
+        cfg = self.config
+        d = np.asarray(cfg.trigger_distances_m)
+        out = np.full(intent.shape, np.nan)
+        for j in range(intent.shape[1]):  # a loop over the few slots
+            rows = np.flatnonzero(intent[:, j] == cfg.trigger_index)
+            if rows.size:
+                cdf = np.cumsum(self.trigger_probs[j])
+                u = rng.random(rows.size) * cdf[-1]
+                out[rows, j] = d[np.minimum(np.searchsorted(cdf, u, side="right"), d.size - 1)]
+        return out
 
 
 @dataclass(frozen=True)
@@ -371,3 +507,54 @@ def occluded_spots(
     ).any(axis=1)
     keep = in_range & blocked
     return OccludedSpots(spots[keep], walk[keep], lateral[keep], ahead[keep])
+
+
+def hidden_spots(
+    zone: HiddenZone,
+    sensor_xy: np.ndarray,
+    ego_yaw: float,
+    obstacles: np.ndarray,
+    route: np.ndarray,
+    route_yaw: np.ndarray,
+    config: BeliefConfig | None = None,
+) -> OccludedSpots:
+    """Spots ahead of the sensor and within range where the visibility rule in force can
+    hide a pedestrian (``zone``: :func:`envs.hidden_pedestrian_zone` of the scene's family).
+
+    Under "cts2" (the benchmark's rule): for each parked car on the pedestrian's side, spots
+    ``hidden_ahead_m`` along the route from the car's centre, laterally beyond the car's
+    lateral position by ``hidden_gap_m`` (beyond its far side where the spot is beside the
+    car, so that a pedestrian there does not overlap it); each one hidden by the rule from
+    every ego position. Nothing in families without such a car (S1, S2, S4-S6, S9).
+    Under "geometric": :func:`occluded_spots` (blocked lines of sight from the sensor).
+
+    Args:
+        sensor_xy: ``[2]`` m sensor position. ego_yaw: rad.
+        obstacles: ``[M, len(Box)]`` present static obstacles (the geometric rule's).
+        route: ``[P, 2]`` m ego route; route_yaw ``[P]`` rad.
+    """
+    cfg = config or BeliefConfig()
+    if zone.rule != "cts2":
+        return occluded_spots(sensor_xy, ego_yaw, obstacles, route, route_yaw, cfg)
+    lay = layout(zone.family)
+    pts, dirs, lateral = [], [], []
+    beside = 0.5 * (CAR_LENGTH_M + PEDESTRIAN_SIZE_M)
+    for t, a in zip(zone.lateral_threshold_m, zone.along_m, strict=True):
+        side = math.copysign(1.0, float(t))  # lateral > 0: right of the ego lane
+        for off in cfg.hidden_ahead_m:
+            extra = 0.5 * CAR_WIDTH_M if abs(off) < beside else 0.0
+            lat = abs(float(t)) + extra + cfg.hidden_gap_m
+            xy, yaw = lay.to_world(float(a) + off, side * lat)
+            left = np.array([-math.sin(yaw), math.cos(yaw)])
+            pts.append(xy)
+            dirs.append(side * left)  # towards the lane and across it
+            lateral.append(lat)
+    if not pts:
+        empty = np.zeros((0, 2))
+        return OccludedSpots(empty, empty, np.zeros(0), np.zeros(0))
+    spots, walk, lat_m = np.asarray(pts), np.asarray(dirs), np.asarray(lateral)
+    rel = spots - np.asarray(sensor_xy, dtype=np.float64)[None, :]
+    ahead = rel @ np.array([math.cos(ego_yaw), math.sin(ego_yaw)])
+    in_range = (ahead > 0.0) & (np.hypot(rel[:, 0], rel[:, 1]) <= cfg.hidden_range_m)
+    keep = in_range & zone.hides(spots)
+    return OccludedSpots(spots[keep], walk[keep], lat_m[keep], ahead[keep])

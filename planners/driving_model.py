@@ -13,10 +13,14 @@ compiled twin (``planners._driving_kernels.model_step_kernel``) does the same in
 that calls the simulator's own. :meth:`DrivingModel.step`, the bounds and the observation
 keys run the backend of the model's simulator (:attr:`envs.sim.Simulator.active_backend`:
 the switch of :mod:`envs.backend` unless the simulator pins one). A
-pedestrian's intention is expressed with the simulator's exo phases: a walking hypothesis
-is phase CROSS along its heading, "stop" is phase DONE, a hidden pedestrian behind an
-occluder waits in phase PRE until the ego is within its crossing distance. Model noise
-(all from the search's per-scenario uniforms):
+pedestrian's intention is expressed with the simulator's exo phases
+(:mod:`planners.driving_state`): a walking hypothesis is phase CROSS along its heading,
+"stop" is phase DONE; "trigger" (the benchmark's own pedestrian) and a hidden pedestrian
+where the visibility rule in force can hide one (:func:`planners.belief.hidden_spots`)
+wait in phase PRE until the ego's route gap falls below their sampled crossing distance,
+then cross the road. Each model folds the ego's current gap to the pedestrians seen
+waiting into the belief's trigger hypothesis (:meth:`IntentionBelief.observe_gaps`).
+Model noise (all from the search's per-scenario uniforms):
 
 * the commanded speed change fails (the ego keeps its speed) with probability 0.05;
 * a walking pedestrian's heading each step is its goal heading plus N(0, s), s = 0.05 pi.
@@ -32,12 +36,20 @@ Observation keys: ego speed in 1.389 m/s bins and pedestrian x/y in 1 m bins, ha
 int64 (REFERENCE.md section 2).
 
 Bounds (hand-made, IS-DESPOTp; :mod:`planners.driving_bounds`): :meth:`DrivingModel.lower_tr`
-is L_tr, the crash penalty discounted by the steps to the first collision of an ego and a
-pedestrian moving towards each other (constant velocities), else the value of keeping the
-speed to the goal; :meth:`DrivingModel.upper_heuristic` is the discounted goal reward at the
-minimum number of steps to the goal. Both are per-scenario local values averaged with the
-scenario weights, so every term has the same scale (REFERENCE.md section 8). The discount
-is the search's, passed to the constructor (one value: ``envs.config.DISCOUNT``).
+is L_tr: ``DrivingModelConfig.lower_bound = "paper"`` is the paper's, the crash penalty
+discounted by the steps to a head-on collision with the nearest agent moving towards the
+ego, never a goal reward; ``"crossing"`` (the default for now) is the former, optimistic
+variant. Why not yet the paper's: under the env's hybrid reward its speed term (7e-4 per
+step) is all that pulls the car forward while the goal is beyond the tree's reach, and an
+ACCELERATE costs 0.01, so IS-DESPOTp with the paper's bound stands still (0 goals in 33
+stratified S1/S3/S5 episodes). The reference's planner model ends a scenario with the goal
+reward once the car has travelled 25 m inside the tree (REFERENCE.md 2); with that local
+goal in the model the paper's bound becomes the default (issue 9, left open).
+:meth:`DrivingModel.upper_heuristic` is the discounted goal reward at the minimum number of
+steps to the goal. Reward weights are the simulator's config. Both are per-scenario local
+values averaged with the scenario weights, so every term has the same scale (REFERENCE.md
+section 8). The discount is the search's, passed to the constructor (one value:
+``envs.config.DISCOUNT``).
 """
 
 from __future__ import annotations
@@ -51,23 +63,38 @@ from envs.actions import NUM_ACTIONS, Action
 from envs.backend import Backend
 from envs.config import SimConfig
 from envs.control import pure_pursuit
-from envs.scenarios import FAR_SIDEWALK_LATERAL_M, PEDESTRIAN_SIZE_M
-from envs.sim import Simulator
-from envs.state import AgentKind, Ego, Exo, Phase, WorldState
+from envs.scenarios import FAMILIES
+from envs.sim import Simulator, hidden_pedestrian_zone
+from envs.state import Ego, Exo, Phase, WorldState
 from planners import _driving_kernels as _k
 from planners._driving_kernels import TransitionParams
-from planners.belief import IntentionBelief, OccludedSpots, occluded_spots
-from planners.driving_bounds import BoundParams, lower_tr_numpy, upper_heuristic_numpy
+from planners.belief import IntentionBelief, OccludedSpots, hidden_spots
+from planners.driving_bounds import (
+    HEAD_ON_CONTACT_M,
+    HEAD_ON_MARGIN_MPS,
+    BoundParams,
+    lower_tr_numpy,
+    upper_heuristic_numpy,
+)
 from planners.driving_state import (
     DrivingWorld,
     StateLayout,
+    crossing_of,
     obs_keys,
     obs_keys_numpy,
+    route_frame,
     route_progress,
+    waiting_rows,
+    walking_rows,
 )
 from planners.model import BoundQuery, ScenarioBatch, StepBatch
 
+FAMILY_NAMES: tuple[str, ...] = tuple(FAMILIES)
+"""Family names by ``DrivingWorld.layout_id`` (the order of ``envs.LAYOUT_IDS``)."""
+
 __all__ = [
+    "FAMILY_NAMES",
+    "LOWER_BOUNDS",
     "DrivingModel",
     "DrivingModelConfig",
     "DrivingWorld",
@@ -77,6 +104,10 @@ __all__ = [
     "obs_keys_numpy",
     "route_progress",
 ]
+
+
+LOWER_BOUNDS: tuple[str, ...] = ("paper", "crossing")
+"""The L_tr variants of :attr:`DrivingModelConfig.lower_bound`."""
 
 
 @dataclass(frozen=True)
@@ -93,7 +124,16 @@ class DrivingModelConfig:
         speed_bin_mps: observation bin of the ego speed.
         position_bin_m: observation bin of the pedestrian positions.
         walk_distance_m: how far a walking hypothesis walks (longer than any scene).
-        ltr_horizon_s: look-ahead of L_tr's collision test.
+        lower_bound: L_tr: "paper", the paper's pessimistic head-on bound
+            (:func:`planners.driving_bounds.lower_paper_numpy`), or "crossing" (default
+            until the model has the reference's 25 m local goal; see the module docstring),
+            a crash only where the constant-velocity paths meet, else keep speed to the goal
+            (:func:`planners.driving_bounds.lower_crossing_numpy`).
+        head_on_contact_m, head_on_margin_mps: the "paper" bound's contact distance and
+            closing-speed margin (the reference's 3.25 m and 0.3 m/s).
+        head_on_in_path: the "paper" bound also counts agents standing (or walking away
+            more slowly) in the ego's path, where the reference's is optimistic.
+        ltr_horizon_s: look-ahead of the "crossing" bound's collision test.
 
     The bounds' discount is the search's, given to :class:`DrivingModel` itself.
     """
@@ -107,9 +147,17 @@ class DrivingModelConfig:
     speed_bin_mps: float = 1.389
     position_bin_m: float = 1.0
     walk_distance_m: float = 200.0
+    lower_bound: str = "crossing"
+    head_on_contact_m: float = HEAD_ON_CONTACT_M
+    head_on_margin_mps: float = HEAD_ON_MARGIN_MPS
+    head_on_in_path: bool = True
     ltr_horizon_s: float = 10.0
 
     def __post_init__(self) -> None:
+        if self.lower_bound not in LOWER_BOUNDS:
+            raise ValueError(
+                f"DrivingModelConfig.lower_bound={self.lower_bound!r}: one of {LOWER_BOUNDS}"
+            )
         if not 0.0 <= self.speed_fail_prob < 1.0 or not 0.0 < self.speed_fail_proposal < 1.0:
             raise ValueError("speed failure probabilities must lie in [0, 1)")
         if self.use_proposals and self.speed_fail_prob > 0 and self.speed_fail_proposal <= 0:
@@ -164,11 +212,19 @@ class DrivingModel:
             off = cfg.perception.sensor_offset_m
             sensor = world.ego[[Ego.X, Ego.Y]] + off * np.array([math.cos(yaw), math.sin(yaw)])
             bcfg = belief.config if belief is not None else None
-            hidden = occluded_spots(sensor, yaw, present, world.route, world.route_yaw, bcfg)
+            zone = hidden_pedestrian_zone(FAMILY_NAMES[world.layout_id], cfg)
+            hidden = hidden_spots(zone, sensor, yaw, present, world.route, world.route_yaw, bcfg)
         self.hidden = hidden
+        if belief is not None:
+            # How close this decision's ego has come while a pedestrian still waits: the
+            # trigger hypothesis's evidence (idempotent, so a model built twice is harmless).
+            belief.observe_gaps(self._slot_crossings()[3])
         rw = cfg.reward
-        worst_crash = rw.crash * (rw.crash_base + (rw.crash_offset + 1.0) ** rw.crash_exponent)
-        worst_step = rw.action_change + rw.speed + rw.near_miss
+        worst_penalty = rw.crash_base + (rw.crash_offset + 1.0) ** rw.crash_exponent
+        worst_crash = rw.crash * worst_penalty
+        # A near miss costs near_miss, or near_miss x the crash penalty (the hybrid reward).
+        worst_near = rw.near_miss * (worst_penalty if rw.near_miss_as_crash else 1.0)
+        worst_step = rw.action_change + rw.speed + worst_near
         self._fallback = -(worst_crash + rw.off_road) - worst_step / (1.0 - self.discount)
         # The records and, for the kernels, their plain tuples (numba's fast dispatch).
         self._transition_for: DrivingModelConfig | None = None
@@ -229,7 +285,8 @@ class DrivingModel:
 
     def sample_scenarios(self, num_scenarios: int, rng: np.random.Generator) -> ScenarioBatch:
         """K world hypotheses: the ego's state, each tracked pedestrian with a sampled
-        intention and speed, and possibly a hidden pedestrian behind an occluder."""
+        intention and speed (walking, "stop", or waiting for its sampled trigger distance),
+        and possibly a hidden pedestrian behind an occluder."""
         k = int(num_scenarios)
         lay = self.layout
         w = self.world
@@ -242,52 +299,69 @@ class DrivingModel:
         if self.belief is not None:
             b = self.belief
             active = b.active_slots()[: lay.num_exo]
-            _, hd, speed = b.sample(k, rng)
+            intent, hd, speed = b.sample(k, rng)
+            trigger_m = b.sample_trigger_distances(intent, rng)
             since = b.time_since_seen_s()
+            cross = self._slot_crossings()
             for j in np.flatnonzero(active):  # loop over the few slots; rows are vectorised
                 walking = np.isfinite(hd[:, j])
                 h = np.nan_to_num(hd[:, j])
                 d = np.stack([np.cos(h), np.sin(h)], axis=1)
                 # An agent out of sight for a while has walked on along its hypothesis.
-                pos = b.last_pos[j] + d * (speed[:, j] * since[j])[:, None]
-                exo[:, j] = _pedestrian_rows(pos, d, speed[:, j], walking, self.config)
+                pos = b.last_pos[j] + d * (speed[:, j] * np.where(walking, since[j], 0.0))[:, None]
+                exo[:, j] = walking_rows(pos, d, speed[:, j], walking, self.config.walk_distance_m)
                 heading[:, j] = h
+                waits = np.isfinite(trigger_m[:, j])
+                if waits.any():
+                    along, direction, walk_m = cross[0][j], cross[1][j], cross[2][j]
+                    n_w = int(waits.sum())
+                    exo[waits, j] = waiting_rows(
+                        np.repeat(b.last_pos[j][None], n_w, axis=0), np.full(n_w, along),
+                        np.repeat(direction[None], n_w, axis=0), np.full(n_w, walk_m),
+                        speed[waits, j], trigger_m[waits, j],
+                    )  # fmt: skip
+                    heading[waits, j] = math.atan2(direction[1], direction[0])
                 used[j] = True
         free = np.flatnonzero(~used)
         if free.size and self.hidden.count and self.belief is not None:
             j = int(free[0])
-            rows, hd_hidden, has = self._hidden_rows(k, rng)
+            rows, has = self._hidden_rows(k, rng)
             exo[has, j] = rows[has]
-            heading[has, j] = hd_hidden[has]
+            heading[has, j] = rows[has, Exo.YAW]
         states[:, lay.exo] = exo.reshape(k, -1)
         states[:, lay.goal_heading] = heading
         return ScenarioBatch(states=states, weights=np.ones(k))
 
-    def _hidden_rows(
-        self, k: int, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rows ``[k, len(Exo)]`` of hidden pedestrians, their headings and which exist."""
+    def _slot_crossings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per belief slot at its last sighting ``[N]``: ALONG in the ego's S frame, the
+        benchmark's crossing direction ``[N, 2]`` and walk length, and the route gap from
+        the ego (the trigger's gap)."""
+        assert self.belief is not None
+        w = self.world
+        along, left_m, left = route_frame(w.route, w.route_yaw, self.belief.last_pos)
+        ego_along = route_frame(w.route, w.route_yaw, w.ego[[Ego.X, Ego.Y]])[0]
+        gap = along - ego_along
+        direction, walk_m = crossing_of(left_m, left)
+        return w.ego[Ego.S] + gap, direction, walk_m, gap
+
+    def _hidden_rows(self, k: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Rows ``[k, len(Exo)]`` of hidden pedestrians waiting at the hidden spots (trigger
+        distance and speed from the trigger hypothesis's priors) and which exist ``[k]``."""
         assert self.belief is not None
         bc = self.belief.config
-        spots = self.hidden
+        spots, w = self.hidden, self.world
         has = rng.random(k) < bc.hidden_prob
         pick = rng.integers(0, spots.count, size=k)
-        speed = rng.uniform(*bc.hidden_speed_mps, size=k)
-        trigger = rng.uniform(*bc.hidden_trigger_m, size=k)
-        rows = np.zeros((k, len(Exo)))
-        rows[:, [Exo.X, Exo.Y]] = spots.positions[pick]
-        d = spots.walk_dirs[pick]
-        rows[:, Exo.YAW] = np.arctan2(d[:, 1], d[:, 0])
-        rows[:, Exo.LENGTH] = rows[:, Exo.WIDTH] = PEDESTRIAN_SIZE_M
-        rows[:, Exo.KIND] = AgentKind.PEDESTRIAN
-        rows[:, Exo.PRESENT] = 1.0
-        rows[:, Exo.PHASE] = Phase.PRE
-        rows[:, Exo.ALONG] = self.world.ego[Ego.S] + spots.ahead_m[pick]
-        rows[:, Exo.TRIGGER_GAP] = trigger
-        rows[:, [Exo.CROSS_DX, Exo.CROSS_DY]] = d
-        rows[:, Exo.CROSS_SPEED] = speed
-        rows[:, Exo.CROSS_LEFT] = spots.lateral_m[pick] + FAR_SIDEWALK_LATERAL_M
-        return rows, rows[:, Exo.YAW].copy(), has
+        speed = rng.choice(np.asarray(bc.trigger_speeds_mps), size=k)
+        trigger = rng.choice(np.asarray(bc.trigger_distances_m), size=k)
+        along, left_m, left = route_frame(w.route, w.route_yaw, spots.positions)
+        ego_along = route_frame(w.route, w.route_yaw, w.ego[[Ego.X, Ego.Y]])[0]
+        direction, walk_m = crossing_of(left_m, left)
+        rows = waiting_rows(
+            spots.positions[pick], w.ego[Ego.S] + (along - ego_along)[pick], direction[pick],
+            walk_m[pick], speed, trigger,
+        )  # fmt: skip
+        return rows, has
 
     @property
     def backend(self) -> Backend:
@@ -317,10 +391,11 @@ class DrivingModel:
             or key[1] is not self.world
             or key[2] != self.discount
         ):
-            w = self.world
+            w, c = self.world, self.config
             self._bounds = BoundParams.of(
-                self.sim_config, self.discount, self.config.ltr_horizon_s, w.remaining_m,
-                w.ego[Ego.S],
+                self.sim_config, self.discount, c.ltr_horizon_s, w.remaining_m, w.ego[Ego.S],
+                paper_lower=c.lower_bound == "paper", contact_m=c.head_on_contact_m,
+                closing_margin_mps=c.head_on_margin_mps, in_path=c.head_on_in_path,
             )  # fmt: skip
             self._bounds_raw = tuple(self._bounds)
             self._bounds_for = (self.config, w, self.discount)
@@ -406,13 +481,10 @@ class DrivingModel:
 
         steer = self._steer(world.ego)
         res = self.sim.step(world, executed, steer, validate=False, keep_substeps=False)
-        # The action cost is paid for the command, also when the change fails.
-        rw = self.sim_config.reward
-        reward = (
-            res.reward
-            - res.components["action_change"]
-            - rw.action_change * changes.astype(np.float64)
-        )
+        # The action cost (the simulator's, per action) is paid for the command, also when
+        # the change fails.
+        cost = self.sim.reward_params.action_cost(actions)
+        reward = res.reward - res.components["action_change"] - cost
         terminal = res.terminated | res.truncated
         nxt = states.copy()
         nxt[:, lay.ego] = res.state.ego
@@ -487,8 +559,9 @@ class DrivingModel:
         if self.sim.active_backend == "numpy":
             lay = self.layout
             return lower_tr_numpy(
-                states[:, lay.ego], lay.exo_view(states), states[:, lay.time], self.bound_params()
-            )
+                states[:, lay.ego], lay.exo_view(states), states[:, lay.goal_heading],
+                states[:, lay.time], self.bound_params(),
+            )  # fmt: skip
         return _k.lower_tr_kernel(
             np.ascontiguousarray(states, dtype=np.float64), self.layout.num_exo,
             self._bounds_tuple(),
@@ -523,32 +596,3 @@ class DrivingModel:
 
 def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def _pedestrian_rows(
-    pos: np.ndarray,
-    direction: np.ndarray,
-    speed: np.ndarray,
-    walking: np.ndarray,
-    cfg: DrivingModelConfig,
-) -> np.ndarray:
-    """Exo rows ``[k, len(Exo)]`` of an observed pedestrian under k intention hypotheses.
-
-    A walking hypothesis is phase CROSS along ``direction`` at ``speed``; "stop" is DONE.
-    """
-    k = pos.shape[0]
-    rows = np.zeros((k, len(Exo)))
-    rows[:, [Exo.X, Exo.Y]] = pos
-    rows[:, Exo.YAW] = np.arctan2(direction[:, 1], direction[:, 0])
-    rows[:, Exo.LENGTH] = rows[:, Exo.WIDTH] = PEDESTRIAN_SIZE_M
-    rows[:, Exo.KIND] = AgentKind.PEDESTRIAN
-    rows[:, Exo.PRESENT] = 1.0
-    rows[:, Exo.PHASE] = np.where(walking, Phase.CROSS, Phase.DONE)
-    rows[:, Exo.TRIGGER_GAP] = -np.inf
-    rows[:, [Exo.CROSS_DX, Exo.CROSS_DY]] = direction
-    rows[:, Exo.CROSS_SPEED] = np.where(walking, speed, 0.0)
-    rows[:, Exo.CROSS_LEFT] = np.where(walking, cfg.walk_distance_m, 0.0)
-    rows[:, Exo.SPEED] = rows[:, Exo.CROSS_SPEED]
-    rows[:, Exo.VX] = rows[:, Exo.SPEED] * direction[:, 0]
-    rows[:, Exo.VY] = rows[:, Exo.SPEED] * direction[:, 1]
-    return rows

@@ -5,6 +5,11 @@ A scenario is one full world hypothesis packed into a float row ``[C]``
 pedestrian's goal heading, and the clock. What all scenarios of one decision share (parked
 cars, roads, goal, the planned path) is a :class:`DrivingWorld`. Observation keys hash the
 ego speed in 1.389 m/s bins and the exo positions in 1 m cells (:func:`obs_keys`).
+
+A pedestrian hypothesis becomes exo columns the simulator's kernel runs as it runs the
+benchmark's own agents (``envs.sim.Simulator.reset``): :func:`walking_rows` (walking along a
+heading, phase CROSS, or "stop", phase DONE) and :func:`waiting_rows` (waiting in phase PRE
+until the ego's route gap ``ALONG - S`` falls below TRIGGER_GAP, then crossing).
 """
 
 from __future__ import annotations
@@ -14,11 +19,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs.backend import resolve_backend
-from envs.scenarios import LAYOUT_IDS, layout
-from envs.state import Ego, Exo
+from envs.scenarios import FAR_SIDEWALK_LATERAL_M, LAYOUT_IDS, PEDESTRIAN_SIZE_M, layout
+from envs.state import AgentKind, Ego, Exo, Phase
 from planners import _driving_kernels as _k
 
-__all__ = ["DrivingWorld", "StateLayout", "obs_keys", "obs_keys_numpy", "route_progress"]
+__all__ = [
+    "DrivingWorld",
+    "StateLayout",
+    "crossing_of",
+    "obs_keys",
+    "obs_keys_numpy",
+    "route_frame",
+    "route_progress",
+    "waiting_rows",
+    "walking_rows",
+]
 
 _U64_MIX = np.uint64(0x9E3779B97F4A7C15)
 
@@ -118,6 +133,91 @@ def route_progress(route: np.ndarray, xy: np.ndarray) -> tuple[float, float]:
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     i = int(np.argmin(np.hypot(route[:, 0] - xy[0], route[:, 1] - xy[1])))
     return float(arc[i]), float(arc[-1] - arc[i])
+
+
+def route_frame(
+    route: np.ndarray, route_yaw: np.ndarray, xy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Route-frame coordinates of points ``xy [k, 2]`` m at their nearest route point.
+
+    Returns:
+        ``(along [k] m, left_m [k] m, left [k, 2])``: the arc length of the nearest route
+        point, the signed offset from it along the route's left normal (positive = left of
+        the ego lane centre, as the world's y on a straight road), and that unit normal.
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    seg = np.hypot(*np.diff(route, axis=0).T)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    d = np.hypot(route[None, :, 0] - xy[:, None, 0], route[None, :, 1] - xy[:, None, 1])
+    i = d.argmin(axis=1)
+    left = np.stack([-np.sin(route_yaw[i]), np.cos(route_yaw[i])], axis=1)
+    return arc[i], ((xy - route[i]) * left).sum(axis=1), left
+
+
+def crossing_of(left_m: np.ndarray, left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The benchmark's crossing of a pedestrian at lateral offset ``left_m [k]`` (left
+    normals ``left [k, 2]``): the unit direction across the lane to the far side ``[k, 2]``
+    and the distance walked before it stops ``[k]`` m (at the far sidewalk, as
+    ``envs.sim.Simulator.reset`` scripts it)."""
+    side = np.where(left_m >= 0.0, 1.0, -1.0)
+    direction = -side[:, None] * left
+    walk = np.minimum(np.abs(left_m) + FAR_SIDEWALK_LATERAL_M, 2.0 * FAR_SIDEWALK_LATERAL_M)
+    return direction, walk
+
+
+def _pedestrian_base(pos: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    k = pos.shape[0]
+    rows = np.zeros((k, len(Exo)))
+    rows[:, [Exo.X, Exo.Y]] = pos
+    rows[:, Exo.YAW] = np.arctan2(direction[:, 1], direction[:, 0])
+    rows[:, Exo.LENGTH] = rows[:, Exo.WIDTH] = PEDESTRIAN_SIZE_M
+    rows[:, Exo.KIND] = AgentKind.PEDESTRIAN
+    rows[:, Exo.PRESENT] = 1.0
+    rows[:, [Exo.CROSS_DX, Exo.CROSS_DY]] = direction
+    return rows
+
+
+def walking_rows(
+    pos: np.ndarray,
+    direction: np.ndarray,
+    speed: np.ndarray,
+    walking: np.ndarray,
+    walk_distance_m: float,
+) -> np.ndarray:
+    """Exo rows ``[k, len(Exo)]`` of a pedestrian at ``pos [k, 2]`` under k hypotheses:
+    walking along ``direction [k, 2]`` at ``speed [k]`` for ``walk_distance_m`` (phase
+    CROSS) where ``walking [k]``, else "stop" (phase DONE)."""
+    rows = _pedestrian_base(pos, direction)
+    rows[:, Exo.PHASE] = np.where(walking, Phase.CROSS, Phase.DONE)
+    rows[:, Exo.TRIGGER_GAP] = -np.inf
+    rows[:, Exo.CROSS_SPEED] = np.where(walking, speed, 0.0)
+    rows[:, Exo.CROSS_LEFT] = np.where(walking, walk_distance_m, 0.0)
+    rows[:, Exo.SPEED] = rows[:, Exo.CROSS_SPEED]
+    rows[:, Exo.VX] = rows[:, Exo.SPEED] * direction[:, 0]
+    rows[:, Exo.VY] = rows[:, Exo.SPEED] * direction[:, 1]
+    return rows
+
+
+def waiting_rows(
+    pos: np.ndarray,
+    along_m: np.ndarray,
+    direction: np.ndarray,
+    walk_m: np.ndarray,
+    speed: np.ndarray,
+    trigger_m: np.ndarray,
+) -> np.ndarray:
+    """Exo rows ``[k, len(Exo)]`` of a pedestrian waiting at ``pos [k, 2]`` until the ego's
+    route gap falls below ``trigger_m [k]``, then crossing along ``direction [k, 2]`` at
+    ``speed [k]`` for ``walk_m [k]`` m: the columns of the benchmark's pedestrian
+    (``envs.sim.Simulator.reset``: phase PRE, no pre-motion, TRIGGER_GAP the crossing
+    distance). ``along_m [k]``: its ALONG, in the ego's S (distance driven) frame."""
+    rows = _pedestrian_base(pos, direction)
+    rows[:, Exo.PHASE] = Phase.PRE
+    rows[:, Exo.ALONG] = along_m
+    rows[:, Exo.TRIGGER_GAP] = trigger_m
+    rows[:, Exo.CROSS_SPEED] = speed
+    rows[:, Exo.CROSS_LEFT] = walk_m
+    return rows
 
 
 def obs_keys(

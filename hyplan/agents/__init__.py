@@ -23,7 +23,14 @@ from hyplan.agents.base import (
     PlannerRecord,
     StepRecord,
 )
-from hyplan.agents.loop import default_run_dir, layout_record, run_episode, run_scenes, safe_action
+from hyplan.agents.loop import (
+    default_run_dir,
+    layout_record,
+    run_episode,
+    run_scenes,
+    safe_action,
+    warm_up,
+)
 from hyplan.agents.registry import (
     AGENTS,
     UnknownAgentError,
@@ -50,4 +57,5 @@ __all__ = [
     "run_episode",
     "run_scenes",
     "safe_action",
+    "warm_up",
 ]

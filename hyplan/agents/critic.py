@@ -31,13 +31,14 @@ the value statistics coming from ``F`` MC-dropout passes; ``phi = None`` (defaul
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from envs.actions import Action
+from envs.actions import NUM_ACTIONS
 from envs.config import DEFAULT_CONFIG, SimConfig
 from envs.render import IntentionRenderer
 from envs.scenarios import PEDESTRIAN_SIZE_M
@@ -77,6 +78,9 @@ class NodeCritic:
     Attributes:
         calls: network evaluations so far (one per bound query, i.e. per expansion + root).
         nodes: belief nodes evaluated so far.
+        net_ms: this decision's time inside the network's forward calls [ms] (Table II's
+            NNET; node rendering, ``x_in`` and ``L_tr`` excluded); zeroed by ``begin`` and
+            ``forget``.
     """
 
     def __init__(
@@ -94,6 +98,7 @@ class NodeCritic:
         self._dropouts = net.mc_dropout_layers()
         self.calls = 0
         self.nodes = 0
+        self.net_ms = 0.0
         self._model: DrivingModel | None = None
         self._ctx: CriticContext | None = None
         hid = net.config.lstm_hidden
@@ -111,6 +116,7 @@ class NodeCritic:
     def begin(self, ctx: CriticContext) -> None:
         """Start a decision: forget the node states of the previous search."""
         self._ctx = ctx
+        self.net_ms = 0.0
         self._evaluated[:] = False
         self._cache_ids = None
         self.root_value = None
@@ -119,6 +125,7 @@ class NodeCritic:
         """Before a decision: no root state or value until this decision's root is evaluated."""
         self._evaluated[0] = False
         self.root_value = None
+        self.net_ms = 0.0
 
     def bind(self, model: DrivingModel) -> None:
         """Use ``model`` (this decision's driving POMDP) for ``L_tr``."""
@@ -184,9 +191,8 @@ class NodeCritic:
         speed = rows[:, lay.ego][:, Ego.SPEED]
         rw, v_max = self.sim_config.reward, self.sim_config.ego.max_speed_mps
         acts = np.asarray(query.actions, np.int64)
-        reward = rw.speed * (speed - v_max) / v_max - rw.action_change * (
-            acts != int(Action.MAINTAIN)
-        )
+        cost = np.array([rw.action_cost(a) for a in range(NUM_ACTIONS)])
+        reward = rw.speed_term(speed, v_max) - np.where(acts >= 0, cost[np.maximum(acts, 0)], 0.0)
         x_in = build_x_in(
             torch.as_tensor(reward, dtype=torch.float32),
             torch.as_tensor(np.where(acts < 0, 0, acts)),
@@ -218,11 +224,13 @@ class NodeCritic:
         before = [d.active for d in self._dropouts]
         for d in self._dropouts:  # MC dropout only for the deployment confidence
             d.active = use_mc
+        t0 = time.perf_counter()
         try:
             ev, (h1, c1) = self.net.evaluate_nodes_with_state(
                 images, x_in, hidden, self.mc_passes if use_mc else 1
             )
         finally:
+            self.net_ms += 1e3 * (time.perf_counter() - t0)
             for d, a in zip(self._dropouts, before):
                 d.active = a
         self.calls += 1

@@ -35,15 +35,16 @@ from envs.scenarios import Scene, layout
 from envs.sim import Simulator
 from envs.state import Ego
 from hyplan.agents.base import AgentObservation, Decision, PlannerRecord
-from hyplan.keys import PLANNER_STATS
+from hyplan.keys import PI_ENTROPY_KEY, PLANNER_STATS
 from planners.belief import BeliefConfig, IntentionBelief
 from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
 from planners.model import BoundFn
 from planners.pipeline import Perception, PerceptionPipeline, PipelineConfig
 from planners.prediction import TrajectoryPredictor
-from planners.search import DespotConfig, SearchResult, search
+from planners.search import DespotConfig, SearchResult, TreeStorage, search
 
 __all__ = [
+    "PI_ENTROPY_KEY",
     "SAFE_PI",
     "BoundFactory",
     "DecisionContext",
@@ -131,6 +132,18 @@ class DespotAgent:
         self.bounds = bounds
         self.rng = np.random.default_rng(self.config.seed)
         self.decisions = 0
+        self._storage: TreeStorage | None = None
+        self._storage_for: DespotConfig | None = None
+
+    def tree_storage(self, num_actions: int) -> TreeStorage:
+        """The agent's tree storage, allocated once (sized by ``config.search``) and reused
+        by every search; a new one only if the search config changes."""
+        cfg = self.config.search
+        st = self._storage
+        if st is None or st.num_actions != num_actions or self._storage_for is not cfg:
+            self._storage = st = TreeStorage.for_config(cfg, num_actions)
+            self._storage_for = cfg
+        return st
 
     def reset(self, scene: Scene | None = None, seed: int | None = None) -> None:
         """Start a new episode (belief, kept path, ego past, generator)."""
@@ -138,6 +151,11 @@ class DespotAgent:
         self.belief.reset()
         self.rng = np.random.default_rng(self.config.seed if seed is None else seed)
         self.decisions = 0
+
+    def network_ms(self) -> float | None:
+        """Time of this decision's network forward calls [ms] (Table II's NNET), or None for
+        an agent without a network (IS-DESPOTp: NNET is N/A, absent from the record)."""
+        return None
 
     def act(self, obs: AgentObservation) -> Decision:
         """One decision with the argmax of the root Q lower bounds; never raises."""
@@ -196,7 +214,8 @@ class DespotAgent:
             )  # fmt: skip
             ctx = DecisionContext(obs, perception, self.pipeline.ego_past)
             lower, upper = (bounds or self.bounds)(model, ctx)
-            result = search(model, lower, upper, self.config.search, self.rng)
+            storage = self.tree_storage(model.num_actions)
+            result = search(model, lower, upper, self.config.search, self.rng, storage)
             acc = int(result.action)
         except Exception as exc:
             fallbacks.append(f"planning raised {type(exc).__name__}: {exc}; safe action")
@@ -213,10 +232,11 @@ class DespotAgent:
             belief_ms=belief_ms,
             planning_ms=planning_ms,
             decision_ms=(time.perf_counter() - t_start) * 1e3,
+            depth_cap=int(self.config.search.max_depth),
             belief_reseeds=int(self.belief.reseeds),
             fallbacks=fallbacks,
         )
-        _record_search(record, result, model)
+        _record_search(record, result, model, self.network_ms())
         _record_perception(record, perception)
         return acc, float(steer), record
 
@@ -230,17 +250,25 @@ class DespotAgent:
 
 
 def _record_search(
-    record: dict[str, Any], result: SearchResult | None, model: DrivingModel | None
+    record: dict[str, Any], result: SearchResult | None, model: DrivingModel | None,
+    network_ms: float | None = None,
 ) -> None:
     if result is None:
         record.update(pi=SAFE_PI.copy(), q_lower=None, q_upper=None, stats=None, tree=None)
         return
     stats = asdict(result.stats)
     stats["stop_reason"] = str(result.stats.stop_reason)
+    # The search's time inside the bound callbacks (network, node rendering, L_tr) stays
+    # available as "bounds_ms" (benches); NNET is the network's forward time alone, absent
+    # for an agent without a network (Table II shows "-").
+    stats["bounds_ms"] = stats.pop("nnet_ms")
+    if network_ms is not None:
+        stats["nnet_ms"] = float(network_ms)
     tree = {f.name: getattr(result.tree, f.name) for f in fields(result.tree)}
     record.update(
         pi=result.pi,
         q_lower=result.q_lower,
+        q_std_error=result.q_std_error,
         q_upper=result.q_upper,
         root_lower=result.root_lower,
         root_upper=result.root_upper,
@@ -278,8 +306,11 @@ def planner_record(rec: dict[str, Any]) -> Decision:
     """A planned step's record (:meth:`DespotAgent.plan`) as a :class:`Decision`.
 
     The belief tree becomes the recorder's fields (``TREE_FIELDS``): ``pruned`` marks the
-    unexpanded nodes below the root whose bound gap had closed (vertical pruning), and
-    ``on_chosen_path`` the nodes of the search's greedy path. ``info`` keeps the record.
+    unexpanded nodes below the root and above the depth cap whose bound gap had closed
+    (vertical pruning; at the cap the search closes every gap), and ``on_chosen_path`` the
+    nodes of the search's greedy path. ``stats`` holds the Table II statistics
+    (``PLANNER_STATS``) and pi's entropy under :data:`PI_ENTROPY_KEY`. ``info`` keeps the
+    record.
     """
     paths: dict[str, np.ndarray] = {}
     if rec.get("exo_paths") is not None:
@@ -298,15 +329,19 @@ def planner_record(rec: dict[str, Any]) -> Decision:
             chosen[path_nodes[(path_nodes >= 0) & (path_nodes < n)]] = True
             gap = np.asarray(tree["upper"]) - np.asarray(tree["lower"])
             pruned = (~np.asarray(tree["expanded"], bool)) & (gap <= rec.get("prune_gap", 1e-9))
-            pruned &= np.asarray(tree["depth"]) > 0
+            depth = np.asarray(tree["depth"])
+            pruned &= (depth > 0) & (depth < rec.get("depth_cap", np.iinfo(np.int64).max))
             tree_rec = {
                 "parent": tree["parent"], "action": tree["action"], "obs": tree["obs_key"],
                 "depth": tree["depth"], "L": tree["lower"], "U": tree["upper"],
                 "weight": tree["weight"], "n_scenarios": tree["num_scenarios"],
                 "blocked": tree["blocked"], "pruned": pruned, "on_chosen_path": chosen,
             }  # fmt: skip
+        table = {k: float(stats[v]) for k, v in PLANNER_STATS.items() if v in stats}
+        if "pi_entropy" in stats:
+            table[PI_ENTROPY_KEY] = float(stats["pi_entropy"])
         planner = PlannerRecord(
-            stats={k: float(stats[v]) for k, v in PLANNER_STATS.items() if v in stats},
+            stats=table,
             pi=np.asarray(rec.get("pi"), dtype=float),
             tree=tree_rec,
         )

@@ -157,6 +157,10 @@ class HyPlanAgent(DespotAgent):
         )
         return self.critic.lower, self.critic.upper
 
+    def network_ms(self) -> float | None:
+        """NNET: the critic's network forward time in this decision [ms]."""
+        return float(self.critic.net_ms)
+
     @torch.no_grad()
     def act(self, obs: AgentObservation) -> Decision:
         """Plan one decision; never raises (a failed search gives the safe action).

@@ -91,17 +91,15 @@ def load_network(
 
 
 def observed_prev_reward(sim_config: SimConfig, speed_mps: float, prev_acc: int) -> float:
-    """``r_{t-1}`` as far as the ego can observe it: speed term and action-change cost.
+    """``r_{t-1}`` as far as the ego can observe it: speed term and action cost.
 
     The episode loop does not hand the reward to an agent, so a learned agent rebuilds the
-    part it can observe from the current speed and its previous action
-    (``envs.config.RewardConfig``); the near-miss term (a few hundredths) is left out.
+    part it can observe from the current speed and its previous action, with the env's own
+    terms (``envs.config.RewardConfig.speed_term`` and ``action_cost``: in the hybrid
+    reward a cost for ACCELERATE only); the near-miss, crash and goal terms are left out.
     """
     rw, v_max = sim_config.reward, sim_config.ego.max_speed_mps
-    r = rw.speed * (speed_mps - v_max) / v_max
-    if int(prev_acc) != int(Action.MAINTAIN):
-        r -= rw.action_change
-    return float(r)
+    return float(rw.speed_term(speed_mps, v_max) - rw.action_cost(prev_acc))
 
 
 class LearnerAgent:

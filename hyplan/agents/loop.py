@@ -42,6 +42,7 @@ __all__ = [
     "run_episode",
     "run_scenes",
     "safe_action",
+    "warm_up",
 ]
 
 StepCallback = Callable[[StepRecord, Decision], None]
@@ -112,7 +113,10 @@ def run_episode(
     if writer is not None:
         writer.write_scene(layout_record(scene, sim))
     flags = dict.fromkeys(EVENT_NAMES, False)
+    # Table II's per-episode means, like exec ms: over the decisions with a pedestrian
+    # visible (the reference plans only then), or over all decisions if none had one.
     effort: dict[str, list[float]] = {name: [] for name in PLANNER_STATS}
+    effort_seen: dict[str, list[float]] = {name: [] for name in PLANNER_STATS}
     ret, steps, fallbacks = 0.0, 0, 0
     exec_all: list[float] = []
     exec_seen: list[float] = []
@@ -123,11 +127,13 @@ def run_episode(
         dec = _decide(agent, view, state, sim)
         exec_ms = 1e3 * (time.perf_counter() - t0)
         fallbacks += bool(dec.fallback)
+        seen = bool((obs.visible[0] & (state.exo[0, :, Exo.KIND] == AgentKind.PEDESTRIAN)).any())
         if dec.planner is not None:
             for name in effort:
                 if name in dec.planner.stats:
                     effort[name].append(float(dec.planner.stats[name]))
-        seen = bool((obs.visible[0] & (state.exo[0, :, Exo.KIND] == AgentKind.PEDESTRIAN)).any())
+                    if seen:
+                        effort_seen[name].append(float(dec.planner.stats[name]))
         exec_all.append(exec_ms)
         if seen:
             exec_seen.append(exec_ms)
@@ -158,13 +164,56 @@ def run_episode(
         exec_ms=float(np.mean(exec_seen or exec_all or [0.0])),
         fallbacks=fallbacks,
         method=agent.name,
-        effort={k: float(np.mean(v)) for k, v in effort.items() if v},
+        effort={k: float(np.mean(effort_seen[k] or v)) for k, v in effort.items() if v},
         **flags,
     )
     if writer is not None:
         out.path = str(writer.path)
         writer.close({"fallbacks": out.fallbacks})
     return out
+
+
+def warm_up(agent: Agent, scene: Scene, sim: Simulator) -> None:
+    """One untimed, unrecorded decision on ``scene``'s first observation, so that the first
+    timed decision of a run does not include numba compilation (PT 669 ms otherwise).
+
+    Only for agents that compile something: a planner's ``plan`` (IS-DESPOT* agents:
+    perception, belief, search kernels), or an agent's own ``warm_up(scene)``. It uses the
+    agent's hand-made search bounds, not HyPlan's per-act critic state, and is followed by
+    ``agent.reset()``, so the real episodes (each starts with its own ``reset``, which
+    re-seeds the generator and clears belief, path and counters) see the same state and RNG
+    as without it. Never raises: a failing warm-up only leaves the compilation to the run.
+    """
+    own = getattr(agent, "warm_up", None)
+    plan = getattr(agent, "plan", None)
+    if own is None and plan is None:
+        return
+    try:
+        if own is not None:
+            own(scene)
+        else:
+            cfg = sim.config
+            agent.reset(scene, None)
+            state = sim.reset([scene])
+            obs = sim.observe(state)
+            hist = ObservationHistory(cfg.perception.history_len, cfg.max_exo)
+            hist.push(obs)
+            plan(AgentObservation.from_history(scene.family, state, obs, hist))
+            # and once with a pedestrian in view (other code paths): drive on until one is
+            for _ in range(cfg.timing.max_decisions):
+                ped = state.exo[0, :, Exo.KIND] == AgentKind.PEDESTRIAN
+                if state.done[0] or (obs.visible[0] & ped).any():
+                    break
+                acc, steer = int(Action.ACCELERATE), safe_action(state, sim)[1]
+                state = sim.step(state, np.array([acc], np.int64), np.array([steer])).state
+                obs = sim.observe(state)
+                hist.push(obs)
+            if not state.done[0]:
+                plan(AgentObservation.from_history(scene.family, state, obs, hist))
+    except Exception:
+        pass
+    finally:
+        agent.reset(None, None)
 
 
 def default_run_dir(prefix: str) -> Path:
@@ -206,6 +255,8 @@ def run_scenes(
             pedestrian_kinds={int(AgentKind.PEDESTRIAN)},
         )
     out = []
+    if scenes:
+        warm_up(agent, scenes[0], sim)
     for sc in scenes:
         writer = None
         if run is not None:

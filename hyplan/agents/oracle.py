@@ -2,7 +2,8 @@
 
 It sees every pedestrian's future exactly (it rolls the deterministic simulator forward
 from ``obs.world``, which only the episode loop provides) and brakes only as much as
-needed; its crashes are the ones no method could avoid.
+needed; its crashes are the ones no method could avoid. It takes corners within the grip
+limit (:func:`hyplan.agents.reactive.curve_action`), as the reference's planners do.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from envs.scenarios import Scene
 from envs.sim import Simulator
 from envs.state import WorldState
 from hyplan.agents.base import AgentObservation, Decision
+from hyplan.agents.reactive import curve_action
 
 __all__ = ["OracleAgent", "OracleConfig"]
 
@@ -24,6 +26,8 @@ __all__ = ["OracleAgent", "OracleConfig"]
 @dataclass(frozen=True)
 class OracleConfig:
     horizon_decisions: int = 40
+    brake_mps2: float = 5.556  # planning deceleration for corners
+    grip_fraction: float = 0.8  # share of the grip limit to take corners with
 
 
 class OracleAgent:
@@ -33,7 +37,9 @@ class OracleAgent:
     forward under three continuations (always decelerate, maintain, accelerate; steering by
     pure pursuit) and picks the fastest first action for which some continuation has
     neither crash nor near miss; failing that, one without a crash; failing that, it
-    brakes. The nine rollouts run as one batch of the simulator.
+    brakes. The nine rollouts run as one batch of the simulator. First actions faster than
+    the route's curvature ahead allows (:func:`~hyplan.agents.reactive.curve_action`) are
+    taken only when no slower one is safe.
     """
 
     name = "oracle"
@@ -72,7 +78,10 @@ class OracleAgent:
             roll = res.state
         safe = (~crash & ~near).reshape(3, 3).any(axis=1)
         no_crash = (~crash).reshape(3, 3).any(axis=1)
-        for ok in (safe, no_crash):
+        cfg = self.config
+        curve = curve_action(sim, one.ego, one.route, cfg.brake_mps2, cfg.grip_fraction)[0]
+        within = self._first[::3] <= curve  # first actions the curvature ahead allows
+        for ok in (safe & within, safe, no_crash & within, no_crash):
             if ok.any():
                 return int(self._first[3 * int(np.argmax(ok))])
         return int(Action.DECELERATE)

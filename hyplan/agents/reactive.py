@@ -3,8 +3,9 @@
 The worked example of ``docs/adding-an-agent.md``: one module, one registry line. It reads
 only the observation (visible pedestrians, their last two positions for a lateral
 velocity) and brakes when a visible pedestrian is in, or heading into, its corridor within
-the stopping distance. It fails where a method must anticipate (occlusion, the S9 turn):
-the benchmark's lower reference.
+the stopping distance. It slows down for the curvature of its route ahead (the grip limit,
+REFERENCE.md 1: :func:`curve_action`). It fails where a method must anticipate (occlusion,
+the pedestrian behind the S9 corner): the benchmark's lower reference.
 """
 
 from __future__ import annotations
@@ -14,13 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from envs.actions import Action
-from envs.control import pure_pursuit
+from envs.control import curve_speed_limit, pure_pursuit
 from envs.scenarios import Scene
 from envs.sim import Simulator
 from envs.state import Ego
 from hyplan.agents.base import AgentObservation, Decision
 
-__all__ = ["ReactiveAgent", "ReactiveConfig", "reactive_action"]
+__all__ = ["ReactiveAgent", "ReactiveConfig", "curve_action", "reactive_action"]
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,27 @@ class ReactiveConfig:
     brake_mps2: float = 5.556
     margin_m: float = 4.0  # keep this gap in front of the bumper when stopped
     target_speed_mps: float = 13.89
+    # Share of the grip limit to take corners with (pure pursuit overshoots a little).
+    grip_fraction: float = 0.8
+
+
+def curve_action(
+    sim: Simulator, ego: np.ndarray, route: np.ndarray, brake_mps2: float, grip_fraction: float
+) -> np.ndarray:
+    """``[B]`` the fastest :class:`Action` the route's curvature ahead allows: ACCELERATE
+    or MAINTAIN if, after this decision's speed and travel, the car can still brake at
+    ``brake_mps2`` to every route point's grip speed (:func:`envs.control.curve_speed_limit`),
+    else DECELERATE."""
+    cfg = sim.config
+    dt = cfg.timing.decision_dt_s
+    v = ego[:, Ego.SPEED]
+    out = np.full(len(v), int(Action.DECELERATE), np.int64)
+    for action in (Action.MAINTAIN, Action.ACCELERATE):
+        v1 = np.clip(v + cfg.ego.accel_of(action) * dt, 0.0, cfg.ego.max_speed_mps)
+        lead = 0.5 * (v + v1) * dt
+        limit = curve_speed_limit(ego, route, cfg.ego, brake_mps2, grip_fraction, lead)
+        out = np.where(v1 <= limit, int(action), out)
+    return out
 
 
 def reactive_action(
@@ -72,6 +94,8 @@ def reactive_action(
         Action.DECELERATE,
         np.where(v < cfg.target_speed_mps - 1e-6, Action.ACCELERATE, Action.MAINTAIN),
     ).astype(np.int64)
+    # Actions are ordered by speed (DECELERATE < MAINTAIN < ACCELERATE): the slower wins.
+    acc = np.minimum(acc, curve_action(sim, ego, route, cfg.brake_mps2, cfg.grip_fraction))
     return acc, steer
 
 

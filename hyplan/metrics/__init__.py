@@ -11,7 +11,10 @@ Definitions follow REFERENCE.md section 1 ("Events and metrics") and section 7
 - execution time [ms]: per episode, the mean decision time over steps in which a
   pedestrian is observed; then the mean over episodes (episodes with no such step drop out).
 - planning effort (Table II: PT, NNET, BNN, PTN, PTD, OBF): per episode the mean over the
-  decisions that report it, then the mean over episodes.
+  decisions that report it and had a pedestrian visible (the reference plans only while a
+  pedestrian is observable; all decisions that report it if none had one, as for exec ms),
+  then the mean over episodes. A method whose records lack a name (NNET for IS-DESPOTp,
+  which has no network) shows "-".
 - averaging: every number is first averaged over the scenes of a scenario (the seeds of one
   scene first, when a scene ran several times), then over scenarios, each scenario weighing
   the same; a pooled mean over all episodes would let big scenarios dominate.

@@ -102,9 +102,12 @@ def episode_outcome(ep: Episode) -> EpisodeOutcome:
         ttg = float(st.t_end_s[int(np.argmax(st.events["goal"]))])
     visible = st.exec_ms[st.ped_visible & np.isfinite(st.exec_ms)]
     effort = {}
-    for name in EFFORT_NAMES:
-        col = st.planner.get(name)
-        vals = col[np.isfinite(col)] if col is not None else np.empty(0)
+    for name in EFFORT_NAMES:  # like exec ms: over the decisions with a pedestrian visible,
+        col = st.planner.get(name)  # or over all decisions if none had one
+        vals = np.empty(0)
+        if col is not None:
+            ok = np.isfinite(col)
+            vals = col[ok & st.ped_visible] if (ok & st.ped_visible).any() else col[ok]
         effort[name] = float(vals.mean()) if vals.size else math.nan
     return EpisodeOutcome(
         file=ep.path.name, method=ep.method, scenario=ep.scenario, scene_id=ep.scene_id,

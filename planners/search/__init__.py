@@ -1,10 +1,12 @@
 """IS-DESPOT*, the generic belief-tree search of HyPlan (paper Sec. III-B, III-C; Alg. 2, 4).
 
-- :mod:`.config`: :class:`DespotConfig` and :class:`StopReason`;
+- :mod:`.config`: :class:`DespotConfig`, :class:`PiRule` and :class:`StopReason`;
 - :mod:`.rules`: WEU, R-DESPOT blocking, IS-DESPOT weights, vertical pruning's lower
-  bound and the planner policy pi, as pure functions;
-- :mod:`.tree`: the preallocated tree (node = row), :class:`TreeArrays` and the sentinels;
+  bound and the planner policy pi with its sampling-error temperature, as pure functions;
+- :mod:`.tree`: the preallocated tree (node = row): :class:`TreeStorage`, allocated once
+  per planner and reused by its searches, :class:`TreeArrays` and the sentinels;
 - :mod:`.loop`: :func:`search`, a few functions over the tree, and its results;
+- :mod:`.policy`: pi of a finished search from the root's scenarios;
 - ``_kernels`` / ``_reference``: the tree bookkeeping, compiled and in numpy, one picked
   per search by :func:`envs.backend.get_backend`; both build the same tree bit for bit.
 
@@ -12,12 +14,15 @@ The search plans over any :class:`planners.model.DespotModel`; the bounds are ca
 that see all new nodes of one expansion at once (:class:`planners.model.BoundQuery`).
 """
 
-from planners.search.config import DespotConfig, StopReason
+from planners.search.config import DespotConfig, PiRule, StopReason
 from planners.search.loop import SearchResult, SearchStats, search
 from planners.search.rules import (
+    deficit_standard_errors,
+    entropy,
     is_blocked,
     planner_policy,
     propagate_weights,
+    sampling_error_temperature,
     vertical_pruning_lower,
     weu,
 )
@@ -28,6 +33,7 @@ from planners.search.tree import (
     NO_PARENT,
     ROOT_INDEX,
     TreeArrays,
+    TreeStorage,
 )
 
 __all__ = [
@@ -37,13 +43,18 @@ __all__ = [
     "NO_PARENT",
     "ROOT_INDEX",
     "DespotConfig",
+    "PiRule",
     "SearchResult",
     "SearchStats",
     "StopReason",
     "TreeArrays",
+    "TreeStorage",
+    "deficit_standard_errors",
+    "entropy",
     "is_blocked",
     "planner_policy",
     "propagate_weights",
+    "sampling_error_temperature",
     "search",
     "vertical_pruning_lower",
     "weu",

@@ -4,10 +4,10 @@ The search spends most of its time outside the model when every expansion, backu
 descent is a handful of small numpy calls. These kernels do that bookkeeping on the tree's
 blocks directly (:class:`~planners.search.tree.TreeStorage`): grouping one expansion's
 stepped scenarios into children (with the IS-DESPOT weight update and the action rewards),
-storing the callbacks' bounds of new nodes, the Q-bound backup of a node (with R-DESPOT's
-lambda and blocking), backing up a trial path and descending the tree by upper-bound action
-and WEU child. They are model-agnostic: arrays in, arrays out; no model or callback is
-called here.
+storing the callbacks' bounds of new nodes (the gap closed at the depth cap), the Q-bound
+backup of a node (with R-DESPOT's lambda and blocking), backing up a trial path and
+descending the tree by upper-bound action and WEU child. They are model-agnostic: arrays
+in, arrays out; no model or callback is called here.
 
 The public functions (``step_inputs``, ``expand_children``, ``store_bounds``,
 ``update_node``, ``backup_path``, ``descend``) take the tree and the search's
@@ -33,6 +33,10 @@ from planners.search._numpy_order import numpy_reduceat_sum, numpy_sum, sort_seg
 from planners.search.config import SearchConstants
 from planners.search.rules import CLIP_TOLERANCE
 from planners.search.tree import (
+    NO_ACTION,
+    NO_CHILDREN,
+    NO_OBS_KEY,
+    NO_PARENT,
     ROOT_INDEX,
     ActionFloat,
     ActionInt,
@@ -71,6 +75,7 @@ QI_CSTART, QI_CEND = int(ActionInt.CHILD_START), int(ActionInt.CHILD_END)
 C_LOWER_FALLBACKS, C_UPPER_FALLBACKS = int(Counter.LOWER_FALLBACKS), int(Counter.UPPER_FALLBACKS)
 C_CLIPS, C_BLOCKED = int(Counter.CLIPS), int(Counter.BLOCKED)
 ROOT = ROOT_INDEX
+NO_KIDS, NO_PAR, NO_ACT, NO_OBS = NO_CHILDREN, NO_PARENT, NO_ACTION, NO_OBS_KEY
 R_NODE_ID, R_PARENT, R_ACTION = int(QueryRow.NODE_ID), int(QueryRow.PARENT), int(QueryRow.ACTION)
 R_OBS_KEY, R_DEPTH = int(QueryRow.OBS_KEY), int(QueryRow.DEPTH)
 TRIAL_END, NEED_EXPANSION = int(Descent.TRIAL_END), int(Descent.NEED_EXPANSION)
@@ -123,6 +128,28 @@ def step_inputs(
 
 
 @njit(**_OPTS)
+def _init_row(row, fl, it, bl, qf, qi):
+    """The defaults of a new node in row ``row`` (``TreeStorage.init_rows``)."""
+    for k in range(fl.shape[0]):
+        fl[k, row] = 0.0
+    for k in range(it.shape[0]):
+        it[k, row] = 0
+    for k in range(bl.shape[0]):
+        bl[k, row] = False
+    for k in range(qf.shape[0]):
+        for a in range(qf.shape[2]):
+            qf[k, row, a] = 0.0
+    for k in range(qi.shape[0]):
+        for a in range(qi.shape[2]):
+            qi[k, row, a] = 0
+    it[I_PARENT, row] = NO_PAR
+    it[I_ACTION, row] = NO_ACT
+    it[I_OBS_KEY, row] = NO_OBS
+    it[I_CHILD_START, row] = NO_KIDS
+    it[I_CHILD_END, row] = NO_KIDS
+
+
+@njit(**_OPTS)
 def _expand_children(
     b, fl, it, bl, qf, qi, weight_buf, sid_buf, size, entries,
     rewards, terminal, obs, ratio, has_ratio, num_actions, normalize, lam, penalty_pow,
@@ -133,14 +160,15 @@ def _expand_children(
     ``q_reward[b]``, keeps the non-terminal rows of positive weight sorted by (action,
     observation key) and writes the children's rows (parent, action, key, depth, weight,
     scenario slice, lambda penalty) and entries (weights, root scenario ids) into the tree,
-    marks b expanded and sets its child ranges.
+    marks b expanded and sets its child ranges. Every field of a new row is written
+    (``_init_row``), since the storage is reused without clearing.
 
     Returns:
         ``(code, m, total, order, query, offsets, node_of_scenario, node_weights)``: code
-        ``EXPANDED``, or ``NEED_CAPACITY`` (nothing written; make room for m nodes and
-        total entries and call again), ``BAD_REWARDS`` / ``BAD_IMPORTANCE`` (a model
-        error); ``query`` ``[QueryRow, m]`` the new nodes' ids, parents, actions, keys and
-        depths; the other arrays as in :class:`~planners.search.tree.Expansion`.
+        ``EXPANDED``, or ``NEED_CAPACITY`` (nothing written: m nodes and total entries
+        do not fit), ``BAD_REWARDS`` / ``BAD_IMPORTANCE`` (a model error); ``query``
+        ``[QueryRow, m]`` the new nodes' ids, parents, actions, keys and depths; the other
+        arrays as in :class:`~planners.search.tree.Expansion`.
     """
     na = num_actions
     s0 = it[I_SCEN_START, b]
@@ -223,6 +251,7 @@ def _expand_children(
     child_depth = depth + 1
     for c in range(m):
         row = first_row + c
+        _init_row(row, fl, it, bl, qf, qi)
         j0 = starts[c]
         j1 = starts[c + 1]
         r0 = order[j0]
@@ -286,17 +315,15 @@ def expand_children(
     """
     t = tree
     has_ratio = ratio is not None
-    while True:
-        out = _expand_children(
-            b, t.node_float, t.node_int, t.node_bool, t.action_float, t.action_int,
-            t.weight_buf, t.sid_buf, t.size, t.entries, rewards, terminal, obs,
-            ratio if has_ratio else rewards, has_ratio, c.num_actions, c.normalize, c.lam,
-            c.penalty_pow,
-        )  # fmt: skip
-        code, m, total = out[0], out[1], out[2]
-        if code != NEED_CAPACITY:
-            break
-        t.reserve(m, total)
+    out = _expand_children(
+        b, t.node_float, t.node_int, t.node_bool, t.action_float, t.action_int,
+        t.weight_buf, t.sid_buf, t.size, t.entries, rewards, terminal, obs,
+        ratio if has_ratio else rewards, has_ratio, c.num_actions, c.normalize, c.lam,
+        c.penalty_pow,
+    )  # fmt: skip
+    code, m, total = out[0], out[1], out[2]
+    if code == NEED_CAPACITY:  # the loop checks room before stepping; a bug otherwise
+        raise RuntimeError(f"tree storage full: {m} nodes, {total} rows do not fit")
     if code == BAD_REWARDS:
         raise ValueError("step: rewards must be finite")
     if code == BAD_IMPORTANCE:
@@ -323,7 +350,10 @@ def _real_violation(lower, upper):
 
 
 @njit(**_OPTS)
-def _store_bounds(fl, bl, first_row, m, lower_raw, upper_raw, fallback_lower, lam, counts):
+def _store_bounds(
+    fl, it, bl, first_row, m, lower_raw, upper_raw, fallback_lower, lam, close_at, counts
+):
+    """``close_at``: the depth at which U := L (a depth no node reaches: off)."""
     for j in range(m):
         row = first_row + j
         lo = lower_raw[j]
@@ -347,6 +377,8 @@ def _store_bounds(fl, bl, first_row, m, lower_raw, upper_raw, fallback_lower, la
             fl[F_UTIL_UPPER, row] = lo
             bl[B_BLOCKED, row] = True
             counts[C_BLOCKED] += 1
+        if it[I_DEPTH, row] >= close_at:
+            fl[F_UPPER, row] = fl[F_LOWER, row]
 
 
 def store_bounds(
@@ -361,10 +393,12 @@ def store_bounds(
     """Store the callbacks' bounds ``[m]`` of nodes first_row..first_row+m-1: non-finite
     lower -> the fallback, non-finite upper -> the lower, U raised to L (counted where it
     is a real violation), and a non-root node that cannot pay one lambda penalty blocked
-    at birth. ``counts``: the :class:`~planners.search.tree.Counter` array."""
+    at birth; then a node at the depth cap gets U := L (DESPOT's ``InitBounds``).
+    ``counts``: the :class:`~planners.search.tree.Counter` array."""
+    close_at = c.max_depth if c.close_at_cap else np.iinfo(np.int64).max
     _store_bounds(
-        tree.node_float, tree.node_bool, first_row, m, lower_raw, upper_raw, c.fallback_lower,
-        c.lam, counts,
+        tree.node_float, tree.node_int, tree.node_bool, first_row, m, lower_raw, upper_raw,
+        c.fallback_lower, c.lam, close_at, counts,
     )  # fmt: skip
 
 

@@ -2,9 +2,10 @@
 
 The readable definition of what the search does to its tree: step inputs, grouping one
 expansion into children (IS-DESPOT weights, action rewards, children sorted by (action,
-observation key)), storing and repairing the callbacks' bounds, the Q-bound backup of a
-node with R-DESPOT's lambda and blocking, backing up a trial path, and the trial's descent
-by upper-bound action and WEU child (Ye et al. 2017, Alg. 1-3; Luo et al. 2018).
+observation key)), storing and repairing the callbacks' bounds (the gap closed at the depth
+cap, as DESPOT's ``InitBounds`` does), the Q-bound backup of a node with R-DESPOT's lambda
+and blocking, backing up a trial path, and the trial's descent by upper-bound action and
+WEU child (Ye et al. 2017, Alg. 1-3; Luo et al. 2018).
 
 Same functions, signatures and results as :mod:`planners.search._kernels`, which computes
 the same tree bit for bit; :func:`envs.backend.use_backend` ``("numpy")`` runs these.
@@ -107,7 +108,9 @@ def expand_children(
     starts = is_start.nonzero()[0]
     m = starts.size
     total = order.size
-    t.reserve(m, total)
+    if not t.has_room(m, total):  # the loop checks room before stepping; a bug otherwise
+        raise RuntimeError(f"tree storage full: {m} nodes, {total} rows do not fit")
+    t.init_rows(first_row, m)
 
     e0 = t.entries
     s_w = w_new[order]
@@ -163,7 +166,9 @@ def store_bounds(
     """Store the callbacks' bounds ``[m]`` of nodes first_row..first_row+m-1: non-finite
     lower -> the fallback, non-finite upper -> the lower, U raised to L (counted where it
     is a real violation), and a non-root node that cannot pay one lambda penalty blocked
-    at birth. ``counts``: the :class:`~planners.search.tree.Counter` array."""
+    at birth; then a node at the depth cap gets U := L (DESPOT's ``InitBounds``: its
+    value is its lower bound). ``counts``: the :class:`~planners.search.tree.Counter`
+    array."""
     t = tree
     rows = slice(first_row, first_row + m)
     # The raw arrays are only read (copied into the tree), so copy them only to repair.
@@ -196,6 +201,10 @@ def store_bounds(
             t.util_upper[idx] = t.lower[idx]
             t.blocked[idx] = True
             counts[Counter.BLOCKED] += int(block.sum())
+    if c.close_at_cap:
+        # No trial can expand these nodes, so their gap can never close by search.
+        capped = np.flatnonzero(t.depth[rows] >= c.max_depth) + first_row
+        t.upper[capped] = t.lower[capped]
 
 
 def _child_sum(tree: TreeStorage, b: int, values: np.ndarray, c: SearchConstants) -> np.ndarray:

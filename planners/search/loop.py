@@ -5,10 +5,13 @@ scenarios. Each *trial* descends from the root: at a belief node it takes the ac
 the highest Q upper bound and then the observation child with the highest weighted excess
 uncertainty (WEU); it stops at the depth cap D, when the WEU of the reached node is not
 positive, or when the node's bound gap has closed; then the lower and upper bounds are
-backed up to the root. Trials repeat until a trial cap, a wall-clock budget, a target root
-gap, or until a trial can change nothing more. The chosen action is the argmax of the
-root's Q lower bounds; the planner policy pi (the PPO ratio's denominator, Sec. III-B) is a
-tempered softmax of the same Q lower bounds.
+backed up to the root. A node at the depth cap D gets U := L when it is created (DESPOT's
+``InitBounds``), so trials close their gap there and go on in other branches. Trials
+repeat until a trial cap, a wall-clock budget, a target root gap, a full tree storage, or
+until a trial can change nothing more. The chosen action is the argmax of the root's Q
+lower bounds; the planner policy pi (the PPO ratio's denominator, Sec. III-B) is a softmax
+of the same Q lower bounds tempered by their scenario-sampling error
+(:mod:`planners.search.policy`).
 
 IS-DESPOT (Luo et al. 2018) weights scenarios by p/q; IS-DESPOT* (HyPlan) takes both
 bounds from callbacks that see all new nodes of an expansion at once (one network batch);
@@ -17,7 +20,11 @@ in :mod:`planners.search.rules`, the storage in :mod:`planners.search.tree`.
 
 As in mctx, the search is a few functions over preallocated arrays: :func:`search` starts
 a :class:`_Run` (the tree, the random numbers, the counters), runs :func:`_trial` until
-:func:`_stop_reason` says stop, and reads the result off the tree. The bookkeeping on the
+:func:`_stop_reason` says stop, and reads the result off the tree. The tree storage is
+allocated once per planner (:meth:`TreeStorage.for_config`) and handed to every search,
+which resets it and never grows it, so no allocation falls inside the timed loop. A trial
+expands a node only if its expansion fits the storage and, at the slowest per-scenario
+cost of this search's expansions of similar size, the budget. The bookkeeping on the
 tree (children of an expansion, bound storage, backups, the descent) is one of two
 interchangeable modules, picked once per search by the switch of :mod:`envs.backend`: the
 compiled :mod:`planners.search._kernels` (``"numba"``, default) or the numpy reference
@@ -26,6 +33,7 @@ compiled :mod:`planners.search._kernels` (``"numba"``, default) or the numpy ref
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
 from types import ModuleType
@@ -36,7 +44,8 @@ from envs.backend import resolve_backend
 from planners.model import BoundFn, BoundQuery, DespotModel, StepBatch
 from planners.search import _kernels, _reference
 from planners.search.config import DespotConfig, SearchConstants, StopReason
-from planners.search.rules import planner_policy
+from planners.search.policy import RootStep, search_policy
+from planners.search.rules import entropy
 from planners.search.tree import (
     NO_ACTION,
     NO_OBS_KEY,
@@ -75,9 +84,12 @@ class SearchStats:
         upper_fallbacks: nodes whose upper bound was non-finite (set to their lower bound).
         bound_clips: times U < L was found (at creation or after a backup) and U raised to L.
         blocked_nodes: nodes blocked by regularisation.
-        capacity_growths: times the preallocated storage was doubled.
-        timed_out_in_trial: the budget ran out inside a trial (it was cut short).
+        capacity_growths: times the tree storage grew during the search: always 0 (it is
+            preallocated; a full storage stops the search with ``NODE_CAPACITY``).
+        timed_out_in_trial: the budget ran out, or the next expansion would have overrun
+            it, inside a trial (it was cut short).
         stop_reason: why the search stopped.
+        pi_entropy: entropy of pi [nats], ``-sum pi log pi`` (log 3 = 1.0986: uniform).
     """
 
     pt_ms: float
@@ -95,6 +107,7 @@ class SearchStats:
     capacity_growths: int
     timed_out_in_trial: bool
     stop_reason: StopReason
+    pi_entropy: float
 
 
 @dataclass(frozen=True)
@@ -103,9 +116,12 @@ class SearchResult:
 
     Attributes:
         action: chosen action, argmax of the root Q lower bounds (ties: lowest index).
-        pi: ``[A]`` planner policy, tempered softmax of the root Q lower bounds with a
-            floor; sums to 1, every entry > 0.
+        pi: ``[A]`` planner policy, a softmax of the root Q lower bounds tempered by
+            ``config.pi_rule`` (:mod:`planners.search.policy`), with a floor; sums to 1,
+            every entry > 0.
         q_lower: ``[A]`` root Q lower bounds.
+        q_std_error: ``[A]`` scenario-sampling standard error of ``q_lower[a] -
+            q_lower[action]`` (0 at ``action``).
         q_upper: ``[A]`` root Q upper bounds.
         root_lower: L(root) after the search.
         root_upper: U(root) after the search.
@@ -120,6 +136,7 @@ class SearchResult:
     action: int
     pi: np.ndarray
     q_lower: np.ndarray
+    q_std_error: np.ndarray
     q_upper: np.ndarray
     root_lower: float
     root_upper: float
@@ -135,6 +152,30 @@ def bookkeeping(backend: str | None = None) -> ModuleType:
     return _kernels if resolve_backend(backend) == "numba" else _reference
 
 
+class _ExpansionCost:
+    """The slowest per-scenario cost [s] of this search's expansions, by node size.
+
+    Node sizes n (scenarios) fall into power-of-two classes; the predicted cost of an
+    expansion of n scenarios is n times the slowest per-scenario cost seen among nodes at
+    least a quarter as large (the root, with all K, is always among them). Fixed costs per
+    expansion make small nodes dear per scenario, so only similar sizes are compared.
+    """
+
+    def __init__(self) -> None:
+        self.per_scenario: list[float] = []
+
+    def add(self, n: int, seconds: float) -> None:
+        i = max(n, 1).bit_length() - 1
+        slots = self.per_scenario
+        if len(slots) <= i:
+            slots.extend([0.0] * (i + 1 - len(slots)))
+        slots[i] = max(slots[i], seconds / max(n, 1))
+
+    def predict(self, n: int) -> float:
+        i = max(max(n, 1).bit_length() - 2, 0)
+        return n * max(self.per_scenario[i:], default=0.0)
+
+
 @dataclass
 class _Run:
     """What one search carries between its functions (private to this module).
@@ -143,6 +184,10 @@ class _Run:
         uniforms: ``[K, D, R]`` the scenarios' random numbers, drawn once per search.
         counts: ``[len(Counter)]`` int64 statistics counters the bookkeeping adds to.
         path: ``[D + 2]`` int64 rows of the current trial's path.
+        cost: per-scenario expansion cost of this search, by node size.
+        root_step: the root expansion's rewards and weights (for pi).
+        out_of_time: an expansion was skipped because it would have overrun the budget.
+        storage_full: an expansion was skipped because it might not fit the storage.
     """
 
     model: DespotModel
@@ -156,13 +201,18 @@ class _Run:
     uniforms: np.ndarray
     counts: np.ndarray = field(default_factory=lambda: np.zeros(len(Counter), dtype=np.int64))
     path: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cost: _ExpansionCost = field(default_factory=_ExpansionCost)
+    root_step: RootStep | None = None
     nnet_s: float = 0.0
     bound_calls: int = 0
     expansions: int = 0
     timed_out_in_trial: bool = False
+    out_of_time: bool = False
+    storage_full: bool = False
 
-    def over_budget(self) -> bool:
-        return time.perf_counter() - self.t_start >= self.cfg.time_budget_s
+    def over_budget(self, ahead_s: float = 0.0) -> bool:
+        """The budget is spent, or would be after ``ahead_s`` more seconds."""
+        return time.perf_counter() - self.t_start + ahead_s >= self.cfg.time_budget_s
 
     def node_limit_reached(self) -> bool:
         limit = self.cfg.max_belief_nodes
@@ -189,8 +239,10 @@ def _start(
     config: DespotConfig,
     rng: np.random.Generator,
     t_start: float,
+    storage: TreeStorage | None = None,
 ) -> _Run:
-    """Sample the root's scenarios and their random numbers, store and bound the root."""
+    """Sample the root's scenarios and their random numbers, store and bound the root
+    (in ``storage``, reset; a new one sized by ``config`` if None)."""
     num_actions = int(model.num_actions)
     if num_actions < 1:
         raise ValueError(f"model.num_actions must be >= 1, got {num_actions}")
@@ -208,8 +260,16 @@ def _start(
     # One random stream per scenario: the same numbers at a depth for every action.
     uniforms = rng.random((k, config.max_depth, int(model.num_random)))
 
-    entry_cap = max(k * (1 + 4 * num_actions), 16)
-    tree = TreeStorage(config.max_nodes, num_actions, states, entry_cap)
+    tree = TreeStorage.for_config(config, num_actions) if storage is None else storage
+    if tree.num_actions != num_actions:
+        raise ValueError(f"storage is for {tree.num_actions} actions, the model has {num_actions}")
+    tree.reset(states)
+    if not tree.has_room(1 + num_actions * k, k * (1 + num_actions)):
+        raise ValueError(
+            f"storage of {tree.capacity} nodes, {tree.entry_capacity} rows is too small for "
+            f"the root's expansion of {k} scenarios (TreeStorage.for_config sizes it)"
+        )
+    tree.init_rows(ROOT_INDEX, 1)
     tree.state_buf[:k] = states
     tree.weight_buf[:k] = weights
     tree.sid_buf[:k] = np.arange(k)
@@ -326,6 +386,8 @@ def _expand(run: _Run, b: int) -> None:
     out: StepBatch = run.model.step(states, actions, uniforms, int(t.depth[b]))
     next_states, rewards, terminal, obs, ratio = _step_arrays(out, states.shape, actions.shape[0])
     new = ops.expand_children(t, b, rewards, terminal, obs, ratio, c)
+    if b == ROOT_INDEX:
+        run.root_step = RootStep.of(t, rewards, ratio, c.normalize)
     run.expansions += 1
     if new is not None:
         total = new.order.shape[0]
@@ -357,12 +419,19 @@ def _trial(run: _Run) -> tuple[int, bool]:
         if code == Descent.TRIAL_END:
             break
         # The root is always expanded, so every search has Q values to act on.
-        if cur != ROOT_INDEX and run.over_budget():
-            run.timed_out_in_trial = True
-            break
-        if cur != ROOT_INDEX and run.node_limit_reached():
-            break
+        n = int(t.scen_len[cur])
+        if cur != ROOT_INDEX:
+            if run.over_budget(run.cost.predict(n)):
+                run.timed_out_in_trial = run.out_of_time = True
+                break
+            if run.node_limit_reached():
+                break
+            if not t.has_room(c.num_actions * n, c.num_actions * n):
+                run.storage_full = True
+                break
+        t0 = time.perf_counter()
         _expand(run, cur)
+        run.cost.add(n, time.perf_counter() - t0)
         changed = fresh = True
     blocked = ops.backup_path(t, path, plen, c, run.counts)
     return int(t.depth[cur]), changed or blocked
@@ -376,7 +445,9 @@ def _stop_reason(run: _Run, trials: int, last_changed: bool) -> StopReason | Non
         return StopReason.MAX_TRIALS
     if run.node_limit_reached():
         return StopReason.NODE_LIMIT
-    if run.over_budget():
+    if run.storage_full:
+        return StopReason.NODE_CAPACITY
+    if run.out_of_time or run.over_budget():
         return StopReason.TIME_BUDGET
     if not last_changed:
         return StopReason.STALLED
@@ -405,6 +476,7 @@ def search(
     upper_bound: BoundFn,
     config: DespotConfig,
     rng: np.random.Generator,
+    storage: TreeStorage | None = None,
 ) -> SearchResult:
     """Run one IS-DESPOT* search from the model's current belief.
 
@@ -420,16 +492,38 @@ def search(
         rng: generator for the scenarios and their random streams; the same seed,
             model and ``max_trials`` (with a budget that does not bind) give the same tree,
             on either backend.
+        storage: the planner's tree storage (:meth:`TreeStorage.for_config`), reset and
+            reused; None allocates one for this search. The returned tree is a copy.
 
     Returns:
         The chosen action, pi, root bounds, greedy path, the tree and the statistics.
 
     Raises:
         ValueError: the belief gives 0 scenarios or only zero weights, or the model or a
-            callback returns arrays of the wrong shape, or non-finite rewards/importance.
+            callback returns arrays of the wrong shape, or non-finite rewards/importance,
+            or ``storage`` does not fit the model (actions) or the root's expansion.
     """
+    if not (config.pause_gc and gc.isenabled()):
+        return _search(model, lower_bound, upper_bound, config, rng, storage)
+    # A full collection of a large process (measured: 116-149 ms in a loaded test run)
+    # must not fall inside the budget; the search's own objects are freed by refcount.
+    gc.disable()
+    try:
+        return _search(model, lower_bound, upper_bound, config, rng, storage)
+    finally:
+        gc.enable()
+
+
+def _search(
+    model: DespotModel,
+    lower_bound: BoundFn,
+    upper_bound: BoundFn,
+    config: DespotConfig,
+    rng: np.random.Generator,
+    storage: TreeStorage | None,
+) -> SearchResult:
     t_start = time.perf_counter()
-    run = _start(model, lower_bound, upper_bound, config, rng, t_start)
+    run = _start(model, lower_bound, upper_bound, config, rng, t_start, storage)
     trials = 0
     depths: list[int] = []
     reason: StopReason | None = None
@@ -444,6 +538,7 @@ def search(
     root = ROOT_INDEX
     q_lower = t.q_lower[root].copy()
     q_upper = t.q_upper[root].copy()
+    pi, q_std_error = search_policy(config, q_lower, t, run.root_step)
     path_nodes, path_actions = _greedy_path(t)
     bnn = t.size
     action_nodes = run.expansions * run.consts.num_actions
@@ -464,18 +559,18 @@ def search(
         capacity_growths=t.growths,
         timed_out_in_trial=run.timed_out_in_trial,
         stop_reason=reason,
+        pi_entropy=entropy(pi),
     )
-    tree = t.trimmed()
-    t.release()
     return SearchResult(
         action=int(np.argmax(q_lower)),
-        pi=planner_policy(q_lower, config.pi_temperature, config.pi_floor),
+        pi=pi,
         q_lower=q_lower,
+        q_std_error=q_std_error,
         q_upper=q_upper,
         root_lower=float(t.lower[root]),
         root_upper=float(t.upper[root]),
         path_nodes=path_nodes,
         path_actions=path_actions,
-        tree=tree,
+        tree=t.trimmed(),
         stats=stats,
     )

@@ -5,7 +5,9 @@ DESPOT (Somani et al. 2013; Ye et al. 2017) descends by weighted excess uncertai
 (:func:`is_blocked`); IS-DESPOT (Luo et al. 2018) reweights scenarios by p/q
 (:func:`propagate_weights`); HyPlan's deployment blends the lower bound with the upper one
 by the learner's confidence (:func:`vertical_pruning_lower`); the planner policy pi is a
-tempered softmax of the root's Q lower bounds (:func:`planner_policy`).
+tempered softmax of the root's Q lower bounds (:func:`planner_policy`), its temperature
+following the scenario-sampling error of the Q values (:func:`deficit_standard_errors`,
+:func:`sampling_error_temperature`).
 
 Value scale: the values passed here are *local* (a node's weighted mean discounted return
 from its own depth on, as a bound callback returns it); where DESPOT's rules are written for
@@ -18,10 +20,13 @@ import numpy as np
 
 __all__ = [
     "CLIP_TOLERANCE",
+    "deficit_standard_errors",
+    "entropy",
     "is_blocked",
     "planner_policy",
     "propagate_weights",
     "real_violation",
+    "sampling_error_temperature",
     "vertical_pruning_lower",
     "weu",
 ]
@@ -112,26 +117,84 @@ def propagate_weights(
     return raw * scale
 
 
-def planner_policy(q_lower: np.ndarray, temperature: float, floor: float = 1e-6) -> np.ndarray:
-    """Planner policy pi over the A actions: softmax(Q_L / temperature), floored.
+def planner_policy(
+    q_lower: np.ndarray, temperature: float | np.ndarray, floor: float = 1e-6
+) -> np.ndarray:
+    """Planner policy pi over the A actions: a tempered softmax of Q_L, floored.
 
-    The floor keeps every entry strictly positive, since pi is the denominator of the
-    planner-ratio PPO loss (paper Sec. III-B).
+    pi(a) is proportional to exp((Q_L(a) - max_b Q_L(b)) / T_a): each action's deficit to
+    the best one, in units of its temperature (one temperature for all: the plain
+    softmax(Q_L / T)). The floor keeps every entry strictly positive, since pi is the
+    denominator of the planner-ratio PPO loss (paper Sec. III-B).
 
     Args:
         q_lower: ``[A]`` root Q lower bounds (finite).
-        temperature: softmax temperature > 0 (0.1 in the reference).
+        temperature: T > 0, a scalar or ``[A]`` per action (value units).
         floor: probability mass added to every action before renormalising.
 
     Returns:
-        ``[A]`` probabilities summing to 1, each > 0 (for floor > 0).
+        ``[A]`` probabilities summing to 1, each > 0 (for floor > 0); uniform where the
+        Q values are equal.
     """
-    logits = np.asarray(q_lower, dtype=np.float64) / temperature
-    logits = logits - logits.max()
+    q = np.asarray(q_lower, dtype=np.float64)
+    logits = (q - q.max()) / np.asarray(temperature, dtype=np.float64)
     p = np.exp(logits)
     p /= p.sum()
     p = (p + floor) / (1.0 + floor * p.shape[0])
     return p
+
+
+def deficit_standard_errors(values: np.ndarray, weights: np.ndarray, best: int) -> np.ndarray:
+    """Scenario-sampling standard errors of the Q deficits ``Q(a) - Q(best)``.
+
+    Q(a) is the self-normalised weighted mean of the scenarios' returns v[a, s]; the
+    scenarios are shared by all actions (common random numbers), so a deficit's error is
+    that of the paired differences. Its linearised (delta-method) variance is
+    ``sum_s psi_s**2`` with ``psi_s = wn[a, s] (v[a, s] - Q(a)) - wn[best, s] (v[best, s]
+    - Q(best))``, ``wn`` the weights normalised per action; with K equal weights that is
+    the variance of the paired differences over K.
+
+    Args:
+        values: ``[A, K]`` returns of each scenario under each action.
+        weights: ``[A, K]`` their non-negative weights (an action of weight 0 gets SE 0).
+        best: the action the deficits are taken to.
+
+    Returns:
+        ``[A]`` standard errors (0 at ``best``).
+    """
+    v = np.asarray(values, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    sums = w.sum(axis=1, keepdims=True)
+    wn = np.divide(w, sums, out=np.zeros_like(w), where=sums > 0)
+    q = (wn * v).sum(axis=1, keepdims=True)
+    psi = wn * (v - q)
+    diff = psi - psi[best]
+    return np.sqrt((diff * diff).sum(axis=1))
+
+
+def sampling_error_temperature(
+    std_errors: np.ndarray, scale: float, min_temperature: float
+) -> np.ndarray:
+    """The temperatures ``max(min_temperature, scale * SE)`` of the sampling-error rule.
+
+    With them, an action whose Q lower bound is z standard errors below the best one has
+    odds exp(-z / scale) against the best: pi concentrates on the argmax when the Q values
+    differ by more than their sampling error and spreads where they do not. The minimum
+    makes Q differences far below it (rounding, deterministic ties) count as ties.
+
+    Args:
+        std_errors: ``[A]`` standard errors of the deficits (:func:`deficit_standard_errors`).
+        scale: c > 0.
+        min_temperature: > 0, value units.
+    """
+    return np.maximum(min_temperature, scale * np.asarray(std_errors, dtype=np.float64))
+
+
+def entropy(pi: np.ndarray) -> float:
+    """``-sum pi log pi`` [nats] of a distribution (0 log 0 = 0)."""
+    p = np.asarray(pi, dtype=np.float64)
+    nz = p[p > 0]
+    return float(-(nz * np.log(nz)).sum())
 
 
 def vertical_pruning_lower(

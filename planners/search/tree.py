@@ -7,7 +7,7 @@ The IntEnums name the rows; every field is also bound as a view attribute
 (``tree.lower``, ``tree.q_upper``), so the numpy reference reads like the algorithm and
 the compiled kernels take the whole tree in five arrays. The scenarios of a node are the
 contiguous rows ``scen_start:scen_start + scen_len`` of a scenario buffer (states, weights,
-root scenario ids). Arrays double when full.
+root scenario ids). The arrays are allocated once per planner and never grow.
 
 Values are *local* (see :mod:`planners.search.rules`). Row :data:`ROOT_INDEX` is the root;
 the children of an expanded node are contiguous rows sorted by (action, observation key).
@@ -15,12 +15,13 @@ the children of an expanded node are contiguous rows sorted by (action, observat
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
 
 import numpy as np
+
+from planners.search.config import DespotConfig
 
 __all__ = [
     "NO_ACTION",
@@ -255,69 +256,52 @@ class Expansion(NamedTuple):
         return int(self.node_ids.shape[0])
 
 
-_POOL = threading.local()  # scenario buffers kept between searches, per thread
-
-
-def _pooled_buffers(
-    row_shape: tuple[int, ...], dtype: np.dtype, capacity: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scenario buffers of at least ``capacity`` rows, reused from the previous search.
-
-    A large tree holds hundreds of thousands of scenario rows; allocating and growing them
-    anew in every search cost more than the search's own work (profiled: ~1 s per episode).
-    Bound callbacks must therefore not keep views of ``BoundQuery.states`` after returning.
-    """
-    pool: dict[tuple[object, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = getattr(
-        _POOL, "buffers", {}
-    )
-    _POOL.buffers = pool
-    key = (row_shape, np.dtype(dtype).str)
-    bufs = pool.pop(key, None)
-    if bufs is not None and bufs[1].shape[0] >= capacity:
-        return bufs
-    return (
-        np.empty((capacity, *row_shape), dtype),
-        np.empty(capacity, dtype=np.float64),
-        np.empty(capacity, dtype=np.int64),
-    )
-
-
 class TreeStorage:
-    """The growing tree of one search: node blocks, per-action blocks, scenario buffer.
+    """The preallocated tree: node blocks, per-action blocks and the scenario buffer.
+
+    Allocated once (per planner, :meth:`for_config`) and reused by every search: a search
+    calls :meth:`reset` (O(1): nothing is cleared, since every row is written whole when
+    its node is created, :meth:`init_rows`) and never grows the arrays; when the next
+    expansion might not fit (:meth:`has_room`), the search stops with
+    ``StopReason.NODE_CAPACITY``. Memory is reserved with ``np.empty``, so only the rows a
+    search touched are resident. Bound callbacks must not keep views of
+    ``BoundQuery.states`` after returning: the next search overwrites the buffer.
 
     Args:
-        capacity: initial node rows.
+        capacity: node rows.
         num_actions: A.
-        root_states: ``[K, ...]`` the root's scenario states (their row shape and dtype
-            size the scenario buffer).
-        entry_capacity: initial scenario-buffer rows.
+        entry_capacity: scenario-buffer rows.
 
-    ``size`` nodes and ``entries`` scenario rows are in use; ``growths`` counts the
-    doublings.
+    ``size`` nodes and ``entries`` scenario rows are in use; ``growths`` is 0 (the arrays
+    never grow; kept for the statistics); ``allocations`` counts the allocations of the
+    state buffer (1 per state row shape and dtype seen).
     """
 
-    def __init__(
-        self, capacity: int, num_actions: int, root_states: np.ndarray, entry_capacity: int
-    ) -> None:
-        self.num_actions = num_actions
+    def __init__(self, capacity: int, num_actions: int, entry_capacity: int) -> None:
+        if capacity < 1 or num_actions < 1 or entry_capacity < 1:
+            raise ValueError("TreeStorage needs capacity, num_actions, entry_capacity >= 1")
+        self.num_actions = int(num_actions)
         self.size = 0
-        self.growths = 0
-        self.blocks = self._new_blocks(capacity)
-        self._bind()
         self.entries = 0
-        self.state_buf, self.weight_buf, self.sid_buf = _pooled_buffers(
-            tuple(root_states.shape[1:]), root_states.dtype, entry_capacity
-        )
-
-    def _new_blocks(self, capacity: int) -> dict[str, np.ndarray]:
-        blocks: dict[str, np.ndarray] = {}
+        self.growths = 0
+        self.allocations = 0
+        self.blocks: dict[str, np.ndarray] = {}
         for name, (dtype, rows, per_action) in _BLOCKS.items():
-            shape = (rows, capacity, self.num_actions) if per_action else (rows, capacity)
-            blocks[name] = np.zeros(shape, dtype=dtype)
-        for block, row, fill in _NODE_FIELDS.values():
-            if fill:
-                blocks[block][row] = fill
-        return blocks
+            shape = (rows, capacity, num_actions) if per_action else (rows, capacity)
+            self.blocks[name] = np.empty(shape, dtype=dtype)
+        self._bind()
+        self.weight_buf = np.empty(entry_capacity, dtype=np.float64)
+        self.sid_buf = np.empty(entry_capacity, dtype=np.int64)
+        self.state_buf = np.empty((entry_capacity, 0), dtype=np.float64)
+
+    @staticmethod
+    def for_config(config: DespotConfig, num_actions: int) -> TreeStorage:
+        """A storage of ``config.max_nodes`` nodes and ``config.max_scenario_rows`` rows,
+        raised to what the root's expansion needs (``1 + A * K`` nodes, ``K * (1 + A)``
+        rows)."""
+        k, a = int(config.num_scenarios), int(num_actions)
+        nodes = max(int(config.max_nodes), 1 + a * k)
+        return TreeStorage(nodes, a, max(int(config.max_scenario_rows), k * (1 + a)))
 
     def _bind(self) -> None:
         # Attributes, not dict look-ups, in the hot path.
@@ -331,15 +315,38 @@ class TreeStorage:
             self.arrays[name] = b[block][row]
             setattr(self, name, b[block][row])
 
-    def release(self) -> None:
-        """Hand the scenario buffers back to the pool for the next search."""
-        key = (tuple(self.state_buf.shape[1:]), self.state_buf.dtype.str)
-        _POOL.buffers[key] = (self.state_buf, self.weight_buf, self.sid_buf)
+    def reset(self, root_states: np.ndarray) -> None:
+        """Empty the tree for a new search whose root holds ``root_states`` ``[K, ...]``.
+
+        The state buffer is reallocated only when the state rows' shape or dtype change
+        (a planner keeps one model type, so once).
+        """
+        row_shape, dtype = tuple(root_states.shape[1:]), root_states.dtype
+        buf = self.state_buf
+        if self.allocations == 0 or buf.shape[1:] != row_shape or buf.dtype != dtype:
+            self.state_buf = np.empty((self.entry_capacity, *row_shape), dtype=dtype)
+            self.allocations += 1
+        self.size = 0
+        self.entries = 0
+
+    def init_rows(self, first: int, count: int) -> None:
+        """Write the defaults of a new node into rows ``first .. first + count - 1``."""
+        rows = slice(first, first + count)
+        for arr in self.blocks.values():
+            arr[:, rows] = 0
+        for block, row, fill in _NODE_FIELDS.values():
+            if fill:
+                self.blocks[block][row, rows] = fill
+
+    def has_room(self, nodes: int, entries: int) -> bool:
+        """True if ``nodes`` more nodes and ``entries`` more scenario rows fit."""
+        return self.size + nodes <= self.capacity and self.entries + entries <= self.entry_capacity
 
     def copy(self) -> TreeStorage:
-        """An independent copy (blocks and scenario buffers), not pooled."""
+        """An independent copy (blocks and scenario buffers)."""
         new = object.__new__(TreeStorage)
         new.num_actions, new.size, new.growths = self.num_actions, self.size, self.growths
+        new.allocations = self.allocations
         new.blocks = {name: arr.copy() for name, arr in self.blocks.items()}
         new._bind()
         new.entries = self.entries
@@ -350,32 +357,13 @@ class TreeStorage:
 
     @property
     def capacity(self) -> int:
+        """Node rows."""
         return int(self.node_float.shape[1])
 
-    def reserve(self, nodes: int, entries: int) -> None:
-        """Make room for ``nodes`` more nodes and ``entries`` more scenario rows."""
-        need = self.size + nodes
-        if need > self.capacity:
-            new_cap = self.capacity
-            while new_cap < need:
-                new_cap *= 2
-            grown = self._new_blocks(new_cap)
-            for name, arr in self.blocks.items():
-                grown[name][:, : self.size] = arr[:, : self.size]
-            self.blocks = grown
-            self._bind()
-            self.growths += 1
-        need = self.entries + entries
-        if need > self.weight_buf.shape[0]:
-            new_cap = self.weight_buf.shape[0]
-            while new_cap < need:
-                new_cap *= 2
-            for name in ("state_buf", "weight_buf", "sid_buf"):
-                old = getattr(self, name)
-                grown_buf = np.empty((new_cap, *old.shape[1:]), dtype=old.dtype)
-                grown_buf[: self.entries] = old[: self.entries]
-                setattr(self, name, grown_buf)
-            self.growths += 1
+    @property
+    def entry_capacity(self) -> int:
+        """Scenario-buffer rows."""
+        return int(self.weight_buf.shape[0])
 
     def trimmed(self) -> TreeArrays:
         """Copies of the used rows, as the search returns them."""

@@ -133,3 +133,103 @@ def test_off_road_is_an_event() -> None:
             break
     assert res.events["off_road"][0] and res.terminated[0]
     assert abs(st.ego[0, Ego.Y]) >= 5.25  # the carriageway's edge
+
+
+# -- reward components (the reference's hybrid reward, REFERENCE.md 2) -----------------
+V_MAX = DEFAULT_CONFIG.ego.max_speed_mps
+
+
+def _penalty(v: float) -> float:
+    """The reference's crash penalty by hand: 0.2 + (0.5 + v / v_max) ** 1.4."""
+    return 0.2 + (0.5 + v / V_MAX) ** 1.4
+
+
+def _step(
+    x: float | None, y: float, speed: float, acc: Action = Action.MAINTAIN,
+    backend: str = "numba", config=DEFAULT_CONFIG,
+) -> tuple[dict[str, float], dict[str, bool]]:  # fmt: skip
+    """Reward components and events of one decision from (20, 0) with the pedestrian at
+    (20 + x, y) (None: no pedestrian)."""
+    sim = Simulator(config)
+    st = open_road_state(sim, speed=speed)
+    st.ego[:, Ego.X] = 20.0
+    if x is not None:
+        place_pedestrian(st, 20.0 + x, y)
+    res = sim.step(st, np.array([acc]), np.array([0.0]), backend=backend)
+    comps = {k: float(v[0]) for k, v in res.components.items()}
+    assert float(res.reward[0]) == pytest.approx(sum(comps.values()), abs=1e-15)
+    return comps, {k: bool(v[0]) for k, v in res.events.items()}
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_hybrid_near_miss_costs_the_crash_penalty_inside_the_grown_box(backend: str) -> None:
+    # The reward's box: 2 m in front, 1.2 m at the sides, 0.5 m behind; the pedestrian box
+    # (0.3 m half size) overlaps it. Inside the reward's box but outside the event's (0.5 m
+    # at the sides): the reward pays the crash penalty at the ego speed, the event is off.
+    side_in, side_out = HALF_W + 1.2 + PED - 0.01, HALF_W + 1.2 + PED + 0.01
+    comps, ev = _step(0.0, side_in, 6.0, backend=backend)
+    assert comps["near_miss"] == pytest.approx(-_penalty(6.0), rel=1e-12)
+    assert not ev["near_miss"] and not ev["crash"] and comps["crash"] == 0.0
+    assert _step(0.0, -side_out, 6.0, backend=backend)[0]["near_miss"] == 0.0
+    # The speed is the one at the first substep inside the box (braking: 5 - 5.556 x 0.05).
+    comps, _ = _step(0.0, side_in, 5.0, Action.DECELERATE, backend=backend)
+    assert comps["near_miss"] == pytest.approx(-_penalty(5.0 - 5.556 * 0.05), rel=1e-12)
+    # Only strictly above 0.3 m/s (MAINTAIN keeps the speed).
+    assert _step(0.0, side_in, 0.3, backend=backend)[0]["near_miss"] == 0.0
+    assert _step(0.0, side_in, 0.31, backend=backend)[0]["near_miss"] == pytest.approx(
+        -_penalty(0.31), rel=1e-12
+    )
+    # In front (2 m) and behind (0.5 m); at 0.31 m/s the ego moves 0.08 m in the decision.
+    front = HALF_L + 2.0 + PED
+    assert _step(front - 0.01, 0.0, 0.31, backend=backend)[0]["near_miss"] < 0.0
+    assert _step(front + 0.1, 0.0, 0.31, backend=backend)[0]["near_miss"] == 0.0
+    back = HALF_L + 0.5 + PED
+    assert _step(-(back - 0.01 - 0.08), 0.0, 0.31, backend=backend)[0]["near_miss"] < 0.0
+    assert _step(-(back + 0.01), 0.0, 0.31, backend=backend)[0]["near_miss"] == 0.0
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_hybrid_crash_pays_the_crash_penalty_once(backend: str) -> None:
+    comps, ev = _step(HALF_L + PED - 0.01, 0.0, 8.0, backend=backend)
+    assert ev["crash"] and not ev["near_miss"]
+    assert comps["crash"] == pytest.approx(-_penalty(8.0), rel=1e-12)
+    assert comps["near_miss"] == 0.0
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_hybrid_action_cost_speed_term_and_goal(backend: str) -> None:
+    # Action cost: -0.01 for ACCELERATE only; speed: -0.5 |v - v_max| / 10000 at the end.
+    for acc, cost, v_end in [
+        (Action.ACCELERATE, -0.01, 5.0 + 5.556 * 0.25),
+        (Action.MAINTAIN, 0.0, 5.0),
+        (Action.DECELERATE, 0.0, 5.0 - 5.556 * 0.25),
+    ]:
+        comps, _ = _step(None, 0.0, 5.0, acc, backend=backend)
+        assert comps["action_change"] == cost
+        assert comps["speed"] == pytest.approx(-0.5 * abs(v_end - V_MAX) / 10_000, rel=1e-9)
+        assert comps["goal"] == comps["crash"] == comps["near_miss"] == comps["off_road"] == 0.0
+    assert _step(None, 0.0, V_MAX, backend=backend)[0]["speed"] == 0.0
+    sim = Simulator()
+    st = open_road_state(sim, speed=10.0)
+    st.ego[:, Ego.X] = 120.0 - 3.0 - 2.4
+    res = sim.step(st, np.array([Action.MAINTAIN]), np.array([0.0]), backend=backend)
+    assert res.components["goal"][0] == 1.0
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_legacy_reward_keeps_the_old_weights(backend: str) -> None:
+    from envs import SimConfig
+    from envs.config import RewardConfig
+
+    legacy = SimConfig(reward=RewardConfig.legacy())
+    # Flat 0.05 in the event's box only (0.5 m at the sides), at any speed.
+    comps, ev = _step(0.0, HALF_W + 0.5 + PED - 0.01, 0.0, backend=backend, config=legacy)
+    assert ev["near_miss"] and comps["near_miss"] == -0.05
+    assert _step(0.0, HALF_W + 1.0, 6.0, backend=backend, config=legacy)[0]["near_miss"] == 0.0
+    for acc in (Action.ACCELERATE, Action.DECELERATE):
+        comps, _ = _step(None, 0.0, 5.0, acc, backend=backend, config=legacy)
+        assert comps["action_change"] == -0.01
+    comps, _ = _step(None, 0.0, 5.0, backend=backend, config=legacy)
+    assert comps["action_change"] == 0.0
+    assert comps["speed"] == pytest.approx(0.005 * (5.0 - V_MAX) / V_MAX, rel=1e-12)
+    assert RewardConfig.hybrid() == RewardConfig()

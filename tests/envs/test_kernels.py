@@ -35,10 +35,23 @@ def _compare(a, b) -> None:
     np.testing.assert_array_equal(a.truncated, b.truncated)
 
 
+def _legacy_without_grip():
+    from dataclasses import replace
+
+    from envs import DEFAULT_CONFIG, SimConfig
+    from envs.config import RewardConfig
+
+    return SimConfig(
+        ego=replace(DEFAULT_CONFIG.ego, max_lateral_accel_mps2=math.inf),
+        reward=RewardConfig.legacy(),
+    )
+
+
+@pytest.mark.parametrize("config", ["default", "legacy_without_grip"])
 @pytest.mark.parametrize("seed", range(3))
-def test_numba_kernel_matches_numpy_reference(seed: int) -> None:
+def test_numba_kernel_matches_numpy_reference(seed: int, config: str) -> None:
     rng = np.random.default_rng(seed)
-    sim = Simulator()
+    sim = Simulator() if config == "default" else Simulator(_legacy_without_grip())
     fams = list(FAMILIES)
     scenes = [scene(fams[i % len(fams)], "test", int(rng.integers(0, 1288))) for i in range(40)]
     state = sim.reset(scenes)
@@ -46,6 +59,8 @@ def test_numba_kernel_matches_numpy_reference(seed: int) -> None:
     state.ego[::2, 3] = rng.uniform(0, 13.89, 20)
     state.ego[::3, 0] += rng.uniform(30, 60, len(state.ego[::3]))
     events_seen = dict.fromkeys(EVENT_NAMES, False)
+    paid = dict.fromkeys(REWARD_NAMES, False)
+    a_lat = 0.0  # the largest lateral acceleration v^2 kappa seen in a substep
     for _ in range(100):
         acc = rng.integers(0, 3, len(scenes))
         steer = rng.uniform(-0.3, 0.3, len(scenes)) * (rng.random(len(scenes)) < 0.3)
@@ -54,10 +69,23 @@ def test_numba_kernel_matches_numpy_reference(seed: int) -> None:
         _compare(a, b)
         for k in EVENT_NAMES:
             events_seen[k] |= bool(a.events[k].any())
+        for k in REWARD_NAMES:
+            paid[k] |= bool((a.components[k] != 0.0).any())
+        live = a.ego_substeps[~state.done]  # (a done scene's substeps are not written)
+        if len(live):
+            kappa = np.abs(np.diff(live[..., 2], axis=1)) / np.maximum(
+                np.diff(live[..., 5], axis=1), 1e-9
+            )
+            a_lat = max(a_lat, float((live[:, 1:, 3] ** 2 * kappa).max()))
         state = a.state
         if state.done.all():
             break
     assert events_seen["crash"] and events_seen["goal"] and events_seen["near_miss"]
+    assert paid["near_miss"] and paid["action_change"] and paid["crash"]
+    if config == "default":  # the grip limit binds, and holds
+        assert 7.99 < a_lat < 8.0 + 1e-6
+    else:
+        assert a_lat > 8.5
 
 
 def test_particles_share_static_arrays_and_step_like_repeats() -> None:

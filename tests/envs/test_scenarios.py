@@ -13,7 +13,7 @@ from envs import (
     scene,
     scenes,
 )
-from envs.scenarios import GRIDS, layout
+from envs.scenarios import GRIDS, get_family, layout
 
 
 def test_benchmark_size_and_split_ratio() -> None:
@@ -47,6 +47,36 @@ def test_scene_ids_round_trip_and_are_deterministic() -> None:
     a = [s.scene_id for s in scenes(split="test", limit=5)]
     assert a == [s.scene_id for s in scenes(split="test", limit=5)]
     assert len(a) == 45 and len(set(a)) == 45
+
+
+@pytest.mark.parametrize("split", ["test", "calibration", "train"])
+@pytest.mark.parametrize("n", [5, 8, 15, 29, 100])
+def test_limit_is_a_stratified_sample_spanning_both_axes(split: str, n: int) -> None:
+    # Evenly spaced indices over the speed-major grid hit only the first and last crossing
+    # distances (issue 9); the stratified sample spreads both axes.
+    for fam in ("S1", "S3", "S9"):
+        grid = get_family(fam).grids[split]
+        ss = scenes(fam, split, n)
+        assert len(ss) == n == len({s.scene_id for s in ss})
+        for vals, axis in (([s.crossing_distance_m for s in ss], grid.distances_m),
+                           ([s.ped_speed_mps for s in ss], grid.speeds_mps)):  # fmt: skip
+            lo, hi = min(axis), max(axis)
+            fifth = (hi - lo) / 5
+            assert min(vals) <= lo + fifth + 1e-9 and max(vals) >= hi - fifth - 1e-9
+        if n >= 8:  # not only the corners: inner distances appear too
+            inner = [s for s in ss if grid.distances_m[0] < s.crossing_distance_m
+                     < grid.distances_m[-1]]  # fmt: skip
+            assert len(inner) >= n // 2
+
+
+def test_limit_sample_is_seeded_and_the_whole_split_beyond_its_size() -> None:
+    ids = lambda **kw: [s.scene_id for s in scenes(["S1", "S3"], "test", **kw)]  # noqa: E731
+    assert ids(limit=7) == ids(limit=7) == ids(limit=7, seed=0)
+    assert ids(limit=7, seed=1) == ids(limit=7, seed=1) != ids(limit=7)
+    full = [s.scene_id for s in scenes("S3", "test")]
+    n = get_family("S3").split_size("test")
+    assert [s.scene_id for s in scenes("S3", "test", n)] == full
+    assert [s.scene_id for s in scenes("S3", "test", n + 5)] == full
 
 
 @pytest.mark.parametrize(

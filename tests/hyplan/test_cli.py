@@ -264,12 +264,12 @@ def test_a_failing_agent_never_crashes_the_recorded_run(tmp_path: Path) -> None:
 
 def test_episode_outcome_matches_the_recorded_summary(tmp_path: Path) -> None:
     sim = Simulator()
-    [res] = run_scenes([parse_scene_id("S3/test/0594")], ReactiveAgent(sim), sim, tmp_path)
+    [res] = run_scenes([parse_scene_id("S3/test/0904")], ReactiveAgent(sim), sim, tmp_path)
     ep = read_episode(res.path)
     assert res.crash and ep.summary["crash"] and ep.summary["outcome"] == "crash"
     assert ep.summary["steps"] == res.steps
     assert ep.summary["return"] == pytest.approx(res.ret)
-    direct = run_episode(sim, parse_scene_id("S3/test/0594"), ReactiveAgent(sim))
+    direct = run_episode(sim, parse_scene_id("S3/test/0904"), ReactiveAgent(sim))
     assert direct.steps == res.steps and direct.ret == pytest.approx(res.ret)
 
 
@@ -293,7 +293,11 @@ def test_demo_runs(tmp_path: Path, capsys) -> None:
                  str(tmp_path)]) == 0  # fmt: skip
     out = capsys.readouterr().out
     assert "hyplan view" in out and "Table I" in out and "WARNING" not in out
-    assert len(list(tmp_path.glob("*.mcap"))) == 18
+    # 9 families x (1 sampled + 1 crossing scene, once where they coincide) x 2 methods
+    from hyplan.cli import demo_scenes
+
+    n = len(demo_scenes(1))
+    assert 9 < n <= 18 and len(list(tmp_path.glob("*.mcap"))) == 2 * n
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["methods"] == ["reactive", "navppo"]
     assert set(manifest["training_days"]) == {"navppo"}
@@ -313,3 +317,36 @@ def test_metrics_compares_runs_on_their_common_scenes(tmp_path: Path, capsys) ->
     table1 = [r for r in rows if len(r) == 12]
     assert {r[0] for r in table1} == {"reactive", "oracle"}
     assert all(r[-1] == "1" for r in table1)
+
+
+def test_demo_scenes_are_the_sample_plus_a_crossing_scene_per_family() -> None:
+    from envs import BENCHMARK_FAMILIES, scenes
+    from hyplan.cli import DEMO_CROSSING_SCENES, demo_scenes
+
+    chosen = [s.scene_id for s in demo_scenes(3)]
+    assert chosen == [s.scene_id for s in demo_scenes(3)]  # reproducible
+    sample = {s.scene_id for s in scenes(list(BENCHMARK_FAMILIES), "test", 3)}
+    assert set(chosen) == sample | set(DEMO_CROSSING_SCENES) and len(set(chosen)) == len(chosen)
+    assert sorted(c.split("/")[0] for c in DEMO_CROSSING_SCENES) == sorted(BENCHMARK_FAMILIES)
+
+
+@pytest.mark.parametrize("sid", __import__("hyplan.cli").cli.DEMO_CROSSING_SCENES)
+def test_demo_crossing_scenes_put_the_pedestrian_in_front_of_the_ego(sid: str) -> None:
+    from envs import Simulator, parse_scene_id
+    from hyplan.agents import make_agent, run_episode
+
+    sim = Simulator()
+    ahead: list[float] = []
+
+    def look(rec, dec) -> None:  # a pedestrian in the ego's lane, 0-25 m ahead of it
+        e, x = rec.ego, rec.exo
+        c, s = np.cos(e["yaw"]), np.sin(e["yaw"])
+        for i in range(len(x["x"])):
+            if x["present"][i] and x["kind"][i] == 0:
+                dx, dy = x["x"][i] - e["x"], x["y"][i] - e["y"]
+                fwd, lat = c * dx + s * dy, -s * dx + c * dy
+                if 0.0 < fwd < 25.0 and abs(lat) < 1.5:
+                    ahead.append(fwd)
+
+    run_episode(sim, parse_scene_id(sid), make_agent("reactive", sim), on_step=look)
+    assert ahead

@@ -20,6 +20,7 @@ from hyplan.agents.learners import (
     observed_prev_reward,
 )
 from hyplan.checkpoint import CheckpointMismatchError, save_checkpoint
+from hyplan.keys import PI_ENTROPY_KEY
 from hyplan.models.navppo import NavPPO, NavPPOConfig
 
 torch.set_num_threads(1)
@@ -62,7 +63,12 @@ def test_hyplan_agent_runs_an_episode_with_planner_records() -> None:
     out, steps = _run_recorded(sim, agent)
     assert out.steps == len(steps) > 0 and out.fallbacks == 0
     planner = steps[0][0].planner
-    assert set(planner.stats) == {"PT", "PTN", "PTD", "BNN", "OBF", "NNET"}
+    assert set(planner.stats) == {"PT", "PTN", "PTD", "BNN", "OBF", "NNET", PI_ENTROPY_KEY}
+    # NNET: the critic's forward calls only, inside the search's bound-callback time.
+    for rec, dec in steps:
+        raw = dec.info["stats"]
+        assert 0.0 < rec.planner.stats["NNET"] <= raw["bounds_ms"] + 1e-9
+        assert raw["bounds_ms"] <= rec.planner.stats["PT"] + 1e-9
     assert planner.stats["PTN"] <= 2 and (planner.pi > 0).all()
     assert len(planner.tree["parent"]) == planner.stats["BNN"]
     assert steps[0][0].image.shape == (84, 84, 3)
@@ -116,12 +122,26 @@ def test_checkpoint_of_another_config_or_version_fails(
 
 
 def test_observed_prev_reward_matches_the_env_terms() -> None:
+    from envs import SimConfig, parse_scene_id
+    from envs.config import RewardConfig
+
     cfg = Simulator().config
-    rw, v = cfg.reward, cfg.ego.max_speed_mps
+    v = cfg.ego.max_speed_mps
+    # The hybrid reward by hand: -0.5 |v - v_max| / 10000, and -0.01 for ACCELERATE only.
     assert observed_prev_reward(cfg, v, 1) == pytest.approx(0.0)
-    assert observed_prev_reward(cfg, 0.0, 2) == pytest.approx(-rw.speed - rw.action_change)
-    half = observed_prev_reward(cfg, 0.5 * v, 0)
-    assert half == pytest.approx(-0.5 * rw.speed - rw.action_change)
+    assert observed_prev_reward(cfg, 0.0, 2) == pytest.approx(-0.5 * v / 10_000 - 0.01)
+    assert observed_prev_reward(cfg, 0.5 * v, 0) == pytest.approx(-0.25 * v / 10_000)
+    legacy = SimConfig(reward=RewardConfig.legacy())
+    assert observed_prev_reward(legacy, 0.5 * v, 0) == pytest.approx(-0.5 * 0.005 - 0.01)
+    # Equal to the env's reward on a step without events, for every action.
+    for config in (cfg, legacy):
+        sim = Simulator(config)
+        st = sim.reset([parse_scene_id("S1/test/0000")])
+        st.ego[:, 3] = 6.0
+        for acc in range(3):
+            res = sim.step(st, np.array([acc]), np.array([0.0]))
+            got = observed_prev_reward(config, float(res.state.ego[0, 3]), acc)
+            assert got == pytest.approx(float(res.reward[0]), abs=1e-12)
 
 
 def test_evaluation_manifest_records_training_days(tmp_path) -> None:

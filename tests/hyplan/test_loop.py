@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from envs import Simulator, parse_scene_id
 from hyplan.agents import Decision, make_agent, run_episode, run_scenes
@@ -32,11 +33,19 @@ def test_isdespotp_episode_records_trees_and_stats(tmp_path: Path) -> None:
     assert ep.image(i).shape == (84, 84, 3)
     paths = ep.paths(i)
     assert paths["ego"].shape[1] == 2 and paths["exo"].shape[-1] == 2
-    # The outcome's planning effort is the mean of the recorded per-decision statistics.
-    for name in ("PT", "BNN", "PTN", "PTD", "OBF", "NNET"):
+    # The outcome's planning effort is the mean of the recorded per-decision statistics over
+    # the decisions with a pedestrian visible (as exec ms; the reference plans only then).
+    seen = ep.steps.ped_visible
+    assert seen.any()
+    for name in ("PT", "BNN", "PTN", "PTD", "OBF"):
         col = ep.steps.planner[name]
-        assert res.effort[name] == np.float64(col[np.isfinite(col)].mean()).item()
+        ok = np.isfinite(col) & seen
+        assert res.effort[name] == pytest.approx(float(col[ok].mean()), rel=1e-12)
     assert res.effort["BNN"] >= 1.0
+    # IS-DESPOTp has no network: NNET is N/A (absent), the bound time is kept for benches.
+    assert "NNET" not in res.effort
+    nnet = ep.steps.planner.get("NNET")
+    assert nnet is None or not np.isfinite(nnet).any()
 
 
 def test_agents_without_planner_have_no_effort() -> None:
@@ -93,3 +102,40 @@ def test_near_miss_counts_only_without_a_crash() -> None:
         counted_near_miss(np.array([0, 1, 0, 1], bool), np.array([1, 1, 0, 0], bool)),
         [True, False, False, False],
     )
+
+
+class _Effort:
+    """A 'planner' whose PT is 1000 ms while no pedestrian is visible and 10, 20, ... after."""
+
+    name = "effort"
+
+    def __init__(self, visible_any: bool = True) -> None:
+        self.visible_any, self.seen = visible_any, []
+
+    def reset(self, scene=None, seed=None) -> None:
+        self.seen = []
+
+    def act(self, obs) -> Decision:
+        from hyplan.agents.base import PlannerRecord
+
+        vis = bool(np.asarray(obs.exo_visible).any()) and self.visible_any
+        self.seen.append(vis)
+        pt = 10.0 * sum(self.seen) if vis else 1000.0
+        stats = {"PT": pt, "BNN": 3.0}
+        return Decision(2, 0.0, planner=PlannerRecord(stats, np.array([0.2, 0.3, 0.5])))
+
+
+def test_episode_effort_is_over_the_decisions_with_a_pedestrian_visible() -> None:
+    sim = Simulator()
+    agent = _Effort()
+    out = run_episode(sim, parse_scene_id("S1/test/0010"), agent, max_steps=60)
+    k = sum(agent.seen)
+    assert 0 < k < len(agent.seen)  # the pedestrian comes into view during the episode
+    assert out.effort["PT"] == pytest.approx(10.0 * (k + 1) / 2)  # mean of 10, 20, ..., 10 k
+    assert out.effort["BNN"] == 3.0 and "NNET" not in out.effort
+
+
+def test_episode_effort_falls_back_to_all_decisions_without_a_pedestrian() -> None:
+    sim = Simulator()
+    out = run_episode(sim, parse_scene_id("S1/test/0010"), _Effort(False), max_steps=4)
+    assert out.effort["PT"] == 1000.0 and out.steps == 4

@@ -328,3 +328,42 @@ def test_effort_names_are_the_planner_stats() -> None:
 
     assert sorted(EFFORT_NAMES) == sorted(PLANNER_STATS)
     assert [effort_unit(n) for n in EFFORT_NAMES] == [" ms", " ms", "", "", "", ""]
+
+
+def test_table2_effort_over_decisions_with_a_pedestrian_visible(tmp_path: Path) -> None:
+    # The reference plans only while a pedestrian is observable: Table II averages over those
+    # decisions (as exec ms does), over all decisions only where none had one. Method C has
+    # no network: no NNET in its records, so Table II shows "-" for it.
+    run = RunWriter(tmp_path / "run", {"methods": ["C"], "split": "test"})
+
+    def episode(index: int, pts: list[float], vis: list[bool]) -> None:
+        meta = {"method": "C", "scene_id": f"S1/test/{index:04d}", "scenario": "S1",
+                "split": "test", "seed": 0, "config": {}, "code_version": "test"}
+        with run.episode(meta) as w:
+            for i, (pt, v) in enumerate(zip(pts, vis, strict=True)):
+                w.write_step(i * DT, {
+                    "ego": {"x": 2.0 * i, "y": 0.0, "yaw": 0.0, "speed": 8.0, "steer": 0.0},
+                    "exo": {"x": [60.0], "y": [-4.0], "yaw": [1.57], "speed": [1.2],
+                            "kind": [0], "present": [True], "visible": [v]},
+                    "action": {"acc": 1, "steer": 0.0}, "reward": {"speed": -0.01},
+                    "events": {"goal": True} if i == len(pts) - 1 else {},
+                    "exec_ms": 5.0,
+                    "planner": {"stats": {"PT": pt, "BNN": 2 * pt, "PTN": 1.0, "PTD": 1.0,
+                                          "OBF": 1.0}},
+                })  # fmt: skip
+
+    # 1000 ms on the steps without a pedestrian would show; visible ones give mean(10, 30).
+    episode(0, [1000.0, 10.0, 1000.0, 30.0], [False, True, False, True])
+    episode(1, [40.0, 40.0, 80.0], [False, False, False])  # none visible: all, mean 160/3
+    report = metrics_from_run(run.run_dir)
+    s1 = report.scenario("C", "S1")
+    assert s1.effort["PT"] == pytest.approx((20.0 + 160 / 3) / 2)
+    assert s1.effort["BNN"] == pytest.approx(20.0 + 160 / 3)
+    assert math.isnan(report.method("C").effort["NNET"])
+    table2 = report.to_markdown().split("Table II")[1].splitlines()
+    row = next(r for r in table2 if r.strip("| ").startswith("C"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    head = next(r for r in table2 if "NNET" in r)
+    names = [c.strip() for c in head.strip("|").split("|")]
+    assert cells[next(i for i, n in enumerate(names) if n.startswith("NNET"))] == "-"
+    assert "-" in report.to_terminal().split("Table II")[1]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -32,10 +34,41 @@ def test_reactive_follows_the_s9_turn_to_the_goal() -> None:
     assert out.goal and not out.off_road
 
 
-@pytest.mark.parametrize("sid", ["S3/test/0594", "S3/test/1122", "S7/test/0726"])
+@pytest.mark.parametrize("agent", ["reactive", "oracle"])
+def test_reference_agents_take_the_s9_corner_within_grip(agent: str) -> None:
+    # The 6 m corner allows sqrt(8 x 6) = 6.9 m/s; both agents plan with 80 % of the grip,
+    # so they slow to at most sqrt(0.8 x 8 x 6) = 6.2 m/s and stay on the route.
+    from envs import layout
+
+    sim = Simulator()
+    lay = layout("S9")
+    speeds, errors = [], []
+
+    def on_step(rec, dec) -> None:
+        xy = np.array([rec.ego["x"], rec.ego["y"]])
+        errors.append(float(np.hypot(*(lay.route - xy).T).min()))
+        if rec.ego["x"] > 12.0 and rec.ego["y"] > -6.0:  # inside the corner's square
+            speeds.append(rec.ego["speed"])
+
+    out = _run(sim, parse_scene_id("S9/test/0600"), make_agent(agent, sim), on_step=on_step)
+    assert out.goal and not out.crash and not out.off_road
+    assert speeds and max(speeds) <= math.sqrt(0.8 * 8.0 * 6.0) + 1e-6
+    assert max(errors) < 0.4
+
+
+def test_oracle_has_no_crash_on_the_corner_and_the_occluded_families() -> None:
+    sim = Simulator()
+    sample = [s for f in ("S3", "S7", "S8", "S9") for s in scenes(f, "test", limit=6)]
+    outs = [run_episode(sim, s, "oracle") for s in sample]
+    assert not any(o.crash or o.off_road for o in outs)
+    assert all(o.goal for o in outs)
+
+
+@pytest.mark.parametrize("sid", ["S3/test/0904", "S3/test/1122", "S7/test/0726"])
 def test_oracle_avoids_what_the_reactive_agent_hits(sid: str) -> None:
-    # Occluded pedestrians that step out from behind the parked car: the reactive rule
-    # sees them too late, the oracle knows they will come.
+    # Occluded pedestrians that step out from behind the parked car (seen only once past its
+    # lateral position, the benchmark's rule): the reactive rule sees them too late, the
+    # oracle knows they will come.
     sim = Simulator()
     reactive = run_episode(sim, parse_scene_id(sid), "reactive")
     oracle = run_episode(sim, parse_scene_id(sid), "oracle")

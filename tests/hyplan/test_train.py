@@ -142,7 +142,7 @@ def test_planner_pi_and_one_critic_call_per_expansion() -> None:
     assert calls["nodes"] == st["bnn"]  # every node exactly once
     assert dec.pi.shape == (3,) and (dec.pi > 0).all() and dec.pi.sum() == pytest.approx(1.0)
     assert dec.value is not None and planner.hidden[0].shape == (128,)
-    assert set(dec.planner.stats) == set(PLANNER_STATS)
+    assert set(PLANNER_STATS) <= set(dec.planner.stats)  # Table II names, plus pi_entropy
 
 
 def test_upper_bound_is_never_below_ltr() -> None:

@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
+import pytest
 
-from envs import Ego, Simulator, layout, parse_scene_id
-from planners.belief import BeliefConfig, IntentionBelief, intention_headings, occluded_spots
+from envs import Ego, Exo, Simulator, hidden_pedestrian_zone, layout, parse_scene_id
+from envs.config import PerceptionConfig, SimConfig
+from planners.belief import (
+    BeliefConfig,
+    IntentionBelief,
+    OccludedSpots,
+    hidden_spots,
+    intention_headings,
+    occluded_spots,
+)
+from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
 
 
 def _walk(belief: IntentionBelief, heading: float, speed: float, steps: int) -> None:
@@ -37,11 +48,17 @@ def test_scripted_crossing_concentrates_on_true_intention() -> None:
     assert b.reseeds == 0
 
 
-def test_standing_pedestrian_favours_stop() -> None:
+def test_standing_pedestrian_favours_stop_and_trigger() -> None:
     b = IntentionBelief(1)
     for _ in range(4):
         b.update(np.array([[3.0, 4.0]]), np.array([True]))
-    assert b.probs[0, b.config.stop_index] > 0.8
+    cfg = b.config
+    stop, trigger = b.probs[0, cfg.stop_index], b.probs[0, cfg.trigger_index]
+    assert stop + trigger > 0.8
+    # Equal priors and equal likelihoods while no gap is known.
+    assert stop == pytest.approx(trigger)
+    assert cfg.prior()[cfg.trigger_index] == cfg.prior_trigger == 0.2
+    assert b.standing[0] and not b.walked[0]
 
 
 def test_reseed_when_every_particle_disagrees() -> None:
@@ -84,8 +101,11 @@ def test_sample_follows_probabilities() -> None:
     intent, heading, speed = b.sample(2000, np.random.default_rng(0))
     near = np.abs(heading[:, 0] + math.pi / 2) <= math.radians(10.0) + 1e-9
     assert abs(near.mean() - b.mass_near(0, -math.pi / 2, math.radians(10.0))) < 0.05
-    walking = intent[:, 0] != b.config.stop_index
+    walking = intent[:, 0] < b.config.num_headings
     np.testing.assert_allclose(speed[walking, 0], b.speed_mps[0])
+    trig = intent[:, 0] == b.config.trigger_index
+    assert np.isnan(heading[trig | (intent[:, 0] == b.config.stop_index), 0]).all()
+    assert np.isin(speed[trig, 0], b.config.trigger_speeds_mps).all()
 
 
 def test_occluded_spots_behind_parked_car() -> None:
@@ -108,3 +128,65 @@ def test_true_s3_pedestrian_is_hidden_where_spots_are() -> None:
     st = sim.reset([parse_scene_id("S3/test/0100")])
     st.ego[0, Ego.X] = 50.0
     assert not sim.observe(st).visible[0, 0]
+
+
+def _rule(visibility: str) -> SimConfig:
+    return dataclasses.replace(
+        SimConfig(), perception=dataclasses.replace(PerceptionConfig(), visibility=visibility)
+    )
+
+
+def _spots(family: str, ego_x: float, visibility: str = "cts2") -> OccludedSpots:
+    lay = layout(family)
+    zone = hidden_pedestrian_zone(family, _rule(visibility))
+    sensor = lay.route[int(ego_x / 0.5)]
+    yaw = float(lay.route_yaw[int(ego_x / 0.5)])
+    return hidden_spots(zone, sensor, yaw, lay.obstacles, lay.route, lay.route_yaw)
+
+
+@pytest.mark.parametrize("family", ["S1", "S2", "S4", "S5", "S6", "S9"])
+def test_cts2_hides_nothing_without_a_parked_car_on_the_pedestrian_side(family: str) -> None:
+    for ego_x in (0.0, 10.0, 30.0):
+        assert _spots(family, ego_x).count == 0
+
+
+@pytest.mark.parametrize("family", ["S3", "S7", "S8"])
+def test_cts2_spots_lie_beyond_the_parked_car_and_stay_hidden(family: str) -> None:
+    zone = hidden_pedestrian_zone(family, _rule("cts2"))
+    (threshold,) = zone.lateral_threshold_m
+    car = layout(family).obstacles[0]
+    sim = Simulator(_rule("cts2"))
+    for ego_x in (20.0, 40.0, 60.0):
+        spots = _spots(family, ego_x)
+        assert spots.count >= 3
+        lateral = -spots.positions[:, 1]  # route frame on a straight road: y = -lateral
+        side = np.sign(threshold)
+        assert (side * lateral > side * threshold).all()  # laterally beyond the car
+        # Walking out towards the lane; never inside the parked car.
+        assert (spots.walk_dirs[:, 1] * side > 0.99).all()
+        inside = (np.abs(spots.positions[:, 0] - car[0]) < 0.5 * car[3] + 0.3) & (
+            np.abs(spots.positions[:, 1] - car[1]) < 0.5 * car[4] + 0.3
+        )
+        assert not inside.any()
+        # The simulator's rule hides a pedestrian standing at every spot.
+        st = sim.reset([parse_scene_id(f"{family}/test/0100")])
+        st.ego[0, Ego.X] = ego_x
+        for xy in spots.positions:
+            st.exo[0, 0, [Exo.X, Exo.Y]] = xy
+            assert not sim.observe(st).visible[0, 0]
+    assert _spots(family, 75.0).count == 0  # all behind the ego
+
+
+def test_model_follows_the_visibility_rule_in_force() -> None:
+    def model(family: str, visibility: str) -> DrivingModel:
+        sim = Simulator(_rule(visibility))
+        ego = sim.reset([parse_scene_id(f"{family}/test/0100")]).ego[0]
+        ego[[Ego.X, Ego.S]] = 30.0
+        world = DrivingWorld.from_layout(family, ego, 0.0)
+        return DrivingModel(world, IntentionBelief(2), DrivingModelConfig(), sim, 0.98)
+
+    assert model("S9", "cts2").hidden.count == 0
+    cts2, geometric = model("S3", "cts2").hidden, model("S3", "geometric").hidden
+    np.testing.assert_allclose(cts2.positions, _spots("S3", 30.0).positions)
+    np.testing.assert_allclose(geometric.positions, _spots("S3", 30.0, "geometric").positions)
+    assert cts2.count == len(BeliefConfig().hidden_ahead_m) != geometric.count

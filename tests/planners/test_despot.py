@@ -17,6 +17,7 @@ import pytest
 from planners.model import BoundQuery, DespotModel, ScenarioBatch, StepBatch
 from planners.search import (
     DespotConfig,
+    PiRule,
     SearchResult,
     StopReason,
     is_blocked,
@@ -32,6 +33,7 @@ from tests.planners.tiger import (
     OBS_RIGHT,
     TigerModel,
     TigerParams,
+    sampled_tree_value,
     tiger_optimal,
 )
 
@@ -91,42 +93,6 @@ def test_tiger_root_value_matches_exact_value(reset_on_open: bool) -> None:
     assert abs(np.mean(errors)) < 0.5, errors
 
 
-def _full_tree_value(model: TigerModel, config: DespotConfig, seed: int) -> float:
-    """Slow reference: the optimal value on the sampled scenarios, by full enumeration.
-
-    Draws the scenarios and their random streams exactly as the search does, expands every
-    reachable node with plain Python recursion (one action at a time) and takes the max
-    over actions at every node: the DESPOT value the search must reach when its bounds
-    are valid and it runs to convergence.
-    """
-    rng = np.random.default_rng(seed)
-    batch = model.sample_scenarios(config.num_scenarios, rng)
-    k = batch.states.shape[0]
-    uniforms = rng.random((k, config.max_depth, model.num_random))
-    weights = batch.weights / batch.weights.sum()
-
-    def value(ids: np.ndarray, states: np.ndarray, w: np.ndarray, depth: int) -> float:
-        if depth == config.max_depth:
-            return 0.0
-        best = -np.inf
-        for a in range(model.num_actions):
-            out = model.step(states, np.full(ids.size, a), uniforms[ids, depth], depth)
-            ratio = np.ones(ids.size) if out.importance is None else out.importance
-            w_next = w * ratio
-            if config.normalize_importance:
-                w_next = w_next * w.sum() / w_next.sum()
-            q = float(np.sum(w_next * out.rewards)) / w.sum()
-            alive = ~out.terminal
-            for key in np.unique(out.obs_keys[alive]):
-                sel = alive & (out.obs_keys == key)
-                child = value(ids[sel], out.next_states[sel], w_next[sel], depth + 1)
-                q += config.discount * w_next[sel].sum() / w.sum() * child
-            best = max(best, q)
-        return best
-
-    return value(np.arange(k), batch.states, weights, 0)
-
-
 @pytest.mark.parametrize(
     "params",
     [
@@ -140,7 +106,7 @@ def test_converged_search_equals_full_tree_reference(params: TigerParams) -> Non
     the sampled tree exactly, though it expands only part of the tree."""
     result = _tiger_search(params, 200, 3)
     config = DespotConfig(num_scenarios=200, max_depth=params.horizon, discount=params.discount)
-    reference = _full_tree_value(TigerModel(params), config, 3)
+    reference = sampled_tree_value(TigerModel(params), config, 3)
     assert result.root_lower == pytest.approx(reference, abs=1e-9)
     assert result.root_upper == pytest.approx(reference, abs=1e-9)
 
@@ -294,6 +260,8 @@ def test_trial_follows_weu_not_weight() -> None:
 
     Children (gamma 1, xi 0.95, root gap 7): key 0 weighs 0.4 with gap 10,
     WEU 0.4 * (10 - 6.65) = 1.34 > 0; key 1 weighs 0.6 with gap 5, WEU 0.6 * (5 - 6.65) < 0.
+    Key 0's expansion puts its child at the depth cap 2, where U := L = 0, so the trial
+    ends there and the root's U falls to 0.4 * 0 + 0.6 * 5 = 3.
     """
     model = TableModel(
         weights=np.array([0.1, 0.2, 0.3, 0.4]),
@@ -312,7 +280,8 @@ def test_trial_follows_weu_not_weight() -> None:
         model, lower, upper, _config(max_depth=2, max_trials=1), np.random.default_rng(0)
     )
     tree = result.tree
-    assert result.root_upper == pytest.approx(7.0)
+    assert result.root_upper == pytest.approx(3.0)
+    np.testing.assert_array_equal(tree.upper[tree.depth == 2], tree.lower[tree.depth == 2])
     key0 = int(np.flatnonzero((tree.depth == 1) & (tree.obs_key == 0))[0])
     key1 = int(np.flatnonzero((tree.depth == 1) & (tree.obs_key == 1))[0])
     np.testing.assert_allclose(tree.weight[[key0, key1]], [0.4, 0.6])
@@ -507,9 +476,19 @@ def test_degenerate_belief_raises(model_cls: type[TigerModel], message: str) -> 
         search(model, model.lower_bound, model.upper_bound, _config(), np.random.default_rng(0))
 
 
-def test_invalid_config_raises() -> None:
-    with pytest.raises(ValueError, match="pi_temperature"):
-        DespotConfig(pi_temperature=0.0)
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("pi_temperature", 0.0),
+        ("pi_error_scale", 0.0),
+        ("pi_min_temperature", -1.0),
+        ("pi_rule", "softmax"),
+        ("max_scenario_rows", 0),
+    ],
+)
+def test_invalid_config_raises(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        DespotConfig(**{field: value})  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- bookkeeping
@@ -521,13 +500,14 @@ def test_pi_of_search_is_a_positive_distribution() -> None:
     assert result.pi.sum() == pytest.approx(1.0)
     assert np.all(result.pi > 0.0)
     assert int(np.argmax(result.pi)) == result.action == int(np.argmax(result.q_lower))
-    warm = _tiger_search(TigerParams(horizon=4), 500, 0, pi_temperature=100.0)
+    warm = _tiger_search(TigerParams(horizon=4), 500, 0, pi_rule=PiRule.FIXED, pi_temperature=100.0)
     assert warm.pi.max() < result.pi.max()
+    assert result.stats.pi_entropy == pytest.approx(-np.sum(result.pi * np.log(result.pi)))
 
 
 def test_stats_consistent_with_tree() -> None:
     params = TigerParams(horizon=20, reset_on_open=True)
-    result = _tiger_search(params, 300, 1, max_trials=40, max_nodes=8)  # forces growth
+    result = _tiger_search(params, 300, 1, max_trials=40)
     tree, stats = result.tree, result.stats
     n = tree.num_nodes
     assert stats.bnn == n
@@ -540,7 +520,7 @@ def test_stats_consistent_with_tree() -> None:
         (tree.expanded & (tree.child_end > tree.child_start)).sum()
     )
     assert 1.0 <= stats.ptd <= 20.0
-    assert stats.capacity_growths > 0
+    assert stats.capacity_growths == 0
     assert 0.0 <= stats.nnet_ms <= stats.pt_ms
     # Tree structure: parents, depths, weights, bounds.
     child = np.arange(1, n)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -27,6 +27,7 @@ from planners.model import BoundQuery, ScenarioBatch, StepBatch
 from planners.search import (
     DespotConfig,
     SearchResult,
+    StopReason,
     _numpy_order,
     _reference,
     is_blocked,
@@ -37,7 +38,6 @@ from planners.search import (
     weu,
 )
 from planners.search import _kernels as kern
-from planners.search import tree as tree_mod
 from planners.search.config import SearchConstants
 from planners.search.tree import ROOT_INDEX, Counter, NodeFloat, NodeInt, TreeStorage
 from tests.planners.tiger import TigerModel, TigerParams
@@ -45,17 +45,8 @@ from tests.planners.tiger import TigerModel, TigerParams
 # --------------------------------------------------------------------------- helpers
 
 
-@pytest.fixture
-def fresh_pool() -> Iterator[None]:
-    """Empty scenario-buffer pool, so that capacity growths do not depend on earlier tests."""
-    tree_mod._POOL.buffers = {}
-    yield
-    tree_mod._POOL.buffers = {}
-
-
 def _run(backend: str, fn: Callable[[], SearchResult]) -> SearchResult:
     with use_backend(backend):
-        tree_mod._POOL.buffers = {}  # the same buffer sizes, hence the same growths, for both
         return fn()
 
 
@@ -81,9 +72,10 @@ def _compare(fn: Callable[[], SearchResult]) -> SearchResult:
 
 
 def assert_same_tree(a: TreeStorage, b: TreeStorage) -> None:
+    """The used rows are equal (the rest of a reused storage is left as it was)."""
     assert (a.size, a.entries) == (b.size, b.entries)
     for name, arr in a.blocks.items():
-        np.testing.assert_array_equal(arr, b.blocks[name], err_msg=name)
+        np.testing.assert_array_equal(arr[:, : a.size], b.blocks[name][:, : b.size], err_msg=name)
     for name in ("weight_buf", "sid_buf"):
         np.testing.assert_array_equal(
             getattr(a, name)[: a.entries], getattr(b, name)[: b.entries], err_msg=name
@@ -183,7 +175,9 @@ def test_store_bounds_repairs_and_blocks_as_reference() -> None:
     consts = SearchConstants.of(DespotConfig(regularization=0.1), 3, -50.0)
     trees, counts = [], []
     for ops in (kern, _reference):
-        t = TreeStorage(7, 3, np.zeros((4, 2)), 16)
+        t = TreeStorage(7, 3, 16)
+        t.reset(np.zeros((4, 2)))
+        t.init_rows(0, 7)
         t.size = 7
         t.penalty[1:] = penalty
         c = np.zeros(len(Counter), dtype=np.int64)
@@ -243,7 +237,7 @@ def test_update_node_and_backup_equal_reference(regularization: float) -> None:
 
 
 @pytest.mark.parametrize("normalize", [True, False])
-def test_expansion_weights_equal_propagate_weights(normalize: bool, fresh_pool: None) -> None:
+def test_expansion_weights_equal_propagate_weights(normalize: bool) -> None:
     params = TigerParams(horizon=3, reset_on_open=True, proposal_accuracy=0.6)
     model = TigerModel(params)
     cfg = DespotConfig(
@@ -338,10 +332,19 @@ TIGER_CASES = {
         {"normalize_importance": False},
     ),
     "regularised": (TigerParams(horizon=6, reset_on_open=True), {"regularization": 0.05}),
-    "regularised_grows": (
+    "regularised_big": (
         TigerParams(horizon=6, reset_on_open=True, proposal_accuracy=0.8),
-        {"regularization": 0.005, "max_nodes": 4, "num_scenarios": 2000},
+        {"regularization": 0.005, "num_scenarios": 2000},
     ),
+    "node_capacity": (
+        TigerParams(horizon=20, reset_on_open=True),
+        {"num_scenarios": 100, "max_nodes": 400, "target_gap": 0.0},
+    ),
+    "open_cap": (
+        TigerParams(horizon=12, reset_on_open=True),
+        {"max_depth": 5, "close_gap_at_depth_cap": False},
+    ),
+    "closed_cap": (TigerParams(horizon=12, reset_on_open=True), {"max_depth": 5}),
     "node_limit": (TigerParams(horizon=20, reset_on_open=True), {"max_belief_nodes": 60}),
     "xi_small": (TigerParams(horizon=8, reset_on_open=True), {"xi": 0.1, "max_trials": 60}),
 }
@@ -356,7 +359,7 @@ def test_tiger_search_identical_to_reference(case: str) -> None:
     if "regularization" in overrides:
         assert result.stats.blocked_nodes > 0
     if "max_nodes" in overrides:
-        assert result.stats.capacity_growths > 0
+        assert result.stats.stop_reason == StopReason.NODE_CAPACITY
 
 
 @pytest.mark.parametrize("bounds", ["broken", "pruning"])
@@ -419,7 +422,7 @@ class ChainModel:
         {"regularization": 0.01},
         {"num_keys": 5, "max_nodes": 8},
     ],
-    ids=["plain", "raw_importance", "regularised", "few_keys_grows"],
+    ids=["plain", "raw_importance", "regularised", "few_keys_smallest_storage"],
 )
 def test_chain_search_identical_to_reference(overrides: dict[str, object]) -> None:
     overrides = dict(overrides)

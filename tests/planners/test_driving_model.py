@@ -10,8 +10,10 @@ import pytest
 from envs import Action, Ego, Exo, Phase, Simulator, layout, parse_scene_id
 from envs.config import DISCOUNT
 from envs.control import pure_pursuit
+from envs.state import WorldState
 from hyplan.agents.reactive import ReactiveConfig, reactive_action
 from planners.belief import IntentionBelief
+from planners.driving_bounds import head_on_steps_numpy
 from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld, obs_keys
 from planners.model import DespotModel
 from tests.envs.helpers import open_road_state, place_pedestrian
@@ -109,18 +111,154 @@ def test_heading_proposal_weight_by_hand() -> None:
     assert ex[Exo.CROSS_DY] == pytest.approx(math.sin(theta))
 
 
-def test_lower_tr_head_on_by_hand() -> None:
+def _walker(
+    st: WorldState, slot: int, x: float, y: float, heading: float, speed: float
+) -> WorldState:
+    """A pedestrian walking (phase CROSS) from (x, y) along ``heading`` at ``speed``."""
+    place_pedestrian(st, x, y, heading, slot=slot)
+    d = [math.cos(heading), math.sin(heading)]
+    st.exo[0, slot, Exo.PHASE] = Phase.CROSS
+    st.exo[0, slot, [Exo.CROSS_DX, Exo.CROSS_DY]] = d
+    st.exo[0, slot, [Exo.CROSS_SPEED, Exo.CROSS_LEFT, Exo.SPEED]] = [speed, 50.0, speed]
+    st.exo[0, slot, [Exo.VX, Exo.VY]] = [speed * d[0], speed * d[1]]
+    return st
+
+
+def _paper_by_hand(m: DrivingModel, v: float, steps: float | None) -> float:
+    """The paper's L_tr by hand, with the simulator's reward weights."""
+    rw, vmax = m.sim_config.reward, m.sim_config.ego.max_speed_mps
+    r_move = rw.speed * (v - vmax) / vmax
+    if steps is None:  # no agent approaches: keep speed to the timeout (100 decisions)
+        return r_move * (1 - GAMMA**100) / (1 - GAMMA)
+    crash = -rw.crash * (rw.crash_base + (rw.crash_offset + v / vmax) ** rw.crash_exponent)
+    return r_move * (1 - GAMMA**steps) / (1 - GAMMA) + GAMMA**steps * crash
+
+
+def test_paper_lower_head_on_by_hand() -> None:
+    sim = Simulator()
+    st = open_road_state(sim, speed=10.0)
+    x0, y0 = st.ego[0, Ego.X], st.ego[0, Ego.Y]
+    _walker(st, 0, x0 + 20.0, y0, math.pi, 1.0)  # 20 m ahead, towards the car at 1 m/s
+    m = _model(ego=st.ego[0], lower_bound="paper")
+    assert m.config.lower_bound == "paper"
+    steps = math.ceil(4 * (20.0 - 3.25) / (1.0 + 10.0 + 0.3))
+    assert steps == 6
+    lay = m.layout
+    packed = m.pack(st)
+    got = head_on_steps_numpy(
+        packed[:, lay.ego], lay.exo_view(packed), packed[:, lay.goal_heading], m.bound_params()
+    )
+    assert got[0] == steps
+    assert m.lower_tr_states(packed)[0] == pytest.approx(_paper_by_hand(m, 10.0, 6), rel=1e-12)
+    # Pessimistic: far below the goal heuristic, with no goal reward in it.
+    assert m.lower_tr_states(packed)[0] < -0.5 < m.upper_heuristic_states(packed)[0]
+
+
+@pytest.mark.parametrize(
+    "case", ["walks away", "stopped", "behind the ego", "absent", "stands still", "waits"]
+)
+def test_paper_lower_without_an_approaching_agent(case: str) -> None:
+    sim = Simulator()
+    st = open_road_state(sim, speed=10.0)
+    x0, y0 = st.ego[0, Ego.X], st.ego[0, Ego.Y]
+    # 20 m ahead, 3 m beside the ego's path, walking with a component along the car's way.
+    _walker(st, 0, x0 + 20.0, y0 + 3.0, math.radians(80.0), 1.0)
+    if case == "stopped":
+        _walker(st, 0, x0 + 20.0, y0 + 3.0, math.pi, 1.0)
+        st.exo[0, 0, Exo.PHASE] = Phase.DONE
+    elif case == "behind the ego":
+        _walker(st, 0, x0 - 5.0, y0, math.pi / 2, 1.0)
+    elif case == "absent":
+        st.exo[0, 0, Exo.PRESENT] = 0.0
+    elif case == "stands still":
+        _walker(st, 0, x0 + 20.0, y0 + 3.0, math.pi, 0.0)
+    elif case == "waits":  # for its trigger, to cross towards the lane: not moving yet
+        _walker(st, 0, x0 + 20.0, y0 + 3.0, -math.pi / 2, 0.0)
+        st.exo[0, 0, Exo.PHASE] = Phase.PRE
+        st.exo[0, 0, [Exo.TRIGGER_GAP, Exo.CROSS_SPEED, Exo.ALONG]] = [10.0, 1.5, x0 + 20.0]
+    m = _model(ego=st.ego[0], lower_bound="paper")
+    expect = _paper_by_hand(m, 10.0, None)
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+
+
+@pytest.mark.parametrize("case", ["stopped", "walks away slowly"])
+def test_paper_lower_counts_an_agent_in_the_ego_path(case: str) -> None:
+    sim = Simulator()
+    st = open_road_state(sim, speed=10.0)
+    x0, y0 = st.ego[0, Ego.X], st.ego[0, Ego.Y]
+    _walker(st, 0, x0 + 20.0, y0 + 1.0, 0.0, 1.0)  # in the path (|1 m| <= 0.9 + 0.3)
+    v_ped = 1.0
+    if case == "stopped":
+        st.exo[0, 0, Exo.PHASE] = Phase.DONE
+        v_ped = 0.0
+    m = _model(ego=st.ego[0], lower_bound="paper")
+    steps = math.ceil(4 * (math.hypot(20.0, 1.0) - 3.25) / (v_ped + 10.0 + 0.3))
+    expect = _paper_by_hand(m, 10.0, steps)
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+    # The reference's definition (no path rule) ignores it: keep speed, no crash.
+    ref = _model(ego=st.ego[0], lower_bound="paper", head_on_in_path=False)
+    expect_ref = _paper_by_hand(ref, 10.0, None)
+    assert ref.lower_tr_states(ref.pack(st))[0] == pytest.approx(expect_ref, rel=1e-12)
+    # An ego standing still does not close in on a pedestrian standing in its path.
+    if case == "stopped":
+        st.ego[0, Ego.SPEED] = 0.0
+        still = _model(ego=st.ego[0], lower_bound="paper")
+        expect_still = _paper_by_hand(still, 0.0, None)
+        assert still.lower_tr_states(still.pack(st))[0] == pytest.approx(expect_still)
+
+
+def test_paper_lower_takes_the_nearest_of_all_approaching_agents() -> None:
+    sim = Simulator()
+    st = open_road_state(sim, speed=10.0)
+    x0, y0 = st.ego[0, Ego.X], st.ego[0, Ego.Y]
+    # Slot 0 walks away (the reference's loop would stop here); slot 1, 15 m ahead, crosses
+    # the lane perpendicularly: a head-on approach whatever its heading.
+    _walker(st, 0, x0 + 8.0, y0 + 3.0, 0.0, 1.5)
+    _walker(st, 1, x0 + 15.0, y0 + 4.0, -math.pi / 2, 1.5)
+    m = _model(ego=st.ego[0], lower_bound="paper")
+    d1 = math.hypot(15.0, 4.0)
+    k1 = math.ceil(4 * (d1 - 3.25) / (1.5 + 10.0 + 0.3))
+    expect = _paper_by_hand(m, 10.0, k1)
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+    # Both approach: the nearer collision counts.
+    _walker(st, 0, x0 + 30.0, y0, math.pi, 1.0)
+    k0 = math.ceil(4 * (30.0 - 3.25) / (1.0 + 10.0 + 0.3))
+    assert k0 > k1
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+    _walker(st, 1, x0 + 40.0, y0 + 4.0, -math.pi / 2, 1.5)
+    expect0 = _paper_by_hand(m, 10.0, k0)
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect0, rel=1e-12)
+
+
+def test_paper_lower_reads_the_simulator_reward_weights() -> None:
+    from dataclasses import replace
+
+    from envs.config import SimConfig
+
+    base = SimConfig()
+    cfg = replace(base, reward=replace(base.reward, speed=0.3, crash=2.0))
+    sim = Simulator(cfg)
+    st = open_road_state(sim, speed=10.0)
+    _walker(st, 0, st.ego[0, Ego.X] + 20.0, st.ego[0, Ego.Y], math.pi, 1.0)
+    world = DrivingWorld.from_layout("S1", st.ego[0], 0.0)
+    m = DrivingModel(world, None, DrivingModelConfig(lower_bound="paper"), sim, discount=GAMMA)
+    assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(_paper_by_hand(m, 10.0, 6))
+    assert m.sim_config.reward.speed == 0.3
+
+
+def test_crossing_lower_head_on_by_hand() -> None:
     sim = Simulator()
     st = place_pedestrian(open_road_state(sim, speed=10.0), 30.0, 0.0)
     st.exo[0, 0, [Exo.VX, Exo.VY, Exo.SPEED]] = [-1.0, 0.0, 1.0]
-    m = _model(ego=st.ego[0])
+    m = _model(ego=st.ego[0], lower_bound="crossing")
     v, vmax = 10.0, 13.89
     # Contact when the gap is half the car plus half the pedestrian: (30 - 2.55) / 11 s.
     t_hit = (30.0 - 2.25 - 0.3) / 11.0
     k = math.ceil(t_hit / 0.25)
     assert k == 10
-    r_speed = 0.005 * (v - vmax) / vmax
-    crash = -(0.2 + (0.5 + v / vmax) ** 1.4)
+    rw = m.sim_config.reward
+    r_speed = rw.speed * (v - vmax) / vmax
+    crash = -rw.crash * (rw.crash_base + (rw.crash_offset + v / vmax) ** rw.crash_exponent)
     expect = r_speed * (1 - GAMMA ** (k - 1)) / (1 - GAMMA) + GAMMA ** (k - 1) * crash
     assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
     # A pedestrian walking away across the road is not on a collision course.
@@ -129,15 +267,21 @@ def test_lower_tr_head_on_by_hand() -> None:
     assert away > -0.1
 
 
-def test_lower_without_collision_is_keep_speed_value() -> None:
+def test_crossing_lower_without_collision_is_keep_speed_value() -> None:
     sim = Simulator()
     st = open_road_state(sim, speed=10.0)
-    m = _model(ego=st.ego[0])
+    m = _model(ego=st.ego[0], lower_bound="crossing")
     rem = m.world.remaining_m - 3.0
     k = math.ceil(rem / 2.5)
-    r_speed = 0.005 * (10.0 - 13.89) / 13.89
-    expect = r_speed * (1 - GAMMA**k) / (1 - GAMMA) + GAMMA ** (k - 1)
+    rw = m.sim_config.reward
+    r_speed = rw.speed * (10.0 - 13.89) / 13.89
+    expect = r_speed * (1 - GAMMA**k) / (1 - GAMMA) + GAMMA ** (k - 1) * rw.goal
     assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+
+
+def test_lower_bound_option_is_checked() -> None:
+    with pytest.raises(ValueError, match="lower_bound"):
+        DrivingModelConfig(lower_bound="optimistic")
 
 
 @pytest.mark.parametrize("scene_id", ["S1/test/0100", "S4/test/0900", "S9/test/0300"])

@@ -12,6 +12,7 @@ from planners import _driving_kernels as kern
 from planners.driving_bounds import (
     BoundParams,
     collision_step_numpy,
+    head_on_steps_numpy,
     remaining_m,
     steps_left,
 )
@@ -225,7 +226,7 @@ def test_numpy_backend_steps_the_reference() -> None:
 
 
 def test_bound_kernels_match_numpy() -> None:
-    model = _s3_model()
+    model = _s3_model(lower_bound="crossing")
     states = _varied_rows(model, np.random.default_rng(5))
     with use_backend("numpy"):
         lower_ref = model.lower_tr_states(states)
@@ -260,5 +261,37 @@ def test_bound_kernels_match_numpy() -> None:
         "goal unreachable": (upper == 0).sum(),
         "on the ramp": ramp.sum(),
         "beyond the ramp": (~ramp).sum(),
+    }
+    assert min(counts.values()) > 5, {k: int(v) for k, v in counts.items()}
+
+
+def test_paper_lower_kernel_matches_numpy() -> None:
+    model = _s3_model(lower_bound="paper")
+    assert model.config.lower_bound == "paper"
+    rng = np.random.default_rng(6)
+    states = _varied_rows(model, rng)
+    lay = model.layout
+    # Headings straight across the ego's way (the tolerance's edge) and agents moving before
+    # their trigger (S6's walk): every branch of the definition.
+    states[::5, lay.goal_heading] = rng.choice([-np.pi / 2, np.pi / 2], (len(states[::5]), 2))
+    exo = lay.exo_view(states)
+    exo[::3, 0, Exo.PRE_SPEED] = rng.uniform(0.0, 2.0, len(exo[::3]))
+    exo[::3, 0, Exo.PRE_DX] = rng.choice([-1.0, 1.0], len(exo[::3]))
+    exo[::6, 0, Exo.SPEED] = exo[::6, 0, Exo.PRE_SPEED]
+    exo[::13, 0, Exo.SPEED] = 0.0
+    states[:, lay.exo] = exo.reshape(len(states), -1)
+    with use_backend("numpy"):
+        lower_ref = model.lower_tr_states(states)
+    np.testing.assert_allclose(model.lower_tr_states(states), lower_ref, rtol=1e-12, atol=1e-15)
+    params = model.bound_params()
+    steps_ref = head_on_steps_numpy(
+        states[:, lay.ego], lay.exo_view(states), states[:, lay.goal_heading], params
+    )
+    steps = kern.head_on_steps_kernel(states, lay.num_exo, tuple(params))
+    np.testing.assert_array_equal(steps, steps_ref)
+    counts = {
+        "head-on": np.isfinite(steps).sum(),
+        "none": (~np.isfinite(steps)).sum(),
+        "in contact": (steps == 0).sum(),
     }
     assert min(counts.values()) > 5, {k: int(v) for k, v in counts.items()}

@@ -10,6 +10,8 @@ finite-horizon: values count ``horizon`` decisions, so a belief node at depth d 
 
 An optional proposal (``proposal_accuracy``) samples listening outcomes with another
 accuracy and returns the p/q factors, to exercise IS-DESPOT's importance weights.
+:func:`sampled_tree_value` enumerates the whole sampled tree, the value a converged search
+must prove.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planners.model import BoundQuery, ScenarioBatch, StepBatch
+from planners.search import DespotConfig
 
 LISTEN, OPEN_LEFT, OPEN_RIGHT = 0, 1, 2
 TIGER_LEFT, TIGER_RIGHT = 0, 1
@@ -146,3 +149,42 @@ def tiger_optimal(params: TigerParams) -> tuple[float, np.ndarray]:
 
     q = q_values(params.prior_left, params.horizon)
     return float(q.max()), q
+
+
+def sampled_tree_value(
+    model: TigerModel, config: DespotConfig, seed: int, leaf_value: float = 0.0
+) -> float:
+    """Slow reference: the optimal value on the sampled scenarios, by full enumeration.
+
+    Draws the scenarios and their random streams exactly as the search does, expands every
+    reachable node above the depth cap with plain Python recursion (one action at a time)
+    and takes the max over actions at every node; a node at the cap is worth
+    ``leaf_value`` (its lower bound: the search sets U := L there). This is the DESPOT value
+    the search must reach when its bounds are valid and it runs to convergence.
+    """
+    rng = np.random.default_rng(seed)
+    batch = model.sample_scenarios(config.num_scenarios, rng)
+    k = batch.states.shape[0]
+    uniforms = rng.random((k, config.max_depth, model.num_random))
+    weights = batch.weights / batch.weights.sum()
+
+    def value(ids: np.ndarray, states: np.ndarray, w: np.ndarray, depth: int) -> float:
+        if depth == config.max_depth:
+            return leaf_value
+        best = -np.inf
+        for a in range(model.num_actions):
+            out = model.step(states, np.full(ids.size, a), uniforms[ids, depth], depth)
+            ratio = np.ones(ids.size) if out.importance is None else out.importance
+            w_next = w * ratio
+            if config.normalize_importance:
+                w_next = w_next * w.sum() / w_next.sum()
+            q = float(np.sum(w_next * out.rewards)) / w.sum()
+            alive = ~out.terminal
+            for key in np.unique(out.obs_keys[alive]):
+                sel = alive & (out.obs_keys == key)
+                child = value(ids[sel], out.next_states[sel], w_next[sel], depth + 1)
+                q += config.discount * w_next[sel].sum() / w.sum() * child
+            best = max(best, q)
+        return best
+
+    return value(np.arange(k), batch.states, weights, 0)
