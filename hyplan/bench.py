@@ -1,4 +1,9 @@
-"""Planning-effort benchmark of IS-DESPOTp (paper Table II; REFERENCE.md section 1).
+"""Speed benchmarks behind ``hyplan bench``: the simulator and env, recording, IS-DESPOTp.
+
+:func:`bench_env` times the simulator (both backends, 1 and 64 scenes, 1,500 particles),
+the TorchRL env and the intention image; :func:`bench_recording_overhead` the same
+episodes with and without MCAP recording; the planning-effort benchmark of IS-DESPOTp
+(paper Table II; REFERENCE.md section 1) follows.
 
 :func:`bench_planner` drives IS-DESPOTp episodes on a few test scenes and reports, over the
 decisions in which a pedestrian is observed (the benchmark's definition of execution time):
@@ -12,8 +17,10 @@ not bind, and reports PT over the decisions whose search stopped at that size.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,7 +31,13 @@ from hyplan.agents.despot import DespotAgent, DespotAgentConfig
 from hyplan.agents.loop import run_episode
 from planners.search import DespotConfig
 
-__all__ = ["DEFAULT_BENCH_SCENES", "bench_paper_trees", "bench_planner"]
+__all__ = [
+    "DEFAULT_BENCH_SCENES",
+    "bench_env",
+    "bench_paper_trees",
+    "bench_planner",
+    "bench_recording_overhead",
+]
 
 PAPER_BNN = 543  # IS-DESPOTp belief nodes per decision in the paper's Table II
 DEFAULT_BENCH_SCENES: tuple[str, ...] = ("S1/test/0400", "S3/test/0400", "S4/test/0700")
@@ -187,4 +200,89 @@ def bench_paper_trees(
         "paper_tree_ptn_mean": float(np.mean(ptn)) if ptn else float("nan"),
         "paper_tree_ptd_mean": float(np.mean(ptd)) if ptd else float("nan"),
         "paper_tree_nnet_ms_p50": _pct(nnet, 50),
+    }
+
+
+def _time_per_call(fn, min_s: float = 1.0) -> float:
+    fn()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < min_s:
+        fn()
+        n += 1
+    return (time.perf_counter() - t0) / n
+
+
+def bench_env(min_s: float = 1.0) -> dict[str, float]:
+    """Env throughput and render time, all measured in this one run."""
+    import torch
+
+    from envs import CTS2Env, IntentionRenderer, Simulator, parse_scene_id, scenes
+
+    sim = Simulator()
+    one = sim.reset([parse_scene_id("S3/test/0412")])
+    a1, s1 = np.array([1]), np.array([0.0])
+    out: dict[str, float] = {}
+    for backend in ("numba", "numpy"):
+        t = _time_per_call(lambda b=backend: sim.step(one, a1, s1, backend=b), min_s)
+        out[f"sim_1_scene_{backend}_steps_per_s"] = 1.0 / t
+    many = sim.reset(scenes(split="test", limit=8)[:64])
+    a64, s64 = np.ones(64, np.int64), np.zeros(64)
+    for backend in ("numba", "numpy"):
+        t = _time_per_call(lambda b=backend: sim.step(many, a64, s64, backend=b), min_s)
+        out[f"sim_64_scenes_{backend}_scene_steps_per_s"] = 64.0 / t
+    parts = one.particles(1500)
+    a1500, s1500 = np.ones(1500, np.int64), np.zeros(1500)
+    out["sim_1500_particles_ms"] = 1e3 * _time_per_call(
+        lambda: sim.step(parts, a1500, s1500, validate=False), min_s
+    )
+    env = CTS2Env(split="test", families="S3")
+    td = env.reset()
+    td.set("acc", torch.tensor(1))
+    td.set("steer", torch.zeros(1))
+
+    def env_step() -> None:
+        nonlocal td
+        nxt = env.step(td)["next"]
+        if nxt["done"].item():
+            nxt = env.reset()
+        td = nxt.set("acc", torch.tensor(1)).set("steer", torch.zeros(1))
+
+    out["torchrl_env_1_scene_steps_per_s"] = 1.0 / _time_per_call(env_step, min_s)
+    r = IntentionRenderer()
+    ego = np.array([50.0, 0.0, 0.0])
+    boxes = np.array([[60.0, -3.0, 0.0, 0.6, 0.6]])
+    paths = np.stack([np.full(20, 60.0), np.linspace(-3, 3, 20)], 1)[None]
+    past = np.stack([np.linspace(40, 50, 8), np.zeros(8)], 1)
+    plan = np.stack([np.linspace(50, 80, 60), np.zeros(60)], 1)
+    out["intention_image_ms"] = 1e3 * _time_per_call(
+        lambda: r.render("S3", ego, exo_boxes=boxes, exo_paths=paths, ego_past=past,
+                         ego_plan=plan), min_s,
+    )  # fmt: skip
+    out["numba_speedup_1_scene"] = (
+        out["sim_1_scene_numba_steps_per_s"] / out["sim_1_scene_numpy_steps_per_s"]
+    )
+    return out
+
+
+def bench_recording_overhead(agent: str, scene_ids: list[str]) -> dict[str, float]:
+    """Wall time of the same episodes with and without MCAP recording, in one run."""
+    import tempfile
+
+    from envs import Simulator, parse_scene_id
+    from hyplan.agents import make_agent, run_scenes
+
+    sim = Simulator()
+    chosen = [parse_scene_id(s) for s in scene_ids]
+    run_scenes(chosen[:1], make_agent(agent, sim), sim)  # warm up (compilation, caches)
+    t0 = time.perf_counter()
+    run_scenes(chosen, make_agent(agent, sim), sim)
+    plain = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        run_scenes(chosen, make_agent(agent, sim), sim, Path(tmp) / "run")
+        recorded = time.perf_counter() - t0
+    return {
+        f"{agent}_eval_s_without_recording": plain,
+        f"{agent}_eval_s_with_recording": recorded,
+        f"{agent}_recording_overhead_pct": 100.0 * (recorded - plain) / plain,
     }
