@@ -20,6 +20,8 @@ in the same process (recording, tests).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -33,6 +35,7 @@ from planners.pipeline import Perception, PerceptionPipeline, PipelineConfig
 
 __all__ = [
     "FALLBACK_KEY",
+    "EnvObservation",
     "IMAGE_KEY",
     "PLANNED_STEER_KEY",
     "PerceptionTransform",
@@ -44,6 +47,37 @@ PLANNED_STEER_KEY = "planned_steer"  # float32 [*B, 1] rad
 FALLBACK_KEY = "perception_fallback"  # bool [*B, 1]
 
 _FAMILY_NAMES = list(FAMILIES)
+
+
+class EnvObservation(NamedTuple):
+    """The env tensordict's observation keys as float64 / bool numpy arrays, batch flattened.
+
+    ego ``[b, len(Ego)]``; exo_pos ``[b, N, 2]`` m; exo_visible ``[b, N]``; exo_hist
+    ``[b, H, N, 2]`` m; exo_hist_visible ``[b, H, N]``; layout_id ``[b]`` (index into
+    ``envs.FAMILIES``). Read by this transform and by :class:`hyplan.agents.policy.AgentPolicy`.
+    """
+
+    ego: np.ndarray
+    exo_pos: np.ndarray
+    exo_visible: np.ndarray
+    exo_hist: np.ndarray
+    exo_hist_visible: np.ndarray
+    layout_id: np.ndarray
+
+    @classmethod
+    def of(cls, td: TensorDictBase) -> EnvObservation:
+        ego = td["ego"].reshape(-1, td["ego"].shape[-1]).double().cpu().numpy()
+        b = ego.shape[0]
+        n = td["exo_pos"].shape[-2]
+        h = td["exo_hist"].shape[-3]
+        return cls(
+            ego,
+            td["exo_pos"].reshape(b, n, 2).double().cpu().numpy(),
+            td["exo_visible"].reshape(b, n).cpu().numpy().astype(bool),
+            td["exo_hist"].reshape(b, h, n, 2).double().cpu().numpy(),
+            td["exo_hist_visible"].reshape(b, h, n).cpu().numpy().astype(bool),
+            td["layout_id"].reshape(b).cpu().numpy(),
+        )
 
 
 def family_of(layout_id: int) -> str:
@@ -88,15 +122,8 @@ class PerceptionTransform(Transform):
     def _perceive(self, td: TensorDictBase, slots: np.ndarray | None) -> TensorDictBase:
         """Perceive the given slots (all when None); other slots keep their last output."""
         bs = td.batch_size
-        ego = td["ego"].reshape(-1, td["ego"].shape[-1]).double().cpu().numpy()
+        ego, pos, vis, hist, hvis, lid = EnvObservation.of(td)
         b = ego.shape[0]
-        n = td["exo_pos"].shape[-2]
-        h = td["exo_hist"].shape[-3]
-        pos = td["exo_pos"].reshape(b, n, 2).double().cpu().numpy()
-        vis = td["exo_visible"].reshape(b, n).cpu().numpy().astype(bool)
-        hist = td["exo_hist"].reshape(b, h, n, 2).double().cpu().numpy()
-        hvis = td["exo_hist_visible"].reshape(b, h, n).cpu().numpy().astype(bool)
-        lid = td["layout_id"].reshape(b).cpu().numpy()
         self._ensure(b)
         todo = range(b) if slots is None else (int(i) for i in slots)
         for i in todo:

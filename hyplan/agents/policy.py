@@ -26,6 +26,7 @@ from envs.control import pure_pursuit
 from envs.scenarios import FAMILIES, layout
 from hyplan.agents.base import Agent, AgentObservation, Decision
 from hyplan.keys import PLANNER_PI_KEY, PLANNER_STAT_KEYS, PLANNER_STATS, planner_stat_key
+from hyplan.perception import EnvObservation, family_of
 
 __all__ = ["OBSERVATION_KEYS", "AgentPolicy"]
 
@@ -34,12 +35,9 @@ OBSERVATION_KEYS: tuple[str, ...] = (
 )  # fmt: skip
 """The env keys an agent's observation is built from."""
 
-_FAMILY_NAMES = list(FAMILIES)
-
-
 def _padded_routes() -> np.ndarray:
     """``[F, P, 2]`` every family's route, padded with its last point (as the simulator)."""
-    routes = [layout(n).route for n in _FAMILY_NAMES]
+    routes = [layout(n).route for n in FAMILIES]
     p = max(len(r) for r in routes)
     return np.stack([np.concatenate([r, np.repeat(r[-1:], p - len(r), 0)]) for r in routes])
 
@@ -80,19 +78,12 @@ class AgentPolicy(TensorDictModuleBase):
 
     def observations(self, td: TensorDictBase) -> list[AgentObservation]:
         """Each slot's observation (flattened batch order)."""
-        ego = td["ego"].reshape(-1, td["ego"].shape[-1]).double().cpu().numpy()
+        ego, pos, vis, hist, hvis, lid = EnvObservation.of(td)
         b = ego.shape[0]
-        n = td["exo_pos"].shape[-2]
-        h = td["exo_hist"].shape[-3]
-        pos = td["exo_pos"].reshape(b, n, 2).double().cpu().numpy()
-        vis = td["exo_visible"].reshape(b, n).cpu().numpy().astype(bool)
-        hist = td["exo_hist"].reshape(b, h, n, 2).double().cpu().numpy()
-        hvis = td["exo_hist_visible"].reshape(b, h, n).cpu().numpy().astype(bool)
-        lid = td["layout_id"].reshape(b).cpu().numpy()
         t_s = td["time_s"].reshape(b).double().cpu().numpy()
         return [
             AgentObservation(
-                _FAMILY_NAMES[int(lid[i])], ego[i], pos[i], vis[i], hist[i], hvis[i],
+                family_of(lid[i]), ego[i], pos[i], vis[i], hist[i], hvis[i],
                 float(t_s[i]), route=self._routes[int(lid[i])],
             )
             for i in range(b)
