@@ -208,8 +208,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     _check_agents([args.agent])
     chosen = _select_scenes(args)
+    from hyplan.agents.overrides import OverrideError, parse_overrides
+
     sim = Simulator()
-    agent = make_agent(args.agent, sim)
+    try:
+        agent = make_agent(args.agent, sim, parse_overrides(args.set or []))
+    except OverrideError as err:
+        raise CliError(str(err)) from None
     run_dir = None if args.no_record else Path(args.out or default_run_dir(args.agent))
     _warn_if_compiling()
     bar = _progress(len(chosen), args.agent)
@@ -457,6 +462,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="at most N scenes per family: a seeded stratified sample of the "
                             "speed x distance grid (see --scene-seed)")
         s.add_argument("--seed", type=int, default=0, help="the agent's seed per episode")
+        s.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                       help="change one field of the agent's settings, repeatable, e.g. "
+                            "model.lower_bound=crossing, belief.prior_trigger=0, "
+                            "search.max_trials=50 (IS-DESPOT* agents; stored in the manifest)")
         _add_scene_seed(s)
         s.add_argument("--out", help="run folder (default: a new folder under runs/)")
         s.add_argument("--no-record", action="store_true", help="do not write MCAP files")

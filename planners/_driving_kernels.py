@@ -30,7 +30,7 @@ from envs.config import SimConfig
 from envs.control import PurePursuitConfig
 from envs.params import RewardParams, StepParams
 from envs.state import Ego, Exo, Phase
-from planners.driving_bounds import AWAY_TOLERANCE, BoundParams
+from planners.driving_bounds import AWAY_TOLERANCE, FORBID_EPS_MPS, BoundParams
 
 if TYPE_CHECKING:
     from planners.driving_model import DrivingModelConfig
@@ -71,6 +71,11 @@ class TransitionParams(NamedTuple):
         rear_to_cg_m, wheelbase_m, max_steer_rad, min_lookahead_m, lookahead_per_mps:
             pure pursuit.
         maintain: the MAINTAIN action index.
+        goal_reward: the simulator's goal reward, paid where a scenario reaches the
+            model's local goal (``local_goal_s`` of :func:`model_step_kernel`).
+        forbid_idle_changes: an ACCELERATE at top speed or a DECELERATE at standstill
+            ends the scenario with the crash penalty (the reference's forbidden actions).
+        max_speed_mps: v_max (the "top speed" of the forbidden ACCELERATE).
     """
 
     speed_ratio: bool
@@ -89,6 +94,9 @@ class TransitionParams(NamedTuple):
     min_lookahead_m: float
     lookahead_per_mps: float
     maintain: int
+    goal_reward: float
+    forbid_idle_changes: bool
+    max_speed_mps: float
 
     @staticmethod
     def of(config: DrivingModelConfig, sim_config: SimConfig) -> TransitionParams:
@@ -113,6 +121,9 @@ class TransitionParams(NamedTuple):
             min_lookahead_m=float(pp.min_lookahead_m),
             lookahead_per_mps=float(pp.lookahead_per_mps),
             maintain=int(Action.MAINTAIN),
+            goal_reward=float(sim_config.reward.goal),
+            forbid_idle_changes=bool(cfg.forbid_idle_changes),
+            max_speed_mps=float(ec.max_speed_mps),
         )
 
 
@@ -217,7 +228,7 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
     @njit(cache=True)
     def model_step_kernel(
         states, actions, uniforms, n_exo, transition, accel_table, path, obstacles,
-        obstacle_present, roads, road_present, goal, step_params, reward_params,
+        obstacle_present, roads, road_present, goal, step_params, reward_params, local_goal_s,
     ):  # fmt: skip
         """One decision of n packed scenario rows: the twin of ``DrivingModel._step_numpy``.
 
@@ -226,7 +237,10 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
         (``[1, P, 2]``; computed once per distinct ego among the last few), the simulator's
         ``step_kernel`` (static arrays with batch dimension 1; ``step_params`` /
         ``reward_params`` the simulator's ``kernel_params``) and the observation hash
-        (``obs_keys_kernel``).
+        (``obs_keys_kernel``). A forbidden command (``forbid_idle_changes``) ends its
+        scenario with the crash penalty at the current speed. A scenario that is still
+        running when its ego's route coordinate S reaches ``local_goal_s`` (inf: no local
+        goal) ends with the goal reward.
 
         Args:
             states: ``[n, C]`` packed rows (``StateLayout(n_exo)``); actions ``[n]`` int64;
@@ -376,6 +390,19 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
                 cost = rp.decelerate_cost
             rewards[i] = (total - comps[i, 4]) - cost
             terminal[i] = term[i] or trunc[i]
+            v0 = ego[i, _ESPEED]
+            if tp.forbid_idle_changes and not terminal[i] and (
+                (actions[i] == rp.accelerate and v0 >= tp.max_speed_mps - FORBID_EPS_MPS)
+                or (actions[i] == rp.decelerate and v0 <= FORBID_EPS_MPS)
+            ):
+                v_rel = v0 / tp.max_speed_mps
+                rewards[i] = -rp.crash * (
+                    rp.crash_base + (rp.crash_offset + v_rel) ** rp.crash_exponent
+                )
+                terminal[i] = True
+            if not terminal[i] and new_ego[i, _ES] >= local_goal_s:
+                rewards[i] += tp.goal_reward
+                terminal[i] = True
         keys = obs_keys_kernel(
             new_ego[:, _ESPEED], exo_xy, present, tp.speed_bin_mps, tp.position_bin_m
         )
@@ -395,6 +422,13 @@ def _steps_left(time_s, p):
 @njit(cache=True, inline="always")
 def _remaining(ego_s, p):
     return max(p.root_remaining_m - (ego_s - p.root_s_m), 0.0)
+
+
+@njit(cache=True, inline="always")
+def _to_goal(ego_s, p):
+    """``driving_bounds.to_goal_m`` of one scenario."""
+    real = max(_remaining(ego_s, p) - p.goal_radius_m, 0.0)
+    return min(real, max(p.local_goal_m - (ego_s - p.root_s_m), 0.0))
 
 
 @njit(cache=True, inline="always")
@@ -475,7 +509,7 @@ def lower_tr_kernel(states, n_exo, bounds):
                 out[i] = r_speed * ((1.0 - gamma**steps_left) / (1.0 - gamma))
             continue
         k_col = _collision_step_row(ego, exo, p.ego_length_m, p.ego_width_m, p.ltr_horizon_s, dt)
-        remaining = max(_remaining(ego[_ES], p) - p.goal_radius_m, 0.0)
+        remaining = _to_goal(ego[_ES], p)
         if v > 1e-3:
             k_goal = max(math.ceil(remaining / (v * dt)), 1.0)
         else:
@@ -505,7 +539,7 @@ def upper_heuristic_kernel(states, n_exo, bounds):
     for i in range(n):
         row = states[i]
         v = min(row[_ESPEED], v_max)
-        rem = max(_remaining(row[_ES], p) - p.goal_radius_m, 0.0)
+        rem = _to_goal(row[_ES], p)
         t1 = (v_max - v) / a
         d1 = v * t1 + 0.5 * a * t1**2
         if rem <= d1:

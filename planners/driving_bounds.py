@@ -14,7 +14,8 @@ The readable references of the compiled bound kernels in :mod:`planners._driving
   constant-velocity paths actually meet, else the value of keeping the speed to the goal,
   goal reward included (optimistic: at top speed it equals the upper bound).
 * :func:`upper_heuristic_numpy`, U: gamma**(k_min - 1) R_goal, k_min the fewest decisions
-  to the goal at full acceleration (0 if the goal cannot be reached before the timeout);
+  to the goal (the route's, or the model's local goal, :func:`to_goal_m`) at full
+  acceleration (0 if the goal cannot be reached before the timeout);
   every other reward component is <= 0, so this bounds the value from above.
 
 Reward terms are the simulator's (:class:`envs.config.RewardConfig` through
@@ -24,6 +25,7 @@ own time on).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -34,6 +36,7 @@ from envs.state import Ego, Exo, Phase
 
 __all__ = [
     "AWAY_TOLERANCE",
+    "FORBID_EPS_MPS",
     "HEAD_ON_CONTACT_M",
     "HEAD_ON_MARGIN_MPS",
     "BoundParams",
@@ -44,6 +47,7 @@ __all__ = [
     "lower_tr_numpy",
     "remaining_m",
     "steps_left",
+    "to_goal_m",
     "upper_heuristic_numpy",
 ]
 
@@ -56,6 +60,11 @@ AWAY_TOLERANCE = 1e-6
 """An agent moves away when its direction's component along the ego heading exceeds this:
 a crossing exactly perpendicular to the ego (the belief's -90 / +90 degree headings, whose
 cosine is +-6e-17) counts as approaching, whatever the rounding."""
+
+
+FORBID_EPS_MPS = 1e-6
+"""[m/s] "at top speed" / "at standstill" of the model's forbidden commands (within this of
+v_max / 0; :attr:`planners.driving_model.DrivingModelConfig.forbid_idle_changes`)."""
 
 
 class BoundParams(NamedTuple):
@@ -77,6 +86,8 @@ class BoundParams(NamedTuple):
         contact_m, closing_margin_mps: the head-on bound's contact distance and speed margin.
         in_path: the head-on bound also counts agents in the ego's path that it closes in
             on, stopped or moving away (see :func:`lower_paper_numpy`).
+        local_goal_m: the planner model's local goal, this far along the route from the
+            root (inf: none; see :func:`to_goal_m`).
     """
 
     discount: float
@@ -100,6 +111,7 @@ class BoundParams(NamedTuple):
     contact_m: float = HEAD_ON_CONTACT_M
     closing_margin_mps: float = HEAD_ON_MARGIN_MPS
     in_path: bool = True
+    local_goal_m: float = math.inf
 
     @staticmethod
     def of(
@@ -112,6 +124,7 @@ class BoundParams(NamedTuple):
         contact_m: float = HEAD_ON_CONTACT_M,
         closing_margin_mps: float = HEAD_ON_MARGIN_MPS,
         in_path: bool = True,
+        local_goal_m: float | None = None,
     ) -> BoundParams:
         sc, rw = sim_config, sim_config.reward
         return BoundParams(
@@ -136,6 +149,7 @@ class BoundParams(NamedTuple):
             contact_m=float(contact_m),
             closing_margin_mps=float(closing_margin_mps),
             in_path=bool(in_path),
+            local_goal_m=math.inf if local_goal_m is None else float(local_goal_m),
         )
 
 
@@ -146,6 +160,19 @@ def remaining_m(ego: np.ndarray, p: BoundParams) -> np.ndarray:
         ego: ``[n, len(Ego)]``.
     """
     return np.maximum(p.root_remaining_m - (ego[:, Ego.S] - p.root_s_m), 0.0)
+
+
+def to_goal_m(ego: np.ndarray, p: BoundParams) -> np.ndarray:
+    """``[n]`` m the ego still drives before a scenario ends with the goal reward: to the
+    route's goal (its radius off), or to the model's local goal ``p.local_goal_m`` past the
+    root, whichever comes first (never negative).
+
+    Args:
+        ego: ``[n, len(Ego)]``.
+    """
+    real = np.maximum(remaining_m(ego, p) - p.goal_radius_m, 0.0)
+    local = np.maximum(p.local_goal_m - (ego[:, Ego.S] - p.root_s_m), 0.0)
+    return np.minimum(real, local)
 
 
 def steps_left(time_s: np.ndarray, p: BoundParams) -> np.ndarray:
@@ -310,8 +337,8 @@ def lower_crossing_numpy(
     v = ego[:, Ego.SPEED]
     left = steps_left(time_s, p)
     k_col = collision_step_numpy(ego, exo, p)
-    remaining = np.maximum(remaining_m(ego, p) - p.goal_radius_m, 0.0)
-    with np.errstate(divide="ignore"):
+    remaining = to_goal_m(ego, p)
+    with np.errstate(divide="ignore", invalid="ignore"):
         k_goal = np.where(v > 1e-3, np.maximum(np.ceil(remaining / (v * dt)), 1.0), np.inf)
     r_speed, crash = _move_and_crash(v, p)
     crash_first = k_col <= np.minimum(k_goal, left)
@@ -350,7 +377,7 @@ def upper_heuristic_numpy(ego: np.ndarray, time_s: np.ndarray, p: BoundParams) -
     a = p.accel_mps2
     v_max = p.max_speed_mps
     v = np.minimum(ego[:, Ego.SPEED], v_max)
-    rem = np.maximum(remaining_m(ego, p) - p.goal_radius_m, 0.0)
+    rem = to_goal_m(ego, p)
     t1 = (v_max - v) / a
     d1 = v * t1 + 0.5 * a * t1**2
     t_ramp = (-v + np.sqrt(v**2 + 2.0 * a * rem)) / a

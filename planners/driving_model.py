@@ -36,17 +36,19 @@ Observation keys: ego speed in 1.389 m/s bins and pedestrian x/y in 1 m bins, ha
 int64 (REFERENCE.md section 2).
 
 Bounds (hand-made, IS-DESPOTp; :mod:`planners.driving_bounds`): :meth:`DrivingModel.lower_tr`
-is L_tr: ``DrivingModelConfig.lower_bound = "paper"`` is the paper's, the crash penalty
-discounted by the steps to a head-on collision with the nearest agent moving towards the
-ego, never a goal reward; ``"crossing"`` (the default for now) is the former, optimistic
-variant. Why not yet the paper's: under the env's hybrid reward its speed term (7e-4 per
-step) is all that pulls the car forward while the goal is beyond the tree's reach, and an
-ACCELERATE costs 0.01, so IS-DESPOTp with the paper's bound stands still (0 goals in 33
-stratified S1/S3/S5 episodes). The reference's planner model ends a scenario with the goal
-reward once the car has travelled 25 m inside the tree (REFERENCE.md 2); with that local
-goal in the model the paper's bound becomes the default (issue 9, left open).
+is L_tr: ``DrivingModelConfig.lower_bound = "paper"`` (the default) is the paper's, the
+crash penalty discounted by the steps to a head-on collision with the nearest agent moving
+towards the ego, never a goal reward; ``"crossing"`` is the former, optimistic variant.
+As in the reference's planner model (REFERENCE.md 2), a scenario ends with the goal reward
+once its ego has driven ``local_goal_m`` = 25 m from the decision's root: a goal within
+the search's reach. Without it the paper's bound leaves nothing that pulls the car forward
+but the hybrid reward's speed term (7e-4 per step) against an ACCELERATE's 0.01, and
+IS-DESPOTp never left the start (0 goals in 33 stratified S1/S3/S5 episodes).
 :meth:`DrivingModel.upper_heuristic` is the discounted goal reward at the minimum number of
-steps to the goal. Reward weights are the simulator's config. Both are per-scenario local
+steps to the goal (the route's or the local one, whichever is nearer). The model's step
+reward is the reference planner's (:func:`planner_reward`; ``reward="env"`` takes the
+simulator's) and forbids an ACCELERATE at top speed and a DECELERATE at standstill as
+crashes, as the reference does (REFERENCE.md 2). Both bounds are per-scenario local
 values averaged with the scenario weights, so every term has the same scale (REFERENCE.md
 section 8). The discount is the search's, passed to the constructor (one value:
 ``envs.config.DISCOUNT``).
@@ -55,13 +57,13 @@ section 8). The discount is the search's, passed to the constructor (one value:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from envs.actions import NUM_ACTIONS, Action
 from envs.backend import Backend
-from envs.config import SimConfig
+from envs.config import RewardConfig, SimConfig
 from envs.control import pure_pursuit
 from envs.scenarios import FAMILIES
 from envs.sim import Simulator, hidden_pedestrian_zone
@@ -70,6 +72,7 @@ from planners import _driving_kernels as _k
 from planners._driving_kernels import TransitionParams
 from planners.belief import IntentionBelief, OccludedSpots, hidden_spots
 from planners.driving_bounds import (
+    FORBID_EPS_MPS,
     HEAD_ON_CONTACT_M,
     HEAD_ON_MARGIN_MPS,
     BoundParams,
@@ -109,6 +112,26 @@ __all__ = [
 LOWER_BOUNDS: tuple[str, ...] = ("paper", "crossing")
 """The L_tr variants of :attr:`DrivingModelConfig.lower_bound`."""
 
+MODEL_REWARDS: tuple[str, ...] = ("reference", "env")
+"""The step rewards of :attr:`DrivingModelConfig.reward`."""
+
+
+def planner_reward(env: RewardConfig) -> RewardConfig:
+    """The reference planner model's step reward (REFERENCE.md 2) on the env's weights:
+    goal and crash as the env's, -0.01 for ACCELERATE and DECELERATE alike, the speed term
+    0.5 (v - v_max) / v_max / 100, and no near-miss term (the env's hybrid reward charges a
+    near miss at speed as a crash, and its speed term is 0.5 |v - v_max| / 10000: standing
+    still costs the model 7e-4 per step there, against 0.005 here)."""
+    return replace(env, near_miss=0.0, speed=0.5 / 100.0, action_change_on_decelerate=True)
+
+
+def model_sim_config(sim_config: SimConfig, config: DrivingModelConfig) -> SimConfig:
+    """The simulator config the model steps: the env's, with :func:`planner_reward` when
+    ``config.reward == "reference"``."""
+    if config.reward == "env":
+        return sim_config
+    return replace(sim_config, reward=planner_reward(sim_config.reward))
+
 
 @dataclass(frozen=True)
 class DrivingModelConfig:
@@ -124,16 +147,27 @@ class DrivingModelConfig:
         speed_bin_mps: observation bin of the ego speed.
         position_bin_m: observation bin of the pedestrian positions.
         walk_distance_m: how far a walking hypothesis walks (longer than any scene).
-        lower_bound: L_tr: "paper", the paper's pessimistic head-on bound
-            (:func:`planners.driving_bounds.lower_paper_numpy`), or "crossing" (default
-            until the model has the reference's 25 m local goal; see the module docstring),
-            a crash only where the constant-velocity paths meet, else keep speed to the goal
+        lower_bound: L_tr: "paper" (default), the paper's pessimistic head-on bound
+            (:func:`planners.driving_bounds.lower_paper_numpy`), or "crossing", a crash
+            only where the constant-velocity paths meet, else keep speed to the goal
             (:func:`planners.driving_bounds.lower_crossing_numpy`).
         head_on_contact_m, head_on_margin_mps: the "paper" bound's contact distance and
             closing-speed margin (the reference's 3.25 m and 0.3 m/s).
         head_on_in_path: the "paper" bound also counts agents standing (or walking away
             more slowly) in the ego's path, where the reference's is optimistic.
         ltr_horizon_s: look-ahead of the "crossing" bound's collision test.
+        local_goal_m: the reference's local goal: a scenario ends with the goal reward once
+            its ego has driven this far along the route from the decision's root (25 m,
+            within the search's reach); the heuristic upper bound (and the "crossing"
+            bound's goal term) use the same goal. None: only the route's goal.
+        forbid_idle_changes: the reference's forbidden actions: an ACCELERATE at top speed
+            or a DECELERATE at standstill ends the scenario with the crash penalty (the
+            command changes nothing, and the search need not spend trials on it).
+        reward: the model's step reward: "reference" (default), the reference planner's
+            own (:func:`planner_reward`: -0.01 for every speed change, a 0.5 / 100 speed
+            weight, no near-miss term), or "env", the simulator's (the hybrid reward the
+            networks are trained with). Either way crash, goal and their weights are the
+            simulator's.
 
     The bounds' discount is the search's, given to :class:`DrivingModel` itself.
     """
@@ -147,13 +181,23 @@ class DrivingModelConfig:
     speed_bin_mps: float = 1.389
     position_bin_m: float = 1.0
     walk_distance_m: float = 200.0
-    lower_bound: str = "crossing"
+    lower_bound: str = "paper"
     head_on_contact_m: float = HEAD_ON_CONTACT_M
     head_on_margin_mps: float = HEAD_ON_MARGIN_MPS
     head_on_in_path: bool = True
     ltr_horizon_s: float = 10.0
+    local_goal_m: float | None = 25.0
+    forbid_idle_changes: bool = True
+    reward: str = "reference"
 
     def __post_init__(self) -> None:
+        if self.reward not in MODEL_REWARDS:
+            raise ValueError(f"DrivingModelConfig.reward={self.reward!r}: one of {MODEL_REWARDS}")
+        if self.local_goal_m is not None and not self.local_goal_m > 0.0:
+            raise ValueError(
+                f"DrivingModelConfig.local_goal_m={self.local_goal_m!r}: a positive distance "
+                "[m] or None"
+            )
         if self.lower_bound not in LOWER_BOUNDS:
             raise ValueError(
                 f"DrivingModelConfig.lower_bound={self.lower_bound!r}: one of {LOWER_BOUNDS}"
@@ -249,6 +293,13 @@ class DrivingModel:
     @property
     def fallback_lower(self) -> float:
         return float(self._fallback)
+
+    @property
+    def local_goal_s(self) -> float:
+        """The route coordinate S at which a scenario ends with the goal reward (the
+        root's S plus :attr:`DrivingModelConfig.local_goal_m`; inf without a local goal)."""
+        m = self.config.local_goal_m
+        return math.inf if m is None else float(self.world.ego[Ego.S]) + float(m)
 
     def pack(self, world_state: WorldState, goal_heading: np.ndarray | None = None) -> np.ndarray:
         """Packed rows ``[B, C]`` of a simulator state (goal heading: the exo's current one)."""
@@ -396,6 +447,7 @@ class DrivingModel:
                 self.sim_config, self.discount, c.ltr_horizon_s, w.remaining_m, w.ego[Ego.S],
                 paper_lower=c.lower_bound == "paper", contact_m=c.head_on_contact_m,
                 closing_margin_mps=c.head_on_margin_mps, in_path=c.head_on_in_path,
+                local_goal_m=c.local_goal_m,
             )  # fmt: skip
             self._bounds_raw = tuple(self._bounds)
             self._bounds_for = (self.config, w, self.discount)
@@ -447,6 +499,7 @@ class DrivingModel:
             np.ascontiguousarray(uniforms, dtype=np.float64),
             self.layout.num_exo, self._transition_tuple(), sim.accel_table, path, obstacles,
             obstacle_present, roads, road_present, goal, step_params, reward_params,
+            self.local_goal_s,
         )  # fmt: skip
         self.steps_taken += states.shape[0]
         return StepBatch(
@@ -486,6 +539,19 @@ class DrivingModel:
         cost = self.sim.reward_params.action_cost(actions)
         reward = res.reward - res.components["action_change"] - cost
         terminal = res.terminated | res.truncated
+        if cfg.forbid_idle_changes:
+            rw, v0 = self.sim_config.reward, states[:, lay.ego][:, Ego.SPEED]
+            v_max = self.sim_config.ego.max_speed_mps
+            forbidden = ~terminal & (
+                ((actions == Action.ACCELERATE) & (v0 >= v_max - FORBID_EPS_MPS))
+                | ((actions == Action.DECELERATE) & (v0 <= FORBID_EPS_MPS))
+            )
+            crash = -rw.crash * rw.crash_penalty(v0, v_max)
+            reward = np.where(forbidden, crash, reward)
+            terminal = terminal | forbidden
+        local = ~terminal & (res.state.ego[:, Ego.S] >= self.local_goal_s)
+        reward = reward + np.where(local, self.sim_config.reward.goal, 0.0)
+        terminal = terminal | local
         nxt = states.copy()
         nxt[:, lay.ego] = res.state.ego
         nxt[:, lay.exo] = res.state.exo.reshape(n, -1)

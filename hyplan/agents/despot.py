@@ -37,7 +37,12 @@ from envs.state import Ego
 from hyplan.agents.base import AgentObservation, Decision, PlannerRecord
 from hyplan.keys import PI_ENTROPY_KEY, PLANNER_STATS
 from planners.belief import BeliefConfig, IntentionBelief
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.driving_model import (
+    DrivingModel,
+    DrivingModelConfig,
+    DrivingWorld,
+    model_sim_config,
+)
 from planners.model import BoundFn
 from planners.pipeline import Perception, PerceptionPipeline, PipelineConfig
 from planners.prediction import TrajectoryPredictor
@@ -127,6 +132,9 @@ class DespotAgent:
         self.name = name
         self.config = config or DespotAgentConfig()
         self.sim = Simulator(sim_config)
+        # The simulator the planner's model steps: the env's, with the model's own step
+        # reward (DrivingModelConfig.reward).
+        self.model_sim = Simulator(model_sim_config(sim_config, self.config.model))
         self.pipeline = PerceptionPipeline(self.config.pipeline, sim_config, predictor)
         self.belief = IntentionBelief(sim_config.max_exo, self.config.belief)
         self.bounds = bounds
@@ -209,7 +217,7 @@ class DespotAgent:
             path_xy = perception.planned_path[:, :2]
             world = DrivingWorld.from_layout(obs.family, ego, float(obs.time_s), path_xy)
             model = DrivingModel(
-                world, self.belief, self.config.model, self.sim,
+                world, self.belief, self.config.model, self.model_sim,
                 discount=self.config.search.discount,
             )  # fmt: skip
             ctx = DecisionContext(obs, perception, self.pipeline.ego_past)

@@ -17,7 +17,9 @@ the speed term and the action-change cost; 0 at an episode's start, as in the en
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -34,6 +36,7 @@ from hyplan.agents.base import AgentObservation, Decision
 from hyplan.agents.critic import ConfidenceFn, CriticContext, NodeCritic
 from hyplan.agents.despot import DecisionContext, DespotAgent, DespotAgentConfig
 from hyplan.agents.learners import load_network, observed_prev_reward
+from hyplan.agents.overrides import apply_overrides
 from hyplan.agents.policy import AgentPolicy
 from hyplan.keys import PLANNER_VALUE_KEY
 from hyplan.models.navppo import CELL_KEY, HIDDEN_KEY, LOG_PROB_KEY, LOGITS_KEY, NavPPO, build_x_in
@@ -216,10 +219,18 @@ class HyPlanAgent(DespotAgent):
         return h1[0], c1[0]
 
 
-def make_hyplan(sim: Simulator) -> HyPlanAgent:
-    """The registry's factory: the shipped critic, K = 100, 0.1 s, argmax action."""
+def make_hyplan(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
+    """The registry's factory: the shipped critic, K = 100, 0.1 s, argmax action.
+
+    ``overrides``: fields of :class:`HyPlanConfig` (``sample_action=true``) or of its
+    agent settings, with or without the ``agent.`` prefix (``model.lower_bound=crossing``).
+    """
     cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
-    return HyPlanAgent(load_network("hyplan"), cfg, sim.config)
+    own = {f.name for f in dataclasses.fields(HyPlanConfig)}
+    paths = {
+        (k if k.split(".")[0] in own else f"agent.{k}"): v for k, v in (overrides or {}).items()
+    }
+    return HyPlanAgent(load_network("hyplan"), apply_overrides(cfg, paths), sim.config)
 
 
 class HyPlanTrainingPolicy(AgentPolicy):

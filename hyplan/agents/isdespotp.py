@@ -8,8 +8,11 @@ for the replay.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 from envs.sim import Simulator
 from hyplan.agents.despot import DespotAgent, DespotAgentConfig, hand_made_bounds
+from hyplan.agents.overrides import apply_overrides
 from planners.pipeline import PipelineConfig
 
 __all__ = ["isdespotp_config", "make_isdespotp"]
@@ -20,6 +23,8 @@ def isdespotp_config() -> DespotAgentConfig:
     return DespotAgentConfig(pipeline=PipelineConfig(render_image=True))
 
 
-def make_isdespotp(sim: Simulator) -> DespotAgent:
-    """The registry's factory."""
-    return DespotAgent("isdespotp", isdespotp_config(), sim.config, bounds=hand_made_bounds)
+def make_isdespotp(sim: Simulator, overrides: Mapping[str, str] | None = None) -> DespotAgent:
+    """The registry's factory; ``overrides`` set fields of :func:`isdespotp_config`
+    (``{"model.lower_bound": "crossing"}``, :func:`hyplan.agents.overrides.apply_overrides`)."""
+    cfg = apply_overrides(isdespotp_config(), overrides)
+    return DespotAgent("isdespotp", cfg, sim.config, bounds=hand_made_bounds)

@@ -240,6 +240,11 @@ def run_scenes(
         days = dict(old.get("training_days") or {})
         if getattr(agent, "training_days", None) is not None:
             days[agent.name] = agent.training_days  # type: ignore[attr-defined]
+        # Each method's own settings (as built, --set options included), for reproduction.
+        settings = dict(old.get("agent_configs") or {})
+        agent_cfg = getattr(agent, "config", None)
+        if dataclasses.is_dataclass(agent_cfg) and not isinstance(agent_cfg, type):
+            settings[agent.name] = dataclasses.asdict(agent_cfg)
         run = RunWriter(
             run_dir,
             {
@@ -248,6 +253,7 @@ def run_scenes(
                 "methods": methods,
                 "split": split,
                 **({"training_days": days} if days else {}),
+                **({"agent_configs": settings} if settings else {}),
                 "seed": seed,
                 "scenes": len(scenes),
             },

@@ -10,7 +10,8 @@ registry imports nothing that imports it. Adding a method is one module under
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+import inspect
+from collections.abc import Callable, Mapping
 
 from envs.sim import Simulator
 from hyplan.agents.base import Agent
@@ -49,6 +50,18 @@ def agent_factory(name: str) -> Callable[[Simulator], Agent]:
     return getattr(importlib.import_module(module), attr)
 
 
-def make_agent(name: str, sim: Simulator) -> Agent:
-    """A fresh agent ``name`` for ``sim`` (learned ones load their shipped weights)."""
-    return agent_factory(name)(sim)
+def make_agent(name: str, sim: Simulator, overrides: Mapping[str, str] | None = None) -> Agent:
+    """A fresh agent ``name`` for ``sim`` (learned ones load their shipped weights).
+
+    ``overrides``: dotted config fields and values (``{"model.lower_bound": "crossing"}``,
+    :mod:`hyplan.agents.overrides`) for a factory that takes them (the IS-DESPOT* agents);
+    any other factory refuses them by name.
+    """
+    factory = agent_factory(name)
+    if not overrides:
+        return factory(sim)
+    if "overrides" not in inspect.signature(factory).parameters:
+        from hyplan.agents.overrides import OverrideError
+
+        raise OverrideError(f"agent {name!r} takes no --set options")
+    return factory(sim, overrides=overrides)  # type: ignore[call-arg]

@@ -267,16 +267,55 @@ def test_crossing_lower_head_on_by_hand() -> None:
     assert away > -0.1
 
 
-def test_crossing_lower_without_collision_is_keep_speed_value() -> None:
+@pytest.mark.parametrize("local_goal_m", [None, 25.0])
+def test_crossing_lower_without_collision_is_keep_speed_value(local_goal_m: float | None) -> None:
     sim = Simulator()
     st = open_road_state(sim, speed=10.0)
-    m = _model(ego=st.ego[0], lower_bound="crossing")
-    rem = m.world.remaining_m - 3.0
+    m = _model(ego=st.ego[0], lower_bound="crossing", local_goal_m=local_goal_m)
+    # To the route's goal (its 3 m radius off), or to the local goal 25 m on.
+    rem = m.world.remaining_m - 3.0 if local_goal_m is None else 25.0
+    assert m.world.remaining_m - 3.0 > 25.0
     k = math.ceil(rem / 2.5)
     rw = m.sim_config.reward
     r_speed = rw.speed * (10.0 - 13.89) / 13.89
     expect = r_speed * (1 - GAMMA**k) / (1 - GAMMA) + GAMMA ** (k - 1) * rw.goal
     assert m.lower_tr_states(m.pack(st))[0] == pytest.approx(expect, rel=1e-12)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_local_goal_ends_a_scenario_with_the_goal_reward(backend: str) -> None:
+    """A scenario whose ego passes 25 m from the root ends with the goal reward on top of
+    the simulator's step reward; one short of it goes on; the upper bound counts the
+    fewest steps to the local goal, by hand."""
+    sim = Simulator(backend=backend)
+    st = open_road_state(sim, speed=10.0).repeat(2)
+    root_s = float(st.ego[0, Ego.S])
+    m = DrivingModel(
+        DrivingWorld.from_layout("S1", st.ego[0], 0.0), None,
+        DrivingModelConfig(speed_fail_prob=0.0, use_proposals=False), sim, discount=GAMMA,
+    )  # fmt: skip
+    assert m.local_goal_s == pytest.approx(root_s + 25.0)
+    # One scenario 1 m before the local goal (a 2.5 m step takes it past), one 4 m before.
+    st.ego[0, Ego.S] = root_s + 24.0
+    st.ego[1, Ego.S] = root_s + 21.0
+    acts = np.array([Action.MAINTAIN, Action.MAINTAIN])
+    out = m.step(m.pack(st), acts, np.full((2, m.num_random), 0.5), depth=0)
+    ref = sim.step(st, acts, pure_pursuit(st.ego, layout("S1").route, sim.config.ego))
+    assert not (ref.terminated | ref.truncated).any()
+    np.testing.assert_array_equal(out.terminal, [True, False])
+    bonus = np.array([sim.config.reward.goal, 0.0])
+    np.testing.assert_allclose(out.rewards, ref.reward + bonus, atol=1e-12)
+    # U at full acceleration from 10 m/s (2.67 m in a step): 1 m before the local goal one
+    # step (the goal reward undiscounted), 4 m before two.
+    goal = sim.config.reward.goal
+    np.testing.assert_allclose(m.upper_heuristic_states(m.pack(st)), [goal, GAMMA * goal])
+    # Without a local goal, nothing ends.
+    off = DrivingModel(m.world, None, DrivingModelConfig(local_goal_m=None, speed_fail_prob=0.0,
+                       use_proposals=False), sim, discount=GAMMA)  # fmt: skip
+    assert off.local_goal_s == math.inf
+    assert not off.step(m.pack(st), acts, np.full((2, m.num_random), 0.5), 0).terminal.any()
+    with pytest.raises(ValueError, match="local_goal_m"):
+        DrivingModelConfig(local_goal_m=0.0)
 
 
 def test_lower_bound_option_is_checked() -> None:
@@ -338,3 +377,47 @@ def test_sampled_scenarios_follow_the_belief_and_hide_pedestrians() -> None:
     assert 0.2 < hidden.mean() < 0.4  # hidden_prob = 0.3
     assert (exo[hidden, 1, Exo.PHASE] == Phase.PRE).all()
     np.testing.assert_allclose(batch.weights, 1.0)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_forbidden_commands_end_with_the_crash_penalty(backend: str) -> None:
+    """The reference's forbidden actions: DECELERATE at standstill and ACCELERATE at top
+    speed end the scenario with the crash penalty at that speed; MAINTAIN goes on."""
+    sim = Simulator(backend=backend)
+    st = open_road_state(sim, speed=0.0).repeat(4)
+    vmax = sim.config.ego.max_speed_mps
+    st.ego[2:, Ego.SPEED] = vmax
+    m = DrivingModel(
+        DrivingWorld.from_layout("S1", st.ego[0], 0.0), None,
+        DrivingModelConfig(speed_fail_prob=0.0, use_proposals=False), sim, discount=GAMMA,
+    )  # fmt: skip
+    acts = np.array([Action.DECELERATE, Action.MAINTAIN, Action.ACCELERATE, Action.MAINTAIN])
+    out = m.step(m.pack(st), acts, np.full((4, m.num_random), 0.5), depth=0)
+    rw = sim.config.reward
+    np.testing.assert_array_equal(out.terminal, [True, False, True, False])
+    assert out.rewards[0] == pytest.approx(-rw.crash * (rw.crash_base + rw.crash_offset**1.4))
+    assert out.rewards[2] == pytest.approx(-rw.crash * (rw.crash_base + 1.5**1.4))
+    off = DrivingModel(m.world, None, DrivingModelConfig(
+        forbid_idle_changes=False, speed_fail_prob=0.0, use_proposals=False), sim, GAMMA)
+    assert not off.step(m.pack(st), acts, np.full((4, m.num_random), 0.5), 0).terminal.any()
+
+
+def test_model_steps_the_reference_planner_reward() -> None:
+    """``reward="reference"``: the env's goal and crash weights, -0.01 for both speed
+    changes, the 0.5 / 100 speed weight, no near-miss term; ``"env"`` keeps the env's."""
+    from envs.config import DEFAULT_CONFIG
+    from planners.driving_model import model_sim_config
+
+    env = DEFAULT_CONFIG
+    ref = model_sim_config(env, DrivingModelConfig()).reward
+    assert (ref.goal, ref.crash, ref.crash_exponent) == (
+        env.reward.goal, env.reward.crash, env.reward.crash_exponent
+    )
+    assert ref.near_miss == 0.0 and ref.speed == pytest.approx(0.005)
+    assert ref.action_cost(Action.DECELERATE) == ref.action_cost(Action.ACCELERATE) == 0.01
+    # Standing still costs the model 0.005 per step (the env's hybrid reward: 7e-4).
+    assert ref.speed_term(0.0, 13.89) == pytest.approx(-0.005)
+    assert env.reward.speed_term(0.0, 13.89) == pytest.approx(-0.5 * 13.89 / 10_000)
+    assert model_sim_config(env, DrivingModelConfig(reward="env")) is env
+    with pytest.raises(ValueError, match="reward"):
+        DrivingModelConfig(reward="nosuch")

@@ -197,6 +197,13 @@ def test_model_step_kernel_matches_numpy(cfg: dict, monkeypatch: pytest.MonkeyPa
         "timeout": ev["timeout"].sum(),
         "off road": ev["off_road"].sum(),
         "not terminal": (~slow.terminal).sum(),
+        "forbidden or local goal": (
+            slow.terminal & ~(ev["goal"] | ev["crash"] | ev["timeout"] | ev["off_road"])
+        ).sum(),
+        "forbidden": (
+            ((actions == 2) & (states[:, Ego.SPEED] >= 13.89 - 1e-6))
+            | ((actions == 0) & (states[:, Ego.SPEED] <= 1e-6))
+        ).sum(),
     }
     assert min(counts.values()) > 5, {k: int(v) for k, v in counts.items()}
     assert not np.allclose(slow.importance, 1.0)

@@ -1,0 +1,96 @@
+"""Agent settings from the command line: ``--set model.lower_bound=crossing``.
+
+An agent's configuration is a tree of frozen dataclasses (for the IS-DESPOT* agents
+:class:`hyplan.agents.despot.DespotAgentConfig`: ``search``, ``model``, ``belief``,
+``pipeline``). :func:`apply_overrides` replaces the fields named by dotted paths, each value
+parsed as the type of the field's current value, and lets the dataclasses' own checks
+(``__post_init__``) reject a bad value. Ablations and bound variants are runs of the same
+registered method with a few fields changed; the run's manifest stores the whole resulting
+config (:func:`hyplan.agents.loop.run_scenes`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Mapping
+from typing import Any, TypeVar
+
+__all__ = ["OverrideError", "apply_overrides", "parse_overrides"]
+
+T = TypeVar("T")
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off"}
+
+
+class OverrideError(ValueError):
+    """A ``--set`` option that names no field, or a value its field cannot take."""
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, str]:
+    """``["a.b=1", ...]`` -> ``{"a.b": "1"}``; an item without ``=`` is an error."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise OverrideError(f"--set {item!r}: expected FIELD.PATH=VALUE")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _parse_value(path: str, text: str, current: Any) -> Any:
+    if text.lower() == "none":
+        return None
+    try:
+        if isinstance(current, bool):
+            low = text.lower()
+            if low not in _TRUE | _FALSE:
+                raise ValueError(f"not a boolean: {text!r}")
+            return low in _TRUE
+        if isinstance(current, int):
+            return int(text)
+        if isinstance(current, float) or current is None:
+            return float(text)
+        if isinstance(current, str):
+            return text
+        if isinstance(current, tuple):
+            kind = type(current[0]) if current else float
+            return tuple(kind(v) for v in text.split(",") if v.strip())
+    except ValueError as err:
+        raise OverrideError(f"--set {path}={text}: {err}") from None
+    raise OverrideError(f"--set {path}: a field of type {type(current).__name__} cannot be set")
+
+
+def _replace(config: Any, parts: list[str], text: str, path: str) -> Any:
+    names = [f.name for f in dataclasses.fields(config)]
+    head = parts[0]
+    if head not in names:
+        where = path[: len(path) - len(".".join(parts))].rstrip(".") or type(config).__name__
+        raise OverrideError(
+            f"--set {path}: {where} has no field {head!r}; its fields: {', '.join(names)}"
+        )
+    current = getattr(config, head)
+    if len(parts) > 1:
+        if not dataclasses.is_dataclass(current):
+            raise OverrideError(f"--set {path}: {head!r} is a value, not a group of settings")
+        value = _replace(current, parts[1:], text, path)
+    elif dataclasses.is_dataclass(current):
+        sub = ", ".join(f.name for f in dataclasses.fields(current))
+        raise OverrideError(f"--set {path}: {head!r} is a group; set one of its fields: {sub}")
+    else:
+        value = _parse_value(path, text, current)
+    try:
+        return dataclasses.replace(config, **{head: value})
+    except (TypeError, ValueError) as err:
+        raise OverrideError(f"--set {path}={text}: {err}") from None
+
+
+def apply_overrides(config: T, overrides: Mapping[str, str] | None) -> T:
+    """A copy of the dataclass ``config`` with each dotted field path set to its value."""
+    if not overrides:
+        return config
+    if not dataclasses.is_dataclass(config):
+        raise OverrideError(f"{type(config).__name__} has no settings to --set")
+    for path, text in overrides.items():
+        config = _replace(config, path.split("."), text, path)
+    return config
