@@ -229,6 +229,7 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
     def model_step_kernel(
         states, actions, uniforms, n_exo, transition, accel_table, path, obstacles,
         obstacle_present, roads, road_present, goal, step_params, reward_params, local_goal_s,
+        grip_s, grip_v,
     ):  # fmt: skip
         """One decision of n packed scenario rows: the twin of ``DrivingModel._step_numpy``.
 
@@ -239,8 +240,10 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
         ``reward_params`` the simulator's ``kernel_params``) and the observation hash
         (``obs_keys_kernel``). A forbidden command (``forbid_idle_changes``) ends its
         scenario with the crash penalty at the current speed. A scenario that is still
-        running when its ego's route coordinate S reaches ``local_goal_s`` (inf: no local
-        goal) ends with the goal reward.
+        running when its ego's odometer S reaches ``local_goal_s`` (inf: no local goal)
+        ends with the goal reward if its speed is within the grip profile ``(grip_s,
+        grip_v)`` there (``driving_bounds.profile_speed``; empty: no check), else with the
+        off-road penalty (the car can no longer slow down for the curve ahead).
 
         Args:
             states: ``[n, C]`` packed rows (``StateLayout(n_exo)``); actions ``[n]`` int64;
@@ -401,7 +404,12 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
                 )
                 terminal[i] = True
             if not terminal[i] and new_ego[i, _ES] >= local_goal_s:
-                rewards[i] += tp.goal_reward
+                ok = True
+                n_grip = grip_s.shape[0]
+                if n_grip > 0:
+                    k = min(np.searchsorted(grip_s, new_ego[i, _ES]), n_grip - 1)
+                    ok = new_ego[i, _ESPEED] <= grip_v[k]
+                rewards[i] += tp.goal_reward if ok else -rp.off_road
                 terminal[i] = True
         keys = obs_keys_kernel(
             new_ego[:, _ESPEED], exo_xy, present, tp.speed_bin_mps, tp.position_bin_m

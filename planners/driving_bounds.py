@@ -41,10 +41,12 @@ __all__ = [
     "HEAD_ON_MARGIN_MPS",
     "BoundParams",
     "collision_step_numpy",
+    "grip_speed_profile",
     "head_on_steps_numpy",
     "lower_crossing_numpy",
     "lower_paper_numpy",
     "lower_tr_numpy",
+    "profile_speed",
     "remaining_m",
     "steps_left",
     "to_goal_m",
@@ -151,6 +153,47 @@ class BoundParams(NamedTuple):
             in_path=bool(in_path),
             local_goal_m=math.inf if local_goal_m is None else float(local_goal_m),
         )
+
+
+def grip_speed_profile(
+    path_xy: np.ndarray, root_xy: np.ndarray, root_s_m: float, sim_config: SimConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The fastest speed from which the ego can still follow ``path_xy`` ahead, per path
+    point: ``(s [P'], v [P'])``, s the ego's odometer S at the point (the root's S plus the
+    arc length from the point nearest the root), for the points from that one on.
+
+    ``v_i**2 = min_{j >= i} (a_lat_max / |kappa_j| + 2 b (s_j - s_i))``: braking at the
+    DECELERATE rate b from point i, the car is no faster than the grip speed at every
+    point ahead (:func:`envs.control.path_curvature`, ``EgoConfig.max_lateral_accel_mps2``;
+    inf on a straight path). A suffix minimum, computed in one pass.
+    """
+    from envs.control import path_curvature
+
+    path = np.asarray(path_xy, dtype=np.float64)
+    ec = sim_config.ego
+    if path.shape[0] < 3 or not math.isfinite(ec.max_lateral_accel_mps2):
+        return np.zeros(0), np.zeros(0)
+    first = int(np.argmin(np.hypot(path[:, 0] - root_xy[0], path[:, 1] - root_xy[1])))
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    kappa = np.abs(path_curvature(path))
+    brake = abs(float(ec.accel_mps2[int(Action.DECELERATE)]))
+    with np.errstate(divide="ignore"):
+        grip_sq = np.where(kappa > 1e-9, ec.max_lateral_accel_mps2 / np.maximum(kappa, 1e-12),
+                           np.inf)  # fmt: skip
+    reach = grip_sq + 2.0 * brake * s  # v_i^2 = min_{j >= i} reach_j - 2 b s_i
+    suffix = np.minimum.accumulate(reach[::-1])[::-1]
+    v = np.sqrt(np.maximum(suffix - 2.0 * brake * s, 0.0))
+    return np.ascontiguousarray(root_s_m + s[first:] - s[first]), np.ascontiguousarray(v[first:])
+
+
+def profile_speed(s_profile: np.ndarray, v_profile: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``[n]`` the profile's speed at odometer ``s``: the value of the first profile point
+    at or beyond it (the last point's beyond the end; inf for an empty profile)."""
+    if s_profile.size == 0:
+        return np.full(np.shape(s), np.inf)
+    k = np.minimum(np.searchsorted(s_profile, s, side="left"), s_profile.size - 1)
+    return v_profile[k]
 
 
 def remaining_m(ego: np.ndarray, p: BoundParams) -> np.ndarray:

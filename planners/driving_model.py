@@ -76,7 +76,9 @@ from planners.driving_bounds import (
     HEAD_ON_CONTACT_M,
     HEAD_ON_MARGIN_MPS,
     BoundParams,
+    grip_speed_profile,
     lower_tr_numpy,
+    profile_speed,
     upper_heuristic_numpy,
 )
 from planners.driving_state import (
@@ -160,6 +162,12 @@ class DrivingModelConfig:
             its ego has driven this far along the route from the decision's root (25 m,
             within the search's reach); the heuristic upper bound (and the "crossing"
             bound's goal term) use the same goal. None: only the route's goal.
+        local_goal_grip: the local goal pays the goal reward only if the ego can still slow
+            down for the curves of its path ahead (its speed within
+            :func:`planners.driving_bounds.grip_speed_profile`), else the scenario ends with
+            the off-road penalty: a 25 m goal would otherwise reward arriving at S9's
+            corner too fast to take it (the reference's CARLA car has no such end); L_tr
+            is capped likewise (:meth:`DrivingModel.off_road_cap`).
         forbid_idle_changes: the reference's forbidden actions: an ACCELERATE at top speed
             or a DECELERATE at standstill ends the scenario with the crash penalty (the
             command changes nothing, and the search need not spend trials on it).
@@ -187,6 +195,7 @@ class DrivingModelConfig:
     head_on_in_path: bool = True
     ltr_horizon_s: float = 10.0
     local_goal_m: float | None = 25.0
+    local_goal_grip: bool = True
     forbid_idle_changes: bool = True
     reward: str = "reference"
 
@@ -279,6 +288,8 @@ class DrivingModel:
         self._bounds: BoundParams | None = None
         self._bounds_raw: tuple[object, ...] = ()
         self._static_arrays: tuple[np.ndarray, ...] = ()
+        self._grip_for: DrivingWorld | None = None
+        self._grip: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -293,6 +304,21 @@ class DrivingModel:
     @property
     def fallback_lower(self) -> float:
         return float(self._fallback)
+
+    def grip_profile(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grip speed profile along the world's path (``(s, v)``, see
+        :func:`planners.driving_bounds.grip_speed_profile`), empty without the local goal's
+        grip check; computed once per world."""
+        w = self.world
+        if self._grip_for is not w:
+            if self.config.local_goal_grip and self.config.local_goal_m is not None:
+                self._grip = grip_speed_profile(
+                    w.path_xy, w.ego[[Ego.X, Ego.Y]], float(w.ego[Ego.S]), self.sim_config
+                )
+            else:
+                self._grip = (np.zeros(0), np.zeros(0))
+            self._grip_for = w
+        return self._grip
 
     @property
     def local_goal_s(self) -> float:
@@ -499,7 +525,7 @@ class DrivingModel:
             np.ascontiguousarray(uniforms, dtype=np.float64),
             self.layout.num_exo, self._transition_tuple(), sim.accel_table, path, obstacles,
             obstacle_present, roads, road_present, goal, step_params, reward_params,
-            self.local_goal_s,
+            self.local_goal_s, *self.grip_profile(),
         )  # fmt: skip
         self.steps_taken += states.shape[0]
         return StepBatch(
@@ -550,7 +576,10 @@ class DrivingModel:
             reward = np.where(forbidden, crash, reward)
             terminal = terminal | forbidden
         local = ~terminal & (res.state.ego[:, Ego.S] >= self.local_goal_s)
-        reward = reward + np.where(local, self.sim_config.reward.goal, 0.0)
+        grip_s, grip_v = self.grip_profile()
+        v_ok = res.state.ego[:, Ego.SPEED] <= profile_speed(grip_s, grip_v, res.state.ego[:, Ego.S])
+        rw_sim = self.sim_config.reward
+        reward = reward + np.where(local, np.where(v_ok, rw_sim.goal, -rw_sim.off_road), 0.0)
         terminal = terminal | local
         nxt = states.copy()
         nxt[:, lay.ego] = res.state.ego
@@ -621,17 +650,37 @@ class DrivingModel:
     # ------------------------------------------------------------------ bounds
     def lower_tr_states(self, states: np.ndarray) -> np.ndarray:
         """L_tr of each scenario ``[n]`` of packed rows ``[n, C]`` (local value):
-        :func:`planners.driving_bounds.lower_tr_numpy` or its compiled twin."""
+        :func:`planners.driving_bounds.lower_tr_numpy` or its compiled twin, capped by
+        :meth:`off_road_cap` where the ego is too fast for a curve ahead."""
+        lay = self.layout
         if self.sim.active_backend == "numpy":
-            lay = self.layout
-            return lower_tr_numpy(
+            values = lower_tr_numpy(
                 states[:, lay.ego], lay.exo_view(states), states[:, lay.goal_heading],
                 states[:, lay.time], self.bound_params(),
             )  # fmt: skip
-        return _k.lower_tr_kernel(
-            np.ascontiguousarray(states, dtype=np.float64), self.layout.num_exo,
-            self._bounds_tuple(),
-        )  # fmt: skip
+        else:
+            values = _k.lower_tr_kernel(
+                np.ascontiguousarray(states, dtype=np.float64), self.layout.num_exo,
+                self._bounds_tuple(),
+            )  # fmt: skip
+        return self.off_road_cap(values, states[:, lay.ego])
+
+    def off_road_cap(self, values: np.ndarray, ego: np.ndarray) -> np.ndarray:
+        """``values`` ``[n]`` where the ego ``[n, len(Ego)]`` can still slow down for the
+        curves of its path ahead (:meth:`grip_profile`); elsewhere at most one decision's
+        speed term and then the off-road penalty, ``r(v) - gamma off_road``: the car will
+        leave the road whatever it does, and the head-on L_tr (which knows no curves)
+        would call it safe. Unchanged without the local goal's grip check."""
+        grip_s, grip_v = self.grip_profile()
+        if grip_s.size == 0:
+            return values
+        v = ego[:, Ego.SPEED]
+        doomed = v > profile_speed(grip_s, grip_v, ego[:, Ego.S])
+        if not doomed.any():
+            return values
+        rw, v_max = self.sim_config.reward, self.sim_config.ego.max_speed_mps
+        cap = rw.speed_term(v, v_max) - self.discount * rw.off_road
+        return np.where(doomed, np.minimum(values, cap), values)
 
     def upper_heuristic_states(self, states: np.ndarray) -> np.ndarray:
         """Upper bound ``[n]`` of packed rows ``[n, C]``: gamma**(k_min - 1) R_goal

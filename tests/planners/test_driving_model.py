@@ -13,7 +13,7 @@ from envs.control import pure_pursuit
 from envs.state import WorldState
 from hyplan.agents.reactive import ReactiveConfig, reactive_action
 from planners.belief import IntentionBelief
-from planners.driving_bounds import head_on_steps_numpy
+from planners.driving_bounds import grip_speed_profile, head_on_steps_numpy, profile_speed
 from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld, obs_keys
 from planners.model import DespotModel
 from tests.envs.helpers import open_road_state, place_pedestrian
@@ -421,3 +421,72 @@ def test_model_steps_the_reference_planner_reward() -> None:
     assert model_sim_config(env, DrivingModelConfig(reward="env")) is env
     with pytest.raises(ValueError, match="reward"):
         DrivingModelConfig(reward="nosuch")
+
+
+def test_grip_speed_profile_by_hand() -> None:
+    """A 40 m straight, then a quarter circle of radius 6 m: at the arc the grip speed
+    sqrt(a_lat R); d metres before it sqrt(a_lat R + 2 b d), b the DECELERATE rate."""
+    sim = Simulator()
+    a_lat, b = sim.config.ego.max_lateral_accel_mps2, 5.556
+    straight = np.stack([np.arange(0.0, 40.0, 0.5), np.zeros(80)], axis=1)
+    th = np.linspace(0.0, np.pi / 2, 48)
+    arc = np.stack([40.0 + 6.0 * np.sin(th), -6.0 + 6.0 * np.cos(th)], axis=1)
+    path = np.concatenate([straight, arc[1:]])
+    s, v = grip_speed_profile(path, np.array([10.0, 0.0]), 100.0, sim.config)
+    assert s[0] == pytest.approx(100.0) and np.all(np.diff(s) > 0)
+    v_arc = math.sqrt(a_lat * 6.0)
+    on_arc = profile_speed(s, v, np.array([100.0 + 30.0 + 3.0]))[0]  # 3 m into the arc
+    assert on_arc == pytest.approx(v_arc, rel=0.02)
+    before = profile_speed(s, v, np.array([100.0 + 10.0]))[0]  # 20 m before the arc
+    assert before == pytest.approx(math.sqrt(v_arc**2 + 2 * b * 20.0), rel=0.02)
+    assert np.isinf(profile_speed(*grip_speed_profile(straight, straight[0], 0.0, sim.config),
+                                  np.array([5.0]))[0])  # fmt: skip
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_local_goal_too_fast_for_the_corner_ends_off_road(backend: str) -> None:
+    """S9: a scenario reaching its local goal faster than the corner ahead allows ends with
+    the off-road penalty, one slow enough with the goal reward; without the grip check
+    both get the goal reward."""
+    sim = Simulator(backend=backend)
+    st = sim.reset([parse_scene_id("S9/test/0000")]).repeat(2)
+    st.exo[:, :, Exo.PRESENT] = 0.0
+    root = st.ego[0].copy()
+    # The corner spans S = 12-22 m; a local goal 14 m from the start lies inside it.
+    cfg = {"speed_fail_prob": 0.0, "use_proposals": False, "local_goal_m": 14.0}
+    m = DrivingModel(DrivingWorld.from_layout("S9", root, 0.0), None,
+                     DrivingModelConfig(**cfg), sim, discount=GAMMA)  # fmt: skip
+    s_prof, v_prof = m.grip_profile()
+    assert v_prof.min() < 8.0  # the corner binds
+    # Both scenarios 1 m short of the local goal (a step crosses it); one at 13 m/s, one
+    # at 4 m/s, on the route where they are (S only moves the goal, not the ego).
+    st.ego[:, Ego.S] = root[Ego.S] + 13.5
+    st.ego[0, Ego.SPEED], st.ego[1, Ego.SPEED] = 13.0, 4.0
+    v_there = profile_speed(s_prof, v_prof, root[Ego.S] + np.array([14.5, 16.75]))
+    assert (v_there < 13.0).all() and (v_there > 4.0).all()
+    acts = np.array([Action.MAINTAIN, Action.MAINTAIN])
+    u = np.full((2, m.num_random), 0.5)
+    out = m.step(m.pack(st), acts, u, depth=0)
+    ref = sim.step(st, acts, pure_pursuit(st.ego, layout("S9").route, sim.config.ego))
+    rw = sim.config.reward
+    np.testing.assert_array_equal(out.terminal, [True, True])
+    np.testing.assert_allclose(out.rewards - ref.reward, [-rw.off_road, rw.goal], atol=1e-12)
+    off = DrivingModel(m.world, None, DrivingModelConfig(local_goal_grip=False, **cfg), sim, GAMMA)
+    np.testing.assert_allclose(off.step(m.pack(st), acts, u, 0).rewards - ref.reward, rw.goal)
+
+
+def test_lower_bound_capped_where_the_car_cannot_slow_down_for_the_corner() -> None:
+    """S9, 2 m before the corner: at 13 m/s no braking makes the corner (grip speed 6.9
+    m/s), so L_tr is at most one decision's speed term and then the off-road penalty; at
+    4 m/s the head-on bound stands; without the grip check nothing is capped."""
+    sim = Simulator()
+    st = sim.reset([parse_scene_id("S9/test/0000")]).repeat(2)
+    st.exo[:, :, Exo.PRESENT] = 0.0
+    m = _model("S9", st.ego[0].copy())
+    st.ego[:, Ego.S] = 10.0
+    st.ego[0, Ego.SPEED], st.ego[1, Ego.SPEED] = 13.0, 4.0
+    rw, vmax = m.sim_config.reward, 13.89
+    capped = m.lower_tr_states(m.pack(st))
+    assert capped[0] == pytest.approx(rw.speed * (13.0 - vmax) / vmax - GAMMA * rw.off_road)
+    raw = _model("S9", m.world.ego, local_goal_grip=False).lower_tr_states(m.pack(st))
+    assert capped[1] == raw[1] and raw[0] > capped[0] + 0.5
