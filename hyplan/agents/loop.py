@@ -272,7 +272,7 @@ def run_scenes(
                 overwrite=True,
             )  # fmt: skip
         try:
-            r = run_episode(sim, sc, agent, writer)
+            r = run_episode(sim, sc, agent, writer, seed=seed)
         except BaseException:
             if writer is not None:
                 writer.abort("run interrupted")

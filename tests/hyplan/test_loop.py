@@ -9,7 +9,7 @@ import pytest
 
 from envs import Simulator, parse_scene_id
 from hyplan.agents import Decision, make_agent, run_episode, run_scenes
-from hyplan.recording import read_episode
+from hyplan.recording import load_manifest, read_episode
 
 
 def test_isdespotp_episode_records_trees_and_stats(tmp_path: Path) -> None:
@@ -139,3 +139,31 @@ def test_episode_effort_falls_back_to_all_decisions_without_a_pedestrian() -> No
     sim = Simulator()
     out = run_episode(sim, parse_scene_id("S1/test/0010"), _Effort(False), max_steps=4)
     assert out.effort["PT"] == 1000.0 and out.steps == 4
+
+
+def test_run_seed_reaches_the_agent_and_set_options_its_config(tmp_path: Path) -> None:
+    """``run_scenes(seed=...)`` seeds the agent's episode (the search's scenarios differ),
+    the same seed repeats it; ``--set`` options build the agent's config and the manifest
+    stores it."""
+    sim = Simulator()
+    scene = [parse_scene_id("S5/test/0300")]
+    opts = {
+        "search.max_trials": "3", "search.time_budget_s": "10",
+        "pipeline.path.search.max_time_ms": "1e9",
+    }  # fmt: skip
+
+    def trees(seed: int, out: Path | None = None) -> list[float]:
+        agent = make_agent("isdespotp", sim, opts)
+        assert agent.config.search.max_trials == 3  # type: ignore[attr-defined]
+        [res] = run_scenes(scene, agent, sim, out, seed=seed)
+        return [res.effort["BNN"], res.effort["OBF"], float(res.steps)]
+
+    a = trees(0, tmp_path / "run")
+    assert trees(0) == a and trees(5) != a
+    manifest = load_manifest(tmp_path / "run")
+    assert manifest is not None
+    assert manifest["agent_configs"]["isdespotp"]["search"]["max_trials"] == 3
+    with pytest.raises(ValueError, match="has no field 'nosuch'"):
+        make_agent("isdespotp", sim, {"search.nosuch": "1"})
+    with pytest.raises(ValueError, match="takes no --set"):
+        make_agent("reactive", sim, {"x": "1"})
