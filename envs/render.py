@@ -13,6 +13,7 @@ warps it with one ``cv2.warpAffine`` and draws the dynamic parts on top.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -45,6 +46,10 @@ class _StaticRaster:
         hi = corners.reshape(-1, 2).max(axis=0) + 5.0
         self.origin = lo
         self.res = res
+        # Raster pixel -> world, homogeneous: the renderer composes it with world -> image.
+        self.raster_to_world = np.array(
+            [[res, 0.0, lo[0]], [0.0, res, lo[1]], [0, 0, 1.0]]
+        )
         w, h = np.ceil((hi - lo) / res).astype(int)
         img = np.full((h, w), OUTSIDE_VALUE, np.uint8)
         # Draw roads, then sidewalks, then obstacles so that solid things win.
@@ -110,26 +115,23 @@ class IntentionRenderer:
         c = self.config
         st = self.static(family)
         a = self.world_to_image(*ego_pose)
-        # Raster pixel -> world -> image: compose with the raster's own affine map.
-        r2w = np.array([[st.res, 0.0, st.origin[0]], [0.0, st.res, st.origin[1]], [0, 0, 1.0]])
-        m = a @ r2w
+        m = a @ st.raster_to_world  # raster pixel -> world -> image
         size = (c.size_px, c.size_px)
-        img = np.zeros((c.size_px, c.size_px, 3), np.uint8)
-        img[..., 0] = cv2.warpAffine(
+        static = cv2.warpAffine(
             st.image, m, size, flags=cv2.INTER_NEAREST, borderValue=OUTSIDE_VALUE
         )
         exo = np.zeros(size, np.uint8)
         if exo_paths is not None and exo_paths.size:
             t = exo_paths.shape[1]
-            pix = self._to_px(a, exo_paths.reshape(-1, 2)).reshape(exo_paths.shape)
+            # Python int pairs: cv2 parses them faster than numpy scalars (same pixels).
+            pix = self._to_px(a, exo_paths.reshape(-1, 2)).reshape(exo_paths.shape).tolist()
             for seg in range(t - 1, 0, -1):  # far future first, so near future is on top
                 val = int(255 - 155 * seg / max(t - 1, 1))
                 for p in pix:
                     cv2.line(exo, tuple(p[seg - 1]), tuple(p[seg]), val, c.path_thickness_px)
         if exo_boxes is not None and len(exo_boxes):
-            polys = self._to_px(a, box_corners(exo_boxes).reshape(-1, 2)).reshape(-1, 4, 2)
+            polys = self._to_px(a, _box_corners(exo_boxes).reshape(-1, 2)).reshape(-1, 4, 2)
             cv2.fillPoly(exo, list(polys), 255)
-        img[..., 1] = exo
         ego = np.zeros(size, np.uint8)
         if ego_past is not None and len(ego_past) > 1:
             cv2.polylines(
@@ -140,10 +142,32 @@ class IntentionRenderer:
                 ego, [self._to_px(a, ego_plan)], False, EGO_PLAN_VALUE, c.path_thickness_px
             )
         box = np.array([[ego_pose[0], ego_pose[1], ego_pose[2], ego_size[0], ego_size[1]]])
-        cv2.fillPoly(ego, [self._to_px(a, box_corners(box)[0])], EGO_BOX_VALUE)
-        img[..., 2] = ego
-        return img
+        cv2.fillPoly(ego, [self._to_px(a, _box_corners(box)[0])], EGO_BOX_VALUE)
+        return np.stack([static, exo, ego], axis=-1)
 
     @staticmethod
     def _to_px(a: np.ndarray, xy: np.ndarray) -> np.ndarray:
         return np.rint(xy @ a[:, :2].T + a[:, 2]).astype(np.int32)
+
+
+def _box_corners(boxes: np.ndarray) -> np.ndarray:
+    """``envs.geometry.box_corners`` of a few boxes ``[N, len(Box)]`` -> ``[N, 4, 2]``.
+
+    The same float operations in the same order, per box in Python floats (``math.cos`` is
+    the same libm function as ``np.cos``), without the numpy call overhead that made the
+    corners of two boxes cost more than the rest of the image.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    out = np.empty((boxes.shape[0], 4, 2))
+    for i, (x, y, yaw, length, width) in enumerate(boxes.tolist()):
+        c, s = math.cos(yaw), math.sin(yaw)
+        hl, hw = 0.5 * length, 0.5 * width
+        ux, uy = hl * c, hl * s  # half length along the heading
+        nx, ny = hw * -s, hw * c  # half width along the left normal
+        out[i] = (
+            (x + ux + nx, y + uy + ny),
+            (x - ux + nx, y - uy + ny),
+            (x - ux - nx, y - uy - ny),
+            (x + ux - nx, y + uy - ny),
+        )
+    return out

@@ -15,6 +15,10 @@ module builds that grid in two layers:
   (:meth:`Costmap.with_predictions`), because the distance transform depends on the lethal
   mask only.
 
+The point queries (:meth:`Costmap.cost_at`, :meth:`Costmap.distance_at`,
+:meth:`Costmap.clearance_at`) are compiled twins of numpy references, equal bit for bit,
+and the predicted layer is drawn and summed only on the box its strokes can touch.
+
 Grid convention: cell ``(row, col)`` covers ``x in [ox + col r, ox + (col + 1) r)`` and
 ``y in [oy + row r, oy + (row + 1) r)``, where ``(ox, oy)`` is ``origin_xy`` (the corner of
 the map with the smallest x and y) and ``r`` the resolution in metres per cell. Arrays are
@@ -27,12 +31,16 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import cv2
 import numpy as np
+from numba import njit
 
+from envs.backend import get_backend
 from envs.scenarios import SurfaceKind
 
 __all__ = [
@@ -166,9 +174,19 @@ class Costmap:
         return x, y
 
     def cost_at(self, points: np.ndarray) -> np.ndarray:
-        """Cost ``float32 [...]`` of the cell under each point ``[..., 2]`` (off map: lethal)."""
-        row, col, inside = self.world_to_cell(points)
-        return np.where(inside, self.cost[row, col], np.float32(self.config.lethal_cost))
+        """Cost ``float32 [...]`` of the cell under each point ``[..., 2]`` (off map: lethal).
+
+        Compiled (:func:`cost_kernel`); :func:`cost_at_reference` is the numpy definition
+        (run under ``envs.use_backend("numpy")``).
+        """
+        if get_backend() == "numpy" or self.cost.dtype != np.float32:
+            return cost_at_reference(self, points)
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        out = cost_kernel(
+            p.reshape(-1, 2), self.cost, self.origin_xy[0], self.origin_xy[1],
+            self.resolution_m, np.float32(self.config.lethal_cost),
+        )  # fmt: skip
+        return out.reshape(p.shape[:-1])
 
     def class_at(self, points: np.ndarray) -> np.ndarray:
         """:class:`CellClass` ``uint8 [...]`` of the cell under each point ``[..., 2]``."""
@@ -181,35 +199,40 @@ class Costmap:
         return ~inside | self.lethal[row, col]
 
     def distance_at(self, points: np.ndarray) -> np.ndarray:
-        """Bilinear interpolation of ``distance_m`` at points ``[..., 2]``; 0 off the map."""
-        p = np.asarray(points, dtype=np.float64)
-        h, w = self.shape
-        # Continuous cell coordinates with cell centres at integers.
-        u = (p[..., 0] - self.origin_xy[0]) / self.resolution_m - 0.5
-        v = (p[..., 1] - self.origin_xy[1]) / self.resolution_m - 0.5
-        inside = (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
-        u = np.clip(u, 0.0, w - 1.0)
-        v = np.clip(v, 0.0, h - 1.0)
-        c0 = np.minimum(np.floor(u).astype(np.intp), max(w - 2, 0))
-        r0 = np.minimum(np.floor(v).astype(np.intp), max(h - 2, 0))
-        c1 = np.minimum(c0 + 1, w - 1)
-        r1 = np.minimum(r0 + 1, h - 1)
-        fu = u - c0
-        fv = v - r0
-        d = self.distance_m
-        top = d[r0, c0] * (1.0 - fu) + d[r0, c1] * fu
-        bottom = d[r1, c0] * (1.0 - fu) + d[r1, c1] * fu
-        return np.where(inside, top * (1.0 - fv) + bottom * fv, 0.0)
+        """Bilinear interpolation of ``distance_m`` at points ``[..., 2]``; 0 off the map.
+
+        Compiled (:func:`distance_kernel`); :func:`distance_at_reference` is the numpy
+        definition: it runs under ``envs.use_backend("numpy")`` and for non-finite points
+        (where it raises ``IndexError``).
+        """
+        if get_backend() == "numpy":
+            return distance_at_reference(self, points)
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        out, finite = distance_kernel(
+            p.reshape(-1, 2), self.distance_m, self.origin_xy[0], self.origin_xy[1],
+            self.resolution_m, False,
+        )  # fmt: skip
+        if not finite:
+            return distance_at_reference(self, p)
+        return out.reshape(p.shape[:-1])
 
     def clearance_at(self, points: np.ndarray) -> np.ndarray:
         """Approximate distance m ``[...]`` from points ``[..., 2]`` to the nearest lethal *area*.
 
         ``distance_m`` is measured between cell centres; the lethal cell's own area starts
         half a cell earlier, hence the shift. Negative inside lethal cells and off the map.
+        Compiled like :meth:`distance_at`; :func:`clearance_at_reference` is the definition.
         """
-        d = self.distance_at(points) - 0.5 * self.resolution_m
-        _, _, inside = self.world_to_cell(points)
-        return np.where(inside, d, -self.resolution_m)
+        if get_backend() == "numpy":
+            return clearance_at_reference(self, points)
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        out, finite = distance_kernel(
+            p.reshape(-1, 2), self.distance_m, self.origin_xy[0], self.origin_xy[1],
+            self.resolution_m, True,
+        )  # fmt: skip
+        if not finite:
+            return clearance_at_reference(self, p)
+        return out.reshape(p.shape[:-1])
 
     def with_predictions(
         self,
@@ -231,16 +254,46 @@ class Costmap:
         exo_paths = np.asarray(exo_paths, dtype=np.float64)
         if time_window is not None:
             exo_paths = time_gate(exo_paths, time_window)
-        dynamic = _draw_predictions(
-            exo_paths,
-            self.shape,
-            self.origin_xy,
-            self.resolution_m,
-            self.config,
-        )
-        cost = np.minimum(self.static_cost + dynamic, np.float32(self.config.lethal_cost))
+        lethal = np.float32(self.config.lethal_cost)
+        if get_backend() == "numpy":
+            dynamic = _draw_predictions(
+                exo_paths, self.shape, self.origin_xy, self.resolution_m, self.config
+            )
+            cost = np.minimum(self.static_cost + dynamic, lethal)
+        else:
+            # The reference's arithmetic, on the drawn box only: elsewhere the predicted
+            # cost is 0 and the cell holds the capped static cost.
+            cost = _capped_static_cost(self).copy()
+            drawn = _draw_predictions_boxed(
+                exo_paths, self.shape, self.origin_xy, self.resolution_m, self.config
+            )
+            if drawn is not None:
+                dynamic, box = drawn
+                cost[box] = np.minimum(self.static_cost[box] + dynamic, lethal)
         cost.setflags(write=False)
         return replace(self, cost=cost)
+
+
+_CAPPED: OrderedDict[int, np.ndarray] = OrderedDict()
+_CAPPED_LOCK = threading.Lock()
+
+
+def _capped_static_cost(costmap: Costmap) -> np.ndarray:
+    """``min(static_cost + 0, lethal_cost)``, the cost of a map without predictions, kept
+    per static layer (``static_key``; the last 64)."""
+    key = costmap.static_key
+    with _CAPPED_LOCK:
+        found = _CAPPED.get(key) if key >= 0 else None
+    if found is None:
+        zero, lethal = np.float32(0.0), np.float32(costmap.config.lethal_cost)
+        found = np.minimum(costmap.static_cost + zero, lethal)
+        found.setflags(write=False)
+        if key >= 0:
+            with _CAPPED_LOCK:
+                _CAPPED[key] = found
+                if len(_CAPPED) > 64:
+                    _CAPPED.popitem(last=False)
+    return found
 
 
 @dataclass(frozen=True)
@@ -275,6 +328,106 @@ def time_gate(exo_paths: np.ndarray, window: PredictionTimeWindow) -> np.ndarray
     t_point = np.arange(paths.shape[-2]) * window.dt_s
     paths[np.abs(t_arrive - t_point) > window.window_s] = np.nan
     return paths
+
+
+def cost_at_reference(costmap: Costmap, points: np.ndarray) -> np.ndarray:
+    """The numpy definition of :meth:`Costmap.cost_at` (the tests hold the two equal)."""
+    row, col, inside = costmap.world_to_cell(points)
+    return np.where(inside, costmap.cost[row, col], np.float32(costmap.config.lethal_cost))
+
+
+def distance_at_reference(costmap: Costmap, points: np.ndarray) -> np.ndarray:
+    """The numpy definition of :meth:`Costmap.distance_at`."""
+    p = np.asarray(points, dtype=np.float64)
+    h, w = costmap.shape
+    # Continuous cell coordinates with cell centres at integers.
+    u = (p[..., 0] - costmap.origin_xy[0]) / costmap.resolution_m - 0.5
+    v = (p[..., 1] - costmap.origin_xy[1]) / costmap.resolution_m - 0.5
+    inside = (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+    u = np.clip(u, 0.0, w - 1.0)
+    v = np.clip(v, 0.0, h - 1.0)
+    c0 = np.minimum(np.floor(u).astype(np.intp), max(w - 2, 0))
+    r0 = np.minimum(np.floor(v).astype(np.intp), max(h - 2, 0))
+    c1 = np.minimum(c0 + 1, w - 1)
+    r1 = np.minimum(r0 + 1, h - 1)
+    fu = u - c0
+    fv = v - r0
+    d = costmap.distance_m
+    top = d[r0, c0] * (1.0 - fu) + d[r0, c1] * fu
+    bottom = d[r1, c0] * (1.0 - fu) + d[r1, c1] * fu
+    return np.where(inside, top * (1.0 - fv) + bottom * fv, 0.0)
+
+
+def clearance_at_reference(costmap: Costmap, points: np.ndarray) -> np.ndarray:
+    """The numpy definition of :meth:`Costmap.clearance_at`."""
+    d = distance_at_reference(costmap, points) - 0.5 * costmap.resolution_m
+    _, _, inside = costmap.world_to_cell(points)
+    return np.where(inside, d, -costmap.resolution_m)
+
+
+# The kernels repeat the references' float operations one by one, in the same order and
+# precision (float32 grid values promoted to float64 before the products), so their results
+# are equal bit for bit; a cell index is compared as a float, which for finite and
+# non-finite points alike gives the references' inside test.
+
+
+@njit(cache=True, error_model="numpy")
+def cost_kernel(
+    points: np.ndarray, cost: np.ndarray, ox: float, oy: float, res: float, lethal: np.float32
+) -> np.ndarray:
+    """:func:`cost_at_reference` of ``points [n, 2]`` -> ``float32 [n]``."""
+    h, w = cost.shape
+    out = np.empty(points.shape[0], np.float32)
+    for i in range(points.shape[0]):
+        col = np.floor((points[i, 0] - ox) / res)
+        row = np.floor((points[i, 1] - oy) / res)
+        if col >= 0 and col < w and row >= 0 and row < h:
+            out[i] = cost[int(row), int(col)]
+        else:
+            out[i] = lethal
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def distance_kernel(
+    points: np.ndarray, dist: np.ndarray, ox: float, oy: float, res: float, clearance: bool
+) -> tuple[np.ndarray, bool]:
+    """:func:`distance_at_reference` (or, with ``clearance``, :func:`clearance_at_reference`)
+    of ``points [n, 2]`` -> ``(float64 [n], whether every point was finite)``."""
+    h, w = dist.shape
+    c_max = max(w - 2, 0)
+    r_max = max(h - 2, 0)
+    out = np.empty(points.shape[0])
+    for i in range(points.shape[0]):
+        px, py = points[i, 0], points[i, 1]
+        if not (np.isfinite(px) and np.isfinite(py)):
+            return out, False
+        tx = (px - ox) / res
+        ty = (py - oy) / res
+        u = tx - 0.5
+        v = ty - 0.5
+        value = 0.0
+        if u > -0.5 and u < w - 0.5 and v > -0.5 and v < h - 0.5:
+            u = min(max(u, 0.0), w - 1.0)
+            v = min(max(v, 0.0), h - 1.0)
+            c0 = min(int(np.floor(u)), c_max)
+            r0 = min(int(np.floor(v)), r_max)
+            c1 = min(c0 + 1, w - 1)
+            r1 = min(r0 + 1, h - 1)
+            fu = u - c0
+            fv = v - r0
+            top = np.float64(dist[r0, c0]) * (1.0 - fu) + np.float64(dist[r0, c1]) * fu
+            bottom = np.float64(dist[r1, c0]) * (1.0 - fu) + np.float64(dist[r1, c1]) * fu
+            value = top * (1.0 - fv) + bottom * fv
+        if clearance:
+            col = np.floor(tx)
+            row = np.floor(ty)
+            if col >= 0 and col < w and row >= 0 and row < h:
+                value = value - 0.5 * res
+            else:
+                value = -res
+        out[i] = value
+    return out, True
 
 
 def _grid_shape(size_m: tuple[float, float], resolution_m: float) -> tuple[int, int]:
@@ -422,14 +575,31 @@ _SHIFT = 4
 _SCALE = 1 << _SHIFT
 
 
-def _draw_predictions(
+@dataclass(frozen=True)
+class _Strokes:
+    """The cv2 strokes of predicted paths: fixed-point pixels (``_SHIFT`` fractional bits).
+
+    Attributes:
+        points: ``int32 [N, T, 2]`` (column, row) with the cell centre at an integer.
+        finite: ``bool [N, T]``, the predicted point exists.
+        weights: ``[T]`` cost of each time index.
+        thickness: line thickness, cells; radius: disc radius, fixed-point cells.
+    """
+
+    points: np.ndarray
+    finite: np.ndarray
+    weights: np.ndarray
+    thickness: int
+    radius: int
+
+
+def _strokes(
     paths: np.ndarray,
     shape: tuple[int, int],
     origin_xy: tuple[float, float],
     resolution_m: float,
     config: CostmapConfig,
-) -> np.ndarray:
-    """Predicted-path cost ``float32 [H, W]``: max over agents of the time-decayed cost."""
+) -> _Strokes:
     paths = paths.reshape(-1, paths.shape[-2], 2)
     t_count = paths.shape[1]
     weights = config.prediction_cost * config.prediction_decay ** np.arange(t_count)
@@ -443,25 +613,120 @@ def _draw_predictions(
     pts = np.where(finite[..., None], pts, 0.0).astype(np.int32)
     thickness = max(round(2.0 * config.prediction_radius_m / resolution_m), 1)
     radius = round(config.prediction_radius_m / resolution_m * _SCALE)
+    return _Strokes(pts, finite, weights, thickness, radius)
 
+
+def _draw_agent(layer: np.ndarray, strokes: _Strokes, n: int, min_cost: float) -> None:
+    """Draw agent ``n``'s predicted path into the zeroed ``layer``.
+
+    Latest first, so that earlier (dearer) time steps overwrite later ones where the thick
+    strokes overlap: the per-agent max of a cost that decays along time. The segment
+    t -> t+1 carries the cheaper cost of t+1 and the disc at point t the cost of t, so the
+    cell under predicted point t holds exactly cost_t.
+    """
+    pts, finite, weights = strokes.points, strokes.finite, strokes.weights
+    t_count = pts.shape[1]
+    for t in range(t_count - 1, -1, -1):
+        if not finite[n, t] or weights[t] < min_cost:
+            continue
+        p = (int(pts[n, t, 0]), int(pts[n, t, 1]))
+        nxt = t + 1
+        if nxt < t_count and finite[n, nxt] and weights[nxt] >= min_cost:
+            q = (int(pts[n, nxt, 0]), int(pts[n, nxt, 1]))
+            cv2.line(layer, p, q, float(weights[nxt]), strokes.thickness, cv2.LINE_8, _SHIFT)
+        cv2.circle(layer, p, strokes.radius, float(weights[t]), -1, cv2.LINE_8, _SHIFT)
+
+
+def _draw_predictions(
+    paths: np.ndarray,
+    shape: tuple[int, int],
+    origin_xy: tuple[float, float],
+    resolution_m: float,
+    config: CostmapConfig,
+) -> np.ndarray:
+    """Predicted-path cost ``float32 [H, W]``: max over agents of the time-decayed cost."""
+    strokes = _strokes(paths, shape, origin_xy, resolution_m, config)
     total = np.zeros(shape, dtype=np.float32)
     layer = np.zeros(shape, dtype=np.float32)
-    for n in range(paths.shape[0]):
-        if not finite[n].any():
+    for n in range(strokes.points.shape[0]):
+        if not strokes.finite[n].any():
             continue
         layer.fill(0.0)
-        # Latest first, so that earlier (dearer) time steps overwrite later ones where the
-        # thick strokes overlap: the per-agent max of a cost that decays along time. The
-        # segment t -> t+1 carries the cheaper cost of t+1 and the disc at point t the cost
-        # of t, so the cell under predicted point t holds exactly cost_t.
-        for t in range(t_count - 1, -1, -1):
-            if not finite[n, t] or weights[t] < config.prediction_min_cost:
-                continue
-            p = (int(pts[n, t, 0]), int(pts[n, t, 1]))
-            nxt = t + 1
-            if nxt < t_count and finite[n, nxt] and weights[nxt] >= config.prediction_min_cost:
-                q = (int(pts[n, nxt, 0]), int(pts[n, nxt, 1]))
-                cv2.line(layer, p, q, float(weights[nxt]), thickness, cv2.LINE_8, _SHIFT)
-            cv2.circle(layer, p, radius, float(weights[t]), -1, cv2.LINE_8, _SHIFT)
+        _draw_agent(layer, strokes, n, config.prediction_min_cost)
         np.maximum(total, layer, out=total)
     return total
+
+
+Box = tuple[slice, slice]
+_SCRATCH = threading.local()
+
+
+def _scratch_layer(shape: tuple[int, int]) -> np.ndarray:
+    """A zeroed ``float32 [H, W]`` layer of this thread, to be left zeroed after use."""
+    pool = getattr(_SCRATCH, "pool", None)
+    if pool is None:
+        pool = _SCRATCH.pool = {}
+    if shape not in pool:
+        pool[shape] = np.zeros(shape, dtype=np.float32)
+    return pool[shape]
+
+
+def _draw_predictions_boxed(
+    paths: np.ndarray,
+    shape: tuple[int, int],
+    origin_xy: tuple[float, float],
+    resolution_m: float,
+    config: CostmapConfig,
+) -> tuple[np.ndarray, Box] | None:
+    """:func:`_draw_predictions` on the box of cells it can touch: ``(cost [box], box)``.
+
+    The whole map's cost is the returned one inside ``box`` and 0 outside (None: 0
+    everywhere). The map is 50,000 cells and the strokes cover a few hundred, so the
+    reference spent its time zeroing and comparing whole maps. The same cv2 calls draw
+    into a kept full-size layer (so the pixels are the reference's), and only each agent's
+    box, its points plus a margin wider than any stroke, is read and zeroed again. Every
+    stroke is convex and contains its points, so a stroke that left the box would cross
+    the box's border; when that border is not clear the reference runs instead.
+    """
+    strokes = _strokes(paths, shape, origin_xy, resolution_m, config)
+    h, w = shape
+    margin = strokes.thickness + strokes.radius // _SCALE + 2
+    layer = _scratch_layer(shape)
+    drawn: list[tuple[Box, np.ndarray]] = []
+    min_cost = config.prediction_min_cost
+    for n in range(strokes.points.shape[0]):
+        used = strokes.finite[n] & (strokes.weights >= min_cost)
+        if not used.any():
+            continue
+        cols = strokes.points[n, used, 0] >> _SHIFT  # floor to the pixel
+        rows = strokes.points[n, used, 1] >> _SHIFT
+        r0, r1 = max(int(rows.min()) - margin, 0), min(int(rows.max()) + margin + 1, h)
+        c0, c1 = max(int(cols.min()) - margin, 0), min(int(cols.max()) + margin + 1, w)
+        if r0 >= r1 or c0 >= c1:
+            continue  # off the map: nothing of it reaches a cell
+        box = (slice(r0, r1), slice(c0, c1))
+        _draw_agent(layer, strokes, n, min_cost)
+        border_clear = (
+            (r0 == 0 or not layer[r0, c0:c1].any())
+            and (r1 == h or not layer[r1 - 1, c0:c1].any())
+            and (c0 == 0 or not layer[r0:r1, c0].any())
+            and (c1 == w or not layer[r0:r1, c1 - 1].any())
+        )
+        if not border_clear:
+            layer.fill(0.0)
+            return _draw_predictions(paths, shape, origin_xy, resolution_m, config), (
+                slice(0, h), slice(0, w),
+            )  # fmt: skip
+        drawn.append((box, layer[box].copy()))
+        layer[box] = 0.0
+    if not drawn:
+        return None
+    r0 = min(b[0].start for b, _ in drawn)
+    r1 = max(b[0].stop for b, _ in drawn)
+    c0 = min(b[1].start for b, _ in drawn)
+    c1 = max(b[1].stop for b, _ in drawn)
+    total = np.zeros((r1 - r0, c1 - c0), dtype=np.float32)
+    for (rows_, cols_), values in drawn:
+        part = total[rows_.start - r0 : rows_.stop - r0, cols_.start - c0 : cols_.stop - c0]
+        np.maximum(part, values, out=part)
+    return total, (slice(r0, r1), slice(c0, c1))

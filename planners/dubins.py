@@ -12,10 +12,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
+from envs.backend import get_backend
 from envs.geometry import wrap_angle
 
-__all__ = ["dubins_shortest", "sample_dubins"]
+__all__ = ["dubins_shortest", "sample_dubins", "sample_dubins_fast"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -149,3 +151,68 @@ def sample_dubins(
     if not out:
         return np.asarray([start], dtype=np.float64), np.zeros(1)
     return np.concatenate(out), np.concatenate(curv)
+
+
+def sample_dubins_fast(
+    start: tuple[float, float, float],
+    segments: list[tuple[str, float]],
+    radius_m: float,
+    step_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_dubins` through its compiled twin :func:`_sample_kernel` (equal bit
+    for bit; the reference under ``envs.use_backend("numpy")``)."""
+    if get_backend() == "numpy":
+        return sample_dubins(start, segments, radius_m, step_m)
+    turns = np.array([_TURN[kind] for kind, _ in segments], dtype=np.float64)
+    lengths = np.array([length for _, length in segments], dtype=np.float64)
+    return _sample_kernel(
+        float(start[0]), float(start[1]), float(start[2]), turns, lengths, float(radius_m),
+        float(step_m),
+    )  # fmt: skip
+
+
+@njit(cache=True, error_model="numpy")
+def _sample_kernel(
+    x: float,
+    y: float,
+    yaw: float,
+    turns: np.ndarray,
+    lengths: np.ndarray,
+    radius_m: float,
+    step_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_dubins` of segments ``turns [G]`` (+1 left, 0 straight, -1 right) and
+    ``lengths [G]`` m: the same operations, ``np.linspace``'s included (``i * step + start``,
+    the last sample exactly the end)."""
+    n_seg = turns.shape[0]
+    if n_seg == 0:
+        poses = np.empty((1, 3))
+        poses[0, 0], poses[0, 1], poses[0, 2] = x, y, yaw
+        return poses, np.zeros(1)
+    counts = np.empty(n_seg, np.int64)
+    for j in range(n_seg):
+        counts[j] = max(math.ceil(lengths[j] / step_m), 1)
+    poses = np.empty((counts.sum(), 3))
+    curvature = np.empty(counts.sum())
+    row = 0
+    for j in range(n_seg):
+        n, length = counts[j], lengths[j]
+        k = turns[j] / radius_m
+        first = length / n
+        step = (length - first) / (n - 1) if n > 1 else 0.0
+        c0, s0 = math.cos(yaw), math.sin(yaw)
+        for i in range(n):
+            s = length if i == n - 1 else i * step + first
+            if k == 0.0:
+                poses[row, 0] = x + s * c0
+                poses[row, 1] = y + s * s0
+                poses[row, 2] = yaw
+            else:
+                yaw_s = yaw + k * s
+                poses[row, 0] = x + (math.sin(yaw_s) - s0) / k
+                poses[row, 1] = y - (math.cos(yaw_s) - c0) / k
+                poses[row, 2] = yaw_s
+            curvature[row] = k
+            row += 1
+        x, y, yaw = poses[row - 1, 0], poses[row - 1, 1], poses[row - 1, 2]
+    return poses, curvature

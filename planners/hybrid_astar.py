@@ -21,24 +21,39 @@ Poses in and out of the public API are the *footprint centre* ``(x, y, yaw)`` (t
 simulator's ego state, ``envs.state.Ego``); the search converts them to the rear axle, where
 the bicycle model moves on exact circles. :class:`planners.path_planner.PathPlanner` wraps
 the search for the driving loop.
+
+The hot parts are compiled (numba) twins of their numpy definitions, equal bit for bit
+(``tests/planners/test_hybrid_astar.py``; the references run under
+``envs.use_backend("numpy")``): an expansion (:func:`_expand_kernel` of
+:meth:`HybridAStarPlanner._expand_numpy`), the shot's sampling and footprint check, and
+the costmap's point queries. The heuristic grids are cached for all planners.
 """
 
 from __future__ import annotations
 
 import heapq
 import math
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
+from envs.backend import get_backend
 from envs.config import DEFAULT_CONFIG, EgoConfig
 from envs.geometry import wrap_angle
-from planners.astar_heuristic import Heuristic, build_heuristic
-from planners.costmap import Costmap
-from planners.dubins import dubins_shortest, sample_dubins
+from planners.astar_heuristic import (
+    OCTILE_RATIO,
+    Heuristic,
+    build_heuristic,
+    heuristic_goal_cell,
+)
+from planners.costmap import Costmap, cost_kernel, distance_kernel
+from planners.dubins import dubins_shortest, sample_dubins_fast
 from planners.motion_primitives import make_primitives
 
 __all__ = [
@@ -50,6 +65,13 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
+
+# Heuristic grids by (static_key, heuristic cell m, car width m, goal cell (row, col)),
+# shared by all planners of the process (see HybridAStarPlanner._heuristic_for). A grid of a
+# 150 m x 60 m layout at 1 m is 72 kB, so the cache holds at most about 20 MB.
+HEURISTIC_CACHE_SIZE = 256
+_HEURISTICS: OrderedDict[tuple[int, float, float, tuple[int, int]], Heuristic] = OrderedDict()
+_HEURISTICS_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -215,8 +237,8 @@ class PlanResult:
 class HybridAStarPlanner:
     """Weighted hybrid A* on a :class:`~planners.costmap.Costmap` (Dolgov et al. 2010).
 
-    Stateless between calls except for precomputed primitives and a small cache of
-    heuristic grids keyed by (static costmap layer, goal cell).
+    Stateless between calls except for precomputed primitives; the heuristic grids live in
+    a cache shared by all planners, keyed by (static costmap layer, goal cell).
     """
 
     def __init__(self, config: HybridAStarConfig | None = None) -> None:
@@ -224,6 +246,7 @@ class HybridAStarPlanner:
         if self.config.heuristic_weight < 1.0:
             raise ValueError("heuristic_weight must be >= 1")
         v = self.config.vehicle
+        self._offsets = v.circle_offsets_m
         self._prims = make_primitives(
             steer_rad=self.config.steer_angles_rad,
             step_length_m=self.config.step_length_m,
@@ -233,7 +256,6 @@ class HybridAStarPlanner:
             steer_penalty=self.config.steer_penalty,
             steer_change_penalty=self.config.steer_change_penalty,
         )
-        self._heuristics: OrderedDict[tuple[int, float, int, int], Heuristic] = OrderedDict()
 
     # -- geometry helpers ---------------------------------------------------------------
 
@@ -251,7 +273,7 @@ class HybridAStarPlanner:
 
     def _circles(self, rear_poses: np.ndarray) -> np.ndarray:
         """Footprint circle centres ``[P, C, 2]`` m of rear-axle poses ``[P, 3]``."""
-        offsets = self.config.vehicle.circle_offsets_m
+        offsets = self._offsets
         c, s = np.cos(rear_poses[:, 2:3]), np.sin(rear_poses[:, 2:3])
         return np.stack([rear_poses[:, 0:1] + c * offsets, rear_poses[:, 1:2] + s * offsets], -1)
 
@@ -293,21 +315,32 @@ class HybridAStarPlanner:
         )
 
     def _heuristic_for(self, costmap: Costmap, goal_xy: tuple[float, float]) -> Heuristic:
+        """The heuristic grid towards ``goal_xy`` (rear axle), from the shared cache.
+
+        :func:`build_heuristic` reads only the static layer (its distance transform), the
+        goal's heuristic cell (:func:`heuristic_goal_cell`), the cell edge and the car
+        width, so the grid is cached under the layer's ``static_key`` and those, in one LRU
+        shared by every planner of the process: the perception pipelines of all env slots
+        share the static layers (``planners.pipeline``), and a layout has only a few goals
+        (the route in ``goal_stride_m`` strides). A costmap without a static key (-1) is
+        never cached.
+        """
         cell = self.config.heuristic_resolution_m
-        key = (
-            costmap.static_key,
-            costmap.resolution_m,
-            int((goal_xy[0] - costmap.origin_xy[0]) // cell),
-            int((goal_xy[1] - costmap.origin_xy[1]) // cell),
-        )
-        found = self._heuristics.get(key)
-        if found is None:
-            found = build_heuristic(costmap, goal_xy, cell, self.config.vehicle.width_m)
-            self._heuristics[key] = found
-            if len(self._heuristics) > 16:
-                self._heuristics.popitem(last=False)
-        else:
-            self._heuristics.move_to_end(key)
+        width = self.config.vehicle.width_m
+        if costmap.static_key < 0:
+            return build_heuristic(costmap, goal_xy, cell, width)
+        cell_m, goal_rc = heuristic_goal_cell(costmap, goal_xy, cell)
+        key = (costmap.static_key, cell_m, width, goal_rc)
+        with _HEURISTICS_LOCK:
+            found = _HEURISTICS.get(key)
+            if found is not None:
+                _HEURISTICS.move_to_end(key)
+                return found
+        found = build_heuristic(costmap, goal_xy, cell, width)
+        with _HEURISTICS_LOCK:
+            _HEURISTICS[key] = found
+            if len(_HEURISTICS) > HEURISTIC_CACHE_SIZE:
+                _HEURISTICS.popitem(last=False)
         return found
 
     # -- analytic shot ------------------------------------------------------------------
@@ -332,8 +365,16 @@ class HybridAStarPlanner:
         straight = math.hypot(goal[0] - rear[0], goal[1] - rear[1])
         if length > cfg.shot_max_detour * straight + 5.0:
             return None
-        poses, curvature = sample_dubins(rear, segments, radius, cfg.check_step_m)
-        if not self.footprint_clear(costmap, poses).all():
+        poses, curvature = sample_dubins_fast(rear, segments, radius, cfg.check_step_m)
+        clear = -1  # the reference's turn (it raises for a non-finite pose)
+        if get_backend() == "numba":
+            clear = _footprints_clear_kernel(
+                poses, self._offsets, self._min_clearance(loose=False), costmap.distance_m,
+                costmap.origin_xy[0], costmap.origin_xy[1], costmap.resolution_m,
+            )  # fmt: skip
+        if clear < 0:
+            clear = int(self.footprint_clear(costmap, poses).all())
+        if not clear:
             return None
         steer = np.abs(np.arctan(curvature * cfg.vehicle.wheelbase_m))
         costs = costmap.cost_at(self._circles(poses))
@@ -411,20 +452,11 @@ class HybridAStarPlanner:
             return finish(PlanStatus.SUCCESS, start_only, 0.0, 0)
 
         # Closed-set grid over the costmap's extent.
-        ox, oy = costmap.origin_xy
-        size_x, size_y = costmap.size_m
-        res = cfg.xy_resolution_m
-        nx, ny = max(math.ceil(size_x / res), 1), max(math.ceil(size_y / res), 1)
-        n_yaw = cfg.yaw_bins
-        yaw_res = _TWO_PI / n_yaw
-        best_g = np.full(nx * ny * n_yaw, np.inf)
-        closed = np.zeros(nx * ny * n_yaw, dtype=bool)
+        grid = self._search_grid(costmap, h_grid, g_rear)
+        best_g, closed = _search_buffers(grid.nx * grid.ny * grid.n_yaw)
 
         def cell_of(x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-            ix = np.clip(((x - ox) / res).astype(np.intp), 0, nx - 1)
-            iy = np.clip(((y - oy) / res).astype(np.intp), 0, ny - 1)
-            iyaw = ((yaw % _TWO_PI) / yaw_res).astype(np.intp) % n_yaw
-            return (iyaw * ny + iy) * nx + ix
+            return _cells_numpy(grid, x, y, yaw)
 
         # Node storage as parallel lists: node = index.
         xs: list[float] = [s_rear[0]]
@@ -436,117 +468,199 @@ class HybridAStarPlanner:
         cells: list[int] = [
             int(cell_of(np.asarray(s_rear[0]), np.asarray(s_rear[1]), np.asarray(s_rear[2])))
         ]
-        best_g[cells[0]] = 0.0
         w = cfg.heuristic_weight
         heap: list[tuple[float, int]] = [(w * h0, 0)]
         closest, closest_h = 0, h0
 
         end = prims.end
         check_local = prims.check_points
-        n_k = end.shape[0]
         strict_clear = self._min_clearance(loose=False)
         loose_clear = self._min_clearance(loose=True)
         sx0, sy0 = s_rear[0], s_rear[1]
-        step_len = cfg.step_length_m
-        cm_weight = cfg.costmap_weight
         expansions = 0
         deadline = t0 + cfg.max_time_ms * 1e-3
+        compiled = get_backend() == "numba"
+        grid_record = tuple(grid)  # numba dispatches a plain tuple fastest
+        out = np.empty((6, end.shape[0]))  # the kernel's children: x, y, yaw, g, h, reached
+        out_cells = np.empty(end.shape[0], np.int64)
+        out_order = np.empty(end.shape[0], np.int64)
 
-        while heap:
-            _, node = heapq.heappop(heap)
-            if closed[cells[node]]:
-                continue
-            closed[cells[node]] = True
-            x, y, yaw, g = xs[node], ys[node], yaws[node], gs[node]
-            dist_goal = math.hypot(gx - x, gy - y)
+        best_g[cells[0]] = 0.0
+        try:
+            while heap:
+                _, node = heapq.heappop(heap)
+                if closed[cells[node]]:
+                    continue
+                closed[cells[node]] = True
+                x, y, yaw, g = xs[node], ys[node], yaws[node], gs[node]
+                dist_goal = math.hypot(gx - x, gy - y)
 
-            near_goal = dist_goal < cfg.shot_always_within_m
-            if expansions % cfg.shot_interval == 0 or near_goal:
-                limited = not near_goal and expansions < cfg.shot_cost_limit_expansions
-                shot = self._try_shot(costmap, (x, y, yaw), g_rear, cost_limited=limited)
-                if shot is not None:
-                    shot_cost, shot_poses = shot
-                    rear_path = np.concatenate(
-                        [self._trace(node, xs, ys, yaws, parents, steer_idx), shot_poses]
-                    )
-                    return finish(PlanStatus.SUCCESS, rear_path, g + shot_cost, expansions)
+                near_goal = dist_goal < cfg.shot_always_within_m
+                if expansions % cfg.shot_interval == 0 or near_goal:
+                    limited = not near_goal and expansions < cfg.shot_cost_limit_expansions
+                    shot = self._try_shot(costmap, (x, y, yaw), g_rear, cost_limited=limited)
+                    if shot is not None:
+                        shot_cost, shot_poses = shot
+                        rear_path = np.concatenate(
+                            [self._trace(node, xs, ys, yaws, parents, steer_idx), shot_poses]
+                        )
+                        return finish(PlanStatus.SUCCESS, rear_path, g + shot_cost, expansions)
 
-            expansions += 1
-            if expansions > cfg.max_expansions:
-                return finish(
-                    PlanStatus.EXPANSION_CAP,
-                    self._trace(closest, xs, ys, yaws, parents, steer_idx),
-                    math.inf,
-                    expansions - 1,
-                )
-            if (expansions & 15) == 0 and time.perf_counter() > deadline:
-                return finish(
-                    PlanStatus.TIME_CAP,
-                    self._trace(closest, xs, ys, yaws, parents, steer_idx),
-                    math.inf,
-                    expansions,
-                )
-
-            in_grace = grace_m > 0.0 and math.hypot(x - sx0, y - sy0) < grace_m
-            min_clear = loose_clear if in_grace else strict_clear
-            c, s = math.cos(yaw), math.sin(yaw)
-            rot = np.array([[c, s], [-s, c]])  # row vectors: p_world = p_local @ rot + t
-            circles = check_local @ rot
-            circles[:, 0] += x
-            circles[:, 1] += y
-            clear = costmap.clearance_at(circles).reshape(n_k, -1).min(axis=1) >= min_clear
-            if not clear.any():
-                continue
-            path_cost = costmap.cost_at(circles).reshape(n_k, -1).mean(axis=1)
-            cx = x + end[:, 0] * c - end[:, 1] * s
-            cy = y + end[:, 0] * s + end[:, 1] * c
-            cyaw = yaw + end[:, 2]
-            g_new = (
-                g
-                + prims.base_cost
-                + prims.change_cost[steer_idx[node]]
-                + step_len * cm_weight * path_cost
-            )
-            cell_new = cell_of(cx, cy, cyaw)
-            keep = clear & (g_new < best_g[cell_new]) & ~closed[cell_new]
-            if not keep.any():
-                continue
-            h_new = np.maximum(np.hypot(gx - cx, gy - cy), h_grid(cx, cy))
-            keep &= np.isfinite(h_new)
-            reached = (
-                keep
-                & (np.hypot(gx - cx, gy - cy) <= cfg.goal_tolerance_m)
-                & (np.abs(wrap_angle(cyaw - gyaw)) <= cfg.goal_yaw_tolerance_rad)
-            )
-            for k in np.flatnonzero(keep).tolist():
-                child = len(xs)
-                xs.append(float(cx[k]))
-                ys.append(float(cy[k]))
-                yaws.append(float(cyaw[k]))
-                gs.append(float(g_new[k]))
-                parents.append(node)
-                steer_idx.append(k)
-                cell = int(cell_new[k])
-                cells.append(cell)
-                best_g[cell] = g_new[k]
-                hk = float(h_new[k])
-                if hk < closest_h:
-                    closest, closest_h = child, hk
-                if reached[k]:
+                expansions += 1
+                if expansions > cfg.max_expansions:
                     return finish(
-                        PlanStatus.SUCCESS,
-                        self._trace(child, xs, ys, yaws, parents, steer_idx),
-                        float(g_new[k]),
+                        PlanStatus.EXPANSION_CAP,
+                        self._trace(closest, xs, ys, yaws, parents, steer_idx),
+                        math.inf,
+                        expansions - 1,
+                    )
+                if (expansions & 15) == 0 and time.perf_counter() > deadline:
+                    return finish(
+                        PlanStatus.TIME_CAP,
+                        self._trace(closest, xs, ys, yaws, parents, steer_idx),
+                        math.inf,
                         expansions,
                     )
-                heapq.heappush(heap, (float(g_new[k]) + w * hk, child))
 
-        return finish(
-            PlanStatus.NO_PATH,
-            self._trace(closest, xs, ys, yaws, parents, steer_idx),
-            math.inf,
-            expansions,
+                in_grace = grace_m > 0.0 and math.hypot(x - sx0, y - sy0) < grace_m
+                min_clear = loose_clear if in_grace else strict_clear
+                c, s = math.cos(yaw), math.sin(yaw)
+                rot = np.array([[c, s], [-s, c]])  # row vectors: p_world = p_local @ rot + t
+                # The rotation stays numpy's product (BLAS, which may fuse multiply-adds)
+                # under both backends, so that the kernel starts from the same circles.
+                rotated = check_local @ rot
+                n_kept = -1  # the reference's turn (it raises for a non-finite point)
+                if compiled:
+                    n_kept = _expand_kernel(
+                        rotated, x, y, yaw, c, s, g, steer_idx[node], min_clear,
+                        costmap.distance_m, costmap.cost, end, prims.base_cost,
+                        prims.change_cost, best_g, closed, h_grid.distance_m, grid_record,
+                        out, out_cells, out_order,
+                    )  # fmt: skip
+                if n_kept == 0:
+                    continue
+                if n_kept > 0:
+                    cx, cy, cyaw, g_new, h_new, reached = out.tolist()
+                    cell_new = out_cells.tolist()
+                    order = out_order[:n_kept].tolist()
+                else:
+                    found = self._expand_numpy(
+                        costmap, rotated, (x, y, yaw, c, s, g), steer_idx[node], min_clear,
+                        best_g, closed, h_grid, grid,
+                    )  # fmt: skip
+                    if found is None:
+                        continue
+                    cx, cy, cyaw, g_new, h_new, cell_new, reached, order = found
+                for k in order:
+                    child = len(xs)
+                    xs.append(float(cx[k]))
+                    ys.append(float(cy[k]))
+                    yaws.append(float(cyaw[k]))
+                    gs.append(float(g_new[k]))
+                    parents.append(node)
+                    steer_idx.append(k)
+                    cell = int(cell_new[k])
+                    cells.append(cell)
+                    best_g[cell] = g_new[k]
+                    hk = float(h_new[k])
+                    if hk < closest_h:
+                        closest, closest_h = child, hk
+                    if reached[k]:
+                        return finish(
+                            PlanStatus.SUCCESS,
+                            self._trace(child, xs, ys, yaws, parents, steer_idx),
+                            float(g_new[k]),
+                            expansions,
+                        )
+                    heapq.heappush(heap, (float(g_new[k]) + w * hk, child))
+
+            return finish(
+                PlanStatus.NO_PATH,
+                self._trace(closest, xs, ys, yaws, parents, steer_idx),
+                math.inf,
+                expansions,
+            )
+        finally:  # leave the shared buffers as found: every touched cell is in ``cells``
+            touched = np.asarray(cells, dtype=np.intp)
+            best_g[touched] = np.inf
+            closed[touched] = False
+
+    def _search_grid(
+        self, costmap: Costmap, h_grid: Heuristic, goal: tuple[float, float, float]
+    ) -> _SearchGrid:
+        """The constants of a search on ``costmap`` towards the rear-axle ``goal``."""
+        cfg = self.config
+        ox, oy = costmap.origin_xy
+        size_x, size_y = costmap.size_m
+        res = cfg.xy_resolution_m
+        nx, ny = max(math.ceil(size_x / res), 1), max(math.ceil(size_y / res), 1)
+        return _SearchGrid(
+            float(ox), float(oy), float(costmap.resolution_m), float(costmap.config.lethal_cost),
+            float(cfg.step_length_m * cfg.costmap_weight), int(nx), int(ny), int(cfg.yaw_bins),
+            float(res), float(_TWO_PI / cfg.yaw_bins), float(h_grid.origin_xy[0]),
+            float(h_grid.origin_xy[1]), float(h_grid.cell_m), float(h_grid.slack_m),
+            float(goal[0]), float(goal[1]), float(goal[2]), float(cfg.goal_tolerance_m),
+            float(cfg.goal_yaw_tolerance_rad), OCTILE_RATIO,
+        )  # fmt: skip
+
+    def _expand_numpy(
+        self,
+        costmap: Costmap,
+        rotated: np.ndarray,
+        node: tuple[float, float, float, float, float, float],
+        parent_steer: int,
+        min_clear: float,
+        best_g: np.ndarray,
+        closed: np.ndarray,
+        h_grid: Heuristic,
+        grid: _SearchGrid,
+    ) -> tuple[np.ndarray, ...] | None:
+        """The children of one expansion: the numpy definition of :func:`_expand_kernel`.
+
+        Args:
+            rotated: ``[K * S * C, 2]`` the primitives' check points rotated by the node's yaw.
+            node: the node's rear-axle ``(x, y, yaw, cos yaw, sin yaw, cost g)``.
+            parent_steer: the node's steering index (for the steering-change penalty).
+            min_clear: the clearance that the footprint circles need.
+            best_g, closed: the closed-set arrays; h_grid: the heuristic; grid: the search's.
+        Returns:
+            None when no child is kept, else ``(x, y, yaw, g, h, cell, reached [K],
+            kept indices)``.
+        """
+        prims = self._prims
+        cfg = self.config
+        x, y, yaw, c, s, g = node
+        gx, gy, gyaw = grid.goal_x, grid.goal_y, grid.goal_yaw
+        end = prims.end
+        n_k = end.shape[0]
+        circles = rotated.copy()
+        circles[:, 0] += x
+        circles[:, 1] += y
+        clear = costmap.clearance_at(circles).reshape(n_k, -1).min(axis=1) >= min_clear
+        if not clear.any():
+            return None
+        path_cost = costmap.cost_at(circles).reshape(n_k, -1).mean(axis=1)
+        cx = x + end[:, 0] * c - end[:, 1] * s
+        cy = y + end[:, 0] * s + end[:, 1] * c
+        cyaw = yaw + end[:, 2]
+        g_new = (
+            g
+            + prims.base_cost
+            + prims.change_cost[parent_steer]
+            + cfg.step_length_m * cfg.costmap_weight * path_cost
         )
+        cell_new = _cells_numpy(grid, cx, cy, cyaw)
+        keep = clear & (g_new < best_g[cell_new]) & ~closed[cell_new]
+        if not keep.any():
+            return None
+        h_new = np.maximum(np.hypot(gx - cx, gy - cy), h_grid(cx, cy))
+        keep &= np.isfinite(h_new)
+        reached = (
+            keep
+            & (np.hypot(gx - cx, gy - cy) <= cfg.goal_tolerance_m)
+            & (np.abs(wrap_angle(cyaw - gyaw)) <= cfg.goal_yaw_tolerance_rad)
+        )
+        return cx, cy, cyaw, g_new, h_new, cell_new, reached, np.flatnonzero(keep).tolist()
 
     def _trace(
         self,
@@ -599,3 +713,230 @@ class HybridAStarPlanner:
         )
         out[:, 2] = wrap_angle(out[:, 2])
         return out
+
+
+# --------------------------------------------------------------------------------------------
+# Compiled expansion
+# --------------------------------------------------------------------------------------------
+
+
+class _SearchGrid(NamedTuple):
+    """Constants of one search for :func:`_expand_kernel` (a numba-compatible record).
+
+    Attributes:
+        map_x, map_y, map_res: the costmap's origin and cell edge, m.
+        lethal_cost: the costmap's cost off the map.
+        cost_per_m: step length x costmap weight.
+        nx, ny, n_yaw, cell_m, yaw_res: the closed-set grid (its origin is the costmap's).
+        h_x, h_y, h_cell, h_slack: the heuristic grid's origin, cell edge and slack, m.
+        goal_x, goal_y, goal_yaw: the goal's rear-axle pose.
+        goal_tol, goal_yaw_tol: the goal's tolerances, m and rad.
+        h_ratio: the heuristic's octile ratio (:class:`planners.astar_heuristic.Heuristic`).
+    """
+
+    map_x: float
+    map_y: float
+    map_res: float
+    lethal_cost: float
+    cost_per_m: float
+    nx: int
+    ny: int
+    n_yaw: int
+    cell_m: float
+    yaw_res: float
+    h_x: float
+    h_y: float
+    h_cell: float
+    h_slack: float
+    goal_x: float
+    goal_y: float
+    goal_yaw: float
+    goal_tol: float
+    goal_yaw_tol: float
+    h_ratio: float
+
+
+def _cells_numpy(grid: _SearchGrid, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Closed-set cells of rear-axle poses (the numpy definition)."""
+    ix = np.clip(((x - grid.map_x) / grid.cell_m).astype(np.intp), 0, grid.nx - 1)
+    iy = np.clip(((y - grid.map_y) / grid.cell_m).astype(np.intp), 0, grid.ny - 1)
+    iyaw = ((yaw % _TWO_PI) / grid.yaw_res).astype(np.intp) % grid.n_yaw
+    return (iyaw * grid.ny + iy) * grid.nx + ix
+
+
+_BUFFERS = threading.local()
+
+
+def _search_buffers(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(best_g [n] = inf, closed [n] = False)``, the closed-set arrays of a search.
+
+    Allocating and filling them took a tenth of a millisecond per search; they are kept
+    per size for all searches of this thread instead, and each search resets the cells it
+    touched before it returns.
+    """
+    pool = getattr(_BUFFERS, "pool", None)
+    if pool is None:
+        pool = _BUFFERS.pool = {}
+    found = pool.get(n)
+    if found is None:
+        found = (np.full(n, np.inf), np.zeros(n, dtype=bool))
+        pool[n] = found
+    return found
+
+
+@njit(cache=True, error_model="numpy")
+def _pairwise_sum_f32(a: np.ndarray, start: int, n: int) -> np.float32:
+    """numpy's float32 sum of ``a[start:start + n]``, in numpy's pairwise order.
+
+    Up to 8 terms in a row; up to 128 in eight interleaved partial sums, combined as a
+    tree, then the rest; beyond that, halves (at a multiple of 8) summed recursively.
+    """
+    if n < 8:
+        res = np.float32(-0.0)
+        for i in range(n):
+            res += a[start + i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[start], a[start + 1], a[start + 2], a[start + 3]
+        r4, r5, r6, r7 = a[start + 4], a[start + 5], a[start + 6], a[start + 7]
+        i = 8
+        while i < n - (n % 8):
+            j = start + i
+            r0 += a[j]
+            r1 += a[j + 1]
+            r2 += a[j + 2]
+            r3 += a[j + 3]
+            r4 += a[j + 4]
+            r5 += a[j + 5]
+            r6 += a[j + 6]
+            r7 += a[j + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[start + i]
+            i += 1
+        return res
+    half = n // 2
+    half -= half % 8
+    return _pairwise_sum_f32(a, start, half) + _pairwise_sum_f32(a, start + half, n - half)
+
+
+@njit(cache=True, error_model="numpy")
+def _expand_kernel(
+    rotated: np.ndarray,
+    x: float,
+    y: float,
+    yaw: float,
+    c: float,
+    s: float,
+    g: float,
+    parent_steer: int,
+    min_clear: float,
+    dist: np.ndarray,
+    cost: np.ndarray,
+    end: np.ndarray,
+    base_cost: np.ndarray,
+    change_cost: np.ndarray,
+    best_g: np.ndarray,
+    closed: np.ndarray,
+    h_dist: np.ndarray,
+    grid: tuple,
+    out: np.ndarray,
+    out_cells: np.ndarray,
+    out_order: np.ndarray,
+) -> int:
+    """The children of one expansion, as :meth:`HybridAStarPlanner._expand_numpy` computes them.
+
+    Each float operation is the reference's, in its order and precision (the mean cost in
+    float32 in numpy's pairwise order, the cost term in float32), so the results are equal
+    bit for bit. Writes the kept children's ``(x, y, yaw, g, h, reached)`` into
+    ``out [6, K]``, their closed-set cells into ``out_cells [K]`` and their indices, in
+    order, into ``out_order``; returns how many were kept, or -1 for a non-finite check
+    point (where the reference raises).
+    """
+    p = _SearchGrid(*grid)
+    n_k = end.shape[0]
+    per = rotated.shape[0] // n_k
+    points = np.empty_like(rotated)
+    for i in range(rotated.shape[0]):
+        points[i, 0] = rotated[i, 0] + x
+        points[i, 1] = rotated[i, 1] + y
+    clearance, finite = distance_kernel(points, dist, p.map_x, p.map_y, p.map_res, True)
+    if not finite:
+        return -1
+    clear = np.empty(n_k, np.bool_)
+    any_clear = False
+    for k in range(n_k):
+        m = clearance[k * per]
+        for j in range(1, per):
+            m = min(m, clearance[k * per + j])
+        clear[k] = m >= min_clear
+        any_clear = any_clear or clear[k]
+    if not any_clear:
+        return 0
+    costs = cost_kernel(points, cost, p.map_x, p.map_y, p.map_res, np.float32(p.lethal_cost))
+    cost_per_m = np.float32(p.cost_per_m)
+    h_rows, h_cols = h_dist.shape
+    n_kept = 0
+    for k in range(n_k):
+        if not clear[k]:
+            continue
+        mean = np.float32(np.float64(_pairwise_sum_f32(costs, k * per, per)) / per)
+        g_k = g + base_cost[k] + change_cost[parent_steer, k] + np.float64(cost_per_m * mean)
+        cx = x + end[k, 0] * c - end[k, 1] * s
+        cy = y + end[k, 0] * s + end[k, 1] * c
+        cyaw = yaw + end[k, 2]
+        ix = min(max(int((cx - p.map_x) / p.cell_m), 0), p.nx - 1)
+        iy = min(max(int((cy - p.map_y) / p.cell_m), 0), p.ny - 1)
+        iyaw = int((cyaw % _TWO_PI) / p.yaw_res) % p.n_yaw
+        cell = (iyaw * p.ny + iy) * p.nx + ix
+        if not (g_k < best_g[cell]) or closed[cell]:
+            continue
+        euclid = np.hypot(p.goal_x - cx, p.goal_y - cy)
+        col = min(max(int((cx - p.h_x) / p.h_cell), 0), h_cols - 1)
+        row = min(max(int((cy - p.h_y) / p.h_cell), 0), h_rows - 1)
+        h_grid = h_dist[row, col] / p.h_ratio - p.h_slack
+        h_k = euclid if euclid >= h_grid else h_grid  # np.maximum without NaNs
+        if not np.isfinite(h_k):
+            continue
+        turn = (cyaw - p.goal_yaw + np.pi) % (2.0 * np.pi) - np.pi
+        reached = euclid <= p.goal_tol and abs(turn) <= p.goal_yaw_tol
+        out[0, k] = cx
+        out[1, k] = cy
+        out[2, k] = cyaw
+        out[3, k] = g_k
+        out[4, k] = h_k
+        out[5, k] = 1.0 if reached else 0.0
+        out_cells[k] = cell
+        out_order[n_kept] = k
+        n_kept += 1
+    return n_kept
+
+
+@njit(cache=True, error_model="numpy")
+def _footprints_clear_kernel(
+    rear_poses: np.ndarray,
+    offsets: np.ndarray,
+    min_clear: float,
+    dist: np.ndarray,
+    map_x: float,
+    map_y: float,
+    map_res: float,
+) -> int:
+    """Whether every rear-axle pose ``[P, 3]`` keeps its footprint circles (``offsets [C]``
+    ahead of the axle) ``min_clear`` from lethal cells: 1 or 0, as ``footprint_clear(...)
+    .all()`` computes it, or -1 for a non-finite pose (where the reference raises)."""
+    n, m = rear_poses.shape[0], offsets.shape[0]
+    circles = np.empty((n * m, 2))
+    for i in range(n):
+        c, s = np.cos(rear_poses[i, 2]), np.sin(rear_poses[i, 2])
+        for j in range(m):
+            circles[i * m + j, 0] = rear_poses[i, 0] + c * offsets[j]
+            circles[i * m + j, 1] = rear_poses[i, 1] + s * offsets[j]
+    clearance, finite = distance_kernel(circles, dist, map_x, map_y, map_res, True)
+    if not finite:
+        return -1
+    for i in range(n * m):
+        if not clearance[i] >= min_clear:
+            return 0
+    return 1

@@ -5,8 +5,9 @@ the scene's layout):
 
 1. **predict** the exo agents' paths (:class:`planners.prediction.TrajectoryPredictor`;
    constant velocity now, AutoBots later);
-2. **costmap**: the layout's static layer (built once per layout and cached) plus the
-   predicted paths (:meth:`planners.costmap.Costmap.with_predictions`);
+2. **costmap**: the layout's static layer (built once per layout, shared by all pipelines)
+   plus the predicted paths (:meth:`planners.costmap.Costmap.with_predictions`), drawn only
+   when hybrid A* replans: whether the kept path is still valid reads the static layer only;
 3. **path**: weighted hybrid A* (:class:`planners.path_planner.PathPlanner`, which keeps its
    path while valid) to a goal on the route 40-60 m ahead (or the route's end); when the
    search fails or raises, the route itself is followed and the reason recorded;
@@ -25,6 +26,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +46,10 @@ from planners.prediction import (
 )
 
 __all__ = ["Perception", "PerceptionPipeline", "PipelineConfig", "route_goal_index"]
+
+# Static costmap layers by (family, resolution m, margin m), shared by all pipelines (their
+# arrays are read-only); see PerceptionPipeline.static_costmap.
+_STATIC_COSTMAPS: dict[tuple[str, float, float], Costmap] = {}
 
 
 @dataclass(frozen=True)
@@ -94,7 +100,8 @@ class Perception:
         goal: ``[3]`` goal pose of the path planner.
         steer: rad, pure pursuit on ``planned_path``.
         image: ``uint8 [84, 84, 3]`` intention image, or None when rendering is off.
-        timings_ms: wall time per phase (predict, costmap, path, steer, image, total).
+        timings_ms: wall time per phase (predict, costmap, path, steer, image, total);
+            the costmap's predicted layer is drawn, and timed, only when the path is replanned.
         fallbacks: reasons why a fallback was taken (empty when none).
     """
 
@@ -114,8 +121,28 @@ class Perception:
 def route_goal_index(route: np.ndarray, ego_xy: np.ndarray, ahead_m: float, stride_m: float) -> int:
     """Index of the route point at the first multiple of ``stride_m`` (arc length) that is at
     least ``ahead_m`` past the route point nearest ``ego_xy`` (clamped to the route's end)."""
+    return _route_goal_index(route, _arc_length(route), ego_xy, ahead_m, stride_m)
+
+
+def _arc_length(route: np.ndarray) -> np.ndarray:
+    """``[P]`` m, the arc length of each point of ``route [P, 2]``."""
     seg = np.hypot(*np.diff(route, axis=0).T)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+_ROUTE_ARCS: dict[str, np.ndarray] = {}
+
+
+def _route_arc(family: str) -> np.ndarray:
+    """:func:`_arc_length` of ``family``'s route (computed once)."""
+    if family not in _ROUTE_ARCS:
+        _ROUTE_ARCS[family] = _arc_length(layout(family).route)
+    return _ROUTE_ARCS[family]
+
+
+def _route_goal_index(
+    route: np.ndarray, arc: np.ndarray, ego_xy: np.ndarray, ahead_m: float, stride_m: float
+) -> int:
     i = int(np.argmin(np.hypot(route[:, 0] - ego_xy[0], route[:, 1] - ego_xy[1])))
     target = math.ceil((arc[i] + ahead_m) / stride_m - 1e-9) * stride_m
     return int(min(np.searchsorted(arc, target), len(route) - 1))
@@ -143,7 +170,6 @@ class PerceptionPipeline:
         self.predictor: TrajectoryPredictor = predictor or ConstantVelocityPredictor()
         self.renderer = renderer or IntentionRenderer()
         self.planner = PathPlanner(self.config.path)
-        self._static: dict[str, Costmap] = {}
         self._past: deque[np.ndarray] = deque(maxlen=self.config.past_len)
         self.family: str | None = None
 
@@ -159,21 +185,30 @@ class PerceptionPipeline:
         return np.asarray(self._past, np.float64).reshape(-1, 2)
 
     def static_costmap(self, family: str) -> Costmap:
-        """The static costmap layer of ``family``'s layout (built once, then cached)."""
-        if family not in self._static:
+        """The static costmap layer of ``family``'s layout (built once, then cached).
+
+        The cache is shared by all pipelines of the process (keyed by the layout and the
+        costmap's resolution and margin), so that the planners' heuristic cache, keyed by
+        the layer's ``static_key``, serves every env slot.
+        """
+        cfg = self.config
+        key = (family, cfg.costmap_resolution_m, cfg.costmap_margin_m)
+        found = _STATIC_COSTMAPS.get(key)
+        if found is None:
             lay = layout(family)
             corners = box_corners(lay.rects).reshape(-1, 2)
-            m = self.config.costmap_margin_m
+            m = cfg.costmap_margin_m
             lo = corners.min(axis=0) - m
             hi = corners.max(axis=0) + m
-            self._static[family] = build_static_costmap(
+            found = build_static_costmap(
                 lay.rects,
                 lay.kinds,
                 origin_xy=(float(lo[0]), float(lo[1])),
                 size_m=(float(hi[0] - lo[0]), float(hi[1] - lo[1])),
-                resolution_m=self.config.costmap_resolution_m,
+                resolution_m=cfg.costmap_resolution_m,
             )
-        return self._static[family]
+            _STATIC_COSTMAPS[key] = found
+        return found
 
     def route_path(self, family: str, ego_xy: np.ndarray) -> np.ndarray:
         """``[P, 3]`` the route from the point nearest the ego on (the fallback path)."""
@@ -226,15 +261,20 @@ class PerceptionPipeline:
                 (float(pose[0]), float(pose[1])), float(ego[Ego.SPEED]),
                 cfg.prediction_dt_s, cfg.prediction_time_window_s,
             )  # fmt: skip
-        costmap = self.static_costmap(family).with_predictions(paths, window)
-        times["costmap"] = _ms(t0)
+        static = self.static_costmap(family)
+        times["costmap"] = _ms(t0)  # plus the predicted layer's time, when it is drawn
 
         t0 = time.perf_counter()
         lay = layout(family)
-        gi = route_goal_index(lay.route, pose[:2], cfg.goal_ahead_m, cfg.goal_stride_m)
+        gi = _route_goal_index(
+            lay.route, _route_arc(family), pose[:2], cfg.goal_ahead_m, cfg.goal_stride_m
+        )
         goal = np.array([lay.route[gi, 0], lay.route[gi, 1], lay.route_yaw[gi]])
-        path, source, replanned, status = self._plan(family, pose, goal, costmap, fallbacks)
-        times["path"] = _ms(t0)
+        path, source, replanned, status, costmap_ms = self._plan(
+            family, pose, goal, static, lambda: static.with_predictions(paths, window), fallbacks
+        )
+        times["path"] = _ms(t0) - costmap_ms
+        times["costmap"] += costmap_ms
 
         t0 = time.perf_counter()
         steer = float(pure_pursuit(ego[None], path[:, :2], self.sim_config.ego)[0])
@@ -269,22 +309,44 @@ class PerceptionPipeline:
         family: str,
         pose: np.ndarray,
         goal: np.ndarray,
-        costmap: Costmap,
+        static: Costmap,
+        with_predictions: Callable[[], Costmap],
         fallbacks: list[str],
-    ) -> tuple[np.ndarray, str, bool, str]:
-        """(path, source, replanned, status); the route when hybrid A* fails or raises."""
+    ) -> tuple[np.ndarray, str, bool, str, float]:
+        """(path, source, replanned, status, costmap ms); the route when hybrid A* fails or raises.
+
+        Whether the kept path is still valid depends on the static layer only
+        (:meth:`PathPlanner.valid_index`), so the costmap with the predicted paths, which
+        only the search reads, is drawn (``with_predictions``) only when it replans.
+        """
         try:
-            path, replanned = self.planner.update(pose, goal, costmap)
+            kept = self.planner.valid_index(pose, goal, static)
         except Exception as exc:  # a planner bug must not end the run
-            self.planner.reset()
-            fallbacks.append(f"hybrid A* raised {type(exc).__name__}: {exc}; following the route")
-            return self.route_path(family, pose[:2]), "route", True, "exception"
+            return (*self._raised(family, pose, exc, fallbacks), 0.0)
+        if kept is not None:
+            assert self.planner.path is not None
+            path, replanned, costmap_ms = self.planner.path[kept:], False, 0.0
+        else:
+            t0 = time.perf_counter()
+            costmap = with_predictions()
+            costmap_ms = _ms(t0)
+            try:
+                path, replanned = self.planner.update(pose, goal, costmap)
+            except Exception as exc:  # a planner bug must not end the run
+                return (*self._raised(family, pose, exc, fallbacks), costmap_ms)
         result = self.planner.last_result
         status = result.status.value if result is not None else ""
         if result is None or not result.success or len(path) < 2 or not np.isfinite(path).all():
             fallbacks.append(f"hybrid A* failed ({status or 'no result'}); following the route")
-            return self.route_path(family, pose[:2]), "route", replanned, status
-        return path, "hybrid_astar", replanned, status
+            return self.route_path(family, pose[:2]), "route", replanned, status, costmap_ms
+        return path, "hybrid_astar", replanned, status, costmap_ms
+
+    def _raised(
+        self, family: str, pose: np.ndarray, exc: Exception, fallbacks: list[str]
+    ) -> tuple[np.ndarray, str, bool, str]:
+        self.planner.reset()
+        fallbacks.append(f"hybrid A* raised {type(exc).__name__}: {exc}; following the route")
+        return self.route_path(family, pose[:2]), "route", True, "exception"
 
     def _image(
         self,

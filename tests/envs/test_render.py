@@ -53,3 +53,17 @@ def test_static_layer_is_cached() -> None:
     t0 = time.perf_counter()
     r.render("S1", np.array([20.0, 0.0, 0.0]))
     assert time.perf_counter() - t0 < 0.5  # generous; the benchmark measures the real figure
+
+
+def test_box_corners_equal_the_geometry_module() -> None:
+    # The renderer's per-box corners repeat envs.geometry.box_corners' float operations.
+    from envs.geometry import box_corners
+    from envs.render import _box_corners
+
+    rng = np.random.default_rng(0)
+    boxes = np.column_stack([rng.uniform(-100, 100, (500, 2)), rng.uniform(-10, 10, 500),
+                             rng.uniform(0.3, 6.0, (500, 2))])  # fmt: skip
+    np.testing.assert_array_equal(_box_corners(boxes), box_corners(boxes))
+    # Hand values: a 4 x 2 box at the origin heading +y, front-left corner first.
+    square = _box_corners(np.array([[0.0, 0.0, np.pi / 2, 4.0, 2.0]]))[0]
+    np.testing.assert_allclose(square, [[-1, 2], [-1, -2], [1, -2], [1, 2]], atol=1e-12)

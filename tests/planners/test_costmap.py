@@ -7,13 +7,18 @@ import math
 import numpy as np
 import pytest
 
+from envs.backend import use_backend
 from planners.costmap import (
     CellClass,
+    Costmap,
     CostmapConfig,
     LayoutKind,
     PredictionTimeWindow,
     build_costmap,
     build_static_costmap,
+    clearance_at_reference,
+    cost_at_reference,
+    distance_at_reference,
     rasterize_rectangles,
     time_gate,
 )
@@ -186,3 +191,79 @@ def test_time_window_drops_the_costs_of_points_out_of_time() -> None:
     assert gated.cost_at(now)[0] == static.cost_at(now)[0]  # t = 0: gone when the ego comes
     assert gated.cost_at(then)[0] > static.cost_at(then)[0]
     assert gated.cost_at(later)[0] == static.cost_at(later)[0]  # t = 2.25 s: not there yet
+
+
+# -- compiled twins (envs.backend) ---------------------------------------------------------
+
+
+def _layout_costmap() -> Costmap:
+    from planners.pipeline import PerceptionPipeline
+
+    return PerceptionPipeline().static_costmap("S9")  # 253 x 181 cells, obstacles and corners
+
+
+def test_point_queries_equal_the_numpy_references() -> None:
+    cm = _layout_costmap()
+    rng = np.random.default_rng(0)
+    (w_m, h_m), (ox, oy) = cm.size_m, cm.origin_xy
+    points = np.concatenate([
+        np.column_stack([rng.uniform(ox - 5, ox + w_m + 5, 4000),
+                         rng.uniform(oy - 5, oy + h_m + 5, 4000)]),
+        # exactly on cell edges and centres, the map's border included
+        np.column_stack([ox + 0.125 * rng.integers(-2, 8 * int(w_m) + 2, 2000),
+                         oy + 0.125 * rng.integers(-2, 8 * int(h_m) + 2, 2000)]),
+    ]).reshape(-1, 3, 2)  # fmt: skip
+    for fast, reference in (
+        (cm.cost_at, cost_at_reference),
+        (cm.distance_at, distance_at_reference),
+        (cm.clearance_at, clearance_at_reference),
+    ):
+        got, want = fast(points), reference(cm, points)
+        assert got.shape == want.shape == (2000, 3) and got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+        with use_backend("numpy"):
+            np.testing.assert_array_equal(fast(points), want)
+    # Hand values: the cell centre holds the distance transform's value, off the map the
+    # clearance is minus one cell and the cost lethal.
+    r, c = 100, 90
+    centre = np.array([ox + (c + 0.5) * 0.25, oy + (r + 0.5) * 0.25])
+    assert cm.distance_at(centre) == pytest.approx(float(cm.distance_m[r, c]))
+    assert cm.clearance_at(np.array([ox - 1.0, oy]))[()] == -0.25
+    assert cm.cost_at(np.array([[ox - 1.0, oy]]))[0] == np.float32(1000.0)
+    # A non-finite point raises as the reference does; the cost of one is lethal.
+    bad = np.array([[np.nan, 0.0]])
+    with np.errstate(invalid="ignore"), pytest.raises(IndexError):
+        cm.clearance_at(bad)
+    with np.errstate(invalid="ignore"):
+        assert cm.cost_at(bad)[0] == cost_at_reference(cm, bad)[0] == np.float32(1000.0)
+
+
+def test_predictions_drawn_on_their_box_equal_the_whole_map_reference() -> None:
+    from planners import costmap as costmap_module
+
+    cm = _layout_costmap()
+    rng = np.random.default_rng(1)
+    (w_m, h_m), origin = cm.size_m, np.array(cm.origin_xy)
+    for trial in range(60):
+        n = int(rng.integers(1, 4))
+        start = origin + rng.uniform(0.0, 1.0, 2) * [w_m, h_m]
+        if trial % 6 == 0:  # about the map's corner: strokes cut by the border or off it
+            start = origin + rng.uniform(-20.0, 3.0, 2)
+        vel = rng.normal(size=(n, 2)) * 2.0
+        paths = start + rng.normal(size=(n, 1, 2)) * 3.0 + vel[:, None] * 0.25 * np.arange(12)[
+            None, :, None]  # fmt: skip
+        paths[rng.random((n, 12)) < 0.1] = np.nan
+        if trial % 5 == 0:
+            paths[0] = np.nan  # an unseen agent
+        window = None
+        if trial % 3 == 0:
+            window = PredictionTimeWindow((float(start[0]), float(start[1])), 5.0, 0.25, 1.0)
+        fast = cm.with_predictions(paths, window).cost
+        with use_backend("numpy"):
+            reference = cm.with_predictions(paths, window).cost
+        assert fast.dtype == reference.dtype
+        np.testing.assert_array_equal(fast, reference)
+    # Nothing seen: the capped static layer; the drawing layer is left zeroed.
+    nothing = cm.with_predictions(np.full((2, 12, 2), np.nan)).cost
+    np.testing.assert_array_equal(nothing, np.minimum(cm.static_cost, np.float32(1000.0)))
+    assert not costmap_module._scratch_layer(cm.shape).any()

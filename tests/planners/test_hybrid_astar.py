@@ -7,8 +7,15 @@ import math
 import numpy as np
 import pytest
 
+from envs.backend import use_backend
+from planners import hybrid_astar
+from planners.astar_heuristic import (
+    _holonomic_distance,
+    _holonomic_distance_reference,
+    build_heuristic,
+)
 from planners.costmap import Costmap, LayoutKind, build_static_costmap
-from planners.dubins import dubins_shortest, sample_dubins
+from planners.dubins import dubins_shortest, sample_dubins, sample_dubins_fast
 from planners.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanStatus, VehicleGeometry
 from planners.motion_primitives import _arc_poses
 from planners.path_planner import PathPlanner
@@ -336,3 +343,183 @@ def test_pedestrian_predicted_across_the_whole_road_stays_within_budget() -> Non
     )
     assert result.success
     assert result.expansions < 200
+
+
+# -- compiled twins and caches -------------------------------------------------------------
+
+
+def test_holonomic_dijkstra_kernel_equals_the_reference_and_hand_distances() -> None:
+    # Hand case: an open 3 x 4 grid, goal in a corner: octile distances.
+    free = np.ones((3, 4), dtype=bool)
+    d = _holonomic_distance(free, (0, 0), 1.0)
+    s2 = math.sqrt(2.0)
+    np.testing.assert_allclose(d[2], [2.0, 1.0 + s2, 2.0 * s2, 1.0 + 2.0 * s2])
+    free[1, :3] = False  # a wall: row 2 is reached around its end, diagonally past it
+    d = _holonomic_distance(free, (0, 0), 1.0)
+    assert d[2, 0] == pytest.approx(4.0 + 2.0 * s2)
+    assert d[2, 3] == pytest.approx(3.0 + s2)
+    assert np.isinf(_holonomic_distance(free, (1, 0), 1.0)).all()  # a blocked goal
+    # The layouts' coarse grids, several goals: equal bit for bit to the pure-Python one.
+    cm = intersection()
+    rng = np.random.default_rng(0)
+    coarse = cm.distance_m[::4, ::4] >= 0.65
+    for r, c in np.argwhere(coarse)[rng.choice(int(coarse.sum()), 5, replace=False)]:
+        fast = _holonomic_distance(coarse, (int(r), int(c)), 1.0)
+        np.testing.assert_array_equal(fast, _holonomic_distance_reference(coarse, (r, c), 1.0))
+
+
+def test_heuristic_cache_equals_the_uncached_grid_and_keys_layer_and_goal() -> None:
+    free_road, parked = straight_road(), straight_road(PARKED_CAR)
+    a, b = HybridAStarPlanner(UNTIMED), HybridAStarPlanner(UNTIMED)
+    goal, other_goal = (60.0, -1.75), (40.0, 1.75)
+    width = CAR.width_m
+    for cm in (free_road, parked):
+        for g in (goal, other_goal):
+            cached = a._heuristic_for(cm, g)
+            uncached = build_heuristic(cm, g, 1.0, width)
+            np.testing.assert_array_equal(cached.distance_m, uncached.distance_m)
+            assert b._heuristic_for(cm, g) is cached  # one cache for all planners
+    # A different goal cell or static layer is a different grid.
+    assert a._heuristic_for(free_road, goal) is not a._heuristic_for(free_road, other_goal)
+    assert not np.array_equal(
+        a._heuristic_for(free_road, goal).distance_m, a._heuristic_for(parked, goal).distance_m
+    )
+    # Two goals in one heuristic cell share it (the grid depends on the cell only).
+    assert a._heuristic_for(free_road, (60.2, -1.6)) is a._heuristic_for(free_road, goal)
+
+
+def _search_problems() -> list[tuple[Costmap, np.ndarray, np.ndarray]]:
+    crossing = np.stack([np.full(20, 40.0), np.linspace(-4.0, 9.5, 20)], axis=1)[None]
+    parked = straight_road(PARKED_CAR)
+    beside = PARKED_CAR[1] + 0.5 * PARKED_CAR[4] + 0.15 + 0.5 * CAR.width_m
+    return [
+        (parked, np.array([5.0, -1.75, 0.0]), np.array([63.0, -1.75, 0.0])),
+        (parked.with_predictions(crossing), np.array([5.0, -1.75, 0.0]),
+         np.array([63.0, -1.75, 0.0])),
+        (intersection(), np.array([-5.0, -1.75, 0.0]), np.array([14.75, -35.0, -math.pi / 2])),
+        (parked, np.array([PARKED_CAR[0], beside, 0.0]), np.array([70.0, -1.75, 0.0])),
+        (straight_road(np.array([30.0, 0.0, 0.0, 1.0, 7.0])), np.array([5.0, -1.75, 0.0]),
+         np.array([60.0, -1.75, 0.0])),  # a wall: no path
+    ]  # fmt: skip
+
+
+def test_compiled_search_equals_the_numpy_reference() -> None:
+    planner = HybridAStarPlanner(UNTIMED)
+    statuses = set()
+    for cm, start, goal in _search_problems():
+        fast = planner.plan(start, goal, cm)
+        with use_backend("numpy"):
+            reference = planner.plan(start, goal, cm)
+        assert fast.status is reference.status
+        assert fast.expansions == reference.expansions and fast.cost == reference.cost
+        np.testing.assert_array_equal(fast.path, reference.path)
+        statuses.add(fast.status)
+    assert statuses == {PlanStatus.SUCCESS, PlanStatus.NO_PATH}
+    # Every search left the shared closed-set buffers as it found them.
+    for best_g, closed in hybrid_astar._BUFFERS.pool.values():
+        assert np.isinf(best_g).all() and not closed.any()
+
+
+def test_expansion_mean_cost_sums_in_numpys_order() -> None:
+    rng = np.random.default_rng(3)
+    for n in (1, 7, 8, 12, 13, 100, 128, 129, 300):
+        for _ in range(50):
+            a = rng.uniform(0.0, 10.0, n).astype(np.float32)
+            assert hybrid_astar._pairwise_sum_f32(a, 0, n) == np.add.reduce(a), n
+
+
+def test_dubins_sampling_kernel_equals_the_reference() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        kinds = rng.choice(["L", "S", "R"], size=int(rng.integers(0, 4)))
+        segments = [(str(k), float(rng.uniform(1e-6, 20.0))) for k in kinds]
+        start = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)),
+                 float(rng.uniform(-4, 4)))  # fmt: skip
+        fast = sample_dubins_fast(start, segments, 6.0, 0.5)
+        reference = sample_dubins(start, segments, 6.0, 0.5)
+        np.testing.assert_array_equal(fast[0], reference[0])
+        np.testing.assert_array_equal(fast[1], reference[1])
+
+
+def test_path_validity_reads_the_static_layer_once_per_path() -> None:
+    static = straight_road(PARKED_CAR)
+    with_pedestrian = static.with_predictions(np.tile(np.array([[50.0, -1.75]]), (1, 10, 1)))
+    planner = PathPlanner()
+    goal = np.array([63.0, -1.75, 0.0])
+    path, replanned = planner.update(np.array([5.0, -1.75, 0.0]), goal, with_pedestrian)
+    assert replanned
+    for i in (0, 5, 20):
+        kept = planner.valid_index(path[i], goal, static)
+        assert kept == planner.valid_index(path[i], goal, with_pedestrian) == i
+        # The cached flags of the whole path give the fresh check of its remaining part.
+        assert planner.search.centers_clear(static, path[i:]).all()
+    # A layer with a car parked on the path: the same path is no longer valid.
+    blocked = straight_road(PARKED_CAR, np.array([40.0, -1.75, 0.0, 4.5, 1.8]))
+    assert planner.valid_index(path[5], goal, blocked) is None
+
+
+def test_expansion_kernel_equals_the_numpy_expansion_on_random_nodes() -> None:
+    # Nodes all over a map with a predicted path and parked car, half of the closed-set
+    # cells closed or cheap, both clearances: the kernel's children are the reference's.
+    crossing = np.stack([np.full(20, 40.0), np.linspace(-4.0, 9.5, 20)], axis=1)[None]
+    cm = straight_road(PARKED_CAR).with_predictions(crossing)
+    planner = HybridAStarPlanner(UNTIMED)
+    prims = planner._prims
+    goal = planner._to_rear(np.array([63.0, -1.75, 0.1]))
+    h_grid = planner._heuristic_for(cm, (goal[0], goal[1]))
+    grid = planner._search_grid(cm, h_grid, goal)
+    rng = np.random.default_rng(5)
+    n_cells = grid.nx * grid.ny * grid.n_yaw
+    best_g = np.where(rng.random(n_cells) < 0.5, rng.uniform(0.0, 80.0, n_cells), np.inf)
+    closed = rng.random(n_cells) < 0.2
+    out = np.empty((6, prims.end.shape[0]))
+    cells, order = np.empty(prims.end.shape[0], np.int64), np.empty(prims.end.shape[0], np.int64)
+    kept_total = reached_total = 0
+    for i in range(1500):
+        x, y = rng.uniform(-3.0, 103.0), rng.uniform(-4.0, 4.0)
+        if i % 10 == 0:  # about the goal, so that children reach it
+            x, y = goal[0] - rng.uniform(0.5, 2.5), goal[1] + rng.uniform(-0.3, 0.3)
+        yaw = rng.uniform(-0.6, 0.6) + (2 * math.pi if i % 3 == 0 else 0.0)
+        c, s = math.cos(yaw), math.sin(yaw)
+        rotated = prims.check_points @ np.array([[c, s], [-s, c]])
+        g = rng.uniform(0.0, 50.0)
+        steer, min_clear = int(rng.integers(0, 7)), (1.22 if i % 2 else 0.9)
+        n = hybrid_astar._expand_kernel(
+            rotated, x, y, yaw, c, s, g, steer, min_clear, cm.distance_m, cm.cost, prims.end,
+            prims.base_cost, prims.change_cost, best_g, closed, h_grid.distance_m, tuple(grid),
+            out, cells, order,
+        )  # fmt: skip
+        with use_backend("numpy"):
+            ref = planner._expand_numpy(cm, rotated, (x, y, yaw, c, s, g), steer, min_clear,
+                                        best_g, closed, h_grid, grid)  # fmt: skip
+        kept = [] if ref is None else ref[7]
+        assert order[:max(n, 0)].tolist() == kept
+        for k in kept:
+            for row, values in enumerate(ref[:5]):
+                assert out[row, k] == values[k]
+            assert cells[k] == ref[5][k] and bool(out[5, k]) == bool(ref[6][k])
+        kept_total += len(kept)
+        reached_total += sum(bool(ref[6][k]) for k in kept)
+    assert kept_total > 1000 and reached_total > 0
+
+
+def test_shot_footprint_kernel_equals_footprint_clear() -> None:
+    cm = straight_road(PARKED_CAR)
+    planner = HybridAStarPlanner(UNTIMED)
+    rng = np.random.default_rng(6)
+    strict = planner._min_clearance(loose=False)
+    clear_count = 0
+    for _ in range(300):
+        poses = np.column_stack([rng.uniform(0.0, 90.0, 5), rng.uniform(-3.0, 3.0, 5),
+                                 rng.uniform(-0.4, 0.4, 5)])  # fmt: skip
+        want = bool(planner.footprint_clear(cm, poses).all())
+        got = hybrid_astar._footprints_clear_kernel(
+            poses, planner._offsets, strict, cm.distance_m, *cm.origin_xy, cm.resolution_m
+        )
+        assert got == int(want)
+        clear_count += want
+    assert 0 < clear_count < 300
+    assert hybrid_astar._footprints_clear_kernel(
+        np.array([[np.nan, 0.0, 0.0]]), planner._offsets, strict, cm.distance_m,
+        *cm.origin_xy, cm.resolution_m,
+    ) == -1  # fmt: skip

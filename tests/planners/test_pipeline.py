@@ -97,3 +97,65 @@ def test_route_goal_index_moves_in_strides() -> None:
     assert route_goal_index(route, np.array([0.4, 0.0]), 40.0, 20.0) == 120  # 60 m point
     assert route_goal_index(route, np.array([19.9, 0.0]), 40.0, 20.0) == 120
     assert route_goal_index(route, np.array([100.0, 0.0]), 40.0, 20.0) == len(route) - 1
+
+
+def test_static_layers_are_shared_and_keyed_by_family() -> None:
+    a, b = PerceptionPipeline(), PerceptionPipeline()
+    assert a.static_costmap("S1") is b.static_costmap("S1")
+    assert a.static_costmap("S9").static_key != a.static_costmap("S1").static_key
+    coarse = PerceptionPipeline(PipelineConfig(costmap_resolution_m=0.5))
+    assert coarse.static_costmap("S1").resolution_m == 0.5
+
+
+def test_pipeline_equals_the_numpy_reference_over_an_episode(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Closed loop on a scene with a crossing pedestrian: the compiled kernels, the shared
+    # caches and the lazily drawn costmap give the reference's outputs bit for bit.
+    from dataclasses import replace
+
+    from envs.backend import use_backend
+    from envs.control import pure_pursuit
+    from hyplan.agents.base import ObservationHistory
+    from planners import hybrid_astar
+    from planners import pipeline as pipeline_module
+
+    base = PipelineConfig()
+    config = replace(base, path=replace(base.path, search=replace(
+        base.path.search, max_time_ms=1e9)))  # fmt: skip
+    sim = Simulator()
+    scene = parse_scene_id("S1/test/0853")
+
+    def episode(backend: str) -> list:
+        out = []
+        pipeline = PerceptionPipeline(config, sim.config)
+        state = sim.reset([scene])
+        obs = sim.observe(state)
+        hist = ObservationHistory(sim.config.perception.history_len, sim.config.max_exo)
+        hist.push(obs)
+        for _ in range(40):
+            with use_backend(backend):
+                p = pipeline.perceive("S1", state.ego[0], obs.exo_pos[0], obs.visible[0],
+                                      hist.pos, hist.visible)  # fmt: skip
+            out.append(p)
+            state = sim.step(state, np.array([2]), np.array([p.steer])).state
+            obs = sim.observe(state)
+            hist.push(obs)
+        return out
+
+    def compiled_pure_pursuit(*args: object) -> np.ndarray:
+        with use_backend("numba"):  # the simulator's steering twin is not under test here
+            return pure_pursuit(*args)
+
+    fast = episode("numba")
+    monkeypatch.setattr(hybrid_astar, "_HEURISTICS", type(hybrid_astar._HEURISTICS)())
+    monkeypatch.setattr(pipeline_module, "pure_pursuit", compiled_pure_pursuit)
+    reference = episode("numpy")
+    assert sum(p.replanned for p in fast) >= 2
+    assert any(np.isfinite(p.exo_paths).any() for p in fast)  # a pedestrian was seen
+    for f, r in zip(fast, reference, strict=True):
+        assert f.steer == r.steer and f.replanned == r.replanned
+        assert f.path_source == r.path_source and f.plan_status == r.plan_status
+        np.testing.assert_array_equal(f.planned_path, r.planned_path)
+        np.testing.assert_array_equal(f.image, r.image)
+        np.testing.assert_array_equal(f.exo_paths, r.exo_paths)
