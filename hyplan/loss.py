@@ -36,7 +36,9 @@ section 8): a TD residual built with ``r_{t+1}`` in place of ``V_{t+1}`` and an 
 passed through numpy that cut BPTT to one step.
 
 The baselines (REFERENCE.md section 7) use TorchRL's losses as they are on the same
-network: NavPPO with ``ClipPPOLoss`` and NavA2C with ``A2CLoss`` (Monte-Carlo returns).
+network: NavPPO with ``ClipPPOLoss`` (its critic the value head on the actor pass's trunk
+output, :class:`SharedTrunkClipPPOLoss`, so the CNN runs once per minibatch) and NavA2C
+with ``A2CLoss`` (Monte-Carlo returns).
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ from hyplan.keys import PLANNER_PI_KEY
 from hyplan.models.navppo import (
     ACTION_KEY,
     LOG_PROB_KEY,
+    LSTM_OUT_KEY,
     VALUE_KEY,
     NavPPOModules,
 )
@@ -308,24 +311,83 @@ def _recurrent_gae_estimator(loss: LossModule, gamma: float, lmbda: float) -> No
     loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda, deactivate_vmap=True)
 
 
+class SharedTrunkClipPPOLoss(ClipPPOLoss):
+    """``ClipPPOLoss`` whose critic is NavPPO's value head on the actor pass's LSTM output.
+
+    ``ClipPPOLoss`` runs the actor, then the critic, on the same (shallowly cloned)
+    tensordict, and the actor's ``get_dist`` writes its intermediate entries into it
+    (documented for a non-composite ``ProbabilisticTensorDictSequential``); so a critic
+    that is only the value head reads the trunk output ``"navppo_features"`` of the actor
+    pass, with its graph, and the CNN + LSTM run once per loss call instead of twice.
+    The loss equals the two-trunk one, gradients included (tested). The features left in
+    the data by the collection policy are dropped first, so that a head without the
+    actor pass's features fails instead of reading stale ones.
+
+    Args:
+        actor_network: NavPPO's actor (trunk + actor head).
+        value_head: NavPPO's critic head (reads ``"navppo_features"``).
+        critic_network: the whole critic (trunk + head), for the value estimator.
+        **kwargs: ``ClipPPOLoss`` keywords.
+    """
+
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        value_head: TensorDictModuleBase,
+        critic_network: TensorDictModuleBase,
+        **kwargs: object,
+    ) -> None:
+        super().__init__(actor_network, value_head, **kwargs)  # type: ignore[arg-type]
+        self.whole_critic = critic_network
+
+    def make_value_estimator(
+        self, value_type: ValueEstimators | None = None, **hyperparams: object
+    ) -> SharedTrunkClipPPOLoss:
+        """GAE only (``gamma``, ``lmbda``), over the whole critic: the loss's is the head."""
+        if value_type not in (None, ValueEstimators.GAE):
+            raise NotImplementedError(f"{value_type}: only GAE runs the whole critic here")
+        gamma, lmbda = float(hyperparams["gamma"]), float(hyperparams["lmbda"])  # type: ignore[arg-type]
+        self._value_estimator = make_gae(self.whole_critic, gamma, lmbda)
+        return self
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = tensordict.exclude(LSTM_OUT_KEY)
+        if td.get(self.tensor_keys.advantage, None) is None:
+            # ClipPPOLoss would run its estimator with the head's parameters: use ours.
+            with torch.no_grad():
+                self.value_estimator(td)
+        return super().forward(td)
+
+
 def make_navppo_baseline_loss(
-    modules: NavPPOModules, config: BaselineLossConfig | None = None
+    modules: NavPPOModules, config: BaselineLossConfig | None = None, shared_trunk: bool = True
 ) -> ClipPPOLoss:
     """NavPPO baseline: TorchRL's ``ClipPPOLoss`` on the same network (REFERENCE.md s. 7).
 
-    Pass whole ``[T]`` / ``[B, T]`` episodes; a direct call of its ``value_estimator``
-    (outside the loss) needs ``set_recurrent_mode(True)``, see :func:`compute_advantage`.
+    Args:
+        modules: NavPPO.
+        config: the coefficients.
+        shared_trunk: one trunk pass per loss call for actor and critic
+            (:class:`SharedTrunkClipPPOLoss`); the value estimator runs the whole critic.
+
+    Pass whole ``[T]`` / ``[B, T]`` episodes or slots; a direct call of its
+    ``value_estimator`` (outside the loss) needs ``set_recurrent_mode(True)``, see
+    :func:`compute_advantage`.
     """
     cfg = config if config is not None else BaselineLossConfig()
-    loss = ClipPPOLoss(
-        modules.actor,
-        modules.critic,
-        clip_epsilon=cfg.clip_epsilon,
-        entropy_coeff=cfg.entropy_coef,
-        critic_coeff=cfg.critic_coef,
-        loss_critic_type="l2",
-        normalize_advantage=cfg.normalize_advantage,
-    )
+    kwargs = {
+        "clip_epsilon": cfg.clip_epsilon,
+        "entropy_coeff": cfg.entropy_coef,
+        "critic_coeff": cfg.critic_coef,
+        "loss_critic_type": "l2",
+        "normalize_advantage": cfg.normalize_advantage,
+    }
+    if shared_trunk:
+        loss: ClipPPOLoss = SharedTrunkClipPPOLoss(
+            modules.actor, modules.net.critic_head, modules.critic, **kwargs
+        )
+    else:
+        loss = ClipPPOLoss(modules.actor, modules.critic, **kwargs)
     loss.set_keys(action=ACTION_KEY, sample_log_prob=LOG_PROB_KEY, value=VALUE_KEY)
     _recurrent_gae_estimator(loss, cfg.gamma, cfg.lmbda)
     return loss

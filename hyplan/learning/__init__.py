@@ -2,6 +2,8 @@
 
 * :mod:`~hyplan.learning.config`: :class:`TrainConfig`, the one config (and the CLI);
 * :mod:`~hyplan.learning.factories`: env, collector policy, loss and collector;
+* :mod:`~hyplan.learning.batches`: the learners' ``[B, T]`` batches (episode bookkeeping,
+  slot minibatches, :func:`update_batch`);
 * :mod:`~hyplan.learning.loop`: :func:`train`, resume, checkpoints, the per-episode log;
 * :mod:`~hyplan.learning.recording`: training episodes to MCAP;
 * :mod:`~hyplan.learning.plots`: :func:`read_log`, :func:`plot_curves`;
@@ -9,6 +11,7 @@
 * :mod:`~hyplan.learning.cli`: ``hyplan train`` (``add_train_arguments``, ``cmd_train``).
 """
 
+from hyplan.learning.batches import EpisodeTracker, update_batch
 from hyplan.learning.config import BACKENDS, METHODS, TrainConfig
 from hyplan.learning.factories import (
     make_collector,
@@ -38,6 +41,7 @@ __all__ = [
     "METHODS",
     "PLOT_NAME",
     "EpisodeLog",
+    "EpisodeTracker",
     "RunExistsError",
     "TrainConfig",
     "TrainResult",
@@ -52,4 +56,5 @@ __all__ = [
     "scene_order",
     "torch_threads",
     "train",
+    "update_batch",
 ]

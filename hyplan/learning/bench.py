@@ -6,14 +6,23 @@ Both run one torch thread, as the collectors do, and time steady state: the firs
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
+from hyplan.learning.batches import update_batch
 from hyplan.learning.config import TrainConfig
-from hyplan.learning.factories import make_env, make_loss, make_policy, scene_order, torch_threads
-from hyplan.learning.loop import update
+from hyplan.learning.factories import (
+    make_collector,
+    make_env,
+    make_loss,
+    make_policy,
+    scene_order,
+    torch_threads,
+)
 from hyplan.models.navppo import make_navppo
 
 __all__ = ["bench_nn", "bench_train"]
@@ -49,40 +58,89 @@ def bench_nn(nodes: int = 16, passes: int = 10, repeats: int = 50) -> dict[str, 
     }
 
 
-def bench_train(decisions: int = 40, seed: int = 0, warmup: int = 10) -> dict[str, float]:
-    """Collection and update speed of the training, in steady state.
+def _collector_rate(config: TrainConfig, decisions: int, warmup_batches: int) -> tuple[float, list]:
+    """Decisions per second of ``config``'s collector after ``warmup_batches`` untimed
+    batches, over batches until ``decisions`` are timed; also the batches collected."""
+    torch.manual_seed(config.seed)
+    modules = make_navppo(config.net)
+    collector = make_collector(config, modules, make_policy(config, modules), scene_order(config))
+    batches = []
+    try:
+        it = iter(collector)
+        for _ in range(warmup_batches):
+            batches.append(next(it))
+        frames = 0
+        t0 = time.perf_counter()
+        while frames < decisions:
+            batches.append(next(it))
+            frames += int(batches[-1].numel())
+        dt = time.perf_counter() - t0
+    finally:
+        collector.shutdown()
+    return frames / dt, batches
 
-    For NavPPO (the actor with pipeline steering) and HyPlan (IS-DESPOT*, K = 100,
-    75 ms budget, untrained critic) the env first runs ``warmup`` untimed decisions (numba
-    compilation, the first hybrid A* and render calls), then ``decisions`` timed ones,
-    each rollout starting with a reset. The NavPPO update (4 PPO epochs) is likewise run
-    once untimed on the warm-up data, then timed on the ``decisions`` collected.
+
+def _update_rate(config: TrainConfig, warm: TensorDictBase, timed: TensorDictBase) -> float:
+    """Collected decisions per second of :func:`update_batch` wall time (one untimed
+    update on ``warm`` first)."""
+    torch.manual_seed(config.seed)
+    modules = make_navppo(config.net)
+    loss_module = make_loss(config, modules)
+    opt = torch.optim.Adam(modules.net.parameters(), lr=config.lr)
+    params = list(modules.net.parameters())
+    update_batch(config, loss_module, opt, params, warm.clone())
+    t0 = time.perf_counter()
+    update_batch(config, loss_module, opt, params, timed.clone())
+    return timed.numel() / (time.perf_counter() - t0)
+
+
+def bench_train(
+    decisions: int = 512, seed: int = 0, warmup: int = 10, workers: int = 2
+) -> dict[str, float]:
+    """Collection and update speed of the training, in steady state, one torch thread.
+
+    * NavPPO collection through the training's own ``Collector`` (perception + policy +
+      env + TorchRL's per-step machinery) with one env of ``B = 1`` (``T = 32``) and of
+      ``B = 16`` scenes (``T = 32``), and, when ``workers > 1``, ``workers`` process
+      collectors of ``B = 16`` each (``T = 16``; the learner receives their batches).
+      One batch (each worker's first) is untimed, then batches until ``decisions``.
+    * The NavPPO and NavA2C updates (:func:`update_batch`, default epochs and
+      minibatches) on a collected ``[16, 32]`` batch, one untimed update first.
+    * HyPlan's training collection (IS-DESPOT*, K = 100, 75 ms budget, untrained critic)
+      on one scene: ``warmup`` untimed decisions, then 40 timed ones.
 
     Returns:
-        ``navppo_decisions_per_s``, ``hyplan_decisions_per_s`` (decisions per second of
-        collection: perception + policy + env) and ``navppo_update_s_per_step`` (one
-        update's wall time per decision of its episode data, s).
+        ``navppo_b1_decisions_per_s``, ``navppo_b16_decisions_per_s``,
+        ``navppo_{workers}proc_b16_decisions_per_s`` (decisions per second of
+        collection), ``navppo_update_decisions_per_s`` and
+        ``nava2c_update_decisions_per_s`` (collected decisions per second of update wall
+        time), ``hyplan_decisions_per_s``.
     """
     out: dict[str, float] = {}
     with torch_threads(1):
-        for method in ("navppo", "hyplan"):
-            cfg = TrainConfig(method=method, seed=seed, out_dir="")  # type: ignore[arg-type]
-            torch.manual_seed(seed)
-            modules = make_navppo(cfg.net)
-            policy = make_policy(cfg, modules)
-            env = make_env(modules, scene_order(cfg), seed)
-            with torch.no_grad():
-                warm = env.rollout(warmup, policy, break_when_any_done=False)
-                t0 = time.perf_counter()
-                data = env.rollout(decisions, policy, break_when_any_done=False)
-                dt = time.perf_counter() - t0
-            out[f"{method}_decisions_per_s"] = decisions / dt
-            if method == "navppo":
-                loss_module = make_loss(cfg, modules)
-                opt = torch.optim.Adam(modules.net.parameters(), lr=cfg.lr)
-                params = list(modules.net.parameters())
-                update(cfg, loss_module, opt, params, [warm])
-                t0 = time.perf_counter()
-                update(cfg, loss_module, opt, params, [data])
-                out["navppo_update_s_per_step"] = (time.perf_counter() - t0) / decisions
+        base = TrainConfig(method="navppo", seed=seed, out_dir="", record=False)
+        b1 = dataclasses.replace(base, num_envs=1, rollout_len=32)
+        out["navppo_b1_decisions_per_s"], _ = _collector_rate(b1, decisions, 1)
+        b16 = dataclasses.replace(base, num_envs=16, rollout_len=32)
+        out["navppo_b16_decisions_per_s"], batches = _collector_rate(b16, decisions, 1)
+        if workers > 1:
+            procs = dataclasses.replace(
+                base, num_envs=16, rollout_len=16, num_collectors=workers, backend="process"
+            )
+            rate, _ = _collector_rate(procs, decisions, workers)
+            out[f"navppo_{workers}proc_b16_decisions_per_s"] = rate
+        out["navppo_update_decisions_per_s"] = _update_rate(b16, batches[0], batches[1])
+        a2c = dataclasses.replace(b16, method="nava2c")
+        out["nava2c_update_decisions_per_s"] = _update_rate(a2c, batches[0], batches[1])
+
+        cfg = TrainConfig(method="hyplan", seed=seed, out_dir="")
+        torch.manual_seed(seed)
+        modules = make_navppo(cfg.net)
+        policy = make_policy(cfg, modules)
+        env = make_env(modules, scene_order(cfg), seed)
+        with torch.no_grad():
+            env.rollout(warmup, policy, break_when_any_done=False)
+            t0 = time.perf_counter()
+            env.rollout(40, policy, break_when_any_done=False)
+            out["hyplan_decisions_per_s"] = 40 / (time.perf_counter() - t0)
     return out

@@ -35,15 +35,31 @@ class TrainConfig:
     Attributes:
         method: ``hyplan`` (IS-DESPOT* drives, planner-ratio PPO), ``navppo`` (ClipPPO)
             or ``nava2c`` (A2C).
-        episodes: episodes to train in total (a resumed run continues to this count).
+        episodes: episodes to train in total, the stopping rule of every method (a resumed
+            run continues to this count). The learners count the episodes that end
+            (``("next", "done")``) in each ``[num_envs, rollout_len]`` batch and stop after
+            the batch in which the count reaches this number, so they may end a few over.
         lr: Adam learning rate.
         gamma: discount of GAE and of the planner (paper: 0.98).
         gae_lambda: GAE lambda of HyPlan and NavPPO (NavA2C uses Monte-Carlo returns).
-        ppo_epochs: epochs over each update's episodes (HyPlan and NavPPO; NavA2C: 1).
-        update_every: episodes per update (1 = after every episode, as in Alg. 3).
+        ppo_epochs: epochs over each update's data (HyPlan and NavPPO; NavA2C: 1).
+        update_every: HyPlan: episodes per update (1 = after every episode, as in Alg. 3);
+            the learners update after every batch.
+        num_envs: NavPPO / NavA2C: ``B`` scenes stepped together by each collector's env
+            (one policy call per step for all of them); HyPlan drives one scene.
+        rollout_len: NavPPO / NavA2C: ``T`` steps per scene slot in each batch, so a batch
+            is ``[num_envs, rollout_len]`` (``num_envs * rollout_len`` decisions) and may
+            hold the end of one episode and the start of the next in a slot.
+        minibatches: NavPPO: minibatches per epoch, each a random set of whole slots
+            (``[num_envs / minibatches, rollout_len]``; the LSTM needs contiguous time);
+            at most ``num_envs``. NavA2C takes one gradient step over the whole batch.
         entropy_coef: entropy bonus of the baselines (reference: 0.01); HyPlan has none.
-        normalize_advantage: NavPPO: standardise the advantages of each update (as most
-            PPO implementations do); off reproduces the reference's raw advantages.
+        entropy_coef_final: the entropy bonus at the end of the run, reached linearly over
+            the episodes (coefficient after ``e`` of ``episodes`` episodes: ``entropy_coef +
+            (entropy_coef_final - entropy_coef) * e / episodes``); None keeps it constant.
+        normalize_advantage: NavPPO / NavA2C: standardise the advantages over each whole
+            batch before its epochs (as most PPO implementations do); off reproduces the
+            reference's raw advantages.
         max_grad_norm: gradient norm clip per update step.
         num_collectors: collector workers (> 1: one process each, or Ray actors).
         backend: ``direct`` (in-process), ``process`` or ``ray``.
@@ -60,8 +76,8 @@ class TrainConfig:
         checkpoint_every: write the checkpoint every this many episodes (and at the end).
         max_wall_s: stop (with a checkpoint) after this much wall time in this call, s.
         out_dir: the run folder (checkpoint, log, curves, episodes).
-        record: write every training episode to MCAP under ``out_dir/episodes`` (one
-            collector only: with several workers the scene of an episode is not known here).
+        record: write every training episode to MCAP under ``out_dir/episodes`` (every
+            backend; HyPlan with one collector only).
         net: NavPPO sizes.
     """
 
@@ -72,7 +88,11 @@ class TrainConfig:
     gae_lambda: float = 0.9
     ppo_epochs: int = 4
     update_every: int = 1
+    num_envs: int = 16
+    rollout_len: int = 32
+    minibatches: int = 4
     entropy_coef: float = 0.01
+    entropy_coef_final: float | None = None
     normalize_advantage: bool = False
     max_grad_norm: float = 1.0
     num_collectors: int = 1
@@ -106,6 +126,33 @@ class TrainConfig:
             raise ValueError("gamma in (0, 1] and gae_lambda in [0, 1] required")
         if self.lr <= 0.0 or self.checkpoint_every < 1:
             raise ValueError("lr > 0 and checkpoint_every >= 1 required")
+        if min(self.num_envs, self.rollout_len, self.minibatches) < 1:
+            raise ValueError("num_envs, rollout_len and minibatches must be >= 1")
+        if min(self.entropy_coef, self.entropy_coef_final or 0.0) < 0.0:
+            raise ValueError("entropy coefficients must be >= 0")
+
+    @property
+    def batched(self) -> bool:
+        """True for the learners, which collect ``[num_envs, rollout_len]`` batches;
+        HyPlan collects and updates per episode."""
+        return self.method != "hyplan"
+
+    @property
+    def frames_per_batch(self) -> int:
+        """Decisions per collected batch of the learners: ``num_envs * rollout_len``."""
+        return self.num_envs * self.rollout_len
+
+    @property
+    def update_minibatches(self) -> int:
+        """Minibatches per epoch: one for A2C, else ``minibatches`` capped at ``num_envs``."""
+        return 1 if self.method == "nava2c" else min(self.minibatches, self.num_envs)
+
+    def entropy_coef_at(self, episodes_done: int) -> float:
+        """The entropy bonus of an update after ``episodes_done`` episodes (linear anneal)."""
+        if self.entropy_coef_final is None or self.episodes == 0:
+            return self.entropy_coef
+        frac = min(1.0, episodes_done / self.episodes)
+        return self.entropy_coef + (self.entropy_coef_final - self.entropy_coef) * frac
 
     @property
     def epochs(self) -> int:

@@ -2,10 +2,19 @@
 
 ``make_env`` wraps ``envs.CTS2Env`` (scenes walked in order) in ``InitTracker`` (episode
 starts), NavPPO's LSTM primer and :class:`hyplan.perception.PerceptionTransform`
-(intention image, hybrid A* steering). The collector yields whole episodes
-(``trajs_per_batch=1``, ``traj_format="cat"``) because the losses run the LSTM over the
-time dimension (BPTT through the episode). ``num_collectors > 1`` runs TorchRL's process
-or Ray backends; each collecting process runs ``TrainConfig.threads`` torch threads.
+(intention image, hybrid A* steering). Two collection shapes:
+
+* the learners (NavPPO, NavA2C): an env of ``B = num_envs`` scene slots (a slot that ends
+  its episode is reset alone, through ``"_reset"``), the policy called once per step for
+  all slots, and batches of ``[B, T = rollout_len]`` steps; each slot's steps are
+  contiguous in time, so the losses run the LSTM over them (TorchRL's recurrent mode
+  starts each row from its stored state and splits it at ``is_init``). A
+  :class:`SceneTag` writes ``"train_scene"``, the slot's index into the run's scene
+  order, so that the learner knows every episode's scene on every backend;
+* HyPlan: one scene, whole episodes (``trajs_per_batch=1``, ``traj_format="cat"``).
+
+``num_collectors > 1`` runs TorchRL's process or Ray backends (worker ``w`` of ``n`` walks
+``order[w::n]``); each collecting process runs ``TrainConfig.threads`` torch threads.
 """
 
 from __future__ import annotations
@@ -17,9 +26,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Compose, InitTracker, Transform, TransformedEnv
 
 from envs.scenarios import Scene, scenes
 from envs.torchrl_env import CTS2Env
@@ -35,13 +46,18 @@ from hyplan.models.navppo import NavPPOConfig, NavPPOModules, make_navppo
 from hyplan.perception import PLANNED_STEER_KEY, PerceptionTransform
 
 __all__ = [
+    "TRAIN_SCENE_KEY",
+    "SceneTag",
     "make_collector",
     "make_env",
     "make_loss",
     "make_policy",
     "scene_order",
     "torch_threads",
+    "worker_pools",
 ]
+
+TRAIN_SCENE_KEY = "train_scene"  # int64 [B]: index of the slot's scene in scene_order(config)
 
 
 @contextlib.contextmanager
@@ -73,31 +89,108 @@ def scene_order(config: TrainConfig) -> list[Scene]:
     return [pool[int(i)] for i in perm]
 
 
-def make_env(modules: NavPPOModules, pool: Sequence[Scene], seed: int = 0) -> TransformedEnv:
-    """``CTS2Env`` over ``pool`` (in order) + InitTracker + LSTM primer + perception."""
-    env = CTS2Env(scene_pool=list(pool), shuffle=False, seed=seed)
-    return TransformedEnv(
-        env, Compose(InitTracker(), modules.primer.clone(), PerceptionTransform())
-    )
+class SceneTag(Transform):
+    """Writes ``"train_scene"`` ``[B]``: each slot's scene as an index into the run's order.
+
+    A collector's env walks its own pool, ``order[offset::stride]`` rotated to start at
+    its ``start``-th scene, and reports ``"scene_index"`` into that pool; this maps it back
+    to the index into ``order`` (``scene_order(config)``), the same on every backend.
+
+    Args:
+        stride, offset: the pool is ``order[offset::stride]`` (collector ``offset`` of
+            ``stride``).
+        start: the rotation of that pool (scenes it had started before a resume).
+        size: ``len(order[offset::stride])``.
+    """
+
+    def __init__(self, stride: int = 1, offset: int = 0, start: int = 0, size: int = 1) -> None:
+        super().__init__(in_keys=["scene_index"], out_keys=[TRAIN_SCENE_KEY])
+        self.stride, self.offset, self.start, self.size = stride, offset, start, size
+
+    def _apply_transform(self, local: torch.Tensor) -> torch.Tensor:
+        return ((local + self.start) % self.size) * self.stride + self.offset
+
+    def _reset(
+        self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[TRAIN_SCENE_KEY] = Unbounded(
+            shape=observation_spec.shape, dtype=torch.int64, device=observation_spec.device
+        )
+        return observation_spec
+
+
+def worker_pools(
+    order: Sequence[Scene], n: int, starts: Sequence[int] | None = None
+) -> list[tuple[list[Scene], SceneTag]]:
+    """Each of ``n`` collectors' scene pool and its :class:`SceneTag`.
+
+    Collector ``w`` walks ``order[w::n]`` from its ``starts[w]``-th scene on (the count
+    of scenes it had started before a resume; 0 by default), so a resumed run takes up
+    the order where the stopped one left it.
+    """
+    out = []
+    for w in range(n):
+        sub = list(order[w::n])
+        if not sub:
+            raise ValueError(f"{len(order)} scenes cannot feed {n} collectors")
+        start = (int(starts[w]) if starts is not None else 0) % len(sub)
+        out.append((sub[start:] + sub[:start], SceneTag(n, w, start, len(sub))))
+    return out
+
+
+def make_env(
+    modules: NavPPOModules,
+    pool: Sequence[Scene],
+    seed: int = 0,
+    num_envs: int | None = None,
+    tag: SceneTag | None = None,
+) -> TransformedEnv:
+    """``CTS2Env`` over ``pool`` (in order) + InitTracker + LSTM primer + perception.
+
+    Args:
+        modules: NavPPO (its LSTM primer).
+        pool: the scenes, walked in order.
+        seed: the env's seed.
+        num_envs: ``B`` scene slots (``batch_size=[B]``); None for one unbatched scene.
+        tag: appended last when given (the learners' :class:`SceneTag`).
+    """
+    env = CTS2Env(scene_pool=list(pool), shuffle=False, seed=seed, num_scenes=num_envs)
+    transforms: list[Transform] = [InitTracker(), modules.primer.clone(), PerceptionTransform()]
+    if tag is not None:
+        transforms.append(tag)
+    return TransformedEnv(env, Compose(*transforms))
 
 
 class _EnvMaker:
     """Picklable env constructor for collector worker processes (and Ray actors).
 
     It sets the worker's torch threads, as the env is built in the process that collects.
+    ``tag`` is ``(stride, offset, start, size)`` of the worker's :class:`SceneTag`.
     """
 
     def __init__(
-        self, net_config: NavPPOConfig, pool: list[Scene], seed: int, threads: int = 1
+        self,
+        net_config: NavPPOConfig,
+        pool: list[Scene],
+        seed: int,
+        threads: int = 1,
+        num_envs: int | None = None,
+        tag: tuple[int, int, int, int] | None = None,
     ) -> None:
         self.net_config = net_config
         self.pool = pool
         self.seed = seed
         self.threads = threads
+        self.num_envs = num_envs
+        self.tag = tag
 
     def __call__(self) -> TransformedEnv:
         torch.set_num_threads(self.threads)
-        return make_env(make_navppo(self.net_config), self.pool, self.seed)
+        tag = SceneTag(*self.tag) if self.tag is not None else None
+        return make_env(make_navppo(self.net_config), self.pool, self.seed, self.num_envs, tag)
 
 
 def _steer_module() -> TensorDictModule:
@@ -131,9 +224,11 @@ def make_loss(config: TrainConfig, modules: NavPPOModules) -> Any:
         return make_hyplan_loss(
             modules, HyPlanLossConfig(gamma=config.gamma, lmbda=config.gae_lambda)
         )
+    # The learners' update standardises the advantages over the whole batch
+    # (hyplan.learning.batches.update_batch), so the loss must not redo it per minibatch.
     base = BaselineLossConfig(
         gamma=config.gamma, lmbda=config.gae_lambda, entropy_coef=config.entropy_coef,
-        normalize_advantage=config.normalize_advantage,
+        normalize_advantage=False,
     )  # fmt: skip
     if config.method == "navppo":
         return make_navppo_baseline_loss(modules, base)
@@ -141,41 +236,87 @@ def make_loss(config: TrainConfig, modules: NavPPOModules) -> Any:
 
 
 def make_collector(
+    config: TrainConfig,
+    modules: NavPPOModules,
+    policy: Any,
+    pool: list[Scene],
+    scene_starts: Sequence[int] | None = None,
+) -> Any:
+    """The run's TorchRL ``Collector`` (workers split the pool).
+
+    Args:
+        config: the run.
+        modules: NavPPO (primer; the direct backend's env).
+        policy: from :func:`make_policy`.
+        pool: HyPlan: the scenes in the order to drive them. The learners: the run's
+            scene order (:func:`scene_order`), split by :func:`worker_pools`.
+        scene_starts: the learners: scenes each collector had started before a resume.
+
+    The learners' collector yields ``[num_envs, rollout_len]`` batches (one worker's with
+    several workers), HyPlan's one whole episode ``[T]``. With workers the learner's
+    weights reach them only through ``update_policy_weights_()`` (atomic shared memory
+    for processes).
+    """
+    if not config.batched:
+        return _episode_collector(config, modules, policy, pool)
+    n = config.num_collectors if config.backend != "direct" else 1
+    pools = worker_pools(pool, n, scene_starts)
+    common: dict[str, Any] = {"frames_per_batch": config.frames_per_batch}
+    if config.backend == "direct":
+        sub, tag = pools[0]
+        env = make_env(modules, sub, config.seed, config.num_envs, tag)
+        return Collector(env, policy, total_frames=-1, **common)
+    makers = [
+        _EnvMaker(config.net, sub, config.seed + w, config.threads, config.num_envs,
+                  (tag.stride, tag.offset, tag.start, tag.size))
+        for w, (sub, tag) in enumerate(pools)
+    ]  # fmt: skip
+    return _worker_collector(config, makers, policy, common, {})
+
+
+def _episode_collector(
     config: TrainConfig, modules: NavPPOModules, policy: Any, pool: list[Scene]
 ) -> Any:
-    """A TorchRL ``Collector`` of whole episodes over ``pool`` (workers split it).
-
-    With workers the learner's weights reach them only through
-    ``update_policy_weights_()`` (atomic shared memory for processes).
-    """
-    common: dict[str, Any] = {
-        "frames_per_batch": 1,
-        "total_frames": -1,
-        "trajs_per_batch": 1,
-        "traj_format": "cat",
-    }
+    """HyPlan's collector of whole episodes (one per batch) over ``pool``."""
+    common: dict[str, Any] = {"frames_per_batch": 1}
+    per_worker = {"trajs_per_batch": 1, "traj_format": "cat"}
     if config.backend == "direct":
-        return Collector(make_env(modules, pool, config.seed), policy, **common)
-    if config.backend == "ray" and importlib.util.find_spec("ray") is None:
-        raise RuntimeError("backend='ray' needs the optional Ray extra: pip install 'hyplan[ray]'")
+        env = make_env(modules, pool, config.seed)
+        return Collector(env, policy, total_frames=-1, **common, **per_worker)
     n = config.num_collectors
     makers = [_EnvMaker(config.net, pool[w::n], config.seed + w, config.threads) for w in range(n)]
+    return _worker_collector(config, makers, policy, common, per_worker)
+
+
+def _worker_collector(
+    config: TrainConfig,
+    makers: list[_EnvMaker],
+    policy: Any,
+    common: dict[str, Any],
+    per_worker: dict[str, Any],
+) -> Any:
+    """TorchRL's asynchronous multi-collector over ``makers``: processes or Ray actors.
+
+    ``per_worker`` are keywords of each worker's single-process ``Collector``.
+    """
+    if config.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise RuntimeError("backend='ray' needs the optional Ray extra: pip install 'hyplan[ray]'")
+    n = len(makers)
     if config.backend == "ray":
-        # Each Ray actor runs a single-process Collector that gathers whole episodes.
-        per_worker = {"trajs_per_batch": 1, "traj_format": "cat"}
         return Collector(
-            makers, policy, backend="ray", sync=False, frames_per_batch=1,
+            makers, policy, backend="ray", sync=False,
             total_frames=2**62,  # RayCollector runs while collected < total; -1 stops at once
             collector_kwargs=[dict(per_worker) for _ in range(n)],
             ray_init_config={"num_cpus": n, "include_dashboard": False,
                              "log_to_driver": False},
+            **common,
         )  # fmt: skip
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     # Atomic: a worker keeps its own copy and sees new weights only when the trainer calls
-    # update_policy_weights_() after an update (never a mix of two versions mid-episode).
+    # update_policy_weights_() after an update (never a mix of two versions mid-batch).
     schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
     return Collector(
         makers, policy, backend=config.backend, sync=False, weight_sync_schemes=schemes,
-        num_sub_threads=config.threads, **common,
+        num_sub_threads=config.threads, total_frames=-1, **common, **per_worker,
     )  # fmt: skip

@@ -1,23 +1,28 @@
 """The training loop of HyPlan and of the NavPPO / NavA2C learners (paper Alg. 3, Sect. III-B).
 
-``train(TrainConfig(method=...))`` collects whole episodes over the training scenes in a
-seeded order (:mod:`hyplan.learning.factories`) and updates NavPPO after every
-``update_every`` episodes:
+``train(TrainConfig(method=...))`` collects over the training scenes in a seeded order
+(:mod:`hyplan.learning.factories`) and updates NavPPO:
 
-* ``"hyplan"`` (Alg. 3): IS-DESPOT* drives (``L = L_tr``, the NavPPO critic as ``U``);
-  the action is sampled from the planner's ``pi^{IS-DESPOT*}``; NavPPO minimises the
-  planner-ratio PPO loss (:class:`hyplan.loss.PlannerRatioPPOLoss`) for ``ppo_epochs``.
+* ``"hyplan"`` (Alg. 3): IS-DESPOT* drives (``L = L_tr``, the NavPPO critic as ``U``)
+  one scene at a time; the action is sampled from the planner's ``pi^{IS-DESPOT*}``;
+  after every ``update_every`` whole episodes NavPPO minimises the planner-ratio PPO loss
+  (:class:`hyplan.loss.PlannerRatioPPOLoss`) for ``ppo_epochs``.
 * ``"navppo"`` / ``"nava2c"`` (REFERENCE.md section 7): the NavPPO actor drives (speed
-  only, steering from the pipeline); TorchRL's ``ClipPPOLoss`` (GAE) or ``A2CLoss``.
+  only, steering from the pipeline) ``num_envs`` scenes at once; each
+  ``[num_envs, rollout_len]`` batch is one update (:func:`hyplan.learning.batches.
+  update_batch`: recurrent GAE over the batch, epochs over minibatches of whole slots)
+  with TorchRL's ``ClipPPOLoss`` (GAE) or ``A2CLoss`` (Monte-Carlo returns).
 
-A run folder holds ``checkpoint.pt`` (weights, optimizer, counters, RNG states; see
-:mod:`hyplan.checkpoint`), ``log.jsonl`` (one :class:`EpisodeLog` per line), ``curves.png``
-and, when recording, ``episodes/``. A folder that already holds a run is refused unless
-the call resumes it or overwrites it. ``resume=True`` continues a stopped run: the scene
-order is a fixed permutation (the next scene is a function of the episodes done) and the
-torch / planner RNG states and counters are restored, so for the learners on one
-collector the continuation is bit-exact (tested). A HyPlan run with a binding wall-clock
-budget is not bit-reproducible in the first place (the tree depends on timing).
+A run folder holds ``checkpoint.pt`` (weights, optimizer, counters, RNG states, the
+learners' scene cursor; see :mod:`hyplan.checkpoint`), ``log.jsonl`` (one
+:class:`EpisodeLog` per finished episode), ``curves.png`` and, when recording,
+``episodes/``. A folder that already holds a run is refused unless the call resumes it or
+overwrites it. ``resume=True`` continues a stopped run with the torch / planner RNG
+states and counters restored. HyPlan: the next scene is a function of the episodes done,
+so on one collector a continuation with a non-binding planning budget is bit-exact. The
+learners: each collector resumes at the next scene of its part of the order (no scene is
+repeated); the episodes in flight at the checkpoint are dropped and the new slots start
+afresh, so the continuation is not bit-exact (the weights and counters are).
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from envs.scenarios import Scene
 from envs.sim import counted_near_miss
 from hyplan.checkpoint import (
     CheckpointMismatchError,
@@ -43,6 +49,7 @@ from hyplan.checkpoint import (
     save_checkpoint,
 )
 from hyplan.keys import PLANNER_PI_KEY, PLANNER_VALUE_KEY, planner_stat_key
+from hyplan.learning.batches import EpisodeTracker, update_batch
 from hyplan.learning.config import TrainConfig
 from hyplan.learning.factories import (
     make_collector,
@@ -74,12 +81,21 @@ CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.jsonl"
 PLOT_NAME = "curves.png"
 EPISODES_DIR = "episodes"
+SCENE_STARTS_KEY = "scene_starts"
+"""Checkpoint ``extra`` entry of the learners: ``[num_collectors]`` scenes each started."""
 _PLANNER_PREFIX = planner_stat_key("")
 
 
 @dataclass(frozen=True)
 class EpisodeLog:
-    """One line of ``log.jsonl``: an episode's outcome, the update's losses, planner stats."""
+    """One line of ``log.jsonl``: an episode's outcome, the update's losses, planner stats.
+
+    ``wall_s``: HyPlan, the episode's collection and update; the learners, the wall time
+    (collection and updates) since the previous batch in which an episode ended, shared
+    equally among the episodes that ended in this one (the column sums to the run's time).
+    ``losses``: the update that followed the episode (HyPlan: empty between updates) or,
+    for the learners, the update on the batch it ended in.
+    """
 
     episode: int
     scene_id: str
@@ -217,7 +233,8 @@ def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
 
 def _load_run(
     run_dir: Path, config: TrainConfig, modules: NavPPOModules, optimizer: torch.optim.Optimizer
-) -> tuple[dict[str, int], dict[str, Any]]:
+) -> tuple[dict[str, int], dict[str, Any], dict[str, Any]]:
+    """Counters, RNG states and the checkpoint's ``extra`` of the run to resume."""
     path = run_dir / CHECKPOINT_NAME
     ckpt = load_checkpoint(
         path, config=config.net, kind=checkpoint_kind(config.method), model=modules.net,
@@ -231,7 +248,7 @@ def _load_run(
             if saved.get(k, "<missing>") != v
         ]
         raise CheckpointMismatchError(path, diffs or [("train", saved, config.identity())])
-    return dict(ckpt.counters), dict(ckpt.extra.get("rng", {}))
+    return dict(ckpt.counters), dict(ckpt.extra.get("rng", {})), dict(ckpt.extra)
 
 
 def train(
@@ -267,6 +284,55 @@ def train(
         return _train(config, run_dir, progress, resume)
 
 
+@dataclass
+class _Run:
+    """What both training loops share: the run's objects, counters and its save."""
+
+    config: TrainConfig
+    run_dir: Path
+    modules: NavPPOModules
+    optimizer: torch.optim.Optimizer
+    loss_module: Any
+    params: list[torch.nn.Parameter]
+    policy: Any
+    collector: Any
+    counters: dict[str, int]
+    progress: Callable[[EpisodeLog], None] | None
+    logs: list[EpisodeLog] = dataclasses.field(default_factory=list)
+    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+    t_run: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def __post_init__(self) -> None:
+        self.wall0 = self.counters["wall_ms"]
+
+    def elapsed_s(self) -> float:
+        return time.perf_counter() - self.t_run
+
+    def out_of_time(self) -> bool:
+        return self.config.max_wall_s is not None and self.elapsed_s() >= self.config.max_wall_s
+
+    def log(self, log: EpisodeLog) -> None:
+        self.logs.append(log)
+        with (self.run_dir / LOG_NAME).open("a") as fh:
+            fh.write(json.dumps(dataclasses.asdict(log)) + "\n")
+        if self.progress is not None:
+            self.progress(log)
+
+    def save(self) -> None:
+        self.counters["wall_ms"] = self.wall0 + int(1e3 * self.elapsed_s())
+        save_checkpoint(
+            self.run_dir / CHECKPOINT_NAME, self.modules.net, self.config.net,
+            kind=checkpoint_kind(self.config.method), optimizer=self.optimizer,
+            counters=self.counters,
+            extra={
+                "train_identity": self.config.identity(),
+                "train_config": config_to_dict(self.config),
+                "rng": _rng_state(self.policy),
+                **self.extra,
+            },
+        )  # fmt: skip
+
+
 def _train(
     config: TrainConfig,
     run_dir: Path,
@@ -278,86 +344,121 @@ def _train(
     optimizer = torch.optim.Adam(modules.net.parameters(), lr=config.lr)
     counters = {"episodes": 0, "frames": 0, "updates": 0, "wall_ms": 0}
     rng: dict[str, Any] = {}
+    saved: dict[str, Any] = {}
     if resume:
-        counters, rng = _load_run(run_dir, config, modules, optimizer)
-    pool = scene_order(config)
-    start = counters["episodes"] % len(pool)
-    pool = pool[start:] + pool[:start]
+        counters, rng, saved = _load_run(run_dir, config, modules, optimizer)
+    order = scene_order(config)
+    n = config.num_collectors if config.backend != "direct" else 1
+    starts = list(saved.get(SCENE_STARTS_KEY, [0] * n))
+    if config.batched:
+        pool = order
+    else:  # one scene after the other: the next scene is a function of the episodes done
+        start = counters["episodes"] % len(order)
+        pool = order[start:] + order[:start]
 
     policy = make_policy(config, modules)
-    loss_module = make_loss(config, modules)
-    params = list(modules.net.parameters())
-    collector = make_collector(config, modules, policy, pool)
+    collector = make_collector(config, modules, policy, pool, starts if config.batched else None)
     # Restore the RNG streams after the collector's construction, which draws from them.
     if "torch" in rng:
         torch.set_rng_state(rng["torch"])
     if "policy" in rng and hasattr(policy, "set_rng_state"):
         policy.set_rng_state(rng["policy"])
-
-    logs: list[EpisodeLog] = []
-    pending: list[TensorDictBase] = []
-    recorder = _episode_recorder(config, run_dir)
-    t_run = time.perf_counter()
-    wall0 = counters["wall_ms"]
-
-    def save() -> None:
-        counters["wall_ms"] = wall0 + int(1e3 * (time.perf_counter() - t_run))
-        save_checkpoint(
-            run_dir / CHECKPOINT_NAME, modules.net, config.net,
-            kind=checkpoint_kind(config.method), optimizer=optimizer, counters=counters,
-            extra={
-                "train_identity": config.identity(),
-                "train_config": config_to_dict(config),
-                "rng": _rng_state(policy),
-            },
-        )  # fmt: skip
-
-    result = TrainResult(run_dir, run_dir / CHECKPOINT_NAME, run_dir / LOG_NAME, counters, logs)
+    run = _Run(
+        config, run_dir, modules, optimizer, make_loss(config, modules),
+        list(modules.net.parameters()), policy, collector, counters, progress,
+    )  # fmt: skip
     try:
-        if counters["episodes"] >= config.episodes:
-            return result
-        t_ep = time.perf_counter()
-        for batch in collector:
-            ep = batch.reshape(-1) if batch.batch_dims > 1 else batch
-            stats = _episode_stats(ep)
-            scene = pool[int(ep.get("scene_index")[0])] if config.num_collectors == 1 else None
-            scene_id = scene.scene_id if scene is not None else "?"  # workers: own slices
-            pending.append(ep)
-            if recorder is not None and scene is not None:
-                _record_episode(recorder, ep, scene, config)
-            losses: dict[str, float] = {}
-            if len(pending) >= config.update_every:
-                losses = update(config, loss_module, optimizer, params, pending)
-                counters["updates"] += 1
-                pending = []
-                if config.backend != "direct":
-                    collector.update_policy_weights_()
-            counters["episodes"] += 1
-            counters["frames"] += stats["length"]
-            value = ep.get(PLANNER_VALUE_KEY, None)
-            log = EpisodeLog(
-                episode=counters["episodes"], scene_id=scene_id, wall_s=time.perf_counter() - t_ep,
-                losses=losses, planner=_planner_stats(ep),
-                value_mean=float(value.nanmean()) if value is not None else None, **stats,
-            )  # fmt: skip
-            t_ep = time.perf_counter()
-            logs.append(log)
-            with (run_dir / LOG_NAME).open("a") as fh:
-                fh.write(json.dumps(dataclasses.asdict(log)) + "\n")
-            if progress is not None:
-                progress(log)
-            done = counters["episodes"] >= config.episodes or (
-                config.max_wall_s is not None and time.perf_counter() - t_run >= config.max_wall_s
-            )
-            if done or counters["episodes"] % config.checkpoint_every == 0:
-                save()
-            if done:
-                break
+        if counters["episodes"] < config.episodes:
+            if config.batched:
+                _batch_loop(run, pool, starts)
+            else:
+                _episode_loop(run, pool)
     finally:
         collector.shutdown()
     if (run_dir / LOG_NAME).exists():
         plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
-    return result
+    return TrainResult(run_dir, run_dir / CHECKPOINT_NAME, run_dir / LOG_NAME, counters, run.logs)
+
+
+def _episode_loop(run: _Run, pool: list[Scene]) -> None:
+    """HyPlan: one whole episode per batch, an update after every ``update_every``."""
+    config, counters = run.config, run.counters
+    pending: list[TensorDictBase] = []
+    recorder = _episode_recorder(config, run.run_dir)
+    t_ep = time.perf_counter()
+    for batch in run.collector:
+        ep = batch.reshape(-1) if batch.batch_dims > 1 else batch
+        stats = _episode_stats(ep)
+        scene = pool[int(ep.get("scene_index")[0])] if config.num_collectors == 1 else None
+        scene_id = scene.scene_id if scene is not None else "?"  # workers: own slices
+        pending.append(ep)
+        if recorder is not None and scene is not None:
+            _record_episode(recorder, ep, scene, config)
+        losses: dict[str, float] = {}
+        if len(pending) >= config.update_every:
+            losses = update(config, run.loss_module, run.optimizer, run.params, pending)
+            counters["updates"] += 1
+            pending = []
+            if config.backend != "direct":
+                run.collector.update_policy_weights_()
+        counters["episodes"] += 1
+        counters["frames"] += stats["length"]
+        value = ep.get(PLANNER_VALUE_KEY, None)
+        run.log(EpisodeLog(
+            episode=counters["episodes"], scene_id=scene_id, wall_s=time.perf_counter() - t_ep,
+            losses=losses, planner=_planner_stats(ep),
+            value_mean=float(value.nanmean()) if value is not None else None, **stats,
+        ))  # fmt: skip
+        t_ep = time.perf_counter()
+        done = counters["episodes"] >= config.episodes or run.out_of_time()
+        if done or counters["episodes"] % config.checkpoint_every == 0:
+            run.save()
+        if done:
+            break
+
+
+def _batch_loop(run: _Run, order: list[Scene], starts: list[int]) -> None:
+    """NavPPO / NavA2C: ``[num_envs, rollout_len]`` batches, an update after each.
+
+    Every episode that ends in a batch gets its log line (with that batch's update
+    losses); the checkpoint is written when the episode count passes a multiple of
+    ``checkpoint_every``, at the end and when out of time. It stores each collector's
+    count of started scenes (:data:`SCENE_STARTS_KEY`): a resumed run's collectors start
+    at the next scene of the order; the episodes in flight at the checkpoint are dropped.
+    """
+    config, counters = run.config, run.counters
+    recorder = _episode_recorder(config, run.run_dir)
+    tracker = EpisodeTracker(len(starts), keep_steps=recorder is not None, starts=starts)
+    run.extra[SCENE_STARTS_KEY] = tracker.scene_starts
+    t_batch = time.perf_counter()
+    for batch in run.collector:
+        finished = tracker.add(batch)
+        coef = config.entropy_coef_at(counters["episodes"])
+        losses = update_batch(config, run.loss_module, run.optimizer, run.params, batch, coef)
+        counters["updates"] += 1
+        counters["frames"] += int(batch.numel())
+        if config.backend != "direct":
+            run.collector.update_policy_weights_()
+        before = counters["episodes"]
+        if finished:  # the batches since the last episode end, shared among these episodes
+            wall_s = (time.perf_counter() - t_batch) / len(finished)
+            t_batch = time.perf_counter()
+        for ep in finished:
+            scene = order[ep.scene]
+            if recorder is not None and ep.steps is not None:
+                _record_episode(recorder, ep.steps, scene, config)
+            counters["episodes"] += 1
+            run.log(EpisodeLog(
+                episode=counters["episodes"], scene_id=scene.scene_id, ret=ep.ret,
+                length=ep.length, crash=ep.crash, near_miss=ep.near_miss, goal=ep.goal,
+                wall_s=wall_s, losses=losses, planner={},
+            ))  # fmt: skip
+        done = counters["episodes"] >= config.episodes or run.out_of_time()
+        every = config.checkpoint_every
+        if done or counters["episodes"] // every > before // every:
+            run.save()
+        if done:
+            break
 
 
 def export_checkpoint(run_checkpoint: str | Path, out_path: str | Path) -> Path:

@@ -1,8 +1,10 @@
 """MCAP recording of training episodes (``out_dir/episodes``, one file per episode).
 
 A collected episode is written as what the agent observed: the exo states are the
-observed positions (the rest of the exo state is not in the tensordict). One collector
-only: with several workers the scene of an episode is not known to the learner.
+observed positions (the rest of the exo state is not in the tensordict). The learners
+record on every backend (their batches carry each slot's scene, ``"train_scene"``, and
+the learner keeps an episode's steps until it ends); HyPlan with one collector only (with
+several workers the scene of its episodes is not known to the learner).
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ __all__: list[str] = []  # used by hyplan.learning.loop only
 
 
 def _episode_recorder(config: TrainConfig, run_dir: Path) -> RunWriter | None:
-    """The run's episode writer, or None when not recording (or with several workers)."""
-    if not config.record or config.num_collectors != 1:
+    """The run's episode writer, or None when not recording (or HyPlan with workers)."""
+    if not config.record or (not config.batched and config.num_collectors != 1):
         return None
     return RunWriter(
         run_dir / "episodes",

@@ -16,6 +16,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.modules import ProbabilisticActor, set_recurrent_mode
+from torchrl.objectives.value import GAE
 
 from envs.config import DISCOUNT
 from envs.state import Ego
@@ -25,6 +26,7 @@ from hyplan.loss import (
     BaselineLossConfig,
     HyPlanLossConfig,
     PlannerRatioPPOLoss,
+    SharedTrunkClipPPOLoss,
     compute_advantage,
     make_gae,
     make_hyplan_loss,
@@ -420,3 +422,160 @@ def test_collector_batch_with_a_reset(modules: NavPPOModules) -> None:
     out = loss(data)
     assert out["ratio_mean"].item() == pytest.approx(1.0, abs=1e-5)
     assert out["ratio_max"].item() == pytest.approx(1.0, abs=1e-5)
+
+
+# -- [B, T] batches of the learners (num_envs slots, rollout_len steps) ---------------
+
+
+def _linear_critic() -> TensorDictModule:
+    """V(obs) = obs: the values are the numbers written into the batch."""
+    lin = nn.Linear(1, 1)
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+        lin.bias.zero_()
+    return TensorDictModule(lin, in_keys=["obs"], out_keys=["state_value"])
+
+
+def test_gae_over_slots_with_an_episode_boundary_by_hand() -> None:
+    # gamma = lambda = 0.5 (gamma * lambda = 0.25). Slot 0 terminates at t = 1 (no
+    # bootstrap, no carry) and starts a new episode at t = 2, cut by the batch end (it
+    # bootstraps from V'_2). Slot 1 is truncated at t = 0 (bootstrap, no carry).
+    #   slot 0: delta = (1 + .5*2 - 1, 1 + 0 - 2, 0 + .5*3 - 4) = (1, -1, -2.5)
+    #           A = (1 + .25*(-1), -1, -2.5) = (0.75, -1, -2.5); G = A + V = (1.75, 1, 1.5)
+    #   slot 1: delta = (0 + .5*4 - 2, .5 + .5*1 - 1, 1 + .5*2 - 1) = (0, 0, 1)
+    #           A = (0, 0 + .25*1, 1) = (0, 0.25, 1); G = (2, 1.25, 2)
+    v = torch.tensor([[1.0, 2.0, 4.0], [2.0, 1.0, 1.0]])
+    v_next = torch.tensor([[2.0, 8.0, 3.0], [4.0, 1.0, 2.0]])  # 8: terminal, never used
+    done = torch.tensor([[False, True, False], [True, False, False]])
+    term = torch.tensor([[False, True, False], [False, False, False]])
+    td = TensorDict(
+        {
+            "obs": v[..., None],
+            "is_init": torch.tensor([[True, False, True], [False, True, False]])[..., None],
+            "next": {
+                "obs": v_next[..., None],
+                "reward": torch.tensor([[1.0, 1.0, 0.0], [0.0, 0.5, 1.0]])[..., None],
+                "done": done[..., None],
+                "terminated": term[..., None],
+                "is_init": torch.zeros(2, 3, 1, dtype=torch.bool),
+            },
+        },
+        [2, 3],
+    )
+    # The estimator of the baselines' losses: TorchRL's GAE with vmap off.
+    gae = GAE(gamma=0.5, lmbda=0.5, value_network=_linear_critic(), average_gae=False,
+              deactivate_vmap=True)  # fmt: skip
+    compute_advantage(td, gae)
+    expected_adv = [[0.75, -1.0, -2.5], [0.0, 0.25, 1.0]]
+    expected_target = [[1.75, 1.0, 1.5], [2.0, 1.25, 2.0]]
+    np.testing.assert_allclose(td["advantage"][..., 0].numpy(), expected_adv, atol=1e-6)
+    np.testing.assert_allclose(td["value_target"][..., 0].numpy(), expected_target, atol=1e-6)
+
+
+def _slots_mid_episode(m: NavPPOModules, t_len: int) -> TensorDict:
+    """A [2, t_len] batch whose rows start mid-episode, each with its stored (non-zero)
+    LSTM state: the second halves of two 2 * t_len rollouts with resets inside."""
+    rows = [
+        _rollout(m, [0.1 * (t % 3) for t in range(2 * t_len)], ends, seed=s)[t_len:]
+        for s, ends in ((5, {1: "terminated", 9: "truncated"}), (6, {6: "terminated"}))
+    ]
+    return torch.stack(rows, 0)
+
+
+def test_recurrent_gae_over_slots_starts_from_the_stored_state(modules: NavPPOModules) -> None:
+    batch = _slots_mid_episode(modules, 6)  # slot 0: a reset at t = 4; slot 1: at t = 1
+    assert batch[HIDDEN_KEY][:, 0].abs().min() > 0  # the rows do not start from zero
+    assert bool(batch["is_init"][0, 4]) and bool(batch["is_init"][1, 1])
+    compute_advantage(batch, make_gae(modules.critic, GAMMA, LMBDA))
+    for b in range(2):
+        adv, target = _slow_gae(modules, batch[b])
+        np.testing.assert_allclose(batch["advantage"][b, :, 0].numpy(), adv, atol=2e-5)
+        np.testing.assert_allclose(batch["value_target"][b, :, 0].numpy(), target, atol=2e-5)
+
+
+@pytest.mark.parametrize("rows", [[0, 1], [1]])
+def test_clip_ppo_on_slot_slices_reproduces_collection(modules: NavPPOModules, rows) -> None:
+    # A minibatch of whole slots: the recurrent pass starts each row from its stored state
+    # and resets at is_init, so the first-epoch ratio to the collected log-prob is 1.
+    batch = _slots_mid_episode(modules, 6)
+    loss = make_navppo_baseline_loss(modules)
+    with set_recurrent_mode(True), torch.no_grad():
+        loss.value_estimator(batch)
+    out = loss(batch[torch.tensor(rows)])
+    assert out["mean_ratio"].item() == pytest.approx(1.0, abs=1e-5)
+    assert out["max_ratio"].item() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_batched_collector_slots_reproduce_collection(modules: NavPPOModules) -> None:
+    # CTS2Env with 2 scene slots in the training's Collector, 3 batches of [2, 65] (a 25 s
+    # episode is at most 100 steps): the later batches have rows that start mid-episode
+    # and partial resets of one slot inside a row, so the primer's zero state of a reset
+    # slot and the stored state of the others both enter the recurrent pass.
+    torch.manual_seed(0)  # the sampled actions (and so the episode ends) do not depend on order
+    env = TransformedEnv(
+        CTS2Env(num_scenes=2), Compose(InitTracker(), _ZeroImage(), modules.primer.clone())
+    )
+    steer = TensorDictModule(lambda a: torch.zeros(*a.shape, 1), in_keys=["acc"],
+                             out_keys=["steer"])  # fmt: skip
+    collector = Collector(env, TensorDictSequential(modules.actor, steer),
+                          frames_per_batch=130, total_frames=390)  # fmt: skip
+    batches = list(collector)
+    collector.shutdown()
+    assert [b.batch_size for b in batches] == [torch.Size([2, 65])] * 3
+    loss = make_navppo_baseline_loss(modules)
+    continued = reset_inside = 0
+    for batch in batches[1:]:
+        starts = batch["is_init"][:, 0, 0]
+        continued += int((~starts).sum())
+        reset_inside += int(batch["is_init"][:, 1:].sum())
+        assert batch[HIDDEN_KEY][~starts, 0].abs().min() > 0  # continuing: the stored state
+        assert (batch[HIDDEN_KEY][batch["is_init"][..., 0]] == 0).all()  # reset: zero state
+        with set_recurrent_mode(True), torch.no_grad():
+            loss.value_estimator(batch)
+        for rows in ([0, 1], [0], [1]):
+            out = loss(batch[torch.tensor(rows)])
+            assert out["mean_ratio"].item() == pytest.approx(1.0, abs=1e-5), rows
+            assert out["max_ratio"].item() == pytest.approx(1.0, abs=1e-5), rows
+    assert continued >= 1 and reset_inside >= 1
+
+
+def test_shared_trunk_clip_ppo_equals_the_two_trunk_loss(modules: NavPPOModules) -> None:
+    # The shared-trunk loss (critic = value head on the actor pass's LSTM output) gives
+    # the two-trunk loss's values and gradients after a step has moved the weights off
+    # the collection's (so ratios differ from 1 and every term has a gradient).
+    batch = _slots_mid_episode(modules, 6)
+    shared = make_navppo_baseline_loss(modules)
+    plain = make_navppo_baseline_loss(modules, shared_trunk=False)
+    assert isinstance(shared, SharedTrunkClipPPOLoss)
+    assert not isinstance(plain, SharedTrunkClipPPOLoss)
+    compute_advantage(batch, shared.value_estimator)
+    ref = compute_advantage(batch.clone(), plain.value_estimator)
+    torch.testing.assert_close(batch["advantage"], ref["advantage"])
+    net = modules.net
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    try:
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.01 * torch.randn_like(p))
+        grads, outs = [], []
+        for loss in (shared, plain):
+            net.zero_grad()
+            out = loss(batch.clone())
+            total_loss(out).backward()
+            outs.append(out)
+            grads.append([p.grad.clone() for p in net.parameters()])
+    finally:
+        net.load_state_dict(state)
+        net.zero_grad()
+    assert abs(outs[1]["mean_ratio"].item() - 1.0) > 1e-4  # off-policy: a real test
+    for k in ("loss_objective", "loss_critic", "loss_entropy", "mean_ratio"):
+        assert outs[0][k].item() == pytest.approx(outs[1][k].item(), rel=1e-5, abs=1e-7), k
+    for g_shared, g_plain in zip(grads[0], grads[1], strict=True):
+        torch.testing.assert_close(g_shared, g_plain, rtol=1e-4, atol=1e-7)
+    assert grads[0][0].abs().max() > 0  # the first conv layer gets a gradient
+    # The collection's features in the data are never read in place of the actor pass's.
+    stale = batch.clone()
+    stale["navppo_features"] = torch.full_like(stale["navppo_features"], 3.0)
+    assert shared(stale)["loss_critic"].item() == pytest.approx(
+        shared(batch.clone())["loss_critic"].item(), rel=1e-6
+    )

@@ -1,4 +1,5 @@
-"""The training recipe (paper Alg. 3): runs, checkpoints, logs, exact resume, HyPlan policy."""
+"""The training recipe (paper Alg. 3): runs, checkpoints, logs, resume, the learners'
+[B, T] batches (episode bookkeeping, slot minibatches, the update), HyPlan policy."""
 
 from __future__ import annotations
 
@@ -32,24 +33,37 @@ torch.set_num_threads(1)
 # Short episodes: S1 scenes end at the goal in about 50 decisions.
 FAST = {"families": ("S1",), "checkpoint_every": 1}
 TINY_PLANNER = {"num_scenarios": 16, "max_trials": 2, "time_budget_s": 30.0, "max_depth": 5}
+# The learners' batches: 2 scene slots x 16 steps, 2 minibatches of one slot.
+TINY_BATCH = {"num_envs": 2, "rollout_len": 16, "minibatches": 2}
 
 
 def _cfg(tmp: Path, method: str, episodes: int, **kw) -> TrainConfig:
-    extra = TINY_PLANNER if method == "hyplan" else {}
-    return TrainConfig(method=method, episodes=episodes, out_dir=str(tmp), **FAST, **extra, **kw)
+    extra = TINY_PLANNER if method == "hyplan" else TINY_BATCH
+    return TrainConfig(
+        method=method, episodes=episodes, out_dir=str(tmp), **FAST, **{**extra, **kw}
+    )
 
 
 @pytest.mark.parametrize("method", ["navppo", "nava2c", "hyplan"])
 def test_two_episodes_write_checkpoint_log_and_plot(tmp_path: Path, method: str) -> None:
-    res = train(_cfg(tmp_path, method, 2))
-    assert res.counters["episodes"] == 2 and res.counters["updates"] == 2
-    assert res.counters["frames"] == sum(e.length for e in res.episodes) > 0
+    res = train(_cfg(tmp_path, method, 2, entropy_coef_final=0.0))
+    c = res.counters
     rows = [json.loads(x) for x in (tmp_path / LOG_NAME).read_text().splitlines()]
-    assert [r["episode"] for r in rows] == [1, 2]
+    if method == "hyplan":  # one episode per update
+        assert c["episodes"] == 2 and c["updates"] == 2
+        assert c["frames"] == sum(e.length for e in res.episodes) > 0
+    else:  # one update per [2, 16] batch; the batch that ends the 2nd episode is the last
+        assert 2 <= c["episodes"] <= 3 and c["frames"] == 32 * c["updates"]
+        assert sum(e.length for e in res.episodes) <= c["frames"]
+        assert c["frames"] - sum(e.length for e in res.episodes) < 2 * 100  # in flight
+        # Entropy annealed linearly from 0.01 to 0 over the episodes: 0.01 at the start.
+        assert rows[0]["losses"]["entropy_coef"] == pytest.approx(0.01)
+    assert [r["episode"] for r in rows] == list(range(1, c["episodes"] + 1))
+    assert len(res.episodes) == c["episodes"]
     assert all(np.isfinite(r["ret"]) and r["losses"] for r in rows)
     ckpt = load_checkpoint(tmp_path / CHECKPOINT_NAME, config=NavPPOConfig(),
                            kind=checkpoint_kind(method))  # fmt: skip
-    assert ckpt.counters["episodes"] == 2 and ckpt.optimizer is not None
+    assert ckpt.counters == c and ckpt.optimizer is not None
     assert (tmp_path / PLOT_NAME).stat().st_size > 1000
     shipped = export_checkpoint(tmp_path / CHECKPOINT_NAME, tmp_path / "ship" / f"{method}.pt")
     assert shipped.stat().st_size < 5 * 2**20  # no optimizer state
@@ -64,20 +78,51 @@ def test_two_episodes_write_checkpoint_log_and_plot(tmp_path: Path, method: str)
         assert rows[0]["planner"]["ptn"] <= TINY_PLANNER["max_trials"]
 
 
-def test_resume_continues_exactly(tmp_path: Path) -> None:
-    straight = train(_cfg(tmp_path / "a", "navppo", 3))
-    train(_cfg(tmp_path / "b", "navppo", 2))
-    resumed = train(_cfg(tmp_path / "b", "navppo", 3), resume=True)
+@pytest.mark.slow  # four HyPlan episodes, about 25 s
+def test_hyplan_resume_continues_exactly(tmp_path: Path) -> None:
+    # One scene after the other, a trial cap and a budget that does not bind: bit-exact.
+    straight = train(_cfg(tmp_path / "a", "hyplan", 2))
+    train(_cfg(tmp_path / "b", "hyplan", 1))
+    resumed = train(_cfg(tmp_path / "b", "hyplan", 2), resume=True)
     a = load_checkpoint(tmp_path / "a" / CHECKPOINT_NAME)
     b = load_checkpoint(tmp_path / "b" / CHECKPOINT_NAME)
     for k in ("episodes", "frames", "updates"):
         assert a.counters[k] == b.counters[k]
-    assert [e.scene_id for e in resumed.episodes] == [straight.episodes[2].scene_id]
-    assert resumed.episodes[0].ret == straight.episodes[2].ret
+    assert [e.scene_id for e in resumed.episodes] == [straight.episodes[1].scene_id]
+    assert resumed.episodes[0].ret == straight.episodes[1].ret
     for k, v in a.model.items():
-        assert torch.equal(v, b.model[k]), k  # bit-exact weights after the third update
+        assert torch.equal(v, b.model[k]), k  # bit-exact weights after the second update
     log = (tmp_path / "b" / LOG_NAME).read_text().splitlines()
-    assert len(log) == 3  # the resumed run appends to the log
+    assert len(log) == 2  # the resumed run appends to the log
+
+
+def test_learner_resume_continues_the_scene_order(tmp_path: Path) -> None:
+    from hyplan.learning import scene_order
+    from hyplan.learning.loop import SCENE_STARTS_KEY
+
+    first = train(_cfg(tmp_path, "navppo", 2, ppo_epochs=1))
+    ckpt = load_checkpoint(tmp_path / CHECKPOINT_NAME)
+    (started,) = ckpt.extra[SCENE_STARTS_KEY]  # one collector
+    order = [s.scene_id for s in scene_order(_cfg(tmp_path, "navppo", 2))]
+    done_before = ckpt.counters["episodes"]
+    # Two slots: the first batch starts scenes 0 and 1, every episode end starts the next
+    # (seen by the learner in the next step, so possibly not yet for the last batch's end).
+    assert done_before + 1 <= started <= done_before + 2
+    assert {e.scene_id for e in first.episodes} <= set(order[:started])
+    resumed = train(_cfg(tmp_path, "navppo", done_before + 2, ppo_epochs=1), resume=True)
+    again = load_checkpoint(tmp_path / CHECKPOINT_NAME)
+    assert again.counters["episodes"] == done_before + len(resumed.episodes)
+    assert again.counters["frames"] == 32 * again.counters["updates"]
+    assert again.counters["updates"] > ckpt.counters["updates"]
+    # The resumed slots start at the next scenes of the order: no scene is driven twice,
+    # the in-flight episodes of the checkpoint are dropped.
+    (now,) = again.extra[SCENE_STARTS_KEY]
+    assert started + 1 + len(resumed.episodes) <= now <= started + 2 + len(resumed.episodes)
+    new = [e.scene_id for e in resumed.episodes]
+    assert new and set(new) <= set(order[started:now])
+    rows = [json.loads(x) for x in (tmp_path / LOG_NAME).read_text().splitlines()]
+    assert [r["episode"] for r in rows] == list(range(1, again.counters["episodes"] + 1))
+    assert len({r["scene_id"] for r in rows}) == len(rows)
 
 
 def test_resume_with_another_config_fails(tmp_path: Path) -> None:
@@ -202,17 +247,20 @@ def test_training_episodes_are_recorded_to_mcap(tmp_path) -> None:
     from hyplan.recording import iter_run
 
     cfg = TrainConfig(method="navppo", episodes=2, out_dir=str(tmp_path / "run"), seed=3,
-                      families=("S9",))  # fmt: skip
+                      families=("S9",), num_envs=2, rollout_len=32)  # fmt: skip
     result = train(cfg)
     problems: list = []
     eps = list(iter_run(tmp_path / "run" / "episodes", problems))
-    assert not problems and len(eps) == 2
+    assert not problems and len(eps) == len(result.episodes) >= 2
     for ep in eps:
         assert ep.meta["method"] == "navppo-train"
         assert ep.summary["steps"] == len(ep.steps) > 0
         assert len(ep.image_indices) == len(ep.steps)
-    assert {e.scene_id for e in eps} == {log.scene_id for log in result.episodes}
-    assert sum(e.summary["steps"] for e in eps) == result.counters["frames"]
+    # Each recorded episode is the logged one, its steps gathered across batches.
+    logged = sorted((log.scene_id, log.length) for log in result.episodes)
+    assert sorted((e.scene_id, e.summary["steps"]) for e in eps) == logged
+    assert max(length for _, length in logged) > cfg.rollout_len  # spans batches
+    assert sum(e.summary["steps"] for e in eps) <= result.counters["frames"]
 
 
 def test_train_flags_reach_the_baseline_losses() -> None:
@@ -223,14 +271,176 @@ def test_train_flags_reach_the_baseline_losses() -> None:
 
     p = argparse.ArgumentParser()
     add_train_arguments(p)
-    cfg = config_from_args(p.parse_args(["--normalize-advantage", "--entropy-coef", "0.03"]))
+    argv = ["--normalize-advantage", "--entropy-coef", "0.03", "--num-envs", "8",
+            "--rollout-len", "4", "--minibatches", "2", "--entropy-coef-final", "0"]  # fmt: skip
+    cfg = config_from_args(p.parse_args(argv))
     assert cfg.normalize_advantage and cfg.entropy_coef == 0.03
+    assert (cfg.num_envs, cfg.rollout_len, cfg.minibatches) == (8, 4, 2)
+    assert cfg.frames_per_batch == 32 and cfg.entropy_coef_final == 0.0
     loss = make_loss(cfg, make_navppo(cfg.net))
-    assert loss.normalize_advantage is True
+    # The update standardises over the whole batch (test below), never per minibatch.
+    assert loss.normalize_advantage is False
     assert float(loss.entropy_coeff) == pytest.approx(0.03)
     default = make_loss(config_from_args(p.parse_args([])), make_navppo(cfg.net))
     assert default.normalize_advantage is False
     assert float(default.entropy_coeff) == pytest.approx(0.01)
+    d = TrainConfig()
+    assert (d.num_envs, d.rollout_len, d.minibatches, d.entropy_coef_final) == (16, 32, 4, None)
+
+
+def test_entropy_coefficient_anneals_linearly_over_the_episodes() -> None:
+    cfg = TrainConfig(episodes=200, entropy_coef=0.02, entropy_coef_final=0.004)
+    got = [cfg.entropy_coef_at(e) for e in (0, 50, 100, 200, 260)]
+    assert got == pytest.approx([0.02, 0.016, 0.012, 0.004, 0.004])
+    assert TrainConfig(entropy_coef=0.02).entropy_coef_at(150) == 0.02  # None: constant
+    assert TrainConfig(method="nava2c", minibatches=4).update_minibatches == 1
+    assert TrainConfig(num_envs=2, minibatches=4).update_minibatches == 2  # whole slots
+    with pytest.raises(ValueError):
+        TrainConfig(num_envs=0)
+
+
+# -------------------------------------------------- the learners' [B, T] batches
+
+
+def _batch(is_init, done, reward, scene, crash=None, near=None, goal=None) -> Any:
+    """A hand-made [B, T] batch with the keys the episode tracker reads."""
+    from tensordict import TensorDict
+
+    from hyplan.learning.factories import TRAIN_SCENE_KEY
+
+    def t(x, dtype=torch.bool):
+        return torch.tensor(x, dtype=dtype)[..., None]
+
+    zeros = np.zeros(np.shape(done), bool).tolist()
+    events = {k: t(v if v is not None else zeros)
+              for k, v in (("crash", crash), ("near_miss", near), ("goal", goal))}  # fmt: skip
+    return TensorDict(
+        {
+            "is_init": t(is_init),
+            TRAIN_SCENE_KEY: torch.tensor(scene),
+            "next": {"done": t(done), "reward": t(reward, torch.float32), "events": events},
+        },
+        batch_size=list(np.shape(done)),
+    )
+
+
+def test_episode_tracker_counts_episodes_from_done_flags_across_batches() -> None:
+    from hyplan.learning.batches import EpisodeTracker
+
+    tr = EpisodeTracker()
+    # Slot 0: scene 0 runs 4 steps and ends at t = 3 of batch 1; scene 2 starts at t = 0
+    # of batch 2 and ends at t = 1 with a crash; scene 3 starts at t = 2, still running.
+    # Slot 1: scene 1 runs all 8 steps with a near miss, ends at the last step of batch 2.
+    first = tr.add(_batch(
+        is_init=[[1, 0, 0, 0], [1, 0, 0, 0]], done=[[0, 0, 0, 1], [0, 0, 0, 0]],
+        reward=[[1, 1, 1, 2], [0.5, 0, 0, 0]], scene=[[0, 0, 0, 0], [1, 1, 1, 1]],
+        near=[[0, 0, 0, 0], [0, 1, 0, 0]], goal=[[0, 0, 0, 1], [0, 0, 0, 0]],
+    ))  # fmt: skip
+    got = [(e.scene, e.ret, e.length, e.goal, e.crash) for e in first]
+    assert got == [(0, 5.0, 4, True, False)]
+    second = tr.add(_batch(
+        is_init=[[1, 0, 1, 0], [0, 0, 0, 0]], done=[[0, 1, 0, 0], [0, 0, 0, 1]],
+        reward=[[0, -3, 1, 1], [1, 1, 1, 1]], scene=[[2, 2, 3, 3], [1, 1, 1, 1]],
+        crash=[[0, 1, 0, 0], [0, 0, 0, 0]], near=[[1, 0, 0, 0], [0, 0, 0, 0]],
+    ))  # fmt: skip
+    got = [(e.scene, e.ret, e.length, e.crash, e.near_miss, e.goal) for e in second]
+    # Ordered by the last step: slot 0's scene 2 (t = 1), then slot 1's scene 1 (t = 3).
+    # Scene 2's near miss does not count: the episode crashed (CTS02 rule).
+    assert got == [(2, -3.0, 2, True, False, False), (1, 4.5, 8, False, True, False)]
+    assert tr.scene_starts == [4]  # scenes 0, 1, 2, 3 started
+    with pytest.raises(ValueError, match="never started"):
+        EpisodeTracker().add(_batch([[0, 0]], [[0, 0]], [[0, 0]], [[5, 5]]))
+
+
+def test_episode_tracker_keeps_the_slots_of_each_collector_apart() -> None:
+    from hyplan.learning.batches import EpisodeTracker
+
+    # Two collectors: worker w walks the scenes w, w + 2, ... (train_scene % 2 == w).
+    tr = EpisodeTracker(num_collectors=2, keep_steps=True, starts=[10, 20])
+    assert tr.add(_batch([[1, 0]], [[0, 0]], [[1, 1]], [[0, 0]])) == []  # worker 0, slot 0
+    assert tr.add(_batch([[1, 0]], [[0, 0]], [[5, 5]], [[1, 1]])) == []  # worker 1, slot 0
+    (ep,) = tr.add(_batch([[0, 0]], [[0, 1]], [[1, 1]], [[0, 0]]))
+    assert (ep.scene, ep.ret, ep.length) == (0, 4.0, 4)  # worker 0's episode only
+    assert ep.steps is not None and ep.steps.batch_size == torch.Size([4])
+    assert ep.steps["next", "reward"][:, 0].tolist() == [1.0, 1.0, 1.0, 1.0]
+    assert tr.scene_starts == [11, 21]
+
+
+def test_slot_minibatches_partition_the_slots() -> None:
+    from hyplan.learning.batches import slot_minibatches
+
+    g = torch.Generator().manual_seed(0)
+    for b, m in ((16, 4), (5, 2), (3, 3), (4, 1)):
+        parts = slot_minibatches(b, m, g)
+        assert len(parts) == m
+        assert sorted(torch.cat(parts).tolist()) == list(range(b))  # each slot once
+        assert max(len(p) for p in parts) - min(len(p) for p in parts) <= 1
+    with pytest.raises(ValueError):
+        slot_minibatches(2, 3)
+
+
+class _SpyLoss(torch.nn.Module):
+    """Records the minibatches an update passes; the advantages come from a linear GAE."""
+
+    def __init__(self) -> None:
+        from tensordict.nn import TensorDictModule
+        from torchrl.objectives.value import GAE
+
+        super().__init__()
+        lin = torch.nn.Linear(1, 1)
+        self.weight = torch.nn.Parameter(torch.ones(()))
+        self.value_estimator = GAE(
+            gamma=0.9, lmbda=0.8, average_gae=False, deactivate_vmap=True,
+            value_network=TensorDictModule(lin, in_keys=["obs"], out_keys=["state_value"]),
+        )  # fmt: skip
+        self.register_buffer("entropy_coeff", torch.tensor(0.01))
+        self.seen: list[Any] = []
+
+    def forward(self, td):
+        from tensordict import TensorDict
+
+        self.seen.append(td.clone())
+        return TensorDict({"loss_objective": self.weight * td["advantage"].mean()}, [])
+
+
+def test_update_keeps_whole_slots_and_normalises_over_the_batch() -> None:
+    from tensordict import TensorDict
+
+    from hyplan.learning.batches import update_batch
+    from hyplan.loss import compute_advantage
+
+    b, t = 6, 5
+    g = torch.Generator().manual_seed(1)
+    done = torch.zeros(b, t, 1, dtype=torch.bool)
+    done[2, 1] = done[4, 4] = True
+    batch = TensorDict(
+        {
+            "obs": torch.randn(b, t, 1, generator=g),
+            "row": torch.arange(b)[:, None].expand(b, t).clone(),
+            "step": torch.arange(t)[None].expand(b, t).clone(),
+            "next": {"obs": torch.randn(b, t, 1, generator=g), "done": done,
+                     "terminated": done.clone(), "reward": torch.randn(b, t, 1, generator=g)},
+        },
+        [b, t],
+    )  # fmt: skip
+    spy = _SpyLoss()
+    raw = compute_advantage(batch.clone(), spy.value_estimator)["advantage"]
+    cfg = TrainConfig(ppo_epochs=2, minibatches=3, num_envs=b, normalize_advantage=True)
+    opt = torch.optim.SGD(spy.parameters(), lr=0.0)
+    out = update_batch(cfg, spy, opt, list(spy.parameters()), batch, entropy_coef=0.004)
+    assert len(spy.seen) == 2 * 3 and out["entropy_coef"] == 0.004
+    assert float(spy.entropy_coeff) == pytest.approx(0.004)
+    expected = (raw - raw.mean()) / raw.std()
+    for epoch in (spy.seen[:3], spy.seen[3:]):
+        rows = torch.cat([mb["row"][:, 0] for mb in epoch])
+        assert sorted(rows.tolist()) == list(range(b))  # every slot once per epoch
+        for mb in epoch:
+            assert mb.batch_size == torch.Size([2, t])  # whole slots, time contiguous
+            assert (mb["step"] == torch.arange(t)).all()
+            assert (mb["row"] == mb["row"][:, :1]).all()
+            torch.testing.assert_close(mb["advantage"], expected[mb["row"][:, 0]])
+    adv = batch["advantage"]
+    assert abs(adv.mean().item()) < 1e-6 and adv.std().item() == pytest.approx(1.0, abs=1e-5)
 
 
 # --------------------------------------------------------------------------- the CLI
@@ -346,7 +556,8 @@ def test_cli_refuses_to_overwrite_a_run_and_overwrites_when_asked(
     (run / LOG_NAME).write_text('{"episode": 1}\n')
     (run / "episodes" / "old.mcap").write_bytes(b"x")
     before = _snapshot(run)
-    argv = ["--method", "navppo", "--episodes", "1", "--families", "S1", "--out", str(run)]
+    argv = ["--method", "navppo", "--episodes", "1", "--families", "S1", "--out", str(run),
+            "--num-envs", "1", "--rollout-len", "16"]  # fmt: skip
     assert cmd_train(_parser().parse_args(argv)) != 0
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--resume" in err and "--overwrite" in err
@@ -389,5 +600,5 @@ def test_collecting_processes_run_the_configured_torch_threads(tmp_path: Path) -
             lambda _: seen.append(torch.get_num_threads()),
         )
         assert torch.get_num_threads() == 2  # and gives the caller its count back
-    assert seen == [1]
+    assert seen and set(seen) == {1}
     assert TrainConfig().threads == 1

@@ -1,5 +1,5 @@
-"""Collector workers: the process backend and Ray (optional extra) collect whole episodes
-with the learner's current weights.
+"""Collector workers: the process backend and Ray (optional extra) collect the learners'
+[num_envs, rollout_len] batches with the learner's current weights.
 
 The check that weights reach the workers: after the trainer sets the actor so that it
 always brakes (a huge DECELERATE bias) and calls ``update_policy_weights_()``, the episodes
@@ -16,6 +16,7 @@ import torch
 
 from envs.actions import Action
 from hyplan.learning import TrainConfig, make_collector, make_policy, scene_order
+from hyplan.learning.factories import TRAIN_SCENE_KEY
 from hyplan.models.navppo import make_navppo
 
 pytestmark = pytest.mark.slow
@@ -31,7 +32,8 @@ def _force_decelerate(modules) -> None:
 
 def _check_backend(backend: str, tmp_path) -> None:
     cfg = TrainConfig(method="navppo", episodes=4, num_collectors=2, backend=backend,
-                      out_dir=str(tmp_path), families=("S1",), seed=3)  # fmt: skip
+                      out_dir=str(tmp_path), families=("S1",), seed=3, num_envs=2,
+                      rollout_len=16)  # fmt: skip
     torch.manual_seed(0)
     modules = make_navppo(cfg.net)
     collector = make_collector(cfg, modules, make_policy(cfg, modules), scene_order(cfg))
@@ -40,7 +42,11 @@ def _check_backend(backend: str, tmp_path) -> None:
     try:
         it = iter(collector)
         first = next(it)
-        assert bool(first["next", "done"][-1].all())  # a whole episode per batch
+        assert first.batch_size == torch.Size([2, 16])  # one worker's [num_envs, T] batch
+        # Worker w walks the scenes w, w + 2, ... of the order; its first slots start there.
+        worker = int(first[TRAIN_SCENE_KEY][0, 0]) % 2
+        assert first[TRAIN_SCENE_KEY][:, 0].tolist() == [worker, worker + 2]
+        assert bool(first["is_init"][:, 0].all())
         acts = set(first["acc"].reshape(-1).tolist())
         assert len(acts) >= 2, f"the untrained actor should sample several actions, got {acts}"
         _force_decelerate(modules)
