@@ -114,6 +114,9 @@ __all__ = [
 LOWER_BOUNDS: tuple[str, ...] = ("paper", "crossing")
 """The L_tr variants of :attr:`DrivingModelConfig.lower_bound`."""
 
+LOCAL_GOAL_VALUES: tuple[str, ...] = ("goal", "goal+lower")
+"""The values of :attr:`DrivingModelConfig.local_goal_value`."""
+
 MODEL_REWARDS: tuple[str, ...] = ("reference", "env")
 """The step rewards of :attr:`DrivingModelConfig.reward`."""
 
@@ -168,6 +171,10 @@ class DrivingModelConfig:
             the off-road penalty: a 25 m goal would otherwise reward arriving at S9's
             corner too fast to take it (the reference's CARLA car has no such end); L_tr
             is capped likewise (:meth:`DrivingModel.off_road_cap`).
+        local_goal_value: what a scenario gets at its local goal: "goal" (the reference's
+            goal reward, the default) or "goal+lower", the goal reward plus the discounted
+            L_tr of the state reached (an option: the 25 m goal otherwise hides a collision
+            with a pedestrian crossing just beyond it).
         forbid_idle_changes: the reference's forbidden actions: an ACCELERATE at top speed
             or a DECELERATE at standstill ends the scenario with the crash penalty (the
             command changes nothing, and the search need not spend trials on it).
@@ -196,10 +203,16 @@ class DrivingModelConfig:
     ltr_horizon_s: float = 10.0
     local_goal_m: float | None = 25.0
     local_goal_grip: bool = True
+    local_goal_value: str = "goal"
     forbid_idle_changes: bool = True
     reward: str = "reference"
 
     def __post_init__(self) -> None:
+        if self.local_goal_value not in LOCAL_GOAL_VALUES:
+            raise ValueError(
+                f"DrivingModelConfig.local_goal_value={self.local_goal_value!r}: one of "
+                f"{LOCAL_GOAL_VALUES}"
+            )
         if self.reward not in MODEL_REWARDS:
             raise ValueError(f"DrivingModelConfig.reward={self.reward!r}: one of {MODEL_REWARDS}")
         if self.local_goal_m is not None and not self.local_goal_m > 0.0:
@@ -319,6 +332,31 @@ class DrivingModel:
                 self._grip = (np.zeros(0), np.zeros(0))
             self._grip_for = w
         return self._grip
+
+    def _kernel_local_goal_s(self) -> float:
+        """The local goal the step itself closes (inf where :meth:`_close_local_goal` does)."""
+        return self.local_goal_s if self.config.local_goal_value == "goal" else math.inf
+
+    def _close_local_goal(self, out: StepBatch) -> StepBatch:
+        """``local_goal_value="goal+lower"``: a scenario reaching its local goal ends with
+        the goal reward plus the discounted L_tr of the state it reached (the off-road
+        penalty where the grip check fails): the 25 m goal no longer hides a collision just
+        beyond it."""
+        lay = self.layout
+        ego = out.next_states[:, lay.ego]
+        local = ~out.terminal & (ego[:, Ego.S] >= self.local_goal_s)
+        if not local.any():
+            return out
+        rw = self.sim_config.reward
+        grip_s, grip_v = self.grip_profile()
+        v_ok = ego[local, Ego.SPEED] <= profile_speed(grip_s, grip_v, ego[local, Ego.S])
+        value = rw.goal + self.discount * self.lower_tr_states(out.next_states[local])
+        rewards = out.rewards.copy()
+        rewards[local] += np.where(v_ok, value, -rw.off_road)
+        return StepBatch(
+            next_states=out.next_states, rewards=rewards, terminal=out.terminal | local,
+            obs_keys=out.obs_keys, importance=out.importance,
+        )  # fmt: skip
 
     @property
     def local_goal_s(self) -> float:
@@ -516,7 +554,17 @@ class DrivingModel:
         """
         sim = self.sim
         if sim.active_backend == "numpy":
-            return self._step_numpy(states, actions, uniforms)
+            out = self._step_numpy(states, actions, uniforms)
+        else:
+            out = self._step_compiled(states, actions, uniforms)
+        if self.config.local_goal_value == "goal+lower":
+            out = self._close_local_goal(out)
+        return out
+
+    def _step_compiled(
+        self, states: np.ndarray, actions: np.ndarray, uniforms: np.ndarray
+    ) -> StepBatch:
+        sim = self.sim
         path, obstacles, obstacle_present, roads, road_present, goal = self._static()
         step_params, reward_params = sim.kernel_params
         nxt, reward, terminal, keys, ratio = _k.model_step_kernel(
@@ -525,7 +573,7 @@ class DrivingModel:
             np.ascontiguousarray(uniforms, dtype=np.float64),
             self.layout.num_exo, self._transition_tuple(), sim.accel_table, path, obstacles,
             obstacle_present, roads, road_present, goal, step_params, reward_params,
-            self.local_goal_s, *self.grip_profile(),
+            self._kernel_local_goal_s(), *self.grip_profile(),
         )  # fmt: skip
         self.steps_taken += states.shape[0]
         return StepBatch(
@@ -575,7 +623,7 @@ class DrivingModel:
             crash = -rw.crash * rw.crash_penalty(v0, v_max)
             reward = np.where(forbidden, crash, reward)
             terminal = terminal | forbidden
-        local = ~terminal & (res.state.ego[:, Ego.S] >= self.local_goal_s)
+        local = ~terminal & (res.state.ego[:, Ego.S] >= self._kernel_local_goal_s())
         grip_s, grip_v = self.grip_profile()
         v_ok = res.state.ego[:, Ego.SPEED] <= profile_speed(grip_s, grip_v, res.state.ego[:, Ego.S])
         rw_sim = self.sim_config.reward

@@ -490,3 +490,38 @@ def test_lower_bound_capped_where_the_car_cannot_slow_down_for_the_corner() -> N
     assert capped[0] == pytest.approx(rw.speed * (13.0 - vmax) / vmax - GAMMA * rw.off_road)
     raw = _model("S9", m.world.ego, local_goal_grip=False).lower_tr_states(m.pack(st))
     assert capped[1] == raw[1] and raw[0] > capped[0] + 0.5
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_local_goal_plus_lower_bound_sees_a_pedestrian_beyond_it(backend: str) -> None:
+    """``local_goal_value="goal+lower"``: at the local goal a scenario gets the goal reward
+    plus gamma L_tr of the state reached; with a pedestrian walking into the lane 10 m
+    beyond, that is far below the plain goal reward; on an empty road both agree to L_tr's
+    few-thousandths."""
+    sim = Simulator(backend=backend)
+    st = open_road_state(sim, speed=10.0).repeat(2)
+    root = st.ego[0].copy()
+    st.ego[:, Ego.S] = root[Ego.S] + 24.0  # a 2.5 m step reaches the local goal
+    st.ego[:, Ego.X] = 24.0
+    place_pedestrian(st, 36.5, 3.0, yaw=-math.pi / 2)
+    st.exo[0, 0, [Exo.VX, Exo.VY, Exo.SPEED]] = [0.0, -1.5, 1.5]
+    st.exo[0, 0, Exo.PHASE] = Phase.CROSS
+    st.exo[0, 0, [Exo.CROSS_DX, Exo.CROSS_DY, Exo.CROSS_SPEED, Exo.CROSS_LEFT]] = [0, -1, 1.5, 9]
+    st.exo[1, 0, Exo.PRESENT] = 0.0  # scenario 1: nobody
+    world = DrivingWorld.from_layout("S1", root, 0.0)
+    cfg = {"speed_fail_prob": 0.0, "use_proposals": False, "heading_noise_rad": 0.0}
+    plain = DrivingModel(world, None, DrivingModelConfig(**cfg), sim, GAMMA)
+    both = DrivingModel(world, None, DrivingModelConfig(local_goal_value="goal+lower", **cfg),
+                        sim, GAMMA)  # fmt: skip
+    packed = plain.pack(st, goal_heading=np.full((2, plain.layout.num_exo), -math.pi / 2))
+    acts = np.array([Action.MAINTAIN, Action.MAINTAIN])
+    u = np.full((2, plain.num_random), 0.5)
+    a, b = plain.step(packed, acts, u, 0), both.step(packed, acts, u, 0)
+    np.testing.assert_array_equal(a.terminal, [True, True])
+    np.testing.assert_array_equal(b.terminal, [True, True])
+    expect = a.rewards + GAMMA * both.lower_tr_states(a.next_states)
+    np.testing.assert_allclose(b.rewards, expect, atol=1e-12)
+    assert b.rewards[0] < a.rewards[0] - 1.0  # the pedestrian ahead: a crash-sized term
+    assert abs(b.rewards[1] - a.rewards[1]) < 0.05
+    with pytest.raises(ValueError, match="local_goal_value"):
+        DrivingModelConfig(local_goal_value="nosuch")
