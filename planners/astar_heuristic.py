@@ -165,6 +165,15 @@ class Heuristic:
         row = np.clip(((y - self.origin_xy[1]) / self.cell_m).astype(np.intp), 0, h - 1)
         return self.distance_m[row, col] / OCTILE_RATIO - self.slack_m
 
+    def at(self, x: float, y: float) -> float:
+        """:meth:`__call__` of one point, the same operations on Python floats."""
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return float(self(np.asarray([x]), np.asarray([y]))[0])
+        h, w = self.distance_m.shape
+        col = min(max(int((x - self.origin_xy[0]) / self.cell_m), 0), w - 1)
+        row = min(max(int((y - self.origin_xy[1]) / self.cell_m), 0), h - 1)
+        return float(self.distance_m[row, col]) / OCTILE_RATIO - self.slack_m
+
 
 def build_heuristic(
     costmap: Costmap, goal_xy: tuple[float, float], resolution_m: float, vehicle_width_m: float

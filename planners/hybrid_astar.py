@@ -288,6 +288,18 @@ class HybridAStarPlanner:
         clear = costmap.clearance_at(self._circles(rear_poses))
         return np.all(clear >= self._min_clearance(loose), axis=1)
 
+    def _all_clear(self, costmap: Costmap, rear_poses: np.ndarray, loose: bool = False) -> bool:
+        """``footprint_clear(costmap, rear_poses, loose).all()``; compiled
+        (:func:`_footprints_clear_kernel`) unless under ``envs.use_backend("numpy")``."""
+        if get_backend() == "numba":
+            clear = _footprints_clear_kernel(
+                rear_poses, self._offsets, self._min_clearance(loose), costmap.distance_m,
+                costmap.origin_xy[0], costmap.origin_xy[1], costmap.resolution_m,
+            )  # fmt: skip
+            if clear >= 0:  # else a non-finite pose: the reference raises
+                return bool(clear)
+        return bool(self.footprint_clear(costmap, rear_poses, loose).all())
+
     def _min_clearance(self, loose: bool) -> float:
         v = self.config.vehicle
         if loose:
@@ -366,18 +378,16 @@ class HybridAStarPlanner:
         if length > cfg.shot_max_detour * straight + 5.0:
             return None
         poses, curvature = sample_dubins_fast(rear, segments, radius, cfg.check_step_m)
-        clear = -1  # the reference's turn (it raises for a non-finite pose)
-        if get_backend() == "numba":
-            clear = _footprints_clear_kernel(
-                poses, self._offsets, self._min_clearance(loose=False), costmap.distance_m,
-                costmap.origin_xy[0], costmap.origin_xy[1], costmap.resolution_m,
-            )  # fmt: skip
-        if clear < 0:
-            clear = int(self.footprint_clear(costmap, poses).all())
-        if not clear:
+        if not self._all_clear(costmap, poses):
             return None
         steer = np.abs(np.arctan(curvature * cfg.vehicle.wheelbase_m))
-        costs = costmap.cost_at(self._circles(poses))
+        if get_backend() == "numba":
+            costs = _footprint_costs_kernel(
+                poses, self._offsets, costmap.cost, costmap.origin_xy[0], costmap.origin_xy[1],
+                costmap.resolution_m, np.float32(costmap.config.lethal_cost),
+            )  # fmt: skip
+        else:
+            costs = costmap.cost_at(self._circles(poses))
         if cost_limited and float(costs.max()) > cfg.shot_max_cell_cost:
             return None
         mean_cost = float(costs.mean())
@@ -420,7 +430,7 @@ class HybridAStarPlanner:
         def finish(
             status: PlanStatus, rear_path: np.ndarray, cost: float, expansions: int
         ) -> PlanResult:
-            path = self._resample(self._to_center(rear_path))
+            path = self._centre_path(rear_path)
             return PlanResult(
                 path=path,
                 success=status is PlanStatus.SUCCESS,
@@ -431,18 +441,15 @@ class HybridAStarPlanner:
             )
 
         start_only = np.asarray([s_rear], dtype=np.float64)
-        start_strict = bool(self.footprint_clear(costmap, start_only)[0])
-        if not start_strict and not self.footprint_clear(costmap, start_only, loose=True)[0]:
+        start_strict = self._all_clear(costmap, start_only)
+        if not start_strict and not self._all_clear(costmap, start_only, loose=True):
             return finish(PlanStatus.START_IN_COLLISION, start_only, math.inf, 0)
         grace_m = 0.0 if start_strict else cfg.start_grace_m
-        if not self.footprint_clear(costmap, np.asarray([g_rear]))[0]:
+        if not self._all_clear(costmap, np.asarray([g_rear], dtype=np.float64)):
             return finish(PlanStatus.GOAL_IN_COLLISION, start_only, math.inf, 0)
         h_grid = self._heuristic_for(costmap, (g_rear[0], g_rear[1]))
         gx, gy, gyaw = g_rear
-        h0 = max(
-            math.hypot(gx - s_rear[0], gy - s_rear[1]),
-            float(h_grid(np.asarray([s_rear[0]]), np.asarray([s_rear[1]]))[0]),
-        )
+        h0 = max(math.hypot(gx - s_rear[0], gy - s_rear[1]), h_grid.at(s_rear[0], s_rear[1]))
         if not math.isfinite(h0):
             return finish(PlanStatus.NO_PATH, start_only, math.inf, 0)
         if (
@@ -690,6 +697,16 @@ class HybridAStarPlanner:
             piece[:, 2] = yaws[p] + local[:, 2]
             pieces.append(piece)
         return np.concatenate(pieces)
+
+    def _centre_path(self, rear_path: np.ndarray) -> np.ndarray:
+        """The returned path of rear-axle poses ``[F, 3]``: footprint centres, resampled;
+        compiled (:func:`_centre_path_kernel`) unless under ``envs.use_backend("numpy")``."""
+        if get_backend() == "numba":
+            return _centre_path_kernel(
+                np.ascontiguousarray(rear_path, dtype=np.float64),
+                float(self.config.vehicle.rear_to_center_m), float(self.config.path_spacing_m),
+            )
+        return self._resample(self._to_center(rear_path))
 
     def _resample(self, poses: np.ndarray) -> np.ndarray:
         """Poses ``[P, 3]`` every ``path_spacing_m`` of arc length (the end pose included)."""
@@ -940,3 +957,96 @@ def _footprints_clear_kernel(
         if not clearance[i] >= min_clear:
             return 0
     return 1
+
+
+@njit(cache=True, error_model="numpy")
+def _footprint_costs_kernel(
+    rear_poses: np.ndarray,
+    offsets: np.ndarray,
+    cost: np.ndarray,
+    map_x: float,
+    map_y: float,
+    map_res: float,
+    lethal: np.float32,
+) -> np.ndarray:
+    """``costmap.cost_at(planner._circles(rear_poses))``: ``float32 [P, C]``."""
+    n, m = rear_poses.shape[0], offsets.shape[0]
+    circles = np.empty((n * m, 2))
+    for i in range(n):
+        c, s = np.cos(rear_poses[i, 2]), np.sin(rear_poses[i, 2])
+        for j in range(m):
+            circles[i * m + j, 0] = rear_poses[i, 0] + c * offsets[j]
+            circles[i * m + j, 1] = rear_poses[i, 1] + s * offsets[j]
+    return cost_kernel(circles, cost, map_x, map_y, map_res, lethal).reshape(n, m)
+
+
+@njit(cache=True, error_model="numpy")
+def _interp_sorted(x: float, xp: np.ndarray, fp: np.ndarray, j: int) -> float:
+    """``np.interp(x, xp, fp)`` at the index ``j`` with ``xp[j] <= x < xp[j + 1]`` (-1 before
+    ``xp[0]``, ``len(xp)`` after its end), numpy's formula and special cases included."""
+    n = xp.shape[0]
+    if j == -1:
+        return fp[0]
+    if j >= n - 1:
+        return fp[n - 1]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if np.isnan(value):  # numpy tries from the other end
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if np.isnan(value) and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
+
+
+@njit(cache=True, error_model="numpy")
+def _centre_path_kernel(rear: np.ndarray, rear_to_center: float, spacing: float) -> np.ndarray:
+    """``HybridAStarPlanner._resample(HybridAStarPlanner._to_center(rear))``.
+
+    The same operations: the arc length as numpy's cumulative sum, the targets as
+    ``np.linspace``'s, the heading unwrapped as ``np.unwrap`` does (period 2 pi, the
+    boundary case included), ``np.interp`` at each target and the heading wrapped again.
+    """
+    n = rear.shape[0]
+    poses = np.empty((n, 3))
+    for i in range(n):
+        poses[i, 0] = rear[i, 0] + rear_to_center * np.cos(rear[i, 2])
+        poses[i, 1] = rear[i, 1] + rear_to_center * np.sin(rear[i, 2])
+        poses[i, 2] = rear[i, 2]
+    if n < 2:
+        return poses
+    arc = np.empty(n)
+    arc[0] = 0.0
+    for i in range(n - 1):
+        step = np.hypot(poses[i + 1, 0] - poses[i, 0], poses[i + 1, 1] - poses[i, 1])
+        arc[i + 1] = step if i == 0 else arc[i] + step
+    total = arc[n - 1]
+    if total < 1e-9:
+        return poses[:1].copy()
+    m = max(math.ceil(total / spacing - 1e-9), 1)
+    spacing_used = total / m
+    yaw = np.empty(n)
+    yaw[0] = poses[0, 2]
+    correction = 0.0
+    for i in range(n - 1):
+        dd = poses[i + 1, 2] - poses[i, 2]
+        ddmod = (dd + math.pi) % _TWO_PI - math.pi
+        if ddmod == -math.pi and dd > 0:
+            ddmod = math.pi
+        ph = ddmod - dd
+        if abs(dd) < math.pi:
+            ph = 0.0
+        correction = ph if i == 0 else correction + ph
+        yaw[i + 1] = poses[i + 1, 2] + correction
+    out = np.empty((m + 1, 3))
+    for k in range(m + 1):
+        x = total if k == m else k * spacing_used + 0.0
+        j = np.searchsorted(arc, x, side="right") - 1
+        if x > arc[n - 1]:
+            j = n
+        out[k, 0] = _interp_sorted(x, arc, poses[:, 0], j)
+        out[k, 1] = _interp_sorted(x, arc, poses[:, 1], j)
+        heading = _interp_sorted(x, arc, yaw, j)
+        out[k, 2] = (heading + np.pi) % (2.0 * np.pi) - np.pi
+    return out

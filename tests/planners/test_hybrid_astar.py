@@ -523,3 +523,46 @@ def test_shot_footprint_kernel_equals_footprint_clear() -> None:
         np.array([[np.nan, 0.0, 0.0]]), planner._offsets, strict, cm.distance_m,
         *cm.origin_xy, cm.resolution_m,
     ) == -1  # fmt: skip
+
+
+def test_scalar_heuristic_and_shot_costs_equal_their_array_forms() -> None:
+    crossing = np.stack([np.full(20, 40.0), np.linspace(-4.0, 9.5, 20)], axis=1)[None]
+    cm = straight_road(PARKED_CAR).with_predictions(crossing)
+    planner = HybridAStarPlanner(UNTIMED)
+    h_grid = planner._heuristic_for(cm, (60.0, -1.75))
+    rng = np.random.default_rng(7)
+    xs, ys = rng.uniform(-10.0, 110.0, 2000), rng.uniform(-10.0, 10.0, 2000)
+    np.testing.assert_array_equal([h_grid.at(x, y) for x, y in zip(xs, ys)], h_grid(xs, ys))
+    poses = np.column_stack([rng.uniform(-5.0, 105.0, 400), rng.uniform(-8.0, 8.0, 400),
+                             rng.uniform(-4.0, 4.0, 400)])  # fmt: skip
+    costs = hybrid_astar._footprint_costs_kernel(
+        poses, planner._offsets, cm.cost, *cm.origin_xy, cm.resolution_m, np.float32(1000.0)
+    )
+    want = cm.cost_at(planner._circles(poses))
+    assert costs.shape == want.shape and costs.dtype == want.dtype
+    np.testing.assert_array_equal(costs, want)
+    assert 0.0 < float(costs.mean()) < 1000.0
+
+
+def test_centre_path_kernel_equals_to_center_and_resample() -> None:
+    planner = HybridAStarPlanner(UNTIMED)
+    rng = np.random.default_rng(8)
+    cases = [
+        np.array([[1.0, 2.0, 0.3]]),
+        np.array([[1.0, 2.0, 0.3], [1.0, 2.0, 0.3]]),  # no length: the first pose
+        np.array([[0.0, 0.0, 0.0], [1.0, 0.0, math.pi], [2.0, 0.0, 0.0]]),  # |dd| = pi
+        np.array([[0.0, 0.0, 0.0], [1.0, 0.0, -math.pi], [2.0, 0.0, 0.0]]),
+    ]
+    for _ in range(300):
+        n = int(rng.integers(2, 120))
+        steps = rng.uniform(0.0, 0.4, n) * (rng.random(n) > 0.1)  # some zero-length steps
+        yaw = np.cumsum(rng.normal(0.0, 0.3, n)) + rng.choice([0.0, 3.1, -3.1])
+        yaw[rng.random(n) < 0.05] += 2.0 * math.pi  # heading jumps the unwrap undoes
+        xy = rng.uniform(-50, 50, 2) + np.cumsum(
+            steps[:, None] * np.column_stack([np.cos(yaw), np.sin(yaw)]), axis=0)
+        cases.append(np.column_stack([xy, yaw]))
+    for rear in cases:
+        want = planner._resample(planner._to_center(rear))
+        got = hybrid_astar._centre_path_kernel(rear, CAR.rear_to_center_m, 0.5)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
