@@ -63,6 +63,7 @@ def _collector_rate(config: TrainConfig, decisions: int, warmup_batches: int) ->
     batches, over batches until ``decisions`` are timed; also the batches collected."""
     torch.manual_seed(config.seed)
     modules = make_navppo(config.net)
+    threads = torch.get_num_threads()
     collector = make_collector(config, modules, make_policy(config, modules), scene_order(config))
     batches = []
     try:
@@ -77,6 +78,9 @@ def _collector_rate(config: TrainConfig, decisions: int, warmup_batches: int) ->
         dt = time.perf_counter() - t0
     finally:
         collector.shutdown()
+        # TorchRL's multi-process collector changes this process's torch threads (at start
+        # and at shutdown); the next figures run with the thread count they were given.
+        torch.set_num_threads(threads)
     return frames / dt, batches
 
 
@@ -102,8 +106,9 @@ def bench_train(
     * NavPPO collection through the training's own ``Collector`` (perception + policy +
       env + TorchRL's per-step machinery) with one env of ``B = 1`` (``T = 32``) and of
       ``B = 16`` scenes (``T = 32``), and, when ``workers > 1``, ``workers`` process
-      collectors of ``B = 16`` each (``T = 16``; the learner receives their batches).
-      One batch (each worker's first) is untimed, then batches until ``decisions``.
+      collectors of ``B = 16`` each (``T = 16``; the learner receives their batches,
+      ``2 * decisions`` timed). One batch (each worker's first) is untimed, then batches
+      until ``decisions``.
     * The NavPPO and NavA2C updates (:func:`update_batch`, default epochs and
       minibatches) on a collected ``[16, 32]`` batch, one untimed update first.
     * HyPlan's training collection (IS-DESPOT*, K = 100, 75 ms budget, untrained critic)
@@ -123,15 +128,15 @@ def bench_train(
         out["navppo_b1_decisions_per_s"], _ = _collector_rate(b1, decisions, 1)
         b16 = dataclasses.replace(base, num_envs=16, rollout_len=32)
         out["navppo_b16_decisions_per_s"], batches = _collector_rate(b16, decisions, 1)
-        if workers > 1:
-            procs = dataclasses.replace(
-                base, num_envs=16, rollout_len=16, num_collectors=workers, backend="process"
-            )
-            rate, _ = _collector_rate(procs, decisions, workers)
-            out[f"navppo_{workers}proc_b16_decisions_per_s"] = rate
         out["navppo_update_decisions_per_s"] = _update_rate(b16, batches[0], batches[1])
         a2c = dataclasses.replace(b16, method="nava2c")
         out["nava2c_update_decisions_per_s"] = _update_rate(a2c, batches[0], batches[1])
+        if workers > 1:  # last: the worker processes may take a moment to wind down
+            procs = dataclasses.replace(
+                base, num_envs=16, rollout_len=16, num_collectors=workers, backend="process"
+            )
+            rate, _ = _collector_rate(procs, 2 * decisions, workers)
+            out[f"navppo_{workers}proc_b16_decisions_per_s"] = rate
 
         cfg = TrainConfig(method="hyplan", seed=seed, out_dir="")
         torch.manual_seed(seed)
