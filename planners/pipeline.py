@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -170,19 +169,34 @@ class PerceptionPipeline:
         self.predictor: TrajectoryPredictor = predictor or ConstantVelocityPredictor()
         self.renderer = renderer or IntentionRenderer()
         self.planner = PathPlanner(self.config.path)
-        self._past: deque[np.ndarray] = deque(maxlen=self.config.past_len)
+        # The ego's last ``past_len`` positions, oldest first, in the first ``_past_count``
+        # rows (a fixed array: converting a deque of 40 small arrays took 50 us a decision).
+        self._past = np.zeros((self.config.past_len, 2))
+        self._past_count = 0
         self.family: str | None = None
 
     def reset(self) -> None:
         """Start a new episode: forget the kept path and the ego's past."""
         self.planner.reset()
-        self._past.clear()
+        self._past_count = 0
         self.family = None
 
     @property
     def ego_past(self) -> np.ndarray:
         """``[P, 2]`` m, the ego positions kept for the intention image (last = now)."""
-        return np.asarray(self._past, np.float64).reshape(-1, 2)
+        return self._past[: self._past_count].copy()
+
+    def _remember(self, xy: np.ndarray) -> None:
+        """Append the ego position ``xy`` to the past (dropping the oldest beyond past_len)."""
+        n = self._past.shape[0]
+        if n == 0:
+            return
+        if self._past_count < n:
+            self._past[self._past_count] = xy
+            self._past_count += 1
+        else:
+            self._past[:-1] = self._past[1:]
+            self._past[-1] = xy
 
     def static_costmap(self, family: str) -> Costmap:
         """The static costmap layer of ``family``'s layout (built once, then cached).
@@ -246,7 +260,7 @@ class PerceptionPipeline:
         pose = ego[[Ego.X, Ego.Y, Ego.YAW]]
         visible = np.asarray(exo_visible, dtype=bool)
         pos = np.asarray(exo_pos, dtype=np.float64)
-        self._past.append(pose[:2].copy())
+        self._remember(pose[:2])
 
         t0 = time.perf_counter()
         dt = self.sim_config.timing.decision_dt_s
@@ -360,19 +374,22 @@ class PerceptionPipeline:
     ) -> np.ndarray:
         ec = self.sim_config.ego
         vis = np.flatnonzero(visible)
-        boxes = np.zeros((vis.size, 5))
-        boxes[:, 0:2] = pos[vis]
-        boxes[:, 2] = np.arctan2(vel[vis, 1], vel[vis, 0])
-        boxes[:, 3] = boxes[:, 4] = PEDESTRIAN_SIZE_M
-        exo_paths = paths[vis]
-        exo_paths = exo_paths[np.isfinite(exo_paths).all(axis=(1, 2))]
+        if vis.size:
+            boxes = np.zeros((vis.size, 5))
+            boxes[:, 0:2] = pos[vis]
+            boxes[:, 2] = np.arctan2(vel[vis, 1], vel[vis, 0])
+            boxes[:, 3] = boxes[:, 4] = PEDESTRIAN_SIZE_M
+            exo_paths = paths[vis]
+            exo_paths = exo_paths[np.isfinite(exo_paths).all(axis=(1, 2))]
+        else:  # nobody seen: nothing to draw (the renderer skips empty arrays)
+            boxes, exo_paths = np.zeros((0, 5)), paths[:0]
         return self.renderer.render(
             family,
             pose,
             (ec.length_m, ec.width_m),
             exo_boxes=boxes,
             exo_paths=exo_paths,
-            ego_past=np.asarray(self._past),
+            ego_past=self._past[: self._past_count],
             ego_plan=plan[:, :2],
         )
 

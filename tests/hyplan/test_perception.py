@@ -58,7 +58,7 @@ def test_pipeline_is_reset_per_episode() -> None:
     resets = t.resets
     again = env.reset()
     assert t.resets == resets + 1
-    assert len(t.pipelines[0]._past) == 1  # the old episode's past is gone
+    assert len(t.pipelines[0].ego_past) == 1  # the old episode's past is gone
     # A reset image equals the first image of a fresh transform: no state carried over.
     assert torch.equal(again[IMAGE_KEY], first[IMAGE_KEY])
     assert torch.equal(again[PLANNED_STEER_KEY], first[PLANNED_STEER_KEY])
@@ -76,6 +76,6 @@ def test_batched_slots_reset_independently() -> None:
     td.set("_reset", torch.tensor([[True], [False]]))
     out = env.reset(td)
     assert t.resets == before + 1  # only slot 0's pipeline was reset
-    assert len(t.pipelines[0]._past) == 1 and len(t.pipelines[1]._past) == 9
+    assert len(t.pipelines[0].ego_past) == 1 and len(t.pipelines[1].ego_past) == 9
     assert torch.equal(out[IMAGE_KEY][0], first[0])  # fresh episode in slot 0
     assert torch.equal(out[IMAGE_KEY][1], before_img[1])  # slot 1 untouched

@@ -159,3 +159,18 @@ def test_pipeline_equals_the_numpy_reference_over_an_episode(
         np.testing.assert_array_equal(f.planned_path, r.planned_path)
         np.testing.assert_array_equal(f.image, r.image)
         np.testing.assert_array_equal(f.exo_paths, r.exo_paths)
+
+
+def test_ego_past_keeps_the_last_positions_oldest_first() -> None:
+    fam, ego, pos, vis = _obs()
+    hist, hvis = _hist(pos, vis, np.zeros((2, 2)))
+    pp = PerceptionPipeline(PipelineConfig(render_image=False, past_len=3))
+    for k in range(5):
+        moved = ego.copy()
+        moved[0] += 0.5 * k
+        pp.perceive(fam, moved, pos, vis, hist, hvis)
+        assert len(pp.ego_past) == min(k + 1, 3)
+    np.testing.assert_array_equal(pp.ego_past[:, 0], ego[0] + 0.5 * np.arange(2, 5))
+    np.testing.assert_array_equal(pp.ego_past[:, 1], np.full(3, ego[1]))
+    pp.reset()
+    assert pp.ego_past.shape == (0, 2)
