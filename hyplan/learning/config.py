@@ -56,7 +56,8 @@ class TrainConfig:
         entropy_coef: entropy bonus of the baselines (reference: 0.01); HyPlan has none.
         entropy_coef_final: the entropy bonus at the end of the run, reached linearly over
             the episodes (coefficient after ``e`` of ``episodes`` episodes: ``entropy_coef +
-            (entropy_coef_final - entropy_coef) * e / episodes``); None keeps it constant.
+            (entropy_coef_final - entropy_coef) * e / episodes``; a resumed run with another
+            ``episodes`` follows the new schedule from its count on); None keeps it constant.
         normalize_advantage: NavPPO / NavA2C: standardise the advantages over each whole
             batch before its epochs (as most PPO implementations do); off reproduces the
             reference's raw advantages.

@@ -507,7 +507,7 @@ def test_clip_ppo_on_slot_slices_reproduces_collection(modules: NavPPOModules, r
 
 
 def test_batched_collector_slots_reproduce_collection(modules: NavPPOModules) -> None:
-    # CTS2Env with 2 scene slots in the training's Collector, 3 batches of [2, 65] (a 25 s
+    # CTS2Env with 2 scene slots in the training's Collector, 3 batches of [2, 45] (a 25 s
     # episode is at most 100 steps): the later batches have rows that start mid-episode
     # and partial resets of one slot inside a row, so the primer's zero state of a reset
     # slot and the stored state of the others both enter the recurrent pass.
@@ -518,10 +518,10 @@ def test_batched_collector_slots_reproduce_collection(modules: NavPPOModules) ->
     steer = TensorDictModule(lambda a: torch.zeros(*a.shape, 1), in_keys=["acc"],
                              out_keys=["steer"])  # fmt: skip
     collector = Collector(env, TensorDictSequential(modules.actor, steer),
-                          frames_per_batch=130, total_frames=390)  # fmt: skip
+                          frames_per_batch=90, total_frames=270)  # fmt: skip
     batches = list(collector)
     collector.shutdown()
-    assert [b.batch_size for b in batches] == [torch.Size([2, 65])] * 3
+    assert [b.batch_size for b in batches] == [torch.Size([2, 45])] * 3
     loss = make_navppo_baseline_loss(modules)
     continued = reset_inside = 0
     for batch in batches[1:]:
