@@ -1,7 +1,8 @@
 """Speed benchmarks behind ``hyplan bench``: the simulator and env, recording, IS-DESPOTp.
 
 :func:`bench_env` times the simulator (both backends, 1 and 64 scenes, 1,500 particles),
-the TorchRL env and the intention image; :func:`bench_recording_overhead` the same
+the TorchRL env and the intention image; :func:`bench_perception` the perception pipeline
+as training runs it (one pipeline per env slot); :func:`bench_recording_overhead` the same
 episodes with and without MCAP recording; the planning-effort benchmark of IS-DESPOTp
 (paper Table II; REFERENCE.md section 1) follows.
 
@@ -35,6 +36,7 @@ __all__ = [
     "DEFAULT_BENCH_SCENES",
     "bench_env",
     "bench_paper_trees",
+    "bench_perception",
     "bench_planner",
     "bench_recording_overhead",
 ]
@@ -286,3 +288,69 @@ def bench_recording_overhead(agent: str, scene_ids: list[str]) -> dict[str, floa
         f"{agent}_eval_s_with_recording": recorded,
         f"{agent}_recording_overhead_pct": 100.0 * (recorded - plain) / plain,
     }
+
+
+PERCEPTION_STAGES: tuple[str, ...] = ("predict", "costmap", "path", "steer", "image", "total")
+
+
+def bench_perception(
+    num_scenes: int = 32,
+    steps: int = 40,
+    warmup_steps: int = 20,
+    pool_size: int = 2000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Time of :meth:`planners.pipeline.PerceptionPipeline.perceive` as training runs it.
+
+    A :class:`~hyplan.perception.PerceptionTransform` on a ``num_scenes``-slot ``CTS2Env``
+    over the first ``pool_size`` train scenes (shuffled, seeded), always accelerating and
+    steering with the planned steering, one torch thread. After ``warmup_steps`` untimed
+    steps (compilation, static layers, heuristic grids), each of the next ``steps`` steps
+    samples the latest perception of every slot (for a slot that the step reset, the reset's
+    perception). Returns mean / p50 / p90 ms of each stage of ``Perception.timings_ms``
+    (``perceive_<stage>_ms_<stat>``), the share of decisions that replanned, the decision
+    count and the decisions per second of one core that the mean implies.
+    """
+    import torch
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+    from envs import CTS2Env, scenes
+    from envs.actions import Action
+    from hyplan.perception import PLANNED_STEER_KEY, PerceptionTransform
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        perception = PerceptionTransform()
+        env = TransformedEnv(
+            CTS2Env(scene_pool=scenes(None, "train")[:pool_size], num_scenes=num_scenes,
+                    shuffle=True, seed=seed),
+            Compose(InitTracker(), perception),
+        )  # fmt: skip
+        acc = torch.full((num_scenes,), int(Action.ACCELERATE), dtype=torch.int64)
+        td = env.reset()
+        samples: dict[str, list[float]] = {k: [] for k in PERCEPTION_STAGES}
+        replans = 0
+        for step in range(warmup_steps + steps):
+            td.set("acc", acc.clone())
+            td.set("steer", td[PLANNED_STEER_KEY].clone())
+            _, td = env.step_and_maybe_reset(td)
+            if step < warmup_steps:
+                continue
+            for p in perception.last:
+                assert p is not None
+                for k in PERCEPTION_STAGES:
+                    samples[k].append(p.timings_ms[k])
+                replans += p.replanned
+    finally:
+        torch.set_num_threads(threads)
+    out: dict[str, float] = {}
+    for k, v in samples.items():
+        out[f"perceive_{k}_ms_mean"] = float(np.mean(v))
+        out[f"perceive_{k}_ms_p50"] = _pct(v, 50)
+        out[f"perceive_{k}_ms_p90"] = _pct(v, 90)
+    n = len(samples["total"])
+    out["perceive_replan_share"] = replans / n
+    out["perceive_decisions"] = float(n)
+    out["perceive_decisions_per_s_per_core"] = 1e3 / out["perceive_total_ms_mean"]
+    return out

@@ -329,6 +329,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "belief_ms_p50": ("<=", 1.0),
         "isdespotp_recording_overhead_pct": ("<=", 5.0),
         "median_ms": ("<=", 5.0),  # NN evaluation of 16 belief nodes x 10 dropout passes
+        "perceive_total_ms_mean": ("<=", 1.0),  # training's 2,000 decisions/s on 2 cores
     }
     from hyplan.bench import bench_env, bench_recording_overhead
 
@@ -348,6 +349,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 "reactive", [f"S3/test/{i:04d}" for i in range(0, 1288, 64)]
             ),
         }
+    if args.what in ("perception", "all"):
+        from hyplan.bench import bench_perception
+
+        results["perception"] = bench_perception()
     if args.what in ("nn", "all"):
         from hyplan.learning.bench import bench_nn
 
@@ -491,7 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")
     s.add_argument(
-        "what", choices=["env", "recording", "planner", "nn", "train", "all"], nargs="?",
+        "what", choices=["env", "recording", "perception", "planner", "nn", "train", "all"],
+        nargs="?",
         default="env",
     )
     s.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
