@@ -58,7 +58,10 @@ def test_brakes_for_pedestrian_standing_in_lane() -> None:
 
 
 def test_accelerates_on_empty_road() -> None:
-    agent = DespotAgent(config=_config())
+    # 100 trials: with the reference's step reward and 25 m local goal, 20 trials leave
+    # MAINTAIN's lower bound 0.01 above ACCELERATE's (the trials have not yet reached the
+    # local goal down the accelerating branch).
+    agent = DespotAgent(config=_config(trials=100))
     acc, _, rec = agent.plan(_obs(5.0, None))
     assert acc == Action.ACCELERATE
     assert rec["path_source"] == "hybrid_astar"

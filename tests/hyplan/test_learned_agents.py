@@ -76,9 +76,10 @@ def test_hyplan_agent_runs_an_episode_with_planner_records() -> None:
     for _, dec in steps:
         assert dec.acc == dec.info["greedy_acc"] == int(np.argmax(dec.info["q_lower"]))
         assert dec.value is not None and np.isfinite(dec.value)
-    # The outcome's effort is the mean of the per-decision statistics.
-    bnn = [float(d.planner.stats["BNN"]) for _, d in steps]
-    assert out.effort["BNN"] == pytest.approx(np.mean(bnn))
+    # The outcome's effort is the mean of the per-decision statistics over the decisions
+    # with a pedestrian visible (Table II, as exec ms).
+    bnn = [float(d.planner.stats["BNN"]) for r, d in steps if r.ped_visible]
+    assert 0 < len(bnn) and out.effort["BNN"] == pytest.approx(np.mean(bnn))
 
 
 @pytest.mark.parametrize("method", ["navppo", "nava2c", "hyplan"])
