@@ -79,7 +79,7 @@ def test_hyplan_agent_runs_an_episode_with_planner_records() -> None:
     # The outcome's effort is the mean of the per-decision statistics over the decisions
     # with a pedestrian visible (Table II, as exec ms).
     bnn = [float(d.planner.stats["BNN"]) for r, d in steps if r.ped_visible]
-    assert 0 < len(bnn) and out.effort["BNN"] == pytest.approx(np.mean(bnn))
+    assert len(bnn) > 0 and out.effort["BNN"] == pytest.approx(np.mean(bnn))
 
 
 @pytest.mark.parametrize("method", ["navppo", "nava2c", "hyplan"])

@@ -23,7 +23,7 @@ def main() -> None:
     rows: list[tuple[float, float, float]] = []
     plan = agent.plan  # type: ignore[attr-defined]
 
-    def spy(obs, bounds=None):  # noqa: ANN001, ANN202 (the agent's own signature)
+    def spy(obs, bounds=None):
         acc, steer, rec = plan(obs, bounds)
         q, se, pi = rec.get("q_lower"), rec.get("q_std_error"), rec.get("pi")
         if q is not None and se is not None:
