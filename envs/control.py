@@ -6,6 +6,7 @@ Vectorised over scenes; the planners follow their hybrid A* paths with it, the a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,21 @@ def pure_pursuit_numpy(
     ld_eff = np.maximum(np.hypot(tgt[:, 0], tgt[:, 1]), 1e-3)
     delta = np.arctan2(2.0 * cfg_ego.wheelbase_m * np.sin(alpha), ld_eff)
     return np.clip(delta, -cfg_ego.max_steer_rad, cfg_ego.max_steer_rad)
+
+
+def safe_steer(ego: np.ndarray, route: np.ndarray, cfg_ego: EgoConfig) -> float:
+    """The fallback steering of one ego ``[len(Ego)]`` along ``route`` ``[P, 2]``: pure
+    pursuit, 0 (the wheel held straight) where it fails, is not finite, or the route has
+    fewer than two points. The one rule of every safe action (the episode loop, the TorchRL
+    policy, the planner's fallbacks)."""
+    route = np.asarray(route)
+    if route.ndim != 2 or route.shape[0] < 2:
+        return 0.0
+    try:
+        steer = float(pure_pursuit(np.asarray(ego)[None], route, cfg_ego)[0])
+    except Exception:  # a malformed route must not end the run
+        return 0.0
+    return steer if math.isfinite(steer) else 0.0
 
 
 def path_curvature(path: np.ndarray) -> np.ndarray:

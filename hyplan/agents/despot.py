@@ -30,7 +30,7 @@ import numpy as np
 
 from envs.actions import Action
 from envs.config import DEFAULT_CONFIG, SimConfig
-from envs.control import pure_pursuit
+from envs.control import safe_steer
 from envs.scenarios import Scene, layout
 from envs.sim import Simulator
 from envs.state import Ego
@@ -251,10 +251,9 @@ class DespotAgent:
     def _route_steer(self, family: str, ego: np.ndarray) -> float:
         try:
             route = layout(family).route
-            steer = float(pure_pursuit(ego[None], route, self.sim.config.ego)[0])
         except Exception:  # an unknown layout: hold the wheel straight
             return 0.0
-        return steer if math.isfinite(steer) else 0.0
+        return safe_steer(ego, route, self.sim.config.ego)
 
 
 def _record_search(

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from envs.actions import NUM_ACTIONS, Action
-from envs.control import pure_pursuit
+from envs.control import safe_steer
 from envs.scenarios import Scene, layout
 from envs.sim import EVENT_NAMES, Simulator, counted_near_miss
 from envs.state import AgentKind, Exo, WorldState
@@ -50,8 +50,7 @@ StepCallback = Callable[[StepRecord, Decision], None]
 
 def safe_action(state: WorldState, sim: Simulator) -> tuple[int, float]:
     """Decelerate and steer along the route: the fallback when a decision fails."""
-    steer = pure_pursuit(state.ego, state.route, sim.config.ego)
-    return int(Action.DECELERATE), float(steer[0])
+    return int(Action.DECELERATE), safe_steer(state.ego[0], state.route[0], sim.config.ego)
 
 
 def layout_record(scene: Scene, sim: Simulator) -> dict[str, Any]:

@@ -12,7 +12,6 @@ holds no world state, and its ``act`` says so.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
@@ -22,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from envs.actions import NUM_ACTIONS, Action
 from envs.config import DEFAULT_CONFIG, SimConfig
-from envs.control import pure_pursuit
+from envs.control import safe_steer
 from envs.scenarios import FAMILIES, layout
 from hyplan.agents.base import Agent, AgentObservation, Decision
 from hyplan.keys import PLANNER_PI_KEY, PLANNER_STAT_KEYS, PLANNER_STATS, planner_stat_key
@@ -104,8 +103,7 @@ class AgentPolicy(TensorDictModuleBase):
         try:
             return self.agents[slot].act(obs)
         except Exception as exc:
-            steer = pure_pursuit(obs.ego[None], obs.route, self.sim_config.ego)[0]
-            steer = float(steer) if math.isfinite(float(steer)) else 0.0
+            steer = safe_steer(obs.ego, obs.route, self.sim_config.ego)
             return Decision(int(Action.DECELERATE), steer,
                             fallback=f"{type(exc).__name__}: {exc}")  # fmt: skip
 

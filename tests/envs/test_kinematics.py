@@ -178,3 +178,18 @@ def test_one_decision_is_five_substeps_of_speed_change() -> None:
     np.testing.assert_allclose(
         res.ego_substeps[0, :, Ego.SPEED], 5.0 + 5.556 * 0.05 * np.arange(1, 6)
     )
+
+
+def test_safe_steer_is_pure_pursuit_or_straight() -> None:
+    """The fallback steering: pure pursuit along the route where it is finite, else 0."""
+    from envs import Simulator, layout, parse_scene_id
+    from envs.control import pure_pursuit, safe_steer
+
+    sim = Simulator()
+    st = sim.reset([parse_scene_id("S9/test/0100")])
+    st.ego[0, 1] = 1.5  # off the centre line: a non-zero steering
+    route = layout("S9").route
+    ref = float(pure_pursuit(st.ego, route, sim.config.ego)[0])
+    assert ref != 0.0 and safe_steer(st.ego[0], route, sim.config.ego) == ref
+    assert safe_steer(st.ego[0], np.full_like(route, np.nan), sim.config.ego) == 0.0
+    assert safe_steer(st.ego[0], np.zeros((0, 2)), sim.config.ego) == 0.0
