@@ -55,6 +55,7 @@ from planners.astar_heuristic import (
 from planners.costmap import Costmap, cost_kernel, distance_kernel
 from planners.dubins import dubins_shortest, sample_dubins_fast
 from planners.motion_primitives import make_primitives
+from planners.search._numpy_order import pairwise_sum
 
 __all__ = [
     "HybridAStarConfig",
@@ -802,43 +803,6 @@ def _search_buffers(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, error_model="numpy")
-def _pairwise_sum_f32(a: np.ndarray, start: int, n: int) -> np.float32:
-    """numpy's float32 sum of ``a[start:start + n]``, in numpy's pairwise order.
-
-    Up to 8 terms in a row; up to 128 in eight interleaved partial sums, combined as a
-    tree, then the rest; beyond that, halves (at a multiple of 8) summed recursively.
-    """
-    if n < 8:
-        res = np.float32(-0.0)
-        for i in range(n):
-            res += a[start + i]
-        return res
-    if n <= 128:
-        r0, r1, r2, r3 = a[start], a[start + 1], a[start + 2], a[start + 3]
-        r4, r5, r6, r7 = a[start + 4], a[start + 5], a[start + 6], a[start + 7]
-        i = 8
-        while i < n - (n % 8):
-            j = start + i
-            r0 += a[j]
-            r1 += a[j + 1]
-            r2 += a[j + 2]
-            r3 += a[j + 3]
-            r4 += a[j + 4]
-            r5 += a[j + 5]
-            r6 += a[j + 6]
-            r7 += a[j + 7]
-            i += 8
-        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
-            res += a[start + i]
-            i += 1
-        return res
-    half = n // 2
-    half -= half % 8
-    return _pairwise_sum_f32(a, start, half) + _pairwise_sum_f32(a, start + half, n - half)
-
-
-@njit(cache=True, error_model="numpy")
 def _expand_kernel(
     rotated: np.ndarray,
     x: float,
@@ -898,7 +862,7 @@ def _expand_kernel(
     for k in range(n_k):
         if not clear[k]:
             continue
-        mean = np.float32(np.float64(_pairwise_sum_f32(costs, k * per, per)) / per)
+        mean = np.float32(np.float64(pairwise_sum(costs, k * per, per, _F32_ZERO)) / per)
         g_k = g + base_cost[k] + change_cost[parent_steer, k] + np.float64(cost_per_m * mean)
         cx = x + end[k, 0] * c - end[k, 1] * s
         cy = y + end[k, 0] * s + end[k, 1] * c
@@ -930,6 +894,23 @@ def _expand_kernel(
     return n_kept
 
 
+_F32_ZERO = np.float32(-0.0)  # numpy's float32 pairwise sums start here
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _circle_centres(rear_poses: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``[P * C, 2]`` the footprint circle centres of rear-axle poses ``[P, 3]``, each
+    ``offsets [C]`` ahead of the axle along its heading (pose-major)."""
+    n, m = rear_poses.shape[0], offsets.shape[0]
+    circles = np.empty((n * m, 2))
+    for i in range(n):
+        c, s = np.cos(rear_poses[i, 2]), np.sin(rear_poses[i, 2])
+        for j in range(m):
+            circles[i * m + j, 0] = rear_poses[i, 0] + c * offsets[j]
+            circles[i * m + j, 1] = rear_poses[i, 1] + s * offsets[j]
+    return circles
+
+
 @njit(cache=True, error_model="numpy")
 def _footprints_clear_kernel(
     rear_poses: np.ndarray,
@@ -944,12 +925,7 @@ def _footprints_clear_kernel(
     ahead of the axle) ``min_clear`` from lethal cells: 1 or 0, as ``footprint_clear(...)
     .all()`` computes it, or -1 for a non-finite pose (where the reference raises)."""
     n, m = rear_poses.shape[0], offsets.shape[0]
-    circles = np.empty((n * m, 2))
-    for i in range(n):
-        c, s = np.cos(rear_poses[i, 2]), np.sin(rear_poses[i, 2])
-        for j in range(m):
-            circles[i * m + j, 0] = rear_poses[i, 0] + c * offsets[j]
-            circles[i * m + j, 1] = rear_poses[i, 1] + s * offsets[j]
+    circles = _circle_centres(rear_poses, offsets)
     clearance, finite = distance_kernel(circles, dist, map_x, map_y, map_res, True)
     if not finite:
         return -1
@@ -971,12 +947,7 @@ def _footprint_costs_kernel(
 ) -> np.ndarray:
     """``costmap.cost_at(planner._circles(rear_poses))``: ``float32 [P, C]``."""
     n, m = rear_poses.shape[0], offsets.shape[0]
-    circles = np.empty((n * m, 2))
-    for i in range(n):
-        c, s = np.cos(rear_poses[i, 2]), np.sin(rear_poses[i, 2])
-        for j in range(m):
-            circles[i * m + j, 0] = rear_poses[i, 0] + c * offsets[j]
-            circles[i * m + j, 1] = rear_poses[i, 1] + s * offsets[j]
+    circles = _circle_centres(rear_poses, offsets)
     return cost_kernel(circles, cost, map_x, map_y, map_res, lethal).reshape(n, m)
 
 

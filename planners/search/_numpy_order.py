@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["numpy_reduceat_sum", "numpy_sum", "sort_segment_by_key"]
+__all__ = ["numpy_reduceat_sum", "numpy_sum", "pairwise_sum", "sort_segment_by_key"]
 
 _PW_BLOCK = 128  # numpy's PW_BLOCKSIZE
 _FEW_KEYS = 16  # distinct observation keys sorted by insertion before falling back
@@ -22,10 +22,13 @@ _OPTS = {"cache": True, "error_model": "numpy"}
 
 
 @njit(**_OPTS)
-def _pairwise(a, lo, n):
-    """numpy's pairwise summation of ``a[lo:lo + n]`` (``DOUBLE_pairwise_sum``)."""
+def pairwise_sum(a, lo, n, zero):
+    """numpy's pairwise summation of ``a[lo:lo + n]`` (``DOUBLE_pairwise_sum``; with a
+    float32 ``a`` and ``zero=np.float32(-0.0)``, ``FLOAT_pairwise_sum``: every partial sum
+    stays in ``a``'s precision). ``zero`` (0.0 for numpy's float64 sums) starts the
+    short (< 8 terms) sums."""
     if n < 8:
-        res = 0.0
+        res = zero
         for i in range(n):
             res += a[lo + i]
         return res
@@ -52,20 +55,20 @@ def _pairwise(a, lo, n):
         return res
     n2 = n // 2
     n2 -= n2 % 8
-    return _pairwise(a, lo, n2) + _pairwise(a, lo + n2, n - n2)
+    return pairwise_sum(a, lo, n2, zero) + pairwise_sum(a, lo + n2, n - n2, zero)
 
 
 @njit(**_OPTS)
 def numpy_sum(a, lo, n):
     """``a[lo:lo + n].sum()`` in numpy's order (the identity 0 plus the pairwise sum)."""
-    return 0.0 + _pairwise(a, lo, n)
+    return 0.0 + pairwise_sum(a, lo, n, 0.0)
 
 
 @njit(**_OPTS)
 def numpy_reduceat_sum(a, lo, n):
     """One segment of ``np.add.reduceat`` (first element plus the pairwise sum of the rest);
     ``n >= 1``."""
-    return a[lo] + _pairwise(a, lo + 1, n - 1)
+    return a[lo] + pairwise_sum(a, lo + 1, n - 1, 0.0)
 
 
 @njit(**_OPTS)

@@ -19,6 +19,7 @@ from planners.dubins import dubins_shortest, sample_dubins, sample_dubins_fast
 from planners.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanStatus, VehicleGeometry
 from planners.motion_primitives import _arc_poses
 from planners.path_planner import PathPlanner
+from planners.search._numpy_order import pairwise_sum
 
 ROAD, SIDEWALK, OBSTACLE = LayoutKind.ROAD, LayoutKind.SIDEWALK, LayoutKind.OBSTACLE
 CAR = VehicleGeometry()
@@ -425,7 +426,8 @@ def test_expansion_mean_cost_sums_in_numpys_order() -> None:
     for n in (1, 7, 8, 12, 13, 100, 128, 129, 300):
         for _ in range(50):
             a = rng.uniform(0.0, 10.0, n).astype(np.float32)
-            assert hybrid_astar._pairwise_sum_f32(a, 0, n) == np.add.reduce(a), n
+            total = pairwise_sum(a, 0, n, hybrid_astar._F32_ZERO)
+            assert total == np.add.reduce(a), n
 
 
 def test_dubins_sampling_kernel_equals_the_reference() -> None:
