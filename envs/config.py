@@ -10,7 +10,7 @@ perception range, and the reference's hybrid reward.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from envs.actions import Action
@@ -193,6 +193,26 @@ class RewardConfig:
     def hybrid(cls) -> RewardConfig:
         """The reference's hybrid reward (the default)."""
         return cls()
+
+    def as_reference(self) -> RewardConfig:
+        """These weights with the reference's per-step reward (REFERENCE.md 2) in place of
+        the hybrid's terms: no near-miss term, -0.01 for ACCELERATE and DECELERATE alike,
+        the speed term 0.5 (v - v_max) / v_max / 100 (standing still costs 0.005 per
+        decision, against 7e-4 in the hybrid reward); goal and crash unchanged."""
+        return replace(self, near_miss=0.0, speed=0.5 / 100.0, action_change_on_decelerate=True)
+
+    @classmethod
+    def reference(cls) -> RewardConfig:
+        """The reference's per-step reward (:meth:`as_reference` of the default)."""
+        return cls().as_reference()
+
+    @classmethod
+    def named(cls, name: str) -> RewardConfig:
+        """``"hybrid"`` (the default), ``"reference"`` or ``"legacy"``."""
+        presets = {"hybrid": cls.hybrid, "reference": cls.reference, "legacy": cls.legacy}
+        if name not in presets:
+            raise ValueError(f"unknown reward {name!r}; choose from {sorted(presets)}")
+        return presets[name]()
 
     @classmethod
     def legacy(cls) -> RewardConfig:

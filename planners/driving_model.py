@@ -127,7 +127,7 @@ def planner_reward(env: RewardConfig) -> RewardConfig:
     0.5 (v - v_max) / v_max / 100, and no near-miss term (the env's hybrid reward charges a
     near miss at speed as a crash, and its speed term is 0.5 |v - v_max| / 10000: standing
     still costs the model 7e-4 per step there, against 0.005 here)."""
-    return replace(env, near_miss=0.0, speed=0.5 / 100.0, action_change_on_decelerate=True)
+    return env.as_reference()
 
 
 def model_sim_config(sim_config: SimConfig, config: DrivingModelConfig) -> SimConfig:

@@ -17,13 +17,14 @@ raises :class:`hyplan.checkpoint.CheckpointMismatchError` naming the difference.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from envs.actions import Action
-from envs.config import DEFAULT_CONFIG, SimConfig
+from envs.config import DEFAULT_CONFIG, RewardConfig, SimConfig
 from envs.scenarios import Scene
 from envs.sim import Simulator
 from hyplan.agents.base import AgentObservation, Decision
@@ -87,6 +88,8 @@ def load_network(
     net.set_mc_dropout(False)
     # Table I's "training days": the wall time the checkpoint's training took.
     net.training_days = float(ckpt.counters.get("wall_ms", 0)) / 86_400_000.0
+    # The reward it learned from (TrainConfig.reward): its r_{t-1} input's terms.
+    net.train_reward = str(ckpt.extra.get("train_config", {}).get("reward", "hybrid"))
     return net
 
 
@@ -127,6 +130,10 @@ class LearnerAgent:
         self._episode = 0
         self._gen = torch.Generator().manual_seed(seed)
         self.pipeline = PerceptionPipeline(PipelineConfig(render_image=True), sim_config)
+        # r_{t-1} is rebuilt with the terms of the reward the network was trained on
+        self.prev_reward_config = replace(
+            sim_config, reward=RewardConfig.named(getattr(net, "train_reward", "hybrid"))
+        )
         self._start_episode()
 
     def _start_episode(self) -> None:
@@ -154,7 +161,7 @@ class LearnerAgent:
         elif self.steps == 0:
             prev_reward = 0.0
         else:
-            prev_reward = observed_prev_reward(self.sim_config, speed, self.prev_acc)
+            prev_reward = observed_prev_reward(self.prev_reward_config, speed, self.prev_acc)
         prev_acc = int(self.prev_acc if obs.prev_acc is None else obs.prev_acc)
         hidden = self.hidden
         if obs.recurrent is not None:

@@ -17,6 +17,7 @@ later one, and a slot may hold the end of one episode and the start of the next:
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from itertools import pairwise
 
@@ -28,6 +29,7 @@ from envs.sim import counted_near_miss
 from hyplan.learning.config import TrainConfig
 from hyplan.learning.factories import TRAIN_SCENE_KEY
 from hyplan.loss import ADVANTAGE_KEY, compute_advantage, total_loss
+from hyplan.models.navppo import NavPPO
 
 __all__ = ["EpisodeTracker", "FinishedEpisode", "slot_minibatches", "update_batch"]
 
@@ -171,6 +173,7 @@ def update_batch(
     params: list[torch.nn.Parameter],
     batch: TensorDictBase,
     entropy_coef: float | None = None,
+    dropout_net: NavPPO | None = None,
 ) -> dict[str, float]:
     """One update of NavPPO / NavA2C on a ``[B, T]`` batch (written to in place).
 
@@ -184,6 +187,8 @@ def update_batch(
     Args:
         entropy_coef: the entropy bonus of this update (the annealed value); None keeps
             the loss module's.
+        dropout_net: switch this network's MC dropout on for the gradient steps (the
+            advantages are computed before, with the network as it is).
 
     Returns:
         The loss module's scalar outputs averaged over the gradient steps, with
@@ -197,6 +202,29 @@ def update_batch(
         batch.set(ADVANTAGE_KEY, (adv - adv.mean()) / adv.std().clamp_min(1e-8))
     sums: dict[str, float] = {}
     steps = 0
+    with training_dropout(dropout_net):
+        steps = _minibatch_steps(config, loss_module, optimizer, params, batch, sums)
+    means = {k: v / steps for k, v in sums.items()}
+    if entropy_coef is not None:
+        means["entropy_coef"] = float(entropy_coef)
+    return means
+
+
+def training_dropout(net: NavPPO | None) -> contextlib.AbstractContextManager[None]:
+    """MC dropout switched on in ``net`` inside (restored after); nothing for None."""
+    return net.mc_dropout(True) if net is not None else contextlib.nullcontext()
+
+
+def _minibatch_steps(
+    config: TrainConfig,
+    loss_module: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    params: list[torch.nn.Parameter],
+    batch: TensorDictBase,
+    sums: dict[str, float],
+) -> int:
+    """The epochs of minibatch gradient steps of :func:`update_batch`; their count."""
+    steps = 0
     for _ in range(config.epochs):
         for idx in slot_minibatches(batch.shape[0], config.update_minibatches):
             out = loss_module(batch[idx])
@@ -208,7 +236,4 @@ def update_batch(
             for k, v in out.items():
                 if isinstance(k, str):
                     sums[k] = sums.get(k, 0.0) + float(v.detach().float().mean())
-    means = {k: v / steps for k, v in sums.items()}
-    if entropy_coef is not None:
-        means["entropy_coef"] = float(entropy_coef)
-    return means
+    return steps

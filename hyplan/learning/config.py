@@ -8,11 +8,12 @@ below (:mod:`hyplan.learning.cli`), so a field documented here is a flag there.
 
 from __future__ import annotations
 
+import dataclasses
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from envs.config import DISCOUNT
+from envs.config import DEFAULT_CONFIG, DISCOUNT, RewardConfig, SimConfig
 from hyplan.checkpoint import config_to_dict
 from hyplan.models.navppo import NavPPOConfig
 
@@ -20,6 +21,7 @@ __all__ = ["BACKENDS", "METHODS", "RESUMABLE_FIELDS", "Backend", "Method", "Trai
 
 Method = Literal["hyplan", "navppo", "nava2c"]
 Backend = Literal["direct", "process", "ray"]
+RewardName = Literal["hybrid", "reference", "legacy"]
 METHODS: tuple[str, ...] = typing.get_args(Method)
 BACKENDS: tuple[str, ...] = typing.get_args(Backend)
 RESUMABLE_FIELDS: tuple[str, ...] = (
@@ -62,6 +64,18 @@ class TrainConfig:
             batch before its epochs (as most PPO implementations do); off reproduces the
             reference's raw advantages.
         max_grad_norm: gradient norm clip per update step.
+        mc_dropout_in_training: switch the network's MC-dropout layers on for the gradient
+            steps (standard MC dropout; the advantages are computed with them off). Off
+            by default, as the paper trains (the layers are on only at calibration and
+            deployment).
+        reward: the reward the networks learn from (evaluation always uses the env's
+            default): ``"hybrid"`` (the default env reward, the reference's hybrid reward
+            for its hybrid planners' networks: a near miss at speed costs a crash, only
+            ACCELERATE is charged, standing still costs 7e-4 per decision), ``"reference"``
+            (the reference's per-step reward, REFERENCE.md 2, as the planner model's
+            :meth:`envs.config.RewardConfig.reference`: no near-miss term, -0.01 for
+            ACCELERATE and DECELERATE alike, speed term 0.5 (v - v_max) / v_max / 100) or
+            ``"legacy"`` (:meth:`envs.config.RewardConfig.legacy`).
         num_collectors: collector workers (> 1: one process each, or Ray actors).
         backend: ``direct`` (in-process), ``process`` or ``ray``.
         threads: torch threads of each collecting process (the worker processes, or this
@@ -96,6 +110,8 @@ class TrainConfig:
     entropy_coef_final: float | None = None
     normalize_advantage: bool = False
     max_grad_norm: float = 1.0
+    reward: RewardName = "hybrid"
+    mc_dropout_in_training: bool = False
     num_collectors: int = 1
     backend: Backend = "direct"
     threads: int = 1
@@ -131,6 +147,12 @@ class TrainConfig:
             raise ValueError("num_envs, rollout_len and minibatches must be >= 1")
         if min(self.entropy_coef, self.entropy_coef_final or 0.0) < 0.0:
             raise ValueError("entropy coefficients must be >= 0")
+
+    def sim_config(self) -> SimConfig:
+        """The training env's simulator configuration (``reward`` applied)."""
+        if self.reward == "hybrid":
+            return DEFAULT_CONFIG
+        return dataclasses.replace(DEFAULT_CONFIG, reward=RewardConfig.named(self.reward))
 
     @property
     def batched(self) -> bool:

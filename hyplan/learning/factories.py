@@ -32,6 +32,7 @@ from torchrl.collectors import Collector
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, InitTracker, Transform, TransformedEnv
 
+from envs.config import DEFAULT_CONFIG, SimConfig
 from envs.scenarios import Scene, scenes
 from envs.torchrl_env import CTS2Env
 from hyplan.learning.config import TrainConfig
@@ -147,6 +148,7 @@ def make_env(
     seed: int = 0,
     num_envs: int | None = None,
     tag: SceneTag | None = None,
+    sim_config: SimConfig = DEFAULT_CONFIG,
 ) -> TransformedEnv:
     """``CTS2Env`` over ``pool`` (in order) + InitTracker + LSTM primer + perception.
 
@@ -156,8 +158,10 @@ def make_env(
         seed: the env's seed.
         num_envs: ``B`` scene slots (``batch_size=[B]``); None for one unbatched scene.
         tag: appended last when given (the learners' :class:`SceneTag`).
+        sim_config: the simulator's configuration (:meth:`TrainConfig.sim_config`).
     """
-    env = CTS2Env(scene_pool=list(pool), shuffle=False, seed=seed, num_scenes=num_envs)
+    env = CTS2Env(scene_pool=list(pool), shuffle=False, seed=seed, num_scenes=num_envs,
+                  config=sim_config)
     transforms: list[Transform] = [InitTracker(), modules.primer.clone(), PerceptionTransform()]
     if tag is not None:
         transforms.append(tag)
@@ -179,8 +183,10 @@ class _EnvMaker:
         threads: int = 1,
         num_envs: int | None = None,
         tag: tuple[int, int, int, int] | None = None,
+        sim_config: SimConfig = DEFAULT_CONFIG,
     ) -> None:
         self.net_config = net_config
+        self.sim_config = sim_config
         self.pool = pool
         self.seed = seed
         self.threads = threads
@@ -190,7 +196,8 @@ class _EnvMaker:
     def __call__(self) -> TransformedEnv:
         torch.set_num_threads(self.threads)
         tag = SceneTag(*self.tag) if self.tag is not None else None
-        return make_env(make_navppo(self.net_config), self.pool, self.seed, self.num_envs, tag)
+        return make_env(make_navppo(self.net_config), self.pool, self.seed, self.num_envs, tag,
+                        self.sim_config)
 
 
 def _steer_module() -> TensorDictModule:
@@ -264,11 +271,11 @@ def make_collector(
     common: dict[str, Any] = {"frames_per_batch": config.frames_per_batch}
     if config.backend == "direct":
         sub, tag = pools[0]
-        env = make_env(modules, sub, config.seed, config.num_envs, tag)
+        env = make_env(modules, sub, config.seed, config.num_envs, tag, config.sim_config())
         return Collector(env, policy, total_frames=-1, **common)
     makers = [
         _EnvMaker(config.net, sub, config.seed + w, config.threads, config.num_envs,
-                  (tag.stride, tag.offset, tag.start, tag.size))
+                  (tag.stride, tag.offset, tag.start, tag.size), config.sim_config())
         for w, (sub, tag) in enumerate(pools)
     ]  # fmt: skip
     return _worker_collector(config, makers, policy, common, {})
@@ -281,10 +288,14 @@ def _episode_collector(
     common: dict[str, Any] = {"frames_per_batch": 1}
     per_worker = {"trajs_per_batch": 1, "traj_format": "cat"}
     if config.backend == "direct":
-        env = make_env(modules, pool, config.seed)
+        env = make_env(modules, pool, config.seed, sim_config=config.sim_config())
         return Collector(env, policy, total_frames=-1, **common, **per_worker)
     n = config.num_collectors
-    makers = [_EnvMaker(config.net, pool[w::n], config.seed + w, config.threads) for w in range(n)]
+    makers = [
+        _EnvMaker(config.net, pool[w::n], config.seed + w, config.threads,
+                  sim_config=config.sim_config())
+        for w in range(n)
+    ]  # fmt: skip
     return _worker_collector(config, makers, policy, common, per_worker)
 
 

@@ -49,7 +49,7 @@ from hyplan.checkpoint import (
     save_checkpoint,
 )
 from hyplan.keys import PLANNER_PI_KEY, PLANNER_VALUE_KEY, planner_stat_key
-from hyplan.learning.batches import EpisodeTracker, update_batch
+from hyplan.learning.batches import EpisodeTracker, training_dropout, update_batch
 from hyplan.learning.config import TrainConfig
 from hyplan.learning.factories import (
     make_collector,
@@ -61,7 +61,7 @@ from hyplan.learning.factories import (
 from hyplan.learning.plots import plot_curves
 from hyplan.learning.recording import _episode_recorder, _record_episode
 from hyplan.loss import compute_advantage, total_loss
-from hyplan.models.navppo import NavPPOConfig, NavPPOModules, make_navppo
+from hyplan.models.navppo import NavPPO, NavPPOConfig, NavPPOModules, make_navppo
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -168,8 +168,13 @@ def update(
     optimizer: torch.optim.Optimizer,
     params: list[torch.nn.Parameter],
     episodes: list[TensorDictBase],
+    dropout_net: NavPPO | None = None,
 ) -> dict[str, float]:
     """``config.epochs`` gradient steps over the episodes (advantages fixed before the first).
+
+    Args:
+        dropout_net: switch this network's MC dropout on for the gradient steps (not for
+            the advantages, computed before with the network as it is).
 
     Returns:
         The loss module's outputs averaged over the episodes and the steps.
@@ -178,20 +183,33 @@ def update(
         compute_advantage(ep, loss_module.value_estimator)
     sums: dict[str, float] = {}
     steps = 0
-    for _ in range(config.epochs):
-        optimizer.zero_grad(set_to_none=True)
-        total = torch.zeros(())
-        for ep in episodes:
-            out = loss_module(ep)
-            total = total + total_loss(out) / len(episodes)
-            for k, v in out.items():
-                if isinstance(k, str):
-                    sums[k] = sums.get(k, 0.0) + float(v.detach()) / len(episodes)
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-        optimizer.step()
-        steps += 1
+    with training_dropout(dropout_net):
+        for _ in range(config.epochs):
+            steps += 1
+            _episode_step(config, loss_module, optimizer, params, episodes, sums)
     return {k: v / steps for k, v in sums.items()}
+
+
+def _episode_step(
+    config: TrainConfig,
+    loss_module: Any,
+    optimizer: torch.optim.Optimizer,
+    params: list[torch.nn.Parameter],
+    episodes: list[TensorDictBase],
+    sums: dict[str, float],
+) -> None:
+    """One gradient step over ``episodes`` (their losses averaged), adding to ``sums``."""
+    optimizer.zero_grad(set_to_none=True)
+    total = torch.zeros(())
+    for ep in episodes:
+        out = loss_module(ep)
+        total = total + total_loss(out) / len(episodes)
+        for k, v in out.items():
+            if isinstance(k, str):
+                sums[k] = sums.get(k, 0.0) + float(v.detach()) / len(episodes)
+    total.backward()
+    torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+    optimizer.step()
 
 
 def _rng_state(policy: Any) -> dict[str, Any]:
@@ -305,6 +323,11 @@ class _Run:
     def __post_init__(self) -> None:
         self.wall0 = self.counters["wall_ms"]
 
+    @property
+    def dropout_net(self) -> NavPPO | None:
+        """The network whose MC dropout the updates switch on (``mc_dropout_in_training``)."""
+        return self.modules.net if self.config.mc_dropout_in_training else None
+
     def elapsed_s(self) -> float:
         return time.perf_counter() - self.t_run
 
@@ -396,7 +419,8 @@ def _episode_loop(run: _Run, pool: list[Scene]) -> None:
             _record_episode(recorder, ep, scene, config)
         losses: dict[str, float] = {}
         if len(pending) >= config.update_every:
-            losses = update(config, run.loss_module, run.optimizer, run.params, pending)
+            losses = update(config, run.loss_module, run.optimizer, run.params, pending,
+                            run.dropout_net)
             counters["updates"] += 1
             pending = []
             if config.backend != "direct":
@@ -434,7 +458,8 @@ def _batch_loop(run: _Run, order: list[Scene], starts: list[int]) -> None:
     for batch in run.collector:
         finished = tracker.add(batch)
         coef = config.entropy_coef_at(counters["episodes"])
-        losses = update_batch(config, run.loss_module, run.optimizer, run.params, batch, coef)
+        losses = update_batch(config, run.loss_module, run.optimizer, run.params, batch, coef,
+                              run.dropout_net)
         counters["updates"] += 1
         counters["frames"] += int(batch.numel())
         if config.backend != "direct":

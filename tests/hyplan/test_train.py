@@ -602,3 +602,54 @@ def test_collecting_processes_run_the_configured_torch_threads(tmp_path: Path) -
         assert torch.get_num_threads() == 2  # and gives the caller its count back
     assert seen and set(seen) == {1}
     assert TrainConfig().threads == 1
+
+
+def test_mc_dropout_in_training_is_on_for_the_gradient_steps_only() -> None:
+    from tensordict import TensorDict
+
+    from hyplan.learning.batches import update_batch
+    from hyplan.models.navppo import NavPPO
+
+    net = NavPPO()
+    spy = _SpyLoss()
+    during: list[bool] = []
+    at_advantage: list[bool] = []
+    forward = spy.forward
+    spy.forward = lambda td: (during.append(net.mc_dropout_active), forward(td))[1]
+    value_net = spy.value_estimator.value_network
+    value_forward = value_net.forward
+    value_net.forward = lambda td, *a, **k: (
+        at_advantage.append(net.mc_dropout_active), value_forward(td, *a, **k))[1]
+    b, t = 2, 3
+    done = torch.zeros(b, t, 1, dtype=torch.bool)
+    batch = TensorDict(
+        {"obs": torch.ones(b, t, 1), "next": {"obs": torch.ones(b, t, 1), "done": done,
+         "terminated": done.clone(), "reward": torch.ones(b, t, 1)}}, [b, t],
+    )  # fmt: skip
+    cfg = TrainConfig(ppo_epochs=1, minibatches=2, num_envs=b)
+    opt = torch.optim.SGD(spy.parameters(), lr=0.0)
+    update_batch(cfg, spy, opt, list(spy.parameters()), batch.clone(), dropout_net=net)
+    assert during == [True, True] and at_advantage and not any(at_advantage)
+    assert not net.mc_dropout_active  # restored
+    during.clear()
+    update_batch(cfg, spy, opt, list(spy.parameters()), batch.clone())
+    assert during == [False, False]  # the paper's way: off in training
+
+
+def test_training_reward_presets() -> None:
+    from envs.actions import Action
+    from envs.config import DEFAULT_CONFIG, RewardConfig
+    from planners.driving_model import planner_reward
+
+    ref = RewardConfig.reference()
+    assert ref.speed == 0.005 and ref.near_miss == 0.0
+    assert ref.action_cost(Action.DECELERATE) == ref.action_cost(Action.ACCELERATE) == 0.01
+    # standing still: 0.005 x (0 - v_max) / v_max per decision
+    assert ref.speed_term(0.0, 13.89) == pytest.approx(-0.005)
+    assert planner_reward(DEFAULT_CONFIG.reward) == ref
+    assert RewardConfig.named("hybrid") == RewardConfig()
+    with pytest.raises(ValueError, match="unknown reward 'fast'"):
+        RewardConfig.named("fast")
+    assert TrainConfig().sim_config() is DEFAULT_CONFIG
+    assert TrainConfig(reward="reference").sim_config().reward == ref
+    assert TrainConfig(reward="legacy").sim_config().reward == RewardConfig.legacy()
