@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from envs.actions import Action
-from envs.config import DISCOUNT
+from envs.config import DISCOUNT, RewardConfig
 from envs.scenarios import LANE_WIDTH_M, Scene, layout
 from envs.sim import Simulator
 from envs.state import AgentKind
@@ -45,6 +45,7 @@ __all__ = [
     "lane_entry_speed",
     "measure_episodes",
     "rank",
+    "rescore_reward",
     "route_frame",
     "spearman",
 ]
@@ -138,12 +139,14 @@ class EpisodeMeasure:
     goal: bool
     entry_speed: float | None
     values: np.ndarray  # [T] V(b_t) (NaN where the agent has no critic)
-    returns: np.ndarray  # [T] G_t
+    returns: np.ndarray  # [T] G_t (under ``measure_episodes``'s ``g_reward``)
     mc_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [T] or empty
     mc_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ret_g: float = math.nan  # the undiscounted return under the reward of ``returns``
 
     def row(self) -> dict[str, Any]:
         return {"scene_id": self.scene_id, "family": self.family, "ret": self.ret,
+                "ret_g": self.ret_g,
                 "crash": self.crash, "near_miss": self.near_miss, "goal": self.goal,
                 "entry_speed": self.entry_speed, "values": self.values.tolist(),
                 "returns": self.returns.tolist(), "mc_mean": self.mc_mean.tolist(),
@@ -160,6 +163,45 @@ def discounted_returns(rewards: Sequence[float], gamma: float = DISCOUNT) -> np.
     return out
 
 
+def rescore_reward(
+    components: dict[str, float], acc: int, src: RewardConfig, dst: RewardConfig
+) -> float:
+    """One decision's reward under ``dst``, from its components under ``src``.
+
+    The components are linear in their weights, so goal, crash, off-road, speed and
+    near-miss terms are rescaled and the action cost recomputed from ``acc``. ``dst`` may
+    differ from ``src`` in those weights (and in ``action_change_on_decelerate``) only;
+    a near-miss term under other rules (box, speed threshold, crash-sized or flat) cannot
+    be rebuilt and raises, unless ``dst`` drops it (``near_miss = 0``).
+    """
+    shape = ("crash_base", "crash_offset", "crash_exponent")
+    if any(getattr(src, k) != getattr(dst, k) for k in shape):
+        raise ValueError("the crash penalty's shape differs: cannot rescore")
+    box = ("near_miss_as_crash", "near_miss_front_m", "near_miss_back_m", "near_miss_side_m",
+           "near_miss_min_speed_mps")  # fmt: skip
+    if dst.near_miss != 0.0 and any(getattr(src, k) != getattr(dst, k) for k in box):
+        raise ValueError("the near-miss rule differs: cannot rescore")
+
+    def scaled(name: str, w_src: float, w_dst: float) -> float:
+        v = float(components.get(name, 0.0))
+        if w_dst == w_src:
+            return v
+        if w_src == 0.0:
+            if v != 0.0:
+                raise ValueError(f"{name} is non-zero with a zero weight")
+            return 0.0
+        return v * w_dst / w_src
+
+    return (
+        scaled("goal", src.goal, dst.goal)
+        + scaled("crash", src.crash, dst.crash)
+        + scaled("off_road", src.off_road, dst.off_road)
+        + scaled("speed", src.speed, dst.speed)
+        + (scaled("near_miss", src.near_miss, dst.near_miss) if dst.near_miss != 0.0 else 0.0)
+        - dst.action_cost(acc)
+    )
+
+
 MCProbe = Callable[[Agent, Decision], tuple[float, float]]
 """``(agent, decision) -> (mu, sd)`` of the F MC-dropout passes at that decision's root."""
 
@@ -167,10 +209,12 @@ MCProbe = Callable[[Agent, Decision], tuple[float, float]]
 class _Trace:
     """The per-decision record of one episode (the loop's ``on_step``)."""
 
-    def __init__(self, agent: Agent, mc_probe: MCProbe | None) -> None:
-        self.agent, self.mc_probe = agent, mc_probe
+    def __init__(self, agent: Agent, mc_probe: MCProbe | None,
+                 rescore: tuple[RewardConfig, RewardConfig] | None = None) -> None:  # fmt: skip
+        self.agent, self.mc_probe, self.rescore = agent, mc_probe, rescore
         self.values: list[float] = []
         self.rewards: list[float] = []
+        self.g_rewards: list[float] = []
         self.ego_xy: list[tuple[float, float]] = []
         self.ego_v: list[float] = []
         self.ped_xy: list[np.ndarray] = []
@@ -180,6 +224,10 @@ class _Trace:
     def __call__(self, rec: StepRecord, dec: Decision) -> None:
         self.values.append(math.nan if dec.value is None else float(dec.value))
         self.rewards.append(float(sum(rec.reward.values())))
+        if self.rescore is not None:
+            self.g_rewards.append(rescore_reward(rec.reward, rec.acc, *self.rescore))
+        else:
+            self.g_rewards.append(self.rewards[-1])
         self.ego_xy.append((rec.ego["x"], rec.ego["y"]))
         self.ego_v.append(rec.ego["speed"])
         self.ped_xy.append(np.stack([rec.exo["x"], rec.exo["y"]], -1))
@@ -195,12 +243,19 @@ def measure_episodes(
     gamma: float = DISCOUNT,
     mc_probe: MCProbe | None = None,
     progress: Callable[[EpisodeMeasure], None] | None = None,
+    g_reward: RewardConfig | None = None,
 ) -> list[EpisodeMeasure]:
-    """Drive ``agent`` on every scene and measure each episode (module docstring)."""
+    """Drive ``agent`` on every scene and measure each episode (module docstring).
+
+    Args:
+        g_reward: the reward of the returns ``G_t`` (and ``ret_g``): the one the critic
+            learned (:func:`rescore_reward` from the simulator's); None: the simulator's.
+    """
     sim = sim or Simulator()
+    rescore = None if g_reward is None else (sim.config.reward, g_reward)
     out: list[EpisodeMeasure] = []
     for i, sc in enumerate(scene_list):
-        tr = _Trace(agent, mc_probe)
+        tr = _Trace(agent, mc_probe, rescore)
         res = run_episode(sim, sc, agent, on_step=tr, seed=i)
         speed = lane_entry_speed(
             layout(sc.family).route, np.asarray(tr.ego_xy), np.asarray(tr.ego_v),
@@ -209,8 +264,9 @@ def measure_episodes(
         mc_arr = np.asarray(tr.mc, float).reshape(-1, 2)
         m = EpisodeMeasure(
             sc.scene_id, sc.family, float(res.ret), bool(res.crash), bool(res.near_miss),
-            bool(res.goal), speed, np.asarray(tr.values), discounted_returns(tr.rewards, gamma),
-            mc_arr[:, 0], mc_arr[:, 1],
+            bool(res.goal), speed, np.asarray(tr.values),
+            discounted_returns(tr.g_rewards, gamma), mc_arr[:, 0], mc_arr[:, 1],
+            float(sum(tr.g_rewards)),
         )  # fmt: skip
         out.append(m)
         if progress is not None:

@@ -35,7 +35,7 @@ from envs.sim import Simulator
 from hyplan.agents.base import AgentObservation, Decision
 from hyplan.agents.critic import ConfidenceFn, CriticContext, NodeCritic
 from hyplan.agents.despot import DecisionContext, DespotAgent, DespotAgentConfig
-from hyplan.agents.learners import load_network, observed_prev_reward
+from hyplan.agents.learners import load_network, observed_prev_reward, trained_reward_config
 from hyplan.agents.overrides import apply_overrides
 from hyplan.agents.policy import AgentPolicy
 from hyplan.keys import PLANNER_VALUE_KEY
@@ -124,7 +124,9 @@ class HyPlanAgent(DespotAgent):
         self.hyplan_config = config or HyPlanConfig()
         super().__init__(name, self.hyplan_config.agent, sim_config)
         self.net = net
-        self.critic = NodeCritic(net, sim_config, confidence, self.hyplan_config.mc_passes)
+        # the critic's inputs (r_{t-1} of the root and the nodes) in its training reward
+        self.critic_config = trained_reward_config(net, sim_config)
+        self.critic = NodeCritic(net, self.critic_config, confidence, self.hyplan_config.mc_passes)
         self.action_rng = np.random.default_rng(self.hyplan_config.seed)
         self.training_days: float | None = getattr(net, "training_days", None)
         self._start_episode()
@@ -177,7 +179,7 @@ class HyPlanAgent(DespotAgent):
         elif self.steps == 0:
             prev_reward = 0.0
         else:
-            prev_reward = observed_prev_reward(self.sim.config, speed, self.prev_acc)
+            prev_reward = observed_prev_reward(self.critic_config, speed, self.prev_acc)
         prev_acc = int(self.prev_acc if obs.prev_acc is None else obs.prev_acc)
         hidden = self.hidden if obs.recurrent is None else obs.recurrent
         x_in = build_x_in(

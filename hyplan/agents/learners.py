@@ -39,6 +39,7 @@ __all__ = [
     "load_network",
     "make_learner",
     "observed_prev_reward",
+    "trained_reward_config",
 ]
 
 CHECKPOINT_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
@@ -93,6 +94,14 @@ def load_network(
     return net
 
 
+def trained_reward_config(net: NavPPO, sim_config: SimConfig) -> SimConfig:
+    """``sim_config`` with the reward ``net`` was trained on (``net.train_reward``, set by
+    :func:`load_network` from the checkpoint's training config and by the training; a
+    network without one: the hybrid default). A network's ``r_{t-1}`` input is rebuilt
+    with these terms, as it saw them in training."""
+    return replace(sim_config, reward=RewardConfig.named(getattr(net, "train_reward", "hybrid")))
+
+
 def observed_prev_reward(sim_config: SimConfig, speed_mps: float, prev_acc: int) -> float:
     """``r_{t-1}`` as far as the ego can observe it: speed term and action cost.
 
@@ -130,10 +139,7 @@ class LearnerAgent:
         self._episode = 0
         self._gen = torch.Generator().manual_seed(seed)
         self.pipeline = PerceptionPipeline(PipelineConfig(render_image=True), sim_config)
-        # r_{t-1} is rebuilt with the terms of the reward the network was trained on
-        self.prev_reward_config = replace(
-            sim_config, reward=RewardConfig.named(getattr(net, "train_reward", "hybrid"))
-        )
+        self.prev_reward_config = trained_reward_config(net, sim_config)
         self._start_episode()
 
     def _start_episode(self) -> None:

@@ -207,6 +207,7 @@ def _steer_module() -> TensorDictModule:
 
 def make_policy(config: TrainConfig, modules: NavPPOModules) -> TensorDictModule | Any:
     """The collector policy: HyPlan's planner, or the NavPPO actor with pipeline steering."""
+    modules.net.train_reward = config.reward  # the critic's r_{t-1} terms (HyPlanAgent)
     if config.method == "hyplan":
         from hyplan.agents.hyplan import HyPlanConfig, HyPlanTrainingPolicy
 

@@ -95,3 +95,29 @@ def test_always_accelerate_measures_a_real_episode():
     # undiscounted, G_0 is the episode's return as the loop sums it
     assert m.returns[0] == pytest.approx(m.ret, abs=1e-9)
     assert math.isfinite(m.ret)
+
+
+def test_rescore_reward_equals_the_simulator_under_the_other_reward():
+    from dataclasses import replace
+
+    from envs.config import DEFAULT_CONFIG, RewardConfig
+    from hyplan.agents.acceptance import rescore_reward
+
+    src, dst = RewardConfig(), RewardConfig.reference()
+    a = Simulator(DEFAULT_CONFIG)
+    b = Simulator(replace(DEFAULT_CONFIG, reward=dst))
+    rng = np.random.default_rng(3)
+    checked = 0
+    for sc in scenes(["S1", "S4"], "calibration", limit=2):
+        sa, sb = a.reset([sc]), b.reset([sc])
+        while not sa.done[0]:
+            acc = np.array([rng.choice(3, p=[0.2, 0.3, 0.5])])
+            ra, rb = a.step(sa, acc, np.zeros(1)), b.step(sb, acc, np.zeros(1))
+            comps = {k: float(v[0]) for k, v in ra.components.items()}
+            assert rescore_reward(comps, int(acc[0]), src, dst) == pytest.approx(
+                float(rb.reward[0]), abs=1e-12)
+            sa, sb = ra.state, rb.state
+            checked += 1
+    assert checked > 20
+    with pytest.raises(ValueError, match="near-miss rule"):
+        rescore_reward({}, 0, dst, RewardConfig.legacy())

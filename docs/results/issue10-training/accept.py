@@ -1,0 +1,190 @@
+"""The training issue's acceptance figures on the calibration split; from the repo root:
+
+    .venv/bin/python docs/results/issue10-training/accept.py learners OUT_DIR \
+        [--per-family 20] [--navppo CKPT] [--nava2c CKPT]
+    .venv/bin/python docs/results/issue10-training/accept.py hyplan OUT_DIR \
+        [--per-family 20] [--hyplan CKPT] [--name hyplan]
+
+``learners``: the trained NavPPO and NavA2C (greedy, as evaluated), NavPPO at five
+initialisations (torch seeds 0-4, greedy) and the always-accelerate policy, on the same
+seeded stratified calibration scenes (``envs.scenarios.scenes(split="calibration",
+limit=per_family)``, the nine benchmark families). ``hyplan``: HyPlan's training planner
+driving (K = 100, 0.1 s, argmax action) with the critic's ``F = 10`` MC-dropout passes
+taken at every decision's root (``hyplan.agents.acceptance.root_mc_probe``).
+
+The returns are the simulator's (the evaluation's hybrid reward); the critic's targets
+``G_t`` (for r(V, G) and the MC-dropout errors) are in the reward the network was trained
+on (``ret_g``; ``hyplan.agents.acceptance.rescore_reward``).
+
+Writes ``OUT_DIR/<method>.jsonl`` (one line per episode, ``EpisodeMeasure.row``) and
+``OUT_DIR/summary_<group>.json``; prints a markdown table. One torch thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from envs.config import RewardConfig
+from envs.scenarios import scenes
+from envs.sim import Simulator
+from hyplan.agents.acceptance import (
+    ConstantActionAgent,
+    EpisodeMeasure,
+    dropout_spread_stats,
+    measure_episodes,
+    root_mc_probe,
+)
+from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
+from hyplan.agents.learners import LearnerAgent, load_network
+from hyplan.metrics.aggregate import mean_interval, wilson_interval
+from hyplan.models.navppo import NavPPO
+
+
+def _untrained(seed: int) -> NavPPO:
+    torch.manual_seed(seed)
+    net = NavPPO()
+    net.eval()
+    net.set_mc_dropout(False)
+    return net
+
+
+def _bootstrap_r(eps: list[EpisodeMeasure], reps: int = 1000, seed: int = 0) -> list[float]:
+    """95 % interval of the Pearson r(V, G) by resampling whole episodes."""
+    rng = np.random.default_rng(seed)
+    v = [e.values for e in eps]
+    g = [e.returns for e in eps]
+    rs = []
+    for _ in range(reps):
+        idx = rng.integers(0, len(eps), len(eps))
+        vv, gg = np.concatenate([v[i] for i in idx]), np.concatenate([g[i] for i in idx])
+        ok = np.isfinite(vv)
+        if ok.sum() > 2:
+            rs.append(float(np.corrcoef(vv[ok], gg[ok])[0, 1]))
+    return [float(np.quantile(rs, 0.025)), float(np.quantile(rs, 0.975))] if rs else []
+
+
+def summarise(eps: list[EpisodeMeasure]) -> dict[str, object]:
+    n = len(eps)
+    out: dict[str, object] = {"episodes": n}
+    m, ci = mean_interval([e.ret for e in eps])
+    out["ret"], out["ret_ci"] = m, list(ci)
+    m, ci = mean_interval([e.ret_g for e in eps])
+    out["ret_g"], out["ret_g_ci"] = m, list(ci)
+    for k in ("crash", "near_miss", "goal"):
+        c = sum(bool(getattr(e, k)) for e in eps)
+        out[k], out[f"{k}_ci"] = c / max(n, 1), list(wilson_interval(c, n))
+    speeds = [e.entry_speed for e in eps if e.entry_speed is not None]
+    m, ci = mean_interval(speeds)
+    out["entry_episodes"], out["entry_speed"], out["entry_speed_ci"] = len(speeds), m, list(ci)
+    v = np.concatenate([e.values for e in eps]) if eps else np.zeros(0)
+    g = np.concatenate([e.returns for e in eps]) if eps else np.zeros(0)
+    ok = np.isfinite(v)
+    out["decisions"] = len(v)
+    if ok.sum() > 2:
+        out["value_return_r"] = float(np.corrcoef(v[ok], g[ok])[0, 1])
+        out["value_return_r_ci"] = _bootstrap_r(eps)
+    mu = np.concatenate([e.mc_mean for e in eps]) if eps else np.zeros(0)
+    if mu.size:
+        sd = np.concatenate([e.mc_std for e in eps])
+        crash = np.concatenate([np.full(len(e.mc_mean), e.crash) for e in eps])
+        out["mc_dropout"] = dropout_spread_stats(mu, sd, g, crash)
+        out["mc_mean_return_r"] = float(np.corrcoef(mu, g)[0, 1])
+    return out
+
+
+def paired_diff(a: list[EpisodeMeasure], b: list[EpisodeMeasure]) -> list[float]:
+    """Mean and 95 % interval of the per-scene return difference a - b (same scenes)."""
+    assert [e.scene_id for e in a] == [e.scene_id for e in b]
+    m, ci = mean_interval([x.ret - y.ret for x, y in zip(a, b)])
+    return [m, *ci]
+
+
+def _fmt(v: object, ci: object = None, pct: bool = False) -> str:
+    if not isinstance(v, float) or math.isnan(v):
+        return "-"
+    s = 100.0 if pct else 1.0
+    txt = f"{s * v:.1f}" if pct else f"{v:.3f}"
+    if isinstance(ci, list) and len(ci) == 2 and all(math.isfinite(c) for c in ci):
+        txt += f" [{s * ci[0]:.1f}, {s * ci[1]:.1f}]" if pct else f" [{ci[0]:.3f}, {ci[1]:.3f}]"
+    return txt
+
+
+def table(summary: dict[str, dict[str, object]]) -> str:
+    head = ("| method | episodes | return | crash % | near miss % | goal % | lane-entry speed "
+            "m/s (episodes) | r(V, G) |\n|---|---:|---:|---:|---:|---:|---:|---:|")
+    rows = [head]
+    for name, s in summary.items():
+        rows.append(
+            f"| {name} | {s['episodes']} | {_fmt(s['ret'], s['ret_ci'])} | "
+            f"{_fmt(s['crash'], s['crash_ci'], True)} | "
+            f"{_fmt(s['near_miss'], s['near_miss_ci'], True)} | "
+            f"{_fmt(s['goal'], s['goal_ci'], True)} | "
+            f"{_fmt(s['entry_speed'], s['entry_speed_ci'])} ({s['entry_episodes']}) | "
+            f"{_fmt(s.get('value_return_r'), s.get('value_return_r_ci'))} |"
+        )
+    return "\n".join(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("group", choices=["learners", "hyplan"])
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--per-family", type=int, default=20)
+    ap.add_argument("--navppo", default=None)
+    ap.add_argument("--nava2c", default=None)
+    ap.add_argument("--hyplan", default=None)
+    ap.add_argument("--name", default="hyplan")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    sim = Simulator()
+    pool = scenes(None, "calibration", limit=args.per_family)
+    agents: list[tuple[str, object, object, RewardConfig | None]] = []
+    if args.group == "learners":
+        for m in ("navppo", "nava2c"):
+            net = load_network(m, getattr(args, m))
+            agents.append((f"{m}_trained", LearnerAgent(net, m, sim.config), None,
+                           RewardConfig.named(net.train_reward)))  # fmt: skip
+        for s in range(5):
+            agents.append((f"untrained_seed{s}", LearnerAgent(_untrained(s), "navppo",
+                                                             sim.config), None, None))
+        agents.append(("always_accelerate", ConstantActionAgent(sim), None, None))
+    else:
+        net = load_network("hyplan", args.hyplan)
+        cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
+        agents.append((args.name, HyPlanAgent(net, cfg, sim.config), root_mc_probe(10),
+                       RewardConfig.named(net.train_reward)))  # fmt: skip
+    results: dict[str, list[EpisodeMeasure]] = {}
+    summary: dict[str, dict[str, object]] = {}
+    for name, agent, probe, g_reward in agents:
+        t0 = time.time()
+        path = args.out / f"{name}.jsonl"
+        with path.open("w") as f:
+            eps = measure_episodes(
+                agent, pool, sim, mc_probe=probe, g_reward=g_reward,  # type: ignore[arg-type]
+                progress=lambda e, f=f: (f.write(json.dumps(e.row()) + "\n"), f.flush()),
+            )  # fmt: skip
+        results[name] = eps
+        summary[name] = summarise(eps)
+        summary[name]["g_reward"] = "simulator's" if g_reward is None else repr(g_reward)
+        print(name, f"{time.time() - t0:.0f} s", flush=True)
+    if args.group == "learners":
+        for m in ("navppo_trained", "nava2c_trained"):
+            summary[m]["return_minus"] = {
+                other: paired_diff(results[m], results[other])
+                for other in results if not other.endswith("_trained")
+            }
+    (args.out / f"summary_{args.group}_{args.name if args.group == 'hyplan' else 'all'}.json"
+     ).write_text(json.dumps(summary, indent=1))
+    print(table(summary))
+
+
+if __name__ == "__main__":
+    main()
