@@ -156,3 +156,26 @@ def test_evaluation_manifest_records_training_days(tmp_path) -> None:
     report = metrics_from_run(tmp_path / "r")
     days = report.method("navppo").training_days
     assert days is not None and 0.0 < days < 1.0  # the shipped run trained for ~40 minutes
+
+
+def test_agents_rebuild_prev_reward_in_the_training_reward(tmp_path: Path) -> None:
+    from envs.actions import Action
+    from envs.config import RewardConfig
+
+    ref = tmp_path / "ref.pt"
+    save_checkpoint(ref, NavPPO(), NavPPOConfig(), kind="navppo/navppo",
+                    extra={"train_config": {"reward": "reference"}})  # fmt: skip
+    old = tmp_path / "old.pt"  # a checkpoint from before TrainConfig.reward: hybrid
+    save_checkpoint(old, NavPPO(), NavPPOConfig(), kind="navppo/navppo")
+    sim = Simulator()
+    net = load_network("navppo", ref)
+    assert net.train_reward == "reference" and load_network("navppo", old).train_reward == "hybrid"
+    agent = learners_module.LearnerAgent(net, "navppo", sim.config)
+    assert agent.prev_reward_config.reward == RewardConfig.reference()
+    # standing still after a DECELERATE: the reference charges 0.01 and 0.005 of speed
+    assert learners_module.observed_prev_reward(
+        agent.prev_reward_config, 0.0, int(Action.DECELERATE)) == pytest.approx(-0.015)
+    assert learners_module.observed_prev_reward(
+        sim.config, 0.0, int(Action.DECELERATE)) == pytest.approx(-0.5 / 10_000 * 13.89)
+    hyp = HyPlanAgent(net, HyPlanConfig.for_training(), sim.config)
+    assert hyp.critic.sim_config.reward == RewardConfig.reference()
