@@ -64,6 +64,10 @@ class TrainConfig:
             batch before its epochs (as most PPO implementations do); off reproduces the
             reference's raw advantages.
         max_grad_norm: gradient norm clip per update step.
+        init_from: start from this checkpoint's network weights (a run's or a shipped
+            one; the network config must match) instead of a fresh initialisation: a
+            second training phase with other settings. The optimizer, the counters and
+            the scene order start afresh (use another ``seed`` for other scenes).
         mc_dropout_in_training: switch the network's MC-dropout layers on for the gradient
             steps (standard MC dropout; the advantages are computed with them off). Off
             by default, as the paper trains (the layers are on only at calibration and
@@ -111,6 +115,7 @@ class TrainConfig:
     normalize_advantage: bool = False
     max_grad_norm: float = 1.0
     reward: RewardName = "hybrid"
+    init_from: str | None = None
     mc_dropout_in_training: bool = False
     num_collectors: int = 1
     backend: Backend = "direct"

@@ -269,6 +269,16 @@ def _load_run(
     return dict(ckpt.counters), dict(ckpt.extra.get("rng", {})), dict(ckpt.extra)
 
 
+def _init_weights(config: TrainConfig, modules: NavPPOModules) -> None:
+    """``config.init_from``'s network weights into ``modules`` (a warm start: the
+    optimizer, counters and RNG start afresh). The network config must match."""
+    assert config.init_from is not None
+    ckpt = load_checkpoint(config.init_from, config=config.net, allow_version_mismatch=True)
+    if not ckpt.kind.startswith("navppo/"):
+        raise CheckpointMismatchError(Path(config.init_from), [("kind", ckpt.kind, "navppo/*")])
+    modules.net.load_state_dict(ckpt.model, strict=True)
+
+
 def train(
     config: TrainConfig,
     progress: Callable[[EpisodeLog], None] | None = None,
@@ -370,6 +380,8 @@ def _train(
     saved: dict[str, Any] = {}
     if resume:
         counters, rng, saved = _load_run(run_dir, config, modules, optimizer)
+    elif config.init_from is not None:
+        _init_weights(config, modules)
     order = scene_order(config)
     n = config.num_collectors if config.backend != "direct" else 1
     starts = list(saved.get(SCENE_STARTS_KEY, [0] * n))

@@ -653,3 +653,23 @@ def test_training_reward_presets() -> None:
     assert TrainConfig().sim_config() is DEFAULT_CONFIG
     assert TrainConfig(reward="reference").sim_config().reward == ref
     assert TrainConfig(reward="legacy").sim_config().reward == RewardConfig.legacy()
+
+
+def test_init_from_starts_from_the_given_weights(tmp_path: Path) -> None:
+    from hyplan.checkpoint import CheckpointMismatchError, save_checkpoint
+    from hyplan.models.navppo import NavPPO
+
+    torch.manual_seed(5)
+    src_net = NavPPO()
+    src = tmp_path / "src.pt"
+    save_checkpoint(src, src_net, NavPPOConfig(), kind="navppo/nava2c")
+    # lr 1e-12: Adam moves each weight by about 1e-12 per step, so the run's weights stay
+    # the source's (a fresh initialisation under the run's seed 0 is far from them).
+    train(_cfg(tmp_path / "b", "navppo", 1, init_from=str(src), lr=1e-12))
+    got = load_checkpoint(tmp_path / "b" / CHECKPOINT_NAME).model
+    for k, v in src_net.state_dict().items():
+        torch.testing.assert_close(got[k], v, atol=1e-9, rtol=0)
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, src_net, NavPPOConfig(), kind="autobots/x")
+    with pytest.raises(CheckpointMismatchError, match="kind"):
+        train(_cfg(tmp_path / "c", "navppo", 1, init_from=str(bad)))
