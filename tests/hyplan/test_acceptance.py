@@ -121,3 +121,27 @@ def test_rescore_reward_equals_the_simulator_under_the_other_reward():
     assert checked > 20
     with pytest.raises(ValueError, match="near-miss rule"):
         rescore_reward({}, 0, dst, RewardConfig.legacy())
+
+
+def test_root_mc_probe_spreads_and_restores_the_dropout():
+    import torch
+
+    from hyplan.agents.acceptance import root_mc_probe
+    from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
+    from hyplan.models.navppo import NavPPO
+
+    torch.manual_seed(0)
+    net = NavPPO()
+    net.eval()
+    sim = Simulator()
+    cfg = HyPlanConfig.for_training(num_scenarios=10, time_budget_s=1.0, max_trials=1,
+                                    sample_action=False)  # fmt: skip
+    agent = HyPlanAgent(net, cfg, sim.config)
+    sc = scenes(["S1"], "calibration", limit=1)
+    ten = measure_episodes(agent, sc, sim, mc_probe=root_mc_probe(10))[0]
+    assert len(ten.mc_mean) == len(ten.mc_std) == len(ten.values) > 0
+    assert (ten.mc_std > 0).all()  # p = 0.5 dropout: ten passes disagree
+    assert not net.mc_dropout_active  # switched back off after each probe
+    # the dropout mean scatters around the deterministic root value, within a few sd
+    z = (ten.mc_mean - ten.values) / (ten.mc_std / np.sqrt(10))
+    assert np.median(np.abs(z)) < 3.0
