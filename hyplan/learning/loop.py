@@ -31,7 +31,7 @@ import dataclasses
 import json
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -498,17 +498,40 @@ def _batch_loop(run: _Run, order: list[Scene], starts: list[int]) -> None:
             break
 
 
-def export_checkpoint(run_checkpoint: str | Path, out_path: str | Path) -> Path:
+def export_checkpoint(
+    run_checkpoint: str | Path, out_path: str | Path, earlier: Sequence[str | Path] = ()
+) -> Path:
     """Write a run's weights without the optimizer state (the shipped form, ~2.5 MB).
 
     The config, kind, counters and the run's training config travel along; the code
     version is the running one (the weights are the same bits).
+
+    Args:
+        earlier: the checkpoints of the earlier phases of these weights (a run started
+            with ``init_from`` another's), oldest first: their counters (episodes,
+            frames, updates, wall time) are added to the run's, so Table I's training
+            time covers every phase; ``extra["phases"]`` lists each phase's counters and
+            training config.
     """
     ckpt = load_checkpoint(run_checkpoint, allow_version_mismatch=True)
     net_config = config_from_dict(NavPPOConfig, ckpt.config)
     modules = make_navppo(net_config)
     modules.net.load_state_dict(ckpt.model, strict=True)
     extra = {k: v for k, v in ckpt.extra.items() if k != "rng"}
+    counters = dict(ckpt.counters)
+    if earlier:
+        phases = []
+        for path in earlier:
+            prev = load_checkpoint(path, allow_version_mismatch=True)
+            if prev.kind != ckpt.kind:
+                raise CheckpointMismatchError(Path(path), [("kind", prev.kind, ckpt.kind)])
+            phases.append({"counters": dict(prev.counters),
+                           "train_config": prev.extra.get("train_config")})  # fmt: skip
+            for k, v in prev.counters.items():
+                counters[k] = counters.get(k, 0) + int(v)
+        phases.append({"counters": dict(ckpt.counters),
+                       "train_config": ckpt.extra.get("train_config")})  # fmt: skip
+        extra["phases"] = phases
     return save_checkpoint(
-        out_path, modules.net, net_config, kind=ckpt.kind, counters=ckpt.counters, extra=extra
+        out_path, modules.net, net_config, kind=ckpt.kind, counters=counters, extra=extra
     )

@@ -673,3 +673,24 @@ def test_init_from_starts_from_the_given_weights(tmp_path: Path) -> None:
     save_checkpoint(bad, src_net, NavPPOConfig(), kind="autobots/x")
     with pytest.raises(CheckpointMismatchError, match="kind"):
         train(_cfg(tmp_path / "c", "navppo", 1, init_from=str(bad)))
+
+
+def test_export_adds_the_earlier_phases_counters(tmp_path: Path) -> None:
+    from hyplan.checkpoint import CheckpointMismatchError, save_checkpoint
+    from hyplan.models.navppo import NavPPO
+
+    net = NavPPO()
+    one, two, other = tmp_path / "1.pt", tmp_path / "2.pt", tmp_path / "o.pt"
+    c1 = {"episodes": 10, "frames": 500, "updates": 3, "wall_ms": 1000}
+    c2 = {"episodes": 4, "frames": 200, "updates": 1, "wall_ms": 250}
+    save_checkpoint(one, net, NavPPOConfig(), kind="navppo/navppo", counters=c1,
+                    extra={"train_config": {"reward": "reference", "seed": 0}})  # fmt: skip
+    save_checkpoint(two, net, NavPPOConfig(), kind="navppo/navppo", counters=c2,
+                    extra={"train_config": {"reward": "reference", "seed": 1}})  # fmt: skip
+    out = load_checkpoint(export_checkpoint(two, tmp_path / "ship.pt", [one]))
+    assert out.counters == {"episodes": 14, "frames": 700, "updates": 4, "wall_ms": 1250}
+    assert [p["counters"] for p in out.extra["phases"]] == [c1, c2]
+    assert [p["train_config"]["seed"] for p in out.extra["phases"]] == [0, 1]
+    save_checkpoint(other, net, NavPPOConfig(), kind="navppo/hyplan", counters=c1)
+    with pytest.raises(CheckpointMismatchError, match="kind"):
+        export_checkpoint(two, tmp_path / "bad.pt", [other])
