@@ -115,20 +115,24 @@ def observed_prev_reward(sim_config: SimConfig, speed_mps: float, prev_acc: int)
 
 
 class LearnerAgent:
-    """NavPPO / NavA2C at evaluation: greedy speed action, steering from the pipeline.
+    """NavPPO / NavA2C at evaluation: the speed action sampled from the actor, steering
+    from the pipeline.
 
     Args:
         net: the trained network (see :func:`load_network`).
         name: the method's name in the results.
         sim_config: the simulator's configuration (ego geometry, reward weights).
-        sample: sample the action from the actor (seeded per episode) instead of the
-            argmax; the evaluation protocol is greedy, sampling is for diagnostics.
+        sample: sample the action from the actor's policy, seeded per episode (the
+            default: the reference evaluates its learners so, ``Categorical(prob).sample()``
+            in Carla-CTS02's ``eval_a2c.py``, and the trained policies are stochastic: the
+            greedy NavPPO of issue 10 waits at the start of every calibration S9 scene);
+            False takes the argmax.
         seed: seed of the sampling.
     """
 
     def __init__(
         self, net: NavPPO, name: str, sim_config: SimConfig = DEFAULT_CONFIG,
-        sample: bool = False, seed: int = 0,
+        sample: bool = True, seed: int = 0,
     ) -> None:  # fmt: skip
         self.name = name
         self.net = net

@@ -40,7 +40,7 @@ def _run_recorded(sim: Simulator, agent) -> tuple[EpisodeOutcome, Steps]:
 def test_learner_runs_an_episode_with_records() -> None:
     sim = Simulator()
     torch.manual_seed(0)
-    agent = LearnerAgent(NavPPO().eval(), "navppo", sim.config)
+    agent = LearnerAgent(NavPPO().eval(), "navppo", sim.config, sample=False)
     out, steps = _run_recorded(sim, agent)
     assert out.steps == len(steps) > 0 and out.fallbacks == 0
     assert out.method == "navppo" and out.effort == {}
@@ -179,3 +179,19 @@ def test_agents_rebuild_prev_reward_in_the_training_reward(tmp_path: Path) -> No
         sim.config, 0.0, int(Action.DECELERATE)) == pytest.approx(-0.5 / 10_000 * 13.89)
     hyp = HyPlanAgent(net, HyPlanConfig.for_training(), sim.config)
     assert hyp.critic.sim_config.reward == RewardConfig.reference()
+
+
+def test_learners_sample_by_default_seeded_per_episode() -> None:
+    sim = Simulator()
+    torch.manual_seed(0)
+    net = NavPPO().eval()
+    runs = []
+    for _ in range(2):
+        agent = LearnerAgent(net, "navppo", sim.config)  # the default: sampled, seed 0
+        assert agent.sample
+        _, steps = _run_recorded(sim, agent)
+        runs.append([dec.acc for _, dec in steps])
+        argmax = [int(np.argmax(dec.pi)) for _, dec in steps]
+    assert runs[0] == runs[1]  # the same seed, the same actions
+    assert runs[1] != argmax  # a near-uniform actor: sampled actions leave the argmax
+    assert make_agent("navppo", sim).sample

@@ -5,7 +5,8 @@
     .venv/bin/python docs/results/issue10-training/accept.py hyplan OUT_DIR \
         [--per-family 20] [--hyplan CKPT] [--name hyplan]
 
-``learners``: the trained NavPPO and NavA2C (greedy, as evaluated), NavPPO at five
+``learners``: the trained NavPPO and NavA2C (greedy, and sampled from the actor seeded
+per episode), NavPPO at five
 initialisations (torch seeds 0-4, greedy) and the always-accelerate policy, on the same
 seeded stratified calibration scenes (``envs.scenarios.scenes(split="calibration",
 limit=per_family)``, the nine benchmark families). ``hyplan``: HyPlan's training planner
@@ -16,8 +17,12 @@ The returns are the simulator's (the evaluation's hybrid reward); the critic's t
 ``G_t`` (for r(V, G) and the MC-dropout errors) are in the reward the network was trained
 on (``ret_g``; ``hyplan.agents.acceptance.rescore_reward``).
 
-Writes ``OUT_DIR/<method>.jsonl`` (one line per episode, ``EpisodeMeasure.row``) and
-``OUT_DIR/summary_<group>.json``; prints a markdown table. One torch thread.
+``references``: the untrained (greedy) and always-accelerate rows of ``learners`` alone;
+``untrained-sampled``: the five initialisations with sampled actions. ``summary``:
+``OUT_DIR/summary.json`` and ``summary.md`` from the episode files already there.
+
+Writes ``OUT_DIR/<method>.jsonl`` (one line per episode, ``EpisodeMeasure.row``), then the
+summary of every file in the folder; prints a markdown table. One torch thread.
 """
 
 from __future__ import annotations
@@ -117,12 +122,14 @@ def _fmt(v: object, ci: object = None, pct: bool = False) -> str:
 
 
 def table(summary: dict[str, dict[str, object]]) -> str:
-    head = ("| method | episodes | return | crash % | near miss % | goal % | lane-entry speed "
-            "m/s (episodes) | r(V, G) |\n|---|---:|---:|---:|---:|---:|---:|---:|")
+    head = ("| method | episodes | return (evaluation reward) | return (training reward) | "
+            "crash % | near miss % | goal % | lane-entry speed m/s (episodes) | r(V, G) |\n"
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = [head]
     for name, s in summary.items():
         rows.append(
             f"| {name} | {s['episodes']} | {_fmt(s['ret'], s['ret_ci'])} | "
+            f"{_fmt(s['ret_g'], s['ret_g_ci'])} | "
             f"{_fmt(s['crash'], s['crash_ci'], True)} | "
             f"{_fmt(s['near_miss'], s['near_miss_ci'], True)} | "
             f"{_fmt(s['goal'], s['goal_ci'], True)} | "
@@ -134,55 +141,94 @@ def table(summary: dict[str, dict[str, object]]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("group", choices=["learners", "hyplan"])
+    ap.add_argument(
+        "group", choices=["learners", "references", "untrained-sampled", "hyplan", "summary"]
+    )
     ap.add_argument("out", type=Path)
     ap.add_argument("--per-family", type=int, default=20)
     ap.add_argument("--navppo", default=None)
     ap.add_argument("--nava2c", default=None)
     ap.add_argument("--hyplan", default=None)
     ap.add_argument("--name", default="hyplan")
+    ap.add_argument("--only-trained", action="store_true",
+                    help="learners: the trained networks only (no untrained, no accelerate)")
     args = ap.parse_args()
+    if args.group == "summary":
+        write_summary(args.out)
+        return
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     sim = Simulator()
     pool = scenes(None, "calibration", limit=args.per_family)
     agents: list[tuple[str, object, object, RewardConfig | None]] = []
+    # the reward the shipped learners were trained on: every learner-group row's ret_g
+    learner_reward = RewardConfig.named(load_network("navppo", args.navppo).train_reward)
     if args.group == "learners":
         for m in ("navppo", "nava2c"):
             net = load_network(m, getattr(args, m))
-            agents.append((f"{m}_trained", LearnerAgent(net, m, sim.config), None,
+            agents.append((f"{m}_trained", LearnerAgent(net, m, sim.config, sample=False),
+                           None, RewardConfig.named(net.train_reward)))  # fmt: skip
+            agents.append((f"{m}_trained_sampled",
+                           LearnerAgent(net, m, sim.config, sample=True, seed=0), None,
                            RewardConfig.named(net.train_reward)))  # fmt: skip
+        for s in range(5 if not args.only_trained else 0):
+            agents.append((f"untrained_seed{s}", LearnerAgent(
+                _untrained(s), "navppo", sim.config, sample=False), None, learner_reward))
+        if not args.only_trained:
+            agents.append(("always_accelerate", ConstantActionAgent(sim), None, learner_reward))
+    elif args.group == "references":
         for s in range(5):
-            agents.append((f"untrained_seed{s}", LearnerAgent(_untrained(s), "navppo",
-                                                             sim.config), None, None))
-        agents.append(("always_accelerate", ConstantActionAgent(sim), None, None))
+            agents.append((f"untrained_seed{s}", LearnerAgent(
+                _untrained(s), "navppo", sim.config, sample=False), None, learner_reward))
+        agents.append(("always_accelerate", ConstantActionAgent(sim), None, learner_reward))
+    elif args.group == "untrained-sampled":
+        for s in range(5):
+            agents.append((f"untrained_seed{s}_sampled", LearnerAgent(
+                _untrained(s), "navppo", sim.config, sample=True, seed=0), None,
+                learner_reward))  # fmt: skip
     else:
         net = load_network("hyplan", args.hyplan)
         cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
         agents.append((args.name, HyPlanAgent(net, cfg, sim.config), root_mc_probe(10),
                        RewardConfig.named(net.train_reward)))  # fmt: skip
-    results: dict[str, list[EpisodeMeasure]] = {}
-    summary: dict[str, dict[str, object]] = {}
     for name, agent, probe, g_reward in agents:
         t0 = time.time()
         path = args.out / f"{name}.jsonl"
         with path.open("w") as f:
-            eps = measure_episodes(
+            measure_episodes(
                 agent, pool, sim, mc_probe=probe, g_reward=g_reward,  # type: ignore[arg-type]
                 progress=lambda e, f=f: (f.write(json.dumps(e.row()) + "\n"), f.flush()),
             )  # fmt: skip
-        results[name] = eps
-        summary[name] = summarise(eps)
-        summary[name]["g_reward"] = "simulator's" if g_reward is None else repr(g_reward)
         print(name, f"{time.time() - t0:.0f} s", flush=True)
-    if args.group == "learners":
-        for m in ("navppo_trained", "nava2c_trained"):
-            summary[m]["return_minus"] = {
-                other: paired_diff(results[m], results[other])
-                for other in results if not other.endswith("_trained")
-            }
-    (args.out / f"summary_{args.group}_{args.name if args.group == 'hyplan' else 'all'}.json"
-     ).write_text(json.dumps(summary, indent=1))
+    write_summary(args.out)
+
+
+def _load(path: Path) -> list[EpisodeMeasure]:
+    out = []
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        out.append(EpisodeMeasure(
+            r["scene_id"], r["family"], r["ret"], r["crash"], r["near_miss"], r["goal"],
+            r["entry_speed"], np.asarray(r["values"], float), np.asarray(r["returns"], float),
+            np.asarray(r["mc_mean"], float), np.asarray(r["mc_std"], float), r["ret_g"],
+        ))  # fmt: skip
+    return out
+
+
+def write_summary(folder: Path) -> None:
+    """``summary.json`` and ``summary.md`` from every ``*.jsonl`` of ``folder``; the
+    trained rows get paired return differences against every untrained / reference row
+    run on the same scenes."""
+    results = {p.stem: _load(p) for p in sorted(folder.glob("*.jsonl"))}
+    summary = {name: summarise(eps) for name, eps in results.items()}
+    for m in [k for k in results if "_trained" in k]:
+        summary[m]["return_minus"] = {
+            o: paired_diff(results[m], results[o]) for o in results
+            if "_trained" not in o and [e.scene_id for e in results[o]]
+            == [e.scene_id for e in results[m]]
+        }  # fmt: skip
+    (folder / "summary.json").write_text(json.dumps(summary, indent=1))
+    (folder / "summary.md").write_text(table(summary) + "\n")
     print(table(summary))
 
 
