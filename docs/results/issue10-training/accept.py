@@ -10,8 +10,9 @@ per episode), NavPPO at five
 initialisations (torch seeds 0-4, greedy) and the always-accelerate policy, on the same
 seeded stratified calibration scenes (``envs.scenarios.scenes(split="calibration",
 limit=per_family)``, the nine benchmark families). ``hyplan``: HyPlan's training planner
-driving (K = 100, 0.1 s, argmax action) with the critic's ``F = 10`` MC-dropout passes
-taken at every decision's root (``hyplan.agents.acceptance.root_mc_probe``).
+driving (K = 100, 0.1 s or ``--max-trials`` trials, argmax action) with the critic's
+``F = 10`` MC-dropout passes taken at every decision's root
+(``hyplan.agents.acceptance.root_mc_probe``).
 
 The returns are the simulator's (the evaluation's hybrid reward); the critic's targets
 ``G_t`` (for r(V, G) and the MC-dropout errors) are in the reward the network was trained
@@ -150,6 +151,9 @@ def main() -> None:
     ap.add_argument("--nava2c", default=None)
     ap.add_argument("--hyplan", default=None)
     ap.add_argument("--name", default="hyplan")
+    ap.add_argument("--max-trials", type=int, default=None,
+                    help="hyplan: a trial cap (with a 1 s budget that does not bind): "
+                         "load-independent; default: 0.1 s wall-clock, no cap")
     ap.add_argument("--only-trained", action="store_true",
                     help="learners: the trained networks only (no untrained, no accelerate)")
     args = ap.parse_args()
@@ -188,7 +192,9 @@ def main() -> None:
                 learner_reward))  # fmt: skip
     else:
         net = load_network("hyplan", args.hyplan)
-        cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
+        budget = 0.1 if args.max_trials is None else 1.0
+        cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=budget,
+                                        max_trials=args.max_trials, sample_action=False)
         agents.append((args.name, HyPlanAgent(net, cfg, sim.config), root_mc_probe(10),
                        RewardConfig.named(net.train_reward)))  # fmt: skip
     for name, agent, probe, g_reward in agents:
