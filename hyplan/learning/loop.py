@@ -508,7 +508,8 @@ def export_checkpoint(
 
     Args:
         earlier: the checkpoints of the earlier phases of these weights (a run started
-            with ``init_from`` another's), oldest first: their counters (episodes,
+            with ``init_from`` another's, of any NavPPO kind: a HyPlan run may start from
+            NavPPO's weights), oldest first: their counters (episodes,
             frames, updates, wall time) are added to the run's, so Table I's training
             time covers every phase; ``extra["phases"]`` lists each phase's counters and
             training config.
@@ -523,13 +524,13 @@ def export_checkpoint(
         phases = []
         for path in earlier:
             prev = load_checkpoint(path, allow_version_mismatch=True)
-            if prev.kind != ckpt.kind:
-                raise CheckpointMismatchError(Path(path), [("kind", prev.kind, ckpt.kind)])
-            phases.append({"counters": dict(prev.counters),
+            if not prev.kind.startswith("navppo/"):
+                raise CheckpointMismatchError(Path(path), [("kind", prev.kind, "navppo/*")])
+            phases.append({"kind": prev.kind, "counters": dict(prev.counters),
                            "train_config": prev.extra.get("train_config")})  # fmt: skip
             for k, v in prev.counters.items():
                 counters[k] = counters.get(k, 0) + int(v)
-        phases.append({"counters": dict(ckpt.counters),
+        phases.append({"kind": ckpt.kind, "counters": dict(ckpt.counters),
                        "train_config": ckpt.extra.get("train_config")})  # fmt: skip
         extra["phases"] = phases
     return save_checkpoint(

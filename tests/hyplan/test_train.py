@@ -691,6 +691,6 @@ def test_export_adds_the_earlier_phases_counters(tmp_path: Path) -> None:
     assert out.counters == {"episodes": 14, "frames": 700, "updates": 4, "wall_ms": 1250}
     assert [p["counters"] for p in out.extra["phases"]] == [c1, c2]
     assert [p["train_config"]["seed"] for p in out.extra["phases"]] == [0, 1]
-    save_checkpoint(other, net, NavPPOConfig(), kind="navppo/hyplan", counters=c1)
+    save_checkpoint(other, net, NavPPOConfig(), kind="autobots/x", counters=c1)
     with pytest.raises(CheckpointMismatchError, match="kind"):
         export_checkpoint(two, tmp_path / "bad.pt", [other])

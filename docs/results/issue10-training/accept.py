@@ -105,11 +105,15 @@ def summarise(eps: list[EpisodeMeasure]) -> dict[str, object]:
     return out
 
 
-def paired_diff(a: list[EpisodeMeasure], b: list[EpisodeMeasure]) -> list[float]:
-    """Mean and 95 % interval of the per-scene return difference a - b (same scenes)."""
+def paired_diff(a: list[EpisodeMeasure], b: list[EpisodeMeasure]) -> dict[str, list[float]]:
+    """Mean and 95 % interval of the per-scene return differences a - b (same scenes),
+    under the evaluation reward (``ret``) and under the training reward (``ret_g``)."""
     assert [e.scene_id for e in a] == [e.scene_id for e in b]
-    m, ci = mean_interval([x.ret - y.ret for x, y in zip(a, b)])
-    return [m, *ci]
+    out = {}
+    for key in ("ret", "ret_g"):
+        m, ci = mean_interval([getattr(x, key) - getattr(y, key) for x, y in zip(a, b)])
+        out[key] = [m, *ci]
+    return out
 
 
 def _fmt(v: object, ci: object = None, pct: bool = False) -> str:
@@ -234,8 +238,20 @@ def write_summary(folder: Path) -> None:
             == [e.scene_id for e in results[m]]
         }  # fmt: skip
     (folder / "summary.json").write_text(json.dumps(summary, indent=1))
-    (folder / "summary.md").write_text(table(summary) + "\n")
-    print(table(summary))
+    md = table(summary) + "\n" + diff_table(summary)
+    (folder / "summary.md").write_text(md)
+    print(md)
+
+
+def diff_table(summary: dict[str, dict[str, object]]) -> str:
+    """The trained rows' paired return differences, one line per (trained, other)."""
+    rows = ["| trained | minus | return difference, evaluation reward | "
+            "return difference, training reward |", "|---|---|---:|---:|"]
+    for name, s in summary.items():
+        for other, d in dict(s.get("return_minus", {})).items():  # type: ignore[arg-type]
+            rows.append(f"| {name} | {other} | {_fmt(d['ret'][0], d['ret'][1:])} | "
+                        f"{_fmt(d['ret_g'][0], d['ret_g'][1:])} |")
+    return "\n".join(rows) + "\n" if len(rows) > 2 else ""
 
 
 if __name__ == "__main__":
