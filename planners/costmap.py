@@ -33,6 +33,7 @@ import itertools
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
@@ -205,16 +206,7 @@ class Costmap:
         definition: it runs under ``envs.use_backend("numpy")`` and for non-finite points
         (where it raises ``IndexError``).
         """
-        if get_backend() == "numpy":
-            return distance_at_reference(self, points)
-        p = np.ascontiguousarray(points, dtype=np.float64)
-        out, finite = distance_kernel(
-            p.reshape(-1, 2), self.distance_m, self.origin_xy[0], self.origin_xy[1],
-            self.resolution_m, False,
-        )  # fmt: skip
-        if not finite:
-            return distance_at_reference(self, p)
-        return out.reshape(p.shape[:-1])
+        return self._distance_query(points, False, distance_at_reference)
 
     def clearance_at(self, points: np.ndarray) -> np.ndarray:
         """Approximate distance m ``[...]`` from points ``[..., 2]`` to the nearest lethal *area*.
@@ -223,15 +215,23 @@ class Costmap:
         half a cell earlier, hence the shift. Negative inside lethal cells and off the map.
         Compiled like :meth:`distance_at`; :func:`clearance_at_reference` is the definition.
         """
+        return self._distance_query(points, True, clearance_at_reference)
+
+    def _distance_query(
+        self, points: np.ndarray, clearance: bool,
+        reference: Callable[[Costmap, np.ndarray], np.ndarray],
+    ) -> np.ndarray:  # fmt: skip
+        """:func:`distance_kernel` at ``points`` (``clearance``: shifted by half a cell),
+        or ``reference`` under the numpy backend and for non-finite points."""
         if get_backend() == "numpy":
-            return clearance_at_reference(self, points)
+            return reference(self, points)
         p = np.ascontiguousarray(points, dtype=np.float64)
         out, finite = distance_kernel(
             p.reshape(-1, 2), self.distance_m, self.origin_xy[0], self.origin_xy[1],
-            self.resolution_m, True,
+            self.resolution_m, clearance,
         )  # fmt: skip
         if not finite:
-            return clearance_at_reference(self, p)
+            return reference(self, p)
         return out.reshape(p.shape[:-1])
 
     def with_predictions(
