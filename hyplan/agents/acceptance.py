@@ -284,20 +284,13 @@ def root_mc_probe(passes: int = 10) -> MCProbe:
         critic = agent.critic  # type: ignore[attr-defined]
         ctx = critic._ctx
         net = critic.net
-        layers = net.mc_dropout_layers()
-        before = [d.active for d in layers]
-        for d in layers:
-            d.active = True
-        try:
-            h, c = ctx.root_hidden
+        h, c = ctx.root_hidden
+        with net.mc_dropout(True):
             ev, _ = net.evaluate_nodes_with_state(
                 torch.from_numpy(np.ascontiguousarray(ctx.root_image))[None],
                 torch.as_tensor(ctx.root_x_in, dtype=torch.float32)[None],
                 (h.reshape(1, -1), c.reshape(1, -1)), passes,
             )  # fmt: skip
-        finally:
-            for d, a in zip(layers, before):
-                d.active = a
         return float(ev.value_mean[0]), float(ev.value_var[0].clamp_min(0.0).sqrt())
 
     return probe

@@ -12,6 +12,7 @@ import numpy as np
 from envs.config import DISCOUNT
 from envs.scenarios import FAMILIES, Scene, scenes
 from envs.sim import Simulator
+from hyplan.agents.acceptance import discounted_returns
 from hyplan.agents.base import Agent, Decision, StepRecord
 from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
 from hyplan.agents.learners import LearnerAgent
@@ -74,12 +75,8 @@ def validate_network(
             rews.append(float(sum(rec.reward.values())))
 
         out = run_episode(sim, sc, agent, on_step=on_step)
-        g, ep_returns = 0.0, []
-        for r in reversed(ep_rewards):
-            g = r + gamma * g
-            ep_returns.append(g)
         values += ep_values
-        returns += ep_returns[::-1]
+        returns += discounted_returns(ep_rewards, gamma).tolist()
         flags["crash"] += int(out.crash)
         flags["near_miss"] += int(out.near_miss)
         flags["goal"] += int(out.goal)

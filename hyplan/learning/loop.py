@@ -182,12 +182,10 @@ def update(
     for ep in episodes:
         compute_advantage(ep, loss_module.value_estimator)
     sums: dict[str, float] = {}
-    steps = 0
     with training_dropout(dropout_net):
         for _ in range(config.epochs):
-            steps += 1
             _episode_step(config, loss_module, optimizer, params, episodes, sums)
-    return {k: v / steps for k, v in sums.items()}
+    return {k: v / config.epochs for k, v in sums.items()}
 
 
 def _episode_step(
@@ -274,9 +272,14 @@ def _init_weights(config: TrainConfig, modules: NavPPOModules) -> None:
     optimizer, counters and RNG start afresh). The network config must match."""
     assert config.init_from is not None
     ckpt = load_checkpoint(config.init_from, config=config.net, allow_version_mismatch=True)
-    if not ckpt.kind.startswith("navppo/"):
-        raise CheckpointMismatchError(Path(config.init_from), [("kind", ckpt.kind, "navppo/*")])
+    _require_navppo_kind(ckpt.kind, config.init_from)
     modules.net.load_state_dict(ckpt.model, strict=True)
+
+
+def _require_navppo_kind(kind: str, path: str | Path) -> None:
+    """Raise :class:`CheckpointMismatchError` unless ``kind`` is a NavPPO network's."""
+    if not kind.startswith("navppo/"):
+        raise CheckpointMismatchError(Path(path), [("kind", kind, "navppo/*")])
 
 
 def train(
@@ -524,8 +527,7 @@ def export_checkpoint(
         phases = []
         for path in earlier:
             prev = load_checkpoint(path, allow_version_mismatch=True)
-            if not prev.kind.startswith("navppo/"):
-                raise CheckpointMismatchError(Path(path), [("kind", prev.kind, "navppo/*")])
+            _require_navppo_kind(prev.kind, path)
             phases.append({"kind": prev.kind, "counters": dict(prev.counters),
                            "train_config": prev.extra.get("train_config")})  # fmt: skip
             for k, v in prev.counters.items():

@@ -61,6 +61,19 @@ def _untrained(seed: int) -> NavPPO:
     return net
 
 
+def _reference_rows(
+    sim: Simulator, reward: RewardConfig
+) -> list[tuple[str, object, object, RewardConfig | None]]:
+    """The untrained initialisations (greedy, torch seeds 0-4) and always-accelerate."""
+    rows: list[tuple[str, object, object, RewardConfig | None]] = [
+        (f"untrained_seed{s}", LearnerAgent(_untrained(s), "navppo", sim.config, sample=False),
+         None, reward)
+        for s in range(5)
+    ]  # fmt: skip
+    rows.append(("always_accelerate", ConstantActionAgent(sim), None, reward))
+    return rows
+
+
 def _bootstrap_r(eps: list[EpisodeMeasure], reps: int = 1000, seed: int = 0) -> list[float]:
     """95 % interval of the Pearson r(V, G) by resampling whole episodes."""
     rng = np.random.default_rng(seed)
@@ -169,8 +182,9 @@ def main() -> None:
     sim = Simulator()
     pool = scenes(None, "calibration", limit=args.per_family)
     agents: list[tuple[str, object, object, RewardConfig | None]] = []
-    # the reward the shipped learners were trained on: every learner-group row's ret_g
-    learner_reward = RewardConfig.named(load_network("navppo", args.navppo).train_reward)
+    if args.group != "hyplan":
+        # the reward the shipped learners were trained on: every learner-group row's ret_g
+        learner_reward = RewardConfig.named(load_network("navppo", args.navppo).train_reward)
     if args.group == "learners":
         for m in ("navppo", "nava2c"):
             net = load_network(m, getattr(args, m))
@@ -179,16 +193,10 @@ def main() -> None:
             agents.append((f"{m}_trained_sampled",
                            LearnerAgent(net, m, sim.config, sample=True, seed=0), None,
                            RewardConfig.named(net.train_reward)))  # fmt: skip
-        for s in range(5 if not args.only_trained else 0):
-            agents.append((f"untrained_seed{s}", LearnerAgent(
-                _untrained(s), "navppo", sim.config, sample=False), None, learner_reward))
         if not args.only_trained:
-            agents.append(("always_accelerate", ConstantActionAgent(sim), None, learner_reward))
+            agents += _reference_rows(sim, learner_reward)
     elif args.group == "references":
-        for s in range(5):
-            agents.append((f"untrained_seed{s}", LearnerAgent(
-                _untrained(s), "navppo", sim.config, sample=False), None, learner_reward))
-        agents.append(("always_accelerate", ConstantActionAgent(sim), None, learner_reward))
+        agents += _reference_rows(sim, learner_reward)
     elif args.group == "untrained-sampled":
         for s in range(5):
             agents.append((f"untrained_seed{s}_sampled", LearnerAgent(
