@@ -1,0 +1,274 @@
+"""``hyplan calibrate``: the calibration part of Alg. 3 (paper Sec. III-B, end).
+
+1. :func:`collect` drives HyPlan (the training planner, ``L = L_tr``: there is no confidence
+   yet; the argmax action) over calibration scenes and records per decision the critic's
+   deterministic value and the mean / deviation of ``F`` MC-dropout passes at the root
+   (:func:`hyplan.agents.acceptance.root_mc_probe`), and the realised discounted returns
+   under the critic's training reward. Rows go to a JSONL file as each episode ends, so a
+   stopped collection resumes where it stopped.
+2. :func:`samples_from_rows` turns the episodes into samples ``(mu, sigma, y)``: ``y`` the
+   GAE (lambda-return) target with the critic's lambda and ``V = mu``
+   (:mod:`calibration.targets`).
+3. :func:`fit_and_report` splits the scenes into a fit half and a held-out half (alternate
+   scenes of each family), fits CRUDE and the confidence mappings on the fit half, measures
+   the held-out ECE before and after CRUDE, phi's spread and how much of it the value level
+   alone explains; then fits the shipped calibration on all samples.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.confidence import MAPPINGS, fit_confidence, relative_confidence
+from calibration.crude import Crude, fit_crude
+from calibration.reliability import (
+    LEVELS,
+    draw_reliability,
+    expected_calibration_error,
+    observed_fractions,
+)
+from calibration.store import Calibration, file_sha256
+from calibration.targets import lambda_returns, rewards_from_returns
+from envs.config import DISCOUNT
+
+__all__ = ["CalibrationConfig", "Samples", "collect", "fit_and_report", "read_rows",
+           "samples_from_rows"]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """How the calibration samples are collected and fitted.
+
+    Attributes:
+        critic: the shipped critic's name (``hyplan``, ``hyplan_dropout``, ...).
+        per_family: calibration scenes per family (stratified, ``envs.scenarios.scenes``).
+        scene_seed: the scene sample's seed.
+        max_trials: the planner's trial cap (its budget then does not bind: load-independent).
+        num_scenarios: K.
+        mc_passes: F.
+        gae_lambda: lambda of the targets (the critic's training lambda).
+        gamma: discount.
+        mapping: getConfidence's mapping (:mod:`calibration.confidence`).
+        q_lo, q_hi: the ``"minmax"`` mapping's variance quantiles at phi = 1 and phi = 0.
+    """
+
+    critic: str = "hyplan"
+    per_family: int = 10
+    scene_seed: int = 0
+    max_trials: int | None = 2
+    num_scenarios: int = 100
+    mc_passes: int = 10
+    gae_lambda: float = 0.9
+    gamma: float = DISCOUNT
+    mapping: str = "relative"
+    q_lo: float = 0.0
+    q_hi: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mapping not in MAPPINGS:
+            raise ValueError(f"unknown mapping {self.mapping!r}; allowed: {', '.join(MAPPINGS)}")
+
+
+def read_rows(path: str | Path) -> list[dict[str, Any]]:
+    """The episode rows of a collection JSONL file (a torn last line is dropped)."""
+    out = []
+    p = Path(path)
+    if not p.exists():
+        return out
+    for line in p.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def collect(
+    config: CalibrationConfig, out_jsonl: str | Path,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Drive HyPlan over the calibration scenes; append one row per episode (resumable)."""
+    import torch
+
+    from envs.config import RewardConfig
+    from envs.scenarios import scenes
+    from envs.sim import Simulator
+    from hyplan.agents.acceptance import measure_episodes, root_mc_probe
+    from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
+    from hyplan.agents.learners import load_network
+
+    torch.set_num_threads(1)
+    out = Path(out_jsonl)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = {r["scene_id"] for r in read_rows(out)}
+    if out.exists():  # drop a torn last line before appending
+        good = [json.dumps(r) for r in read_rows(out)]
+        out.write_text("".join(g + "\n" for g in good))
+    pool = [s for s in scenes(None, "calibration", limit=config.per_family,
+                              seed=config.scene_seed) if s.scene_id not in done]  # fmt: skip
+    sim = Simulator()
+    net = load_network("hyplan", _critic_path(config.critic))
+    budget = 0.1 if config.max_trials is None else 1.0
+    cfg = HyPlanConfig.for_training(num_scenarios=config.num_scenarios, time_budget_s=budget,
+                                    max_trials=config.max_trials, sample_action=False)  # fmt: skip
+    agent = HyPlanAgent(net, cfg, sim.config)
+    with out.open("a") as fh:
+
+        def write(m: Any) -> None:
+            row = m.row()
+            fh.write(json.dumps(row) + "\n")
+            fh.flush()
+            if progress is not None:
+                progress(row)
+
+        measure_episodes(agent, pool, sim, mc_probe=root_mc_probe(config.mc_passes),
+                         g_reward=RewardConfig.named(net.train_reward), progress=write)  # fmt: skip
+    return read_rows(out)
+
+
+def _critic_path(name: str) -> Path:
+    from hyplan.agents.learners import checkpoint_path
+
+    return checkpoint_path(name)
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Per-decision calibration samples ``[n]``."""
+
+    scene_id: np.ndarray  # str
+    family: np.ndarray  # str
+    mu: np.ndarray
+    sd: np.ndarray
+    y: np.ndarray
+    crash: np.ndarray  # bool, the decision's episode crashed
+
+    def select(self, mask: np.ndarray) -> Samples:
+        return Samples(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+
+    def __len__(self) -> int:
+        return int(self.mu.size)
+
+
+def samples_from_rows(
+    rows: Sequence[dict[str, Any]], gamma: float = DISCOUNT, lam: float = 0.9
+) -> Samples:
+    """One sample per decision: ``(mu, sigma)`` of the F passes and the lambda-return ``y``
+    with ``V = mu`` and the rewards recovered from the rows' discounted returns."""
+    cols: dict[str, list[Any]] = {k: [] for k in ("scene_id", "family", "mu", "sd", "y", "crash")}
+    for r in rows:
+        mu = np.asarray(r["mc_mean"], np.float64)
+        sd = np.asarray(r["mc_std"], np.float64)
+        g = np.asarray(r["returns"], np.float64)
+        if mu.size != g.size or sd.size != g.size:
+            raise ValueError(f"{r['scene_id']}: {mu.size} MC statistics for {g.size} decisions")
+        y = lambda_returns(rewards_from_returns(g, gamma), mu, gamma, lam)
+        n = g.size
+        cols["scene_id"] += [r["scene_id"]] * n
+        cols["family"] += [r["family"]] * n
+        cols["mu"].append(mu)
+        cols["sd"].append(sd)
+        cols["y"].append(y)
+        cols["crash"] += [bool(r["crash"])] * n
+    cat = {k: (np.concatenate(v) if k in ("mu", "sd", "y") and v else np.asarray(v))
+           for k, v in cols.items()}  # fmt: skip
+    return Samples(cat["scene_id"], cat["family"], cat["mu"], cat["sd"], cat["y"],
+                   cat["crash"].astype(bool))  # fmt: skip
+
+
+def holdout_mask(scene_ids: np.ndarray) -> np.ndarray:
+    """``[n]`` True for the held-out half: every second scene (sorted ids) of each family."""
+    ids = np.asarray(scene_ids)
+    held = np.zeros(ids.size, bool)
+    fams = np.array([s.split("/")[0] for s in ids])
+    for f in np.unique(fams):
+        uniq = sorted(set(ids[fams == f]))
+        out = set(uniq[1::2])
+        held |= (fams == f) & np.isin(ids, list(out))
+    return held
+
+
+def _explained_by_level(phi: np.ndarray, mu: np.ndarray, bins: int = 10) -> float:
+    """The share of phi's variance that the deciles of mu explain (between-bin / total)."""
+    if phi.size < bins or phi.var() == 0:
+        return math.nan
+    edges = np.quantile(mu, np.linspace(0, 1, bins + 1))
+    which = np.clip(np.searchsorted(edges, mu, side="right") - 1, 0, bins - 1)
+    means = np.array([phi[which == b].mean() if (which == b).any() else 0.0 for b in range(bins)])
+    between = np.mean((means[which] - phi.mean()) ** 2)
+    return float(between / phi.var())
+
+
+def _calibration(s: Samples, crude: Crude, config: CalibrationConfig, critic_path: Path,
+                 report: dict[str, Any]) -> Calibration:  # fmt: skip
+    if config.mapping == "relative":
+        conf = raw = relative_confidence(float(np.var(s.y)))
+    else:
+        _, cal_var = crude.calibrate(s.mu, s.sd**2)
+        conf = fit_confidence(cal_var, config.q_lo, config.q_hi)
+        raw = fit_confidence(s.sd**2, config.q_lo, config.q_hi)
+    return Calibration(crude, conf, raw, config.critic, file_sha256(critic_path),
+                       config.mc_passes, asdict(config), report)  # fmt: skip
+
+
+def fit_and_report(
+    samples: Samples, config: CalibrationConfig, critic_path: Path,
+    png_path: str | Path | None = None,
+) -> tuple[Calibration, dict[str, Any]]:  # fmt: skip
+    """Held-out evaluation on half the scenes, then the calibration fitted on all of them.
+
+    Returns ``(calibration fitted on all samples, report)``; the report holds the held-out
+    ECE before / after CRUDE, mean(z) and var(z), phi's quantiles over the held-out decisions
+    and the share of phi's variance the value level explains, and r(mu, y).
+    """
+    held = holdout_mask(samples.scene_id)
+    fit_s, test_s = samples.select(~held), samples.select(held)
+    if len(fit_s) < 2 or len(test_s) < 2:
+        raise ValueError(f"too few samples to fit and hold out ({len(fit_s)}, {len(test_s)})")
+    crude_half = fit_crude(fit_s.mu, fit_s.sd, fit_s.y)
+    half = _calibration(fit_s, crude_half, config, critic_path, {})
+    before = observed_fractions(test_s.mu, test_s.sd, test_s.y)
+    after = observed_fractions(test_s.mu, test_s.sd, test_s.y, crude_half)
+    _, _, phi = half.calibrated(test_s.mu, test_s.sd**2)
+    _, _, phi_raw = half.uncalibrated(test_s.mu, test_s.sd**2)
+    err = np.abs(test_s.mu - test_s.y)
+    report: dict[str, Any] = {
+        "n_samples": len(samples), "n_fit": len(fit_s), "n_heldout": len(test_s),
+        "n_scenes": int(np.unique(samples.scene_id).size),
+        "ece_before": expected_calibration_error(before),
+        "ece_after": expected_calibration_error(after),
+        "observed_before": before.tolist(), "observed_after": after.tolist(),
+        "levels": LEVELS.tolist(),
+        "z_mean_fit": crude_half.z_mean, "z_var_fit": crude_half.z_var,
+        "pearson_mu_y": float(np.corrcoef(samples.mu, samples.y)[0, 1]),
+        "phi_quantiles_heldout": dict(zip(("q05", "q25", "q50", "q75", "q95"),
+                                          np.quantile(phi, [.05, .25, .5, .75, .95]).tolist())),
+        "phi_mean_heldout": float(phi.mean()),
+        "phi_raw_mean_heldout": float(phi_raw.mean()),
+        "phi_explained_by_mu_deciles": _explained_by_level(phi, test_s.mu),
+        "spearman_phi_err_heldout": _spearman(phi, err),
+        "phi_mean_crash_episodes": float(phi[test_s.crash].mean()) if test_s.crash.any()
+        else math.nan,
+        "phi_mean_other_episodes": float(phi[~test_s.crash].mean()),
+    }  # fmt: skip
+    crude_all = fit_crude(samples.mu, samples.sd, samples.y)
+    report.update(z_mean=crude_all.z_mean, z_var=crude_all.z_var)
+    cal = _calibration(samples, crude_all, config, critic_path, report)
+    if png_path is not None:
+        draw_reliability({"raw MC dropout (Gaussian)": before, "CRUDE": after}, png_path,
+                         title=f"{config.critic}: held-out calibration decisions "
+                               f"(n = {len(test_s)})")  # fmt: skip
+    return cal, report
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> float:
+    from hyplan.agents.acceptance import spearman
+
+    return spearman(x, y)

@@ -1,0 +1,165 @@
+"""The calibration file shipped beside a critic (``hyplan/checkpoints/<name>.crude.json``).
+
+One JSON document of plain data, so it can be read and diffed by hand:
+
+    schema          "hyplan.crude/1"
+    code_version    the ``hyplan`` version that fitted it (major.minor checked on load)
+    critic          {"name", "sha256"}: the checkpoint file the statistics came from; a
+                    calibration fitted on other weights is refused on load
+    mc_passes       F, the MC-dropout passes of the statistics
+    crude           {"z": sorted normalised errors, "min_sd"}
+    confidence      {"v_lo", "v_hi", "q_lo", "q_hi"}: getConfidence on calibrated variances
+    raw_confidence  the same mapping fitted on the raw MC-dropout variances (the
+                    ``no-calibration`` ablation)
+    config          how the samples were collected and fitted (CalibrationConfig)
+    report          the held-out figures (ECE before / after, phi's spread, ...)
+
+A missing, truncated or foreign file raises :class:`CalibrationFileError` naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.confidence import VarianceConfidence
+from calibration.crude import Crude
+from hyplan.checkpoint import code_version
+
+__all__ = ["SCHEMA", "Calibration", "CalibrationFileError", "file_sha256", "load_calibration",
+           "save_calibration"]  # fmt: skip
+
+SCHEMA = "hyplan.crude/1"
+
+Stats = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""``(mean, variance, phi)`` per node."""
+
+
+class CalibrationFileError(RuntimeError):
+    """A calibration file that cannot be used (corrupt, foreign, or for other weights)."""
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file's bytes (the critic checkpoint's identity)."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What deployment needs: CRUDE, the two confidence mappings, and where they came from."""
+
+    crude: Crude
+    confidence: VarianceConfidence
+    raw_confidence: VarianceConfidence
+    critic_name: str
+    critic_sha256: str
+    mc_passes: int = 10
+    config: dict[str, Any] = field(default_factory=dict)
+    report: dict[str, Any] = field(default_factory=dict)
+    code_version: str = ""
+
+    def calibrated(self, mean: np.ndarray, var: np.ndarray) -> Stats:
+        """``(mu~, sigma~^2, phi)`` of raw MC-dropout statistics (``calNavPPO`` +
+        ``getConfidence``, Alg. 4)."""
+        mu, v = self.crude.calibrate(mean, var)
+        return mu, v, self.confidence(v)
+
+    def uncalibrated(self, mean: np.ndarray, var: np.ndarray) -> Stats:
+        """``(mu, sigma^2, phi)`` with the raw statistics (the ``no-calibration`` ablation)."""
+        mean = np.asarray(mean, np.float64)
+        var = np.maximum(np.asarray(var, np.float64), 0.0)
+        return mean, var, self.raw_confidence(var)
+
+
+def _confidence_dict(c: VarianceConfidence) -> dict[str, float]:
+    return {"v_lo": c.v_lo, "v_hi": c.v_hi, "q_lo": c.q_lo, "q_hi": c.q_hi}
+
+
+def save_calibration(path: str | os.PathLike[str], cal: Calibration) -> Path:
+    """Write ``cal`` atomically (a crash mid-write leaves the old file)."""
+    doc = {
+        "schema": SCHEMA,
+        "code_version": code_version(),
+        "critic": {"name": cal.critic_name, "sha256": cal.critic_sha256},
+        "mc_passes": int(cal.mc_passes),
+        "crude": {"z": [float(x) for x in cal.crude.z], "min_sd": cal.crude.min_sd},
+        "confidence": _confidence_dict(cal.confidence),
+        "raw_confidence": _confidence_dict(cal.raw_confidence),
+        "config": cal.config,
+        "report": cal.report,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def _major_minor(v: str) -> tuple[str, ...]:
+    return tuple(v.split("+")[0].split(".")[:2])
+
+
+def load_calibration(
+    path: str | os.PathLike[str], critic_path: str | os.PathLike[str] | None = None,
+    mc_passes: int | None = None,
+) -> Calibration:  # fmt: skip
+    """Read and check a calibration file.
+
+    Args:
+        critic_path: the critic checkpoint it must belong to (its SHA-256 is compared).
+        mc_passes: the F the deployment will use (must equal the calibration's).
+
+    Raises:
+        FileNotFoundError: no file (the message says how to make one).
+        CalibrationFileError: not JSON, another schema, another code major.minor version,
+            another critic's weights or another F; the message names the difference.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no calibration file {path}; fit one with `hyplan calibrate`")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CalibrationFileError(f"{path} is not a readable calibration file: {e}") from e
+    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
+        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
+        raise CalibrationFileError(f"{path}: schema {got!r}, expected {SCHEMA!r}")
+    running = code_version()
+    if _major_minor(str(doc.get("code_version", ""))) != _major_minor(running):
+        raise CalibrationFileError(
+            f"{path}: fitted by hyplan {doc.get('code_version')}, running {running}"
+        )
+    try:
+        crude = Crude(np.asarray(doc["crude"]["z"], np.float64), float(doc["crude"]["min_sd"]))
+        conf = VarianceConfidence(**doc["confidence"])
+        raw = VarianceConfidence(**doc["raw_confidence"])
+        critic = doc["critic"]
+        cal = Calibration(crude, conf, raw, str(critic["name"]), str(critic["sha256"]),
+                          int(doc["mc_passes"]), dict(doc.get("config", {})),
+                          dict(doc.get("report", {})), str(doc["code_version"]))  # fmt: skip
+    except (KeyError, TypeError, ValueError) as e:
+        raise CalibrationFileError(f"{path}: malformed calibration file ({e})") from e
+    if critic_path is not None:
+        sha = file_sha256(critic_path)
+        if sha != cal.critic_sha256:
+            raise CalibrationFileError(
+                f"{path} was fitted on critic {cal.critic_name} with sha256 "
+                f"{cal.critic_sha256[:12]}..., but {critic_path} has {sha[:12]}...: "
+                "recalibrate with `hyplan calibrate`"
+            )
+    if mc_passes is not None and int(mc_passes) != cal.mc_passes:
+        raise CalibrationFileError(
+            f"{path}: calibrated with F = {cal.mc_passes} passes, deployment uses {mc_passes}"
+        )
+    return cal
