@@ -30,7 +30,6 @@ import numpy as np
 
 from calibration.confidence import VarianceConfidence
 from calibration.crude import Crude
-from hyplan.checkpoint import code_version
 
 __all__ = ["SCHEMA", "Calibration", "CalibrationFileError", "file_sha256", "load_calibration",
            "save_calibration"]  # fmt: skip
@@ -85,11 +84,12 @@ def _confidence_dict(c: VarianceConfidence) -> dict[str, float]:
     return {"v_lo": c.v_lo, "v_hi": c.v_hi, "q_lo": c.q_lo, "q_hi": c.q_hi}
 
 
-def save_calibration(path: str | os.PathLike[str], cal: Calibration) -> Path:
-    """Write ``cal`` atomically (a crash mid-write leaves the old file)."""
+def save_calibration(path: str | os.PathLike[str], cal: Calibration, code_version: str) -> Path:
+    """Write ``cal`` atomically (a crash mid-write leaves the old file); ``code_version``:
+    the version of the code that fitted it."""
     doc = {
         "schema": SCHEMA,
-        "code_version": code_version(),
+        "code_version": str(code_version),
         "critic": {"name": cal.critic_name, "sha256": cal.critic_sha256},
         "mc_passes": int(cal.mc_passes),
         "crude": {"z": [float(x) for x in cal.crude.z], "min_sd": cal.crude.min_sd},
@@ -112,13 +112,14 @@ def _major_minor(v: str) -> tuple[str, ...]:
 
 def load_calibration(
     path: str | os.PathLike[str], critic_path: str | os.PathLike[str] | None = None,
-    mc_passes: int | None = None,
+    mc_passes: int | None = None, code_version: str | None = None,
 ) -> Calibration:  # fmt: skip
     """Read and check a calibration file.
 
     Args:
         critic_path: the critic checkpoint it must belong to (its SHA-256 is compared).
         mc_passes: the F the deployment will use (must equal the calibration's).
+        code_version: the running code's version (its major.minor must match the file's).
 
     Raises:
         FileNotFoundError: no file (the message says how to make one).
@@ -135,8 +136,10 @@ def load_calibration(
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
         raise CalibrationFileError(f"{path}: schema {got!r}, expected {SCHEMA!r}")
-    running = code_version()
-    if _major_minor(str(doc.get("code_version", ""))) != _major_minor(running):
+    running = code_version
+    if running is not None and _major_minor(str(doc.get("code_version", ""))) != _major_minor(
+        running
+    ):
         raise CalibrationFileError(
             f"{path}: fitted by hyplan {doc.get('code_version')}, running {running}"
         )

@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from envs.config import DISCOUNT
-
 __all__ = ["lambda_returns", "rewards_from_returns"]
 
 
-def rewards_from_returns(returns: np.ndarray, gamma: float = DISCOUNT) -> np.ndarray:
+def rewards_from_returns(returns: np.ndarray, gamma: float) -> np.ndarray:
     """``r_t = G_t - gamma G_{t+1}`` (``G_T = 0``) of an episode's discounted returns ``[T]``."""
     g = np.asarray(returns, np.float64).reshape(-1)
     nxt = np.append(g[1:], 0.0)
@@ -27,7 +25,7 @@ def rewards_from_returns(returns: np.ndarray, gamma: float = DISCOUNT) -> np.nda
 
 
 def lambda_returns(
-    rewards: np.ndarray, values: np.ndarray, gamma: float = DISCOUNT, lam: float = 0.9
+    rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float
 ) -> np.ndarray:
     """``G^lambda_t`` ``[T]`` of one episode's rewards ``[T]`` and values ``V_t`` ``[T]``."""
     r = np.asarray(rewards, np.float64).reshape(-1)

@@ -206,6 +206,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from envs import Simulator
     from hyplan.agents import default_run_dir, make_agent, run_scenes
 
+    if getattr(args, "variant", None):
+        if args.agent not in ("hyplan", *(f"hyplan_{v.replace('-', '_')}" for v in
+                                          ("no-pruning", "no-calibration", "no-prediction",
+                                           "training-planner"))):  # fmt: skip
+            raise CliError(f"--variant is HyPlan's; --agent is {args.agent!r}")
+        args.agent = "hyplan" if args.variant == "full" else \
+            f"hyplan_{args.variant.replace('-', '_')}"
     _check_agents([args.agent])
     chosen = _select_scenes(args)
     from hyplan.agents.overrides import OverrideError, parse_overrides
@@ -413,7 +420,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from hyplan.agents import agent_names, default_run_dir, make_agent, run_scenes
     from hyplan.metrics import metrics_from_run
 
-    methods = agent_names() if args.agents is None else [m for m in args.agents.split(",") if m]
+    # default: every method once (HyPlan's ablation variants, hyplan_*, only when named)
+    methods = ([m for m in agent_names() if not m.startswith("hyplan_")] if args.agents is None
+               else [m for m in args.agents.split(",") if m])  # fmt: skip
     if not methods:
         raise CliError("--agents names no agent")
     _check_agents(methods)
@@ -460,6 +469,10 @@ def build_parser() -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--agent", default="reactive",
                        help="a registered agent (hyplan.agents.AGENTS); a wrong name lists them")
+        s.add_argument("--variant", choices=["full", "no-pruning", "no-calibration",
+                                              "no-prediction", "training-planner"],
+                       help="with --agent hyplan: the ablation variant (registered as "
+                            "hyplan_<variant>; full = hyplan)")  # fmt: skip
         s.add_argument("--scenario", action="append", help="family, repeatable (default all 9)")
         s.add_argument("--scene", action="append", help="scene id such as S3/test/0412")
         s.add_argument("--split", default="test", choices=["train", "calibration", "test"])
@@ -477,6 +490,10 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--json", help="also write per-episode results to this JSON file")
         _add_threads(s)
         s.set_defaults(fn=cmd_simulate)
+
+    from hyplan.calibrate import add_parser as add_calibrate
+
+    add_calibrate(sub)
 
     s = sub.add_parser("metrics", help="Tables I and II from the MCAP files of runs")
     s.add_argument("run_dir", nargs="+",

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from calibration.stats import rank, spearman
 from envs.actions import Action
 from envs.config import DISCOUNT, RewardConfig
 from envs.scenarios import LANE_WIDTH_M, Scene, layout
@@ -294,24 +295,6 @@ def root_mc_probe(passes: int = 10) -> MCProbe:
         return float(ev.value_mean[0]), float(ev.value_var[0].clamp_min(0.0).sqrt())
 
     return probe
-
-
-def rank(x: np.ndarray) -> np.ndarray:
-    """Ranks 0..n-1 of ``x``, ties given their average rank."""
-    x = np.asarray(x, float)
-    order = np.argsort(x, kind="stable")
-    r = np.empty(len(x))
-    r[order] = np.arange(len(x), dtype=float)
-    _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
-    sums = np.bincount(inv, weights=r)
-    return sums[inv] / counts[inv]
-
-
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman's rank correlation (Pearson r of the average ranks)."""
-    if len(x) < 3:
-        return math.nan
-    return float(np.corrcoef(rank(x), rank(y))[0, 1])
 
 
 def dropout_spread_stats(

@@ -22,11 +22,19 @@ as it is; multiplying it by ``gamma**depth`` here, as HyLEAP's C++ search with g
 values needed, would discount deep nodes twice. ``U >= L`` is enforced per node
 (``U = max(V, L_tr)``) before the search sees it.
 
-Deployment hook: with a confidence function ``phi(value_mean, value_var) -> [m]`` in
-``[0, 1]`` (CRUDE calibration, a later issue) the lower bound becomes
-``L(b) = (1 - phi_b) L_tr(b) + phi_b U(b)`` (:func:`planners.search.vertical_pruning_lower`),
-the value statistics coming from ``F`` MC-dropout passes; ``phi = None`` (default) gives
-``L = L_tr``, the training bound.
+Deployment (paper Alg. 4): with ``value_stats`` (``calNavPPO`` + ``getConfidence``: raw
+MC-dropout ``(mean, var)`` of ``F`` passes -> ``(mu~, sigma~^2, phi)``, from
+:class:`calibration.Calibration`) the upper bound is ``U = max(mu~, L_tr)`` and, with
+``prune``, the lower bound ``L(b) = (1 - phi_b) L_tr(b) + phi_b U(b)``
+(:func:`planners.search.vertical_pruning_lower`); without ``prune`` it stays ``L_tr``.
+``confidence`` (``phi(mean, var)`` on the raw statistics) is the older, simpler hook.
+Neither (default) gives the training bounds. Every evaluated node's ``L_tr``, ``phi``,
+``mu~`` and ``sigma~`` are kept by node id for the recorded tree (:meth:`node_arrays`).
+
+With ``visible_only`` a belief node's image shows only the exo agents the ego could observe
+from that node (the simulator's visibility rule applied to the node's first scenario): the
+critic learned from root images of visible agents and is not asked about hypothetical
+hidden pedestrians drawn in.
 """
 
 from __future__ import annotations
@@ -48,10 +56,14 @@ from planners.driving_model import DrivingModel
 from planners.model import BoundQuery
 from planners.search import vertical_pruning_lower
 
-__all__ = ["ConfidenceFn", "CriticContext", "NodeCritic"]
+__all__ = ["ConfidenceFn", "CriticContext", "NodeCritic", "ValueStats"]
 
 ConfidenceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``phi(value_mean [m], value_var [m]) -> [m]`` confidence in ``[0, 1]`` per node."""
+
+ValueStats = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+"""``(raw mean [m], raw var [m]) -> (mu [m], var [m], phi [m])``: the values the bounds use
+(``calNavPPO`` and ``getConfidence`` of Alg. 4)."""
 
 
 @dataclass
@@ -73,7 +85,11 @@ class NodeCritic:
         net: the NavPPO network.
         sim_config: ego geometry and reward weights (for the node images and ``x_in``).
         confidence: ``phi`` for the deployment lower bound; None gives ``L = L_tr``.
-        mc_passes: ``F`` passes when ``confidence`` is given (MC dropout switched on).
+        mc_passes: ``F`` passes when ``confidence`` or ``value_stats`` is given (MC dropout
+            switched on).
+        value_stats: deployment statistics (module docstring); overrides ``confidence``.
+        prune: with ``value_stats``, blend the lower bound (vertical pruning); else L_tr.
+        visible_only: node images show only the agents observable from the node.
 
     Attributes:
         calls: network evaluations so far (one per bound query, i.e. per expansion + root).
@@ -89,11 +105,22 @@ class NodeCritic:
         sim_config: SimConfig = DEFAULT_CONFIG,
         confidence: ConfidenceFn | None = None,
         mc_passes: int = 10,
+        value_stats: ValueStats | None = None,
+        prune: bool = True,
+        visible_only: bool = False,
     ) -> None:
         self.net = net
         self.sim_config = sim_config
         self.confidence = confidence
         self.mc_passes = int(mc_passes)
+        if value_stats is None and confidence is not None:
+
+            def value_stats(mean: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, ...]:
+                return mean, var, np.asarray(confidence(mean, var), np.float64)
+
+        self.value_stats = value_stats
+        self.prune = bool(prune) if value_stats is not None else False
+        self.visible_only = bool(visible_only)
         self.renderer = IntentionRenderer()
         self._dropouts = net.mc_dropout_layers()
         self.calls = 0
@@ -105,11 +132,14 @@ class NodeCritic:
         self._h = torch.zeros(256, hid)
         self._c = torch.zeros(256, hid)
         self._evaluated = np.zeros(256, bool)
+        # per node id, for the recorded tree: L_tr, phi, calibrated mean and deviation
+        self._node_vals = np.full((256, 4), np.nan)
         self._cache_ids: np.ndarray | None = None
         self._cache_ltr: np.ndarray | None = None
         self._cache_upper: np.ndarray | None = None
         self._cache_mean: np.ndarray | None = None
         self._cache_var: np.ndarray | None = None
+        self._cache_phi: np.ndarray | None = None
         self.root_value: float | None = None
 
     # -- per decision ------------------------------------------------------------------
@@ -118,6 +148,7 @@ class NodeCritic:
         self._ctx = ctx
         self.net_ms = 0.0
         self._evaluated[:] = False
+        self._node_vals[:] = np.nan
         self._cache_ids = None
         self.root_value = None
 
@@ -147,15 +178,29 @@ class NodeCritic:
         self._h = torch.cat([self._h, torch.zeros(pad, self._h.shape[1])])
         self._c = torch.cat([self._c, torch.zeros(pad, self._c.shape[1])])
         self._evaluated = np.concatenate([self._evaluated, np.zeros(pad, bool)])
+        self._node_vals = np.concatenate([self._node_vals, np.full((pad, 4), np.nan)])
 
-    def _node_image(self, row: np.ndarray, model: DrivingModel) -> np.ndarray:
-        """Intention image of a scenario row: its ego pose, its exo agents, the plan."""
+    def node_arrays(self, n: int) -> dict[str, np.ndarray]:
+        """``{"L_tr", "phi", "mu_cal", "sd_cal"}`` ``[n]`` of this decision's nodes 0..n-1
+        (NaN where the critic did not evaluate the node; phi / mu / sd only at deployment)."""
+        self._reserve(n)
+        v = self._node_vals[:n]
+        return {"L_tr": v[:, 0].copy(), "phi": v[:, 1].copy(), "mu_cal": v[:, 2].copy(),
+                "sd_cal": v[:, 3].copy()}  # fmt: skip
+
+    def _node_image(
+        self, row: np.ndarray, model: DrivingModel, visible: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Intention image of a scenario row: its ego pose, its exo agents (those in
+        ``visible [N]`` when given), the plan."""
         ctx = self._ctx
         assert ctx is not None
         lay = model.layout
         ego = row[lay.ego]
         exo = row[lay.exo].reshape(lay.num_exo, len(Exo))
         present = exo[:, Exo.PRESENT] > 0.5
+        if visible is not None:
+            present &= visible
         ex = exo[present]
         boxes = np.zeros((ex.shape[0], 5))
         boxes[:, 0] = ex[:, Exo.X]
@@ -201,13 +246,16 @@ class NodeCritic:
         parents = np.asarray(query.parent_ids, np.int64)
         h = torch.empty(m, self._h.shape[1])
         c = torch.empty(m, self._c.shape[1])
+        vis = None
+        if self.visible_only and (parents >= 0).any():
+            vis = model.sim.observe(model.unpack(rows)).visible  # [m, N]
         for j in range(m):
             if parents[j] < 0:
                 images[j] = ctx.root_image
                 x_in[j] = torch.as_tensor(ctx.root_x_in, dtype=torch.float32)
                 h[j], c[j] = ctx.root_hidden
             else:
-                images[j] = self._node_image(rows[j], model)
+                images[j] = self._node_image(rows[j], model, None if vis is None else vis[j])
                 p = int(parents[j])
                 if not self._evaluated[p]:
                     raise RuntimeError(f"parent node {p} has no LSTM state")
@@ -216,11 +264,12 @@ class NodeCritic:
 
     # -- the bound callbacks -------------------------------------------------------------
     def upper(self, query: BoundQuery) -> np.ndarray:
-        """``U(b) = max(V_theta(b), L_tr(b))`` for all new nodes, one network call."""
+        """``U(b) = max(V_theta(b), L_tr(b))`` for all new nodes, one network call
+        (``V`` = the calibrated mean ``mu~`` at deployment)."""
         model = self._model
         assert model is not None, "bind(model) first"
         images, x_in, hidden = self.node_inputs(query, model)
-        use_mc = self.confidence is not None
+        use_mc = self.value_stats is not None
         before = [d.active for d in self._dropouts]
         for d in self._dropouts:  # MC dropout only for the deployment confidence
             d.active = use_mc
@@ -243,15 +292,26 @@ class NodeCritic:
         mean = ev.value_mean.double().numpy()
         var = ev.value_var.double().numpy()
         ltr = np.asarray(model.lower_tr(query), np.float64)
+        phi = None
+        if self.value_stats is not None:
+            mean, var, phi = (np.asarray(a, np.float64) for a in self.value_stats(mean, var))
+            if not np.isfinite(phi).all():  # no confidence where the statistics are broken
+                phi = np.where(np.isfinite(phi), phi, 0.0)
         upper = np.maximum(np.where(np.isfinite(mean), mean, ltr), ltr)
         if int(ids.min()) == 0:
             self.root_value = float(mean[int(np.argmin(ids))])
         self._cache_ids, self._cache_ltr, self._cache_upper = ids.copy(), ltr, upper
-        self._cache_mean, self._cache_var = mean, var
+        self._cache_mean, self._cache_var, self._cache_phi = mean, var, phi
+        self._node_vals[ids, 0] = ltr
+        if phi is not None:
+            self._node_vals[ids, 1] = phi
+            self._node_vals[ids, 2] = mean
+            self._node_vals[ids, 3] = np.sqrt(np.maximum(var, 0.0))
         return upper
 
     def lower(self, query: BoundQuery) -> np.ndarray:
-        """``L_tr(b)`` (training), or ``(1 - phi) L_tr + phi U`` with a confidence function."""
+        """``L_tr(b)`` (training, or deployment without pruning), or ``(1 - phi) L_tr + phi U``
+        (deployment with pruning)."""
         ids = np.asarray(query.node_ids, np.int64)
         if self._cache_ids is not None and np.array_equal(ids, self._cache_ids):
             ltr = self._cache_ltr
@@ -260,10 +320,9 @@ class NodeCritic:
             ltr = np.asarray(self._model.lower_tr(query), np.float64)
             self._cache_ids = None
         assert ltr is not None
-        if self.confidence is None or self._cache_ids is None:
+        if not self.prune or self._cache_ids is None or self._cache_phi is None:
             return ltr
-        assert self._cache_mean is not None and self._cache_var is not None
-        phi = np.asarray(self.confidence(self._cache_mean, self._cache_var), np.float64)
+        phi = self._cache_phi
         upper = self._cache_upper if query.upper is None else np.asarray(query.upper)
         return vertical_pruning_lower(ltr, upper, phi)
 

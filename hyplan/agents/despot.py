@@ -344,6 +344,10 @@ def planner_record(rec: dict[str, Any]) -> Decision:
                 "weight": tree["weight"], "n_scenarios": tree["num_scenarios"],
                 "blocked": tree["blocked"], "pruned": pruned, "on_chosen_path": chosen,
             }  # fmt: skip
+            # a critic's per-node values (HyPlan: L_tr, phi, mu_cal, sd_cal, closed_by_confidence)
+            for k, v in (rec.get("node_values") or {}).items():
+                if np.size(v) == n:
+                    tree_rec[k] = np.asarray(v)
         table = {k: float(stats[v]) for k, v in PLANNER_STATS.items() if v in stats}
         if "pi_entropy" in stats:
             table[PI_ENTROPY_KEY] = float(stats["pi_entropy"])

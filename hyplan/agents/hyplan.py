@@ -1,11 +1,17 @@
 """HyPlan's agent: IS-DESPOT* bounded by the NavPPO critic (paper Alg. 2, 3, 4).
 
 :class:`HyPlanAgent` is the IS-DESPOT* driving agent (:class:`hyplan.agents.despot.DespotAgent`)
-with the critic's bounds (:class:`hyplan.agents.critic.NodeCritic`: ``L = L_tr``, or the
-confidence blend at deployment, and ``U = max(V_theta, L_tr)``) and HyPlan's choice of the
-action: *sampled* from the planner's policy ``pi^{IS-DESPOT*}`` in training (Alg. 2; also
-the denominator of the planner-ratio PPO loss), the argmax of the root Q lower bounds in
-evaluation (``sample_action=False``).
+with the critic's bounds (:class:`hyplan.agents.critic.NodeCritic`) and HyPlan's choice of
+the action: *sampled* from the planner's policy ``pi^{IS-DESPOT*}`` (Alg. 2 in training,
+also the denominator of the planner-ratio PPO loss; Alg. 4 at deployment), or the argmax of
+the root Q lower bounds (``sample_action=False``).
+
+Training (Alg. 2): ``L = L_tr``, ``U = max(V_theta, L_tr)``, one deterministic pass.
+Deployment (Alg. 4, ``calibration="crude"``): ``F`` MC-dropout passes per node, CRUDE's
+calibrated mean ``mu~`` as ``U`` and, with ``prune``, ``L = (1 - phi) L_tr + phi U`` with
+``phi = getConfidence(sigma~^2)`` (:mod:`calibration`); the predictor and the node images'
+visibility come from the config too. :data:`VARIANTS` names the paper's ablations, each a
+registered agent (``hyplan`` = the full deployment planner).
 
 The critic's root input is ``x_in = (r_{t-1}, acc_{t-1}, v_t)`` and the LSTM state
 ``s_{t-1}``. In the TorchRL collector (:class:`HyPlanTrainingPolicy`) they come from the
@@ -21,6 +27,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +35,7 @@ import torch
 from tensordict import TensorDictBase
 from torch.nn import functional as F
 
+from calibration.store import Calibration, load_calibration
 from envs.actions import NUM_ACTIONS, Action
 from envs.config import DEFAULT_CONFIG, DISCOUNT, SimConfig
 from envs.scenarios import Scene
@@ -35,9 +43,15 @@ from envs.sim import Simulator
 from hyplan.agents.base import AgentObservation, Decision
 from hyplan.agents.critic import ConfidenceFn, CriticContext, NodeCritic
 from hyplan.agents.despot import DecisionContext, DespotAgent, DespotAgentConfig
-from hyplan.agents.learners import load_network, observed_prev_reward, trained_reward_config
+from hyplan.agents.learners import (
+    checkpoint_path,
+    load_network,
+    observed_prev_reward,
+    trained_reward_config,
+)
 from hyplan.agents.overrides import apply_overrides
 from hyplan.agents.policy import AgentPolicy
+from hyplan.checkpoint import code_version
 from hyplan.keys import PLANNER_VALUE_KEY
 from hyplan.models.navppo import CELL_KEY, HIDDEN_KEY, LOG_PROB_KEY, LOGITS_KEY, NavPPO, build_x_in
 from hyplan.perception import PLANNED_STEER_KEY
@@ -46,7 +60,27 @@ from planners.model import BoundFn
 from planners.pipeline import PipelineConfig
 from planners.search import DespotConfig
 
-__all__ = ["HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy", "make_hyplan"]
+__all__ = ["VARIANTS", "HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy", "make_hyplan",
+           "make_variant"]  # fmt: skip
+
+CALIBRATIONS = ("none", "crude", "raw")
+
+VARIANTS: dict[str, dict[str, str]] = {
+    "full": {"calibration": "crude", "prune": "true", "visible_only_nodes": "true",
+             "sample_action": "true", "agent.pipeline.predictor": "autobots"},
+    "no-pruning": {"calibration": "crude", "prune": "false", "visible_only_nodes": "true",
+                   "sample_action": "true", "agent.pipeline.predictor": "autobots"},
+    "no-calibration": {"calibration": "raw", "prune": "true", "visible_only_nodes": "true",
+                       "sample_action": "true", "agent.pipeline.predictor": "autobots"},
+    "no-prediction": {"calibration": "crude", "prune": "true", "visible_only_nodes": "true",
+                      "sample_action": "true", "agent.pipeline.predictor": "cv"},
+    "training-planner": {},
+}  # fmt: skip
+"""The paper's ablations as settings of :class:`HyPlanConfig` (``--variant``): ``full``
+(Alg. 4: CRUDE-calibrated U, pruning, AutoBots, the sampled action); ``no-pruning``
+(calibrated U, L = L_tr); ``no-calibration`` (the raw MC-dropout mean and variance drive U
+and phi); ``no-prediction`` (constant-velocity prediction); ``training-planner`` (Alg. 2's
+planner as trained: L = L_tr, one deterministic pass, all node agents drawn, argmax)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +94,14 @@ class HyPlanConfig:
             of the root Q lower bounds (deployment).
         mc_passes: ``F`` MC-dropout passes when a confidence function is used.
         seed: seed of the action sampling and of the per-episode search seeds.
+        critic: the shipped critic (``hyplan/checkpoints/<critic>.pt``, calibration in
+            ``<critic>.crude.json``) the registry's factories load.
+        calibration: the node values: ``"none"`` (training: one deterministic pass, no
+            confidence), ``"crude"`` (deployment: F passes calibrated by CRUDE, phi from
+            the calibrated variance), ``"raw"`` (F passes, raw mean and variance drive U
+            and phi: the no-calibration ablation).
+        prune: vertical pruning (the confidence-blended L) where node values have a phi.
+        visible_only_nodes: belief-node images show only the agents observable there.
     """
 
     agent: DespotAgentConfig = field(
@@ -68,10 +110,17 @@ class HyPlanConfig:
     sample_action: bool = True
     mc_passes: int = 10
     seed: int = 0
+    critic: str = "hyplan"
+    calibration: str = "none"
+    prune: bool = False
+    visible_only_nodes: bool = False
 
     def __post_init__(self) -> None:
         if not self.agent.pipeline.render_image:
             raise ValueError("HyPlan's pipeline must render the intention image")
+        if self.calibration not in CALIBRATIONS:
+            raise ValueError(f"unknown calibration {self.calibration!r}; "
+                             f"allowed: {', '.join(CALIBRATIONS)}")  # fmt: skip
 
     @staticmethod
     def for_training(
@@ -104,8 +153,10 @@ class HyPlanAgent(DespotAgent):
         net: the NavPPO network (its weights may change between decisions).
         config: agent settings.
         sim_config: the simulator's configuration.
-        confidence: deployment confidence ``phi``; None (training) gives ``L = L_tr``.
+        confidence: a raw ``phi(mean, var)`` hook (tests; ``calibration`` is the real one).
         name: the method's name in the results.
+        calibration: CRUDE and getConfidence (:func:`calibration.load_calibration`); needed
+            when ``config.calibration`` is not ``"none"``.
 
     Attributes:
         action_rng: the generator the executed action is sampled with (not reset per
@@ -120,13 +171,25 @@ class HyPlanAgent(DespotAgent):
         sim_config: SimConfig = DEFAULT_CONFIG,
         confidence: ConfidenceFn | None = None,
         name: str = "hyplan",
+        calibration: Calibration | None = None,
     ) -> None:
         self.hyplan_config = config or HyPlanConfig()
         super().__init__(name, self.hyplan_config.agent, sim_config)
         self.net = net
         # the critic's inputs (r_{t-1} of the root and the nodes) in its training reward
         self.critic_config = trained_reward_config(net, sim_config)
-        self.critic = NodeCritic(net, self.critic_config, confidence, self.hyplan_config.mc_passes)
+        hc = self.hyplan_config
+        self.calibration = calibration
+        stats = None
+        if hc.calibration != "none":
+            if calibration is None:
+                raise ValueError(f"calibration={hc.calibration!r} needs a Calibration "
+                                 "(calibration.load_calibration)")  # fmt: skip
+            crude = hc.calibration == "crude"
+            stats = calibration.calibrated if crude else calibration.uncalibrated
+        self.critic = NodeCritic(net, self.critic_config, confidence, hc.mc_passes,
+                                 value_stats=stats, prune=hc.prune,
+                                 visible_only=hc.visible_only_nodes)  # fmt: skip
         self.action_rng = np.random.default_rng(self.hyplan_config.seed)
         self.training_days: float | None = getattr(net, "training_days", None)
         self._start_episode()
@@ -202,10 +265,33 @@ class HyPlanAgent(DespotAgent):
         self.hidden = state
         self.prev_acc = acc
         self.steps += 1
+        tree = rec.get("tree")
+        if isinstance(tree, dict) and len(tree.get("parent", ())):
+            rec["node_values"] = self._node_values(tree)
         dec = self.decision(acc, steer, rec)
         dec.value = self.critic.root_value
         dec.info["greedy_acc"] = int(greedy)
         return dec
+
+    def _node_values(self, tree: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The critic's per-node values for the recorded tree, and ``closed_by_confidence``:
+        an unexpanded node below the root and above the depth cap whose confidence-blended
+        gap is within the search's stopping threshold (``gamma^d gap <= xi root_gap``, the
+        final root gap) while its gap with ``L = L_tr`` is not."""
+        n = len(tree["parent"])
+        vals = self.critic.node_arrays(n)
+        cfg = self.hyplan_config.agent.search
+        depth = np.asarray(tree["depth"])
+        upper, lower = np.asarray(tree["upper"], float), np.asarray(tree["lower"], float)
+        root_gap = float(upper[0] - lower[0])
+        scale = np.power(cfg.discount, depth.astype(float))
+        thresh = cfg.xi * max(root_gap, 0.0)
+        with np.errstate(invalid="ignore"):
+            closed = (scale * (upper - lower) <= thresh) & (scale * (upper - vals["L_tr"]) > thresh)
+        closed &= ~np.asarray(tree["expanded"], bool) & (depth > 0) & (depth < cfg.max_depth)
+        closed &= np.isfinite(vals["phi"]) & (vals["phi"] > 0)
+        vals["closed_by_confidence"] = closed
+        return vals
 
     def _root_state_directly(
         self, image: np.ndarray | None, x_in: torch.Tensor,
@@ -221,18 +307,67 @@ class HyPlanAgent(DespotAgent):
         return h1[0], c1[0]
 
 
-def make_hyplan(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
-    """The registry's factory: the shipped critic, K = 100, 0.1 s, argmax action.
+def make_variant(
+    variant: str, sim: Simulator, overrides: Mapping[str, str] | None = None
+) -> HyPlanAgent:
+    """HyPlan's ablation ``variant`` (:data:`VARIANTS`): the shipped critic and its
+    calibration (``critic=...`` picks another shipped one), K = 100, 0.1 s.
 
-    ``overrides``: fields of :class:`HyPlanConfig` (``sample_action=true``) or of its
-    agent settings, with or without the ``agent.`` prefix (``model.lower_bound=crossing``).
+    ``overrides``: fields of :class:`HyPlanConfig` (``sample_action=false``) or of its
+    agent settings, with or without the ``agent.`` prefix (``model.lower_bound=crossing``);
+    they apply on top of the variant's settings.
     """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown HyPlan variant {variant!r}; allowed: {', '.join(VARIANTS)}")
     cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
     own = {f.name for f in dataclasses.fields(HyPlanConfig)}
-    paths = {
-        (k if k.split(".")[0] in own else f"agent.{k}"): v for k, v in (overrides or {}).items()
-    }
-    return HyPlanAgent(load_network("hyplan"), apply_overrides(cfg, paths), sim.config)
+    given = {**VARIANTS[variant], **(overrides or {})}
+    paths = {(k if k.split(".")[0] in own else f"agent.{k}"): v for k, v in given.items()}
+    cfg = apply_overrides(cfg, paths)
+    path = checkpoint_path(cfg.critic)
+    net = load_network("hyplan", path)
+    cal = None
+    if cfg.calibration != "none":
+        cal = load_calibration(calibration_path(cfg.critic), critic_path=path,
+                               mc_passes=cfg.mc_passes, code_version=code_version())  # fmt: skip
+    name = "hyplan" if variant == "full" else f"hyplan_{variant.replace('-', '_')}"
+    return HyPlanAgent(net, cfg, sim.config, name=name, calibration=cal)
+
+
+def calibration_path(critic: str) -> Path:
+    """The shipped calibration file of a shipped critic (``<critic>.crude.json``)."""
+    return checkpoint_path(critic).with_name(f"{critic}.crude.json")
+
+
+def make_hyplan(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
+    """The registry's ``hyplan``: the full deployment planner (Alg. 4)."""
+    return make_variant("full", sim, overrides)
+
+
+def make_no_pruning(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
+    """The ``no-pruning`` ablation (calibrated U, L = L_tr)."""
+    return make_variant("no-pruning", sim, overrides)
+
+
+def make_no_calibration(
+    sim: Simulator, overrides: Mapping[str, str] | None = None
+) -> HyPlanAgent:
+    """The ``no-calibration`` ablation (raw MC-dropout statistics drive U and phi)."""
+    return make_variant("no-calibration", sim, overrides)
+
+
+def make_no_prediction(
+    sim: Simulator, overrides: Mapping[str, str] | None = None
+) -> HyPlanAgent:
+    """The ``no-prediction`` ablation (constant-velocity prediction)."""
+    return make_variant("no-prediction", sim, overrides)
+
+
+def make_training_planner(
+    sim: Simulator, overrides: Mapping[str, str] | None = None
+) -> HyPlanAgent:
+    """HyPlan's training planner (Alg. 2: L = L_tr, one pass, argmax here)."""
+    return make_variant("training-planner", sim, overrides)
 
 
 class HyPlanTrainingPolicy(AgentPolicy):

@@ -20,6 +20,10 @@ __all__ = ["AGENTS", "UnknownAgentError", "agent_factory", "agent_names", "make_
 
 AGENTS: dict[str, str] = {
     "hyplan": "hyplan.agents.hyplan:make_hyplan",
+    "hyplan_no_pruning": "hyplan.agents.hyplan:make_no_pruning",
+    "hyplan_no_calibration": "hyplan.agents.hyplan:make_no_calibration",
+    "hyplan_no_prediction": "hyplan.agents.hyplan:make_no_prediction",
+    "hyplan_training_planner": "hyplan.agents.hyplan:make_training_planner",
     "isdespotp": "hyplan.agents.isdespotp:make_isdespotp",
     "navppo": "hyplan.agents.learners:make_navppo",
     "nava2c": "hyplan.agents.learners:make_nava2c",

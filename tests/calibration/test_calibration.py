@@ -24,13 +24,14 @@ from calibration import (
     rewards_from_returns,
     save_calibration,
 )
-from calibration.calibrate import (
-    CalibrationConfig,
+from calibration.confidence import relative_confidence
+from calibration.fit import (
+    CriticIdentity,
+    FitConfig,
     fit_and_report,
     holdout_mask,
     samples_from_rows,
 )
-from calibration.confidence import relative_confidence
 from calibration.reliability import LEVELS
 from calibration.store import file_sha256
 
@@ -100,7 +101,7 @@ def test_lambda_returns_by_hand_and_the_limits() -> None:
     np.testing.assert_allclose(lambda_returns(r, v, g, 1.0), [1.5, 1.0, 2.0])  # MC returns
     np.testing.assert_allclose(lambda_returns(r, v, g, 0.0), [1.5, 1.5, 2.0])  # TD targets
     with pytest.raises(ValueError, match="differ"):
-        lambda_returns(r, v[:2])
+        lambda_returns(r, v[:2], 0.9, 0.9)
 
 
 def test_rewards_from_returns_inverts_discounting() -> None:
@@ -163,14 +164,16 @@ def _calibration(tmp_path, sha: str | None = None) -> tuple[Calibration, object]
 
 def test_calibration_file_round_trip_and_checks(tmp_path) -> None:
     cal, critic = _calibration(tmp_path)
-    path = save_calibration(tmp_path / "c.crude.json", cal)
-    back = load_calibration(path, critic_path=critic, mc_passes=10)
+    path = save_calibration(tmp_path / "c.crude.json", cal, "1.2.0")
+    back = load_calibration(path, critic_path=critic, mc_passes=10, code_version="1.2.5+g12")
     np.testing.assert_array_equal(back.crude.z, cal.crude.z)
     mu, var, phi = back.calibrated(np.array([1.0]), np.array([0.04]))  # sd 0.2
     np.testing.assert_allclose([mu[0], var[0], phi[0]],
                                [1.0 + 0.2 * 0.5, 0.04 * 1.25, 1 - 0.05 / 0.4])  # fmt: skip
     mu, var, phi = back.uncalibrated(np.array([1.0]), np.array([0.04]))
     np.testing.assert_allclose([mu[0], var[0], phi[0]], [1.0, 0.04, 0.9])
+    with pytest.raises(CalibrationFileError, match=r"running 1\.3"):
+        load_calibration(path, code_version="1.3.0")
     with pytest.raises(CalibrationFileError, match="F = 10"):
         load_calibration(path, mc_passes=5)
     critic.write_bytes(b"other weights")
@@ -193,8 +196,10 @@ def test_corrupt_and_foreign_calibration_files_are_named(tmp_path) -> None:
 def test_fit_and_report_on_rows(tmp_path) -> None:
     _, critic = _calibration(tmp_path)
     s = samples_from_rows(_rows(), 0.98, 0.9)
-    cfg = CalibrationConfig(critic="critic")
-    full, report = fit_and_report(s, cfg, critic, tmp_path / "rel.png")
+    ident = CriticIdentity("critic", file_sha256(critic), 10, {"per_family": 4})
+    full, report = fit_and_report(s, FitConfig(), ident, tmp_path / "rel.png")
+    assert full.critic_sha256 == file_sha256(critic)
+    assert full.config["per_family"] == 4 and full.config["mapping"] == "relative"
     assert report["n_fit"] + report["n_heldout"] == 48 == report["n_samples"]
     assert (tmp_path / "rel.png").stat().st_size > 0
     np.testing.assert_allclose(full.crude.z, np.sort(normalised_errors(s.mu, s.sd, s.y)))

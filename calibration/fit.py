@@ -1,26 +1,20 @@
-"""``hyplan calibrate``: the calibration part of Alg. 3 (paper Sec. III-B, end).
+"""Calibration samples from episodes, the held-out evaluation and the fit (Alg. 3's end).
 
-1. :func:`collect` drives HyPlan (the training planner, ``L = L_tr``: there is no confidence
-   yet; the argmax action) over calibration scenes and records per decision the critic's
-   deterministic value and the mean / deviation of ``F`` MC-dropout passes at the root
-   (:func:`hyplan.agents.acceptance.root_mc_probe`), and the realised discounted returns
-   under the critic's training reward. Rows go to a JSONL file as each episode ends, so a
-   stopped collection resumes where it stopped.
-2. :func:`samples_from_rows` turns the episodes into samples ``(mu, sigma, y)``: ``y`` the
-   GAE (lambda-return) target with the critic's lambda and ``V = mu``
-   (:mod:`calibration.targets`).
-3. :func:`fit_and_report` splits the scenes into a fit half and a held-out half (alternate
-   scenes of each family), fits CRUDE and the confidence mappings on the fit half, measures
-   the held-out ECE before and after CRUDE, phi's spread and how much of it the value level
-   alone explains; then fits the shipped calibration on all samples.
+:func:`samples_from_rows` turns recorded episodes (the rows ``hyplan calibrate`` collects:
+per decision the mean / deviation of the critic's F MC-dropout passes and the realised
+discounted returns) into samples ``(mu, sigma, y)``, ``y`` the GAE (lambda-return) target
+with ``V = mu`` (:mod:`calibration.targets`). :func:`fit_and_report` splits the scenes into
+a fit half and a held-out half (alternate scenes of each family), fits CRUDE and the
+confidence mapping on the fit half, measures the held-out ECE before and after CRUDE, phi's
+spread and how much of it the value level alone explains; then fits the calibration that
+is shipped on all samples.
 """
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,39 +28,23 @@ from calibration.reliability import (
     expected_calibration_error,
     observed_fractions,
 )
-from calibration.store import Calibration, file_sha256
+from calibration.stats import spearman
+from calibration.store import Calibration
 from calibration.targets import lambda_returns, rewards_from_returns
-from envs.config import DISCOUNT
 
-__all__ = ["CalibrationConfig", "Samples", "collect", "fit_and_report", "read_rows",
+__all__ = ["CriticIdentity", "FitConfig", "Samples", "fit_and_report", "holdout_mask",
            "samples_from_rows"]  # fmt: skip
 
 
 @dataclass(frozen=True)
-class CalibrationConfig:
-    """How the calibration samples are collected and fitted.
+class FitConfig:
+    """How the confidence mapping is fitted (:mod:`calibration.confidence`).
 
     Attributes:
-        critic: the shipped critic's name (``hyplan``, ``hyplan_dropout``, ...).
-        per_family: calibration scenes per family (stratified, ``envs.scenarios.scenes``).
-        scene_seed: the scene sample's seed.
-        max_trials: the planner's trial cap (its budget then does not bind: load-independent).
-        num_scenarios: K.
-        mc_passes: F.
-        gae_lambda: lambda of the targets (the critic's training lambda).
-        gamma: discount.
-        mapping: getConfidence's mapping (:mod:`calibration.confidence`).
+        mapping: ``"relative"`` (default) or ``"minmax"`` (the reference's).
         q_lo, q_hi: the ``"minmax"`` mapping's variance quantiles at phi = 1 and phi = 0.
     """
 
-    critic: str = "hyplan"
-    per_family: int = 10
-    scene_seed: int = 0
-    max_trials: int | None = 2
-    num_scenarios: int = 100
-    mc_passes: int = 10
-    gae_lambda: float = 0.9
-    gamma: float = DISCOUNT
     mapping: str = "relative"
     q_lo: float = 0.0
     q_hi: float = 1.0
@@ -74,69 +52,6 @@ class CalibrationConfig:
     def __post_init__(self) -> None:
         if self.mapping not in MAPPINGS:
             raise ValueError(f"unknown mapping {self.mapping!r}; allowed: {', '.join(MAPPINGS)}")
-
-
-def read_rows(path: str | Path) -> list[dict[str, Any]]:
-    """The episode rows of a collection JSONL file (a torn last line is dropped)."""
-    out = []
-    p = Path(path)
-    if not p.exists():
-        return out
-    for line in p.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
-
-
-def collect(
-    config: CalibrationConfig, out_jsonl: str | Path,
-    progress: Callable[[dict[str, Any]], None] | None = None,
-) -> list[dict[str, Any]]:  # fmt: skip
-    """Drive HyPlan over the calibration scenes; append one row per episode (resumable)."""
-    import torch
-
-    from envs.config import RewardConfig
-    from envs.scenarios import scenes
-    from envs.sim import Simulator
-    from hyplan.agents.acceptance import measure_episodes, root_mc_probe
-    from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
-    from hyplan.agents.learners import load_network
-
-    torch.set_num_threads(1)
-    out = Path(out_jsonl)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    done = {r["scene_id"] for r in read_rows(out)}
-    if out.exists():  # drop a torn last line before appending
-        good = [json.dumps(r) for r in read_rows(out)]
-        out.write_text("".join(g + "\n" for g in good))
-    pool = [s for s in scenes(None, "calibration", limit=config.per_family,
-                              seed=config.scene_seed) if s.scene_id not in done]  # fmt: skip
-    sim = Simulator()
-    net = load_network("hyplan", _critic_path(config.critic))
-    budget = 0.1 if config.max_trials is None else 1.0
-    cfg = HyPlanConfig.for_training(num_scenarios=config.num_scenarios, time_budget_s=budget,
-                                    max_trials=config.max_trials, sample_action=False)  # fmt: skip
-    agent = HyPlanAgent(net, cfg, sim.config)
-    with out.open("a") as fh:
-
-        def write(m: Any) -> None:
-            row = m.row()
-            fh.write(json.dumps(row) + "\n")
-            fh.flush()
-            if progress is not None:
-                progress(row)
-
-        measure_episodes(agent, pool, sim, mc_probe=root_mc_probe(config.mc_passes),
-                         g_reward=RewardConfig.named(net.train_reward), progress=write)  # fmt: skip
-    return read_rows(out)
-
-
-def _critic_path(name: str) -> Path:
-    from hyplan.agents.learners import checkpoint_path
-
-    return checkpoint_path(name)
 
 
 @dataclass(frozen=True)
@@ -157,9 +72,7 @@ class Samples:
         return int(self.mu.size)
 
 
-def samples_from_rows(
-    rows: Sequence[dict[str, Any]], gamma: float = DISCOUNT, lam: float = 0.9
-) -> Samples:
+def samples_from_rows(rows: Sequence[dict[str, Any]], gamma: float, lam: float) -> Samples:
     """One sample per decision: ``(mu, sigma)`` of the F passes and the lambda-return ``y``
     with ``V = mu`` and the rewards recovered from the rows' discounted returns."""
     cols: dict[str, list[Any]] = {k: [] for k in ("scene_id", "family", "mu", "sd", "y", "crash")}
@@ -206,7 +119,18 @@ def _explained_by_level(phi: np.ndarray, mu: np.ndarray, bins: int = 10) -> floa
     return float(between / phi.var())
 
 
-def _calibration(s: Samples, crude: Crude, config: CalibrationConfig, critic_path: Path,
+@dataclass(frozen=True)
+class CriticIdentity:
+    """Which critic the samples came from: name, checkpoint SHA-256, F passes, and the
+    collection settings (stored in the calibration file)."""
+
+    name: str
+    sha256: str
+    mc_passes: int = 10
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def _calibration(s: Samples, crude: Crude, config: FitConfig, critic: CriticIdentity,
                  report: dict[str, Any]) -> Calibration:  # fmt: skip
     if config.mapping == "relative":
         conf = raw = relative_confidence(float(np.var(s.y)))
@@ -214,12 +138,13 @@ def _calibration(s: Samples, crude: Crude, config: CalibrationConfig, critic_pat
         _, cal_var = crude.calibrate(s.mu, s.sd**2)
         conf = fit_confidence(cal_var, config.q_lo, config.q_hi)
         raw = fit_confidence(s.sd**2, config.q_lo, config.q_hi)
-    return Calibration(crude, conf, raw, config.critic, file_sha256(critic_path),
-                       config.mc_passes, asdict(config), report)  # fmt: skip
+    settings = {**critic.settings, **asdict(config)}
+    return Calibration(crude, conf, raw, critic.name, critic.sha256, critic.mc_passes,
+                       settings, report)  # fmt: skip
 
 
 def fit_and_report(
-    samples: Samples, config: CalibrationConfig, critic_path: Path,
+    samples: Samples, config: FitConfig, critic: CriticIdentity,
     png_path: str | Path | None = None,
 ) -> tuple[Calibration, dict[str, Any]]:  # fmt: skip
     """Held-out evaluation on half the scenes, then the calibration fitted on all of them.
@@ -233,7 +158,7 @@ def fit_and_report(
     if len(fit_s) < 2 or len(test_s) < 2:
         raise ValueError(f"too few samples to fit and hold out ({len(fit_s)}, {len(test_s)})")
     crude_half = fit_crude(fit_s.mu, fit_s.sd, fit_s.y)
-    half = _calibration(fit_s, crude_half, config, critic_path, {})
+    half = _calibration(fit_s, crude_half, config, critic, {})
     before = observed_fractions(test_s.mu, test_s.sd, test_s.y)
     after = observed_fractions(test_s.mu, test_s.sd, test_s.y, crude_half)
     _, _, phi = half.calibrated(test_s.mu, test_s.sd**2)
@@ -253,22 +178,18 @@ def fit_and_report(
         "phi_mean_heldout": float(phi.mean()),
         "phi_raw_mean_heldout": float(phi_raw.mean()),
         "phi_explained_by_mu_deciles": _explained_by_level(phi, test_s.mu),
-        "spearman_phi_err_heldout": _spearman(phi, err),
+        "spearman_phi_err_heldout": spearman(phi, err),
         "phi_mean_crash_episodes": float(phi[test_s.crash].mean()) if test_s.crash.any()
         else math.nan,
         "phi_mean_other_episodes": float(phi[~test_s.crash].mean()),
     }  # fmt: skip
     crude_all = fit_crude(samples.mu, samples.sd, samples.y)
     report.update(z_mean=crude_all.z_mean, z_var=crude_all.z_var)
-    cal = _calibration(samples, crude_all, config, critic_path, report)
+    cal = _calibration(samples, crude_all, config, critic, report)
     if png_path is not None:
         draw_reliability({"raw MC dropout (Gaussian)": before, "CRUDE": after}, png_path,
-                         title=f"{config.critic}: held-out calibration decisions "
+                         title=f"{critic.name}: held-out calibration decisions "
                                f"(n = {len(test_s)})")  # fmt: skip
     return cal, report
 
 
-def _spearman(x: np.ndarray, y: np.ndarray) -> float:
-    from hyplan.agents.acceptance import spearman
-
-    return spearman(x, y)
