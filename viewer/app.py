@@ -5,8 +5,13 @@ top-down 3D scene (road, sidewalks, parked cars, the ego, pedestrians, their pre
 paths, the planned ego path and the sensor's visibility fan with lines of sight), the
 intention image (paper Sec. III, step 3), the reward components and events, and the
 IS-DESPOT* belief tree of the decision (paper Sec. IV) laid out by depth and branch order,
-coloured by bound gap U - L or value, with the chosen action path highlighted and pruned /
-blocked nodes marked; a node's bounds, weight and scenario count show on selection.
+coloured by bound gap U - L, value or HyPlan's confidence phi, with the chosen action path
+highlighted and pruned / blocked / closed-by-confidence nodes marked, and a legend of every
+colour and mark. A large tree is drawn collapsed (:func:`viewer.tree_view.plan_drawing`:
+below a depth limit, and only the heaviest children above it); clicking a node selects it,
+shows its values (L, U and, where recorded, L_tr, phi, mu_cal, sd_cal) and expands it.
+The control panel is docked to the right, beside the scene, not over it; an episode
+without trees or images (reactive and learner agents) shows no tree or image panel.
 
 Responsiveness: the static scene is built once per episode; a step only touches the
 handles that change (ego and agent poses, paths, image, text, tree); playback runs in a
@@ -32,7 +37,7 @@ import viser
 
 from hyplan.recording import Episode, read_episode
 from viewer import geometry as geo
-from viewer import panels
+from viewer import legend, panels
 from viewer import scene_view as sv
 from viewer import tree_view as tv
 from viewer.catalog import ALL, OUTCOME_FILTERS, Catalog, EpisodeEntry
@@ -43,6 +48,9 @@ log = logging.getLogger(__name__)
 NO_EPISODE = "(no episode matches)"
 
 _IMAGE_UPSCALE = 3  # nearest-neighbour: the 84 px image stays crisp in the panel
+PANEL_WIDTH_PX = 380  # the docked control panel; the scene's canvas gets the rest
+_TREE_KEYS = ("tree_nodes", "tree_edges", "tree_chosen", "tree_pruned", "tree_blocked",
+              "tree_confidence", "tree_collapsed", "tree_selected")
 
 
 class ViewerApp:
@@ -64,8 +72,10 @@ class ViewerApp:
         self.entry: EpisodeEntry | None = None
         self.step = 0
         self.tree: dict[str, np.ndarray] | None = None
-        self.tree_layout: geo.TreeLayout | None = None
-        self.tree_positions: np.ndarray = np.zeros((0, 3))
+        self.tree_drawing: tv.TreeDrawing | None = None
+        self.tree_positions: np.ndarray = np.zeros((0, 3))  # [n, 3], NaN: not drawn
+        self.tree_expanded: set[int] = set()  # nodes the user opened / closed, this step
+        self.tree_collapsed: set[int] = set()
         self.selected_node: int | None = None
         self.current_image: np.ndarray | None = None
         self.last_load_s = float("nan")
@@ -73,7 +83,10 @@ class ViewerApp:
         self._exo_handles: list[viser.BoxHandle] = []
         self._scene_handles: dict[str, Any] = {}
         self._tree_box: tv.TreeBox = (0.0, 0.0, 40.0, tv.TREE_HEIGHT_M)
-        self._view = ((0.0, 0.0, 0.0), 50.0)  # look-at point, span [m]
+        self._view: sv.View = ((0.0, 0.0, 0.0), 50.0, 50.0)  # look-at point, width, height
+        self._aimed: dict[int, float] = {}  # client id -> the canvas aspect it was aimed for
+        self.has_tree = False  # whether the loaded episode records any tree
+        self._legend_kinds: list[str] = list(geo.KIND_NAMES_DEFAULT)
 
         self.server = viser.ViserServer(host=host, port=port, label="HyPlan replay",
                                         verbose=False)
@@ -86,6 +99,10 @@ class ViewerApp:
         self.server.scene.configure_environment_map(None)
         self.server.scene.configure_default_lights(enabled=False)
         self.server.scene.add_light_ambient("/light", intensity=3.0)
+        # Docked, the panel takes its own column and the canvas the rest: floating, it
+        # covers the right part of the scene.
+        self.server.gui.main_panel.dock_right()
+        self.server.gui.main_panel.set_width(PANEL_WIDTH_PX)
         self.catalog = Catalog.scan(self.source)
         self._build_gui()
         self._refresh_episode_list()
@@ -138,7 +155,7 @@ class ViewerApp:
             self.speed = gui.add_slider("Speed (x)", min=0.25, max=8.0, step=0.25,
                                         initial_value=1.0)
             self.follow = gui.add_checkbox("Camera follows ego", initial_value=False)
-        with gui.add_folder("Intention image"):
+        with gui.add_folder("Intention image") as self.image_folder:
             self.image_handle = gui.add_image(
                 np.zeros((84 * _IMAGE_UPSCALE, 84 * _IMAGE_UPSCALE, 3), np.uint8),
                 label="intention image", format="png")
@@ -146,11 +163,21 @@ class ViewerApp:
             self.step_markdown = gui.add_markdown("No episode loaded.")
         with gui.add_folder("Scene", expand_by_default=False):
             self.scene_markdown = gui.add_markdown("No episode loaded.")
-        with gui.add_folder("Belief tree"):
+        with gui.add_folder("Belief tree") as self.tree_folder:
             self.tree_color = gui.add_dropdown("Colour", COLOR_MODES,
                                                initial_value=COLOR_MODES[0])
+            self.open_depth = gui.add_slider("Open depth", min=0, max=12, step=1,
+                                             initial_value=tv.DEFAULT_OPEN_DEPTH)
+            self.max_children = gui.add_slider("Children shown", min=1, max=32, step=1,
+                                               initial_value=tv.DEFAULT_MAX_CHILDREN)
             self.node_input = gui.add_number("Node", 0, min=0, max=0, step=1)
+            self.expand_button = gui.add_button("Expand node", icon=viser.Icon.PLUS)
+            self.collapse_button = gui.add_button("Collapse node", icon=viser.Icon.MINUS)
+            self.reset_tree_button = gui.add_button("Reset tree view")
+            self.tree_stats_markdown = gui.add_markdown("")
             self.node_markdown = gui.add_markdown("No tree at this step.")
+        with gui.add_folder("Legend"):
+            self.legend_html = gui.add_html(legend.legend_html(legend.legend_entries()))
 
         for handle in (self.filter_method, self.filter_scenario, self.filter_outcome):
             handle.on_update(lambda _e: self._refresh_episode_list())
@@ -161,11 +188,17 @@ class ViewerApp:
         self.pause_button.on_click(lambda _e: self.pause())
         self.back_button.on_click(lambda _e: self.step_by(-1))
         self.next_button.on_click(lambda _e: self.step_by(1))
-        self.tree_color.on_update(lambda _e: self._render_tree())
+        self.tree_color.on_update(lambda _e: self._on_color_mode())
+        self.open_depth.on_update(lambda _e: self._redraw_tree())
+        self.max_children.on_update(lambda _e: self._redraw_tree())
         self.node_input.on_update(lambda _e: self.select_node(int(self.node_input.value)))
+        self.expand_button.on_click(lambda _e: self.expand_node(self.selected_node))
+        self.collapse_button.on_click(lambda _e: self.collapse_node(self.selected_node))
+        self.reset_tree_button.on_click(lambda _e: self.reset_tree_view())
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         self.n_clients_seen += 1
+        client.camera.on_update(self._on_camera)
         self._aim_camera(client)
 
     # --- episode list ---
@@ -219,6 +252,8 @@ class ViewerApp:
             self.entry = entry if isinstance(entry, EpisodeEntry) else None
             self.tree = None
             self.selected_node = None
+            self.tree_expanded.clear()
+            self.tree_collapsed.clear()
             self._build_static(ep)
             n = len(ep.steps)
             self.step = -1
@@ -254,27 +289,56 @@ class ViewerApp:
         sv.add_ego(scene, ep.ego_size, ep.meta, self._scene_handles)
         sv.add_exo_boxes(scene, ep.steps, self._exo_handles)
 
-        # The tree gets its own region below the road so it never hides the traffic;
-        # it scales with the layout so it stays readable in the same view.
-        width = float(np.clip(0.6 * (xmax - xmin), 30.0, 150.0))
-        height = float(np.clip(0.3 * (xmax - xmin), 20.0, 60.0))
-        y_top = ymin - tv.TREE_GAP_M
-        self._tree_box = (float(xmin), y_top - height, width, height)
-        self._scene_handles["tree_label"] = scene.add_label(
-            "/tree/label", "belief tree: depth →, branch order ↓",
-            position=(float(xmin), y_top + 1.5, tv.TREE_Z_M))
-        cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymax + y_top - height)
-        span = float(max(xmax - xmin, ymax - (y_top - height), 20.0))
-        self._view = ((float(cx), float(cy), 0.0), span)
+        # Panels for what the episode has: reactive agents record neither trees nor
+        # images, learners no trees.
+        self.has_tree = bool(ep.tree_indices)
+        self.tree_folder.visible = self.has_tree
+        self.image_folder.visible = bool(ep.image_indices)
+        kinds = [k.removeprefix("layout/") for k in self._scene_handles
+                 if k.startswith("layout/")]
+        self._legend_kinds = kinds or list(geo.KIND_NAMES_DEFAULT)
+        self._update_legend()
+
+        bottom = ymin
+        if self.has_tree:
+            # The tree gets its own region below the road so it never hides the traffic;
+            # it scales with the layout so it stays readable in the same view.
+            width = float(np.clip(0.6 * (xmax - xmin), 30.0, 150.0))
+            height = float(np.clip(0.3 * (xmax - xmin), 20.0, 60.0))
+            y_top = ymin - tv.TREE_GAP_M
+            self._tree_box = (float(xmin), y_top - height, width, height)
+            self._scene_handles["tree_label"] = scene.add_label(
+                "/tree/label", "belief tree: depth →, branch order ↓ (click a node)",
+                position=(float(xmin), y_top + 1.5, tv.TREE_Z_M))
+            bottom = y_top - height
+        cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymax + bottom)
+        self._view = ((float(cx), float(cy), 0.0), float(max(xmax - xmin, 20.0)),
+                      float(max(ymax - bottom, 20.0)))
         self.server.initial_camera.position = sv.camera_position(self._view)
         self.server.initial_camera.look_at = self._view[0]
         for client in self.server.get_clients().values():
             self._aim_camera(client)
 
     def _aim_camera(self, client: viser.ClientHandle) -> None:
+        """Frame the episode's scene and tree in the client's canvas (its aspect if known)."""
+        cam = client.camera
+        try:
+            aspect, fov = cam.aspect, cam.fov
+        except AssertionError:  # the browser has not reported its canvas yet
+            aspect, fov = sv.DEFAULT_ASPECT, sv.DEFAULT_FOV_RAD
+        else:
+            self._aimed[client.client_id] = aspect
         with client.atomic():
-            client.camera.position = sv.camera_position(self._view)
-            client.camera.look_at = self._view[0]
+            cam.position = sv.camera_position(self._view, aspect, fov)
+            cam.look_at = self._view[0]
+
+    def _on_camera(self, cam: viser.CameraHandle) -> None:
+        # Camera reports carry the canvas size, which settles only after the page lays out
+        # (the docked panel takes its column): aim again whenever the aspect changes.
+        aimed = self._aimed.get(cam.client.client_id)
+        if aimed is None or abs(cam.aspect - aimed) > 0.01 * aimed:
+            with self._lock:
+                self._aim_camera(cam.client)
 
     # --- playback ---
 
@@ -407,10 +471,24 @@ class ViewerApp:
         big = np.repeat(np.repeat(img, _IMAGE_UPSCALE, axis=0), _IMAGE_UPSCALE, axis=1)
         self.image_handle.image = big
 
+    # --- legend ---
+
+    def legend_entries(self) -> list[legend.LegendEntry]:
+        """The legend's rows for the loaded episode and the tree's colour mode."""
+        return legend.legend_entries(self._legend_kinds, self.has_tree,
+                                     str(self.tree_color.value))
+
+    def _update_legend(self) -> None:
+        self.legend_html.content = legend.legend_html(self.legend_entries())
+
     # --- belief tree ---
 
     def _render_tree(self) -> None:
-        """Draw the current step's tree (decoded afresh: trees differ at every decision)."""
+        """Draw the current step's tree (decoded afresh: trees differ at every decision).
+
+        A new step starts from the collapse rule (node ids mean other nodes in another
+        tree); a selected node that the new tree has stays selected, and drawn.
+        """
         with self._lock:
             ep = self.episode
             tree = None
@@ -419,74 +497,168 @@ class ViewerApp:
             if tree is not None and "parent" not in tree:
                 tree = None
             self.tree = tree
-            for key in ("tree_nodes", "tree_edges", "tree_chosen", "tree_pruned",
-                        "tree_blocked", "tree_selected"):
-                old = self._scene_handles.pop(key, None)
-                if old is not None:
-                    old.remove()
-            if tree is None:
-                self.tree_layout = None
-                self.tree_positions = np.zeros((0, 3))
-                self.selected_node = None
-                self.node_markdown.content = "No tree at this step."
-                return
-            self._draw_tree(tree)
-            n = self.tree_layout.n if self.tree_layout is not None else 0
+            self.tree_expanded.clear()
+            self.tree_collapsed.clear()
             keep = self.selected_node if self.selected_node is not None else 0
             self.selected_node = None
+            if tree is None:
+                self._clear_tree()
+                self.node_markdown.content = "No tree at this step."
+                self.tree_stats_markdown.content = ""
+                return
+            n = len(np.asarray(tree["parent"]).reshape(-1))
             self.node_input.max = max(n - 1, 0)
-            self.select_node(min(keep, n - 1))
+            self._draw_tree(tree)
+            self.select_node(min(keep, n - 1))  # reveals it if the rule hides it
+
+    def _clear_tree(self) -> None:
+        for key in _TREE_KEYS:
+            old = self._scene_handles.pop(key, None)
+            if old is not None:
+                old.remove()
+        self.tree_drawing = None
+        self.tree_positions = np.zeros((0, 3))
+
+    def _redraw_tree(self) -> None:
+        """Draw the current tree again (depth limit, expansion or colour changed)."""
+        with self._lock:
+            if self.tree is None:
+                return
+            node = self.selected_node
+            self._draw_tree(self.tree)
+            self.selected_node = None
+            if node is not None:
+                drawing = self.tree_drawing
+                if drawing is not None and drawing.row(node) is None:
+                    # Collapsed away: select its nearest drawn ancestor instead.
+                    node = next((a for a in tv.ancestors(self.tree["parent"], node)
+                                 if drawing.row(a) is not None), 0)
+                self.select_node(node)
+
+    def _on_color_mode(self) -> None:
+        self._update_legend()
+        self._redraw_tree()
 
     def _draw_tree(self, tree: dict[str, np.ndarray]) -> None:
-        lay = geo.layout_tree(tree["parent"], tree.get("depth"))
-        self.tree_layout = lay
-        n = lay.n
+        self._clear_tree()
+        drawing = tv.plan_drawing(tree, int(self.open_depth.value), int(self.max_children.value),
+                                  self.tree_expanded, self.tree_collapsed)
+        self.tree_drawing = drawing
+        lay, m = drawing.layout, drawing.m
         pos, side = tv.node_positions(lay, self._tree_box)
-        self.tree_positions = pos
-        colors = tv.node_colors(tree, n, self.tree_color.value)
+        self.tree_positions = np.full((drawing.n, 3), np.nan)
+        self.tree_positions[drawing.nodes] = pos
+        colors = tv.node_colors(tree, drawing.n, str(self.tree_color.value))[drawing.nodes]
         scene, h = self.server.scene, self._scene_handles
         h["tree_nodes"] = nodes = scene.add_batched_meshes_simple(
             "/tree/nodes", tv.node_quad(side), tv.NODE_FACES,
-            batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+            batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (m, 1)),
             batched_positions=pos.astype(np.float32), batched_colors=colors,
             side="double", cast_shadow=False, receive_shadow=False, lod="off")
         nodes.on_click(self._on_tree_click)
         self._set_lines("tree_edges", "/tree/edges", tv.edge_segments(lay, pos), tv.EDGE_RGB,
                         1.5)
-        self._set_lines("tree_chosen", "/tree/chosen", tv.chosen_segments(tree, lay, pos),
+        self._set_lines("tree_chosen", "/tree/chosen", tv.chosen_segments(tree, drawing, pos),
                         tv.CHOSEN_RGB, 4.0)
-        self._set_lines("tree_pruned", "/tree/pruned", tv.pruned_segments(tree, n, pos, side),
-                        tv.PRUNED_RGB, 2.0)
+        self._set_lines("tree_pruned", "/tree/pruned",
+                        tv.pruned_segments(tree, drawing, pos, side), tv.PRUNED_RGB, 2.0)
         self._set_lines("tree_blocked", "/tree/blocked",
-                        tv.blocked_segments(tree, n, pos, side), tv.BLOCKED_RGB, 2.0)
+                        tv.blocked_segments(tree, drawing, pos, side), tv.BLOCKED_RGB, 2.0)
+        self._set_lines("tree_confidence", "/tree/confidence",
+                        tv.confidence_segments(tree, drawing, pos, side), tv.CONFIDENCE_RGB,
+                        2.5)
+        self._set_lines("tree_collapsed", "/tree/collapsed",
+                        tv.collapsed_segments(drawing, pos, side), tv.COLLAPSED_RGB, 2.0)
+        n_conf = int(tv.flag(tree, "closed_by_confidence", drawing.n).sum())
+        conf = f" · {n_conf} closed by confidence" if "closed_by_confidence" in tree else ""
+        self.tree_stats_markdown.content = (
+            f"{m} of {drawing.n} nodes drawn (depth ≤ {int(lay.depth.max(initial=0))}){conf}")
 
     def _on_tree_click(self, event: viser.SceneNodePointerEvent[Any]) -> None:
-        node = event.instance_index
+        node = None
+        drawing = self.tree_drawing
+        if event.instance_index is not None and drawing is not None \
+                and 0 <= event.instance_index < drawing.m:
+            node = int(drawing.nodes[event.instance_index])
         if node is None:
             node = self.node_at_ray(np.asarray(event.ray_origin), np.asarray(event.ray_direction))
         if node is not None:
+            self.click_node(node)
+
+    def click_node(self, node: int) -> None:
+        """What a click on a drawn node does: select it and show its hidden children."""
+        with self._lock:
+            drawing = self.tree_drawing
+            row = drawing.row(node) if drawing is not None else None
+            if row is not None and drawing is not None and drawing.n_hidden[row] > 0:
+                self.expand_node(node)
             self.node_input.value = int(node)  # selects through the input's callback
+            self.select_node(node)
 
     def node_at_ray(self, origin: np.ndarray, direction: np.ndarray) -> int | None:
-        """Node nearest to where a click ray meets the tree's plane (None if it misses)."""
+        """Drawn node nearest to where a click ray meets the tree's plane (None: a miss)."""
         return tv.node_at_ray(self.tree_positions, origin, direction)
 
-    def select_node(self, node: int) -> dict[str, Any] | None:
-        """Show node ``node``'s fields (L, U, weight, scenario count, ...); returns them."""
+    def expand_node(self, node: int | None) -> None:
+        """Draw all children of ``node`` (a no-op for None or a leaf)."""
         with self._lock:
-            tree, lay = self.tree, self.tree_layout
-            if tree is None or lay is None or not 0 <= node < lay.n:
+            if node is None or self.tree is None:
+                return
+            self.tree_collapsed.discard(node)
+            self.tree_expanded.add(node)
+            self._redraw_tree()
+
+    def collapse_node(self, node: int | None) -> None:
+        """Hide the children of ``node``, but for the chosen path's."""
+        with self._lock:
+            if node is None or self.tree is None:
+                return
+            self.tree_expanded.discard(node)
+            self.tree_collapsed.add(node)
+            self._redraw_tree()
+
+    def reset_tree_view(self) -> None:
+        """Back to the collapse rule alone (the selection stays, revealed if hidden)."""
+        with self._lock:
+            if self.tree is None:
+                return
+            self.tree_expanded.clear()
+            self.tree_collapsed.clear()
+            node, self.selected_node = self.selected_node, None
+            self._draw_tree(self.tree)
+            if node is not None:
+                self.select_node(node)
+
+    def select_node(self, node: int) -> dict[str, Any] | None:
+        """Show node ``node``'s values (L, U, L_tr, phi, ...); returns them.
+
+        A node that is not drawn (collapsed away) is revealed: its ancestors are expanded.
+        """
+        with self._lock:
+            tree, drawing = self.tree, self.tree_drawing
+            if tree is None or drawing is None or not 0 <= node < drawing.n:
                 return None
             if node == self.selected_node:
                 return self.node_fields(node)
+            if drawing.row(node) is None:
+                self.tree_expanded.update(tv.ancestors(tree["parent"], node))
+                self._draw_tree(tree)
+                drawing = self.tree_drawing
+                assert drawing is not None
             self.selected_node = node
             if int(self.node_input.value) != node:
                 self.node_input.value = node
             fields = self.node_fields(node)
-            self.node_markdown.content = panels.node_text(node, lay, fields)
-            side = tv.tree_spacing(lay, self._tree_box)[2]
-            self._set_lines("tree_selected", "/tree/selected",
-                            self.tree_positions[node] + tv.square(side), tv.SELECTED_RGB, 3.0)
+            row = drawing.row(node)
+            n_children = int(drawing.n_children[row]) if row is not None else 0
+            n_hidden = int(drawing.n_hidden[row]) if row is not None else 0
+            self.node_markdown.content = panels.node_text(node, drawing.n, fields, n_children,
+                                                          n_hidden)
+            side = tv.tree_spacing(drawing.layout, self._tree_box)[2]
+            if row is not None:
+                self._set_lines("tree_selected", "/tree/selected",
+                                self.tree_positions[node] + tv.square(side), tv.SELECTED_RGB,
+                                3.0)
             return fields
 
     def node_fields(self, node: int) -> dict[str, Any]:

@@ -13,7 +13,6 @@ from typing import Any
 import numpy as np
 
 from hyplan.recording import Episode, Problem
-from viewer import geometry as geo
 
 ACTION_NAMES: tuple[str, ...] = ("DECELERATE", "MAINTAIN", "ACCELERATE")  # envs' Action order
 
@@ -89,29 +88,70 @@ def problems_text(problems: Sequence[Problem]) -> str:
     return "\n".join(lines)
 
 
+NODE_FIELD_ORDER: tuple[str, ...] = (
+    "L", "U", "gap U-L", "L_tr", "phi", "mu_cal", "sd_cal", "closed_by_confidence",
+    "weight", "n_scenarios", "depth", "action", "obs", "parent", "on_chosen_path", "pruned",
+    "blocked")
+"""The node panel's rows first (the bounds, then HyPlan's confidence values), others after."""
+
+NODE_FIELD_HELP: dict[str, str] = {
+    "L_tr": "hand-made lower bound",
+    "phi": "learner's confidence",
+    "mu_cal": "critic's calibrated mean",
+    "sd_cal": "critic's calibrated std",
+    "closed_by_confidence": "closed by the confidence blend",
+}
+"""Short meanings shown beside the less obvious fields."""
+
+_CRITIC_FIELDS = ("phi", "mu_cal", "sd_cal")
+
+
 def node_fields(tree: Mapping[str, np.ndarray] | None, node: int) -> dict[str, Any]:
-    """All recorded fields of a tree node, plus the bound gap."""
+    """All recorded fields of a tree node, plus the bound gap, in :data:`NODE_FIELD_ORDER`.
+
+    Optional arrays (HyPlan's ``L_tr``, ``phi``, ``mu_cal``, ``sd_cal``,
+    ``closed_by_confidence``) appear only when the tree records them.
+    """
     tree = tree or {}
-    out: dict[str, Any] = {}
+    found: dict[str, Any] = {}
     for name, arr in tree.items():
         flat = np.asarray(arr).reshape(-1)
         if node < len(flat):
-            out[name] = flat[node].item()
-    if "action" in out:
-        a = int(out["action"])
-        out["action"] = ACTION_NAMES[a] if 0 <= a < len(ACTION_NAMES) else a
-    if "L" in out and "U" in out:
-        out["gap U-L"] = float(out["U"]) - float(out["L"])
+            found[name] = flat[node].item()
+    if "action" in found:
+        a = int(found["action"])
+        found["action"] = ACTION_NAMES[a] if 0 <= a < len(ACTION_NAMES) else a
+    if "L" in found and "U" in found:
+        found["gap U-L"] = float(found["U"]) - float(found["L"])
+    out = {k: found.pop(k) for k in NODE_FIELD_ORDER if k in found}
+    out.update(found)
     return out
 
 
-def node_text(node: int, lay: geo.TreeLayout, fields: Mapping[str, Any]) -> str:
-    """The Belief tree panel: a node's fields (:func:`node_fields`) as a table."""
-    lines = [f"**Node {node}** of {lay.n} (depth {int(lay.depth[node])})", "",
-             "| field | value |", "|---|---|"]
-    lines += [f"| {k} | {fmt(v)} |" for k, v in fields.items()]
+def node_text(node: int, n_nodes: int, fields: Mapping[str, Any], n_children: int = 0,
+              n_hidden: int = 0) -> str:
+    """The Belief tree panel: a node's fields (:func:`node_fields`) as a table.
+
+    ``n_children`` / ``n_hidden``: the node's children in the tree and those not drawn.
+    """
+    depth = fields.get("depth")
+    head = f"**Node {node}** of {n_nodes}" + (f" (depth {fmt(depth)})" if depth is not None
+                                              else "")
+    lines = [head, "", "| field | value |", "|---|---|"]
+    for k, v in fields.items():
+        shown = fmt(v)
+        if k in _CRITIC_FIELDS and shown == "—":
+            shown = "— (not evaluated)"
+        note = NODE_FIELD_HELP.get(k)
+        lines.append(f"| {k} | {shown} |" if note is None else f"| {k} ({note}) | {shown} |")
+    if n_children:
+        more = (f", {n_hidden} hidden: click the node (or *Expand node*) to show them"
+                if n_hidden else "")
+        lines += ["", f"{n_children} children{more}"]
+    else:
+        lines += ["", "no children (a leaf)"]
     return "\n".join(lines)
 
 
-__all__ = ["ACTION_NAMES", "fmt", "node_fields", "node_text", "problems_text", "scene_text",
-           "step_text"]
+__all__ = ["ACTION_NAMES", "NODE_FIELD_HELP", "NODE_FIELD_ORDER", "fmt", "node_fields",
+           "node_text", "problems_text", "scene_text", "step_text"]

@@ -29,6 +29,7 @@ PLAN_RGB = (50, 230, 230)
 PRED_RGB = (255, 100, 0)
 SIGHT_RGB = (120, 255, 120)
 FAN_RGB = (120, 255, 120)
+GOAL_RGB = (40, 200, 60)
 DEFAULT_RANGE_M = 50.0  # perception range when the recorded config does not say
 FAN_HALF_ANGLE_RAD = math.pi / 2  # the sensor sees agents ahead of the ego
 
@@ -66,7 +67,7 @@ def add_layout(scene: viser.SceneApi, layout: Mapping[str, Any],
     goal = np.asarray(layout["goal"], dtype=float).reshape(-1)
     if goal.size >= 2 and np.isfinite(goal[:2]).all():
         handles["goal"] = scene.add_icosphere(
-            "/layout/goal", radius=1.0, color=(40, 200, 60),
+            "/layout/goal", radius=1.0, color=GOAL_RGB,
             position=(float(goal[0]), float(goal[1]), 0.5))
 
 
@@ -122,27 +123,41 @@ def planned_segments(paths: Mapping[str, Any]) -> np.ndarray:
     return geo.polyline_segments(plan, 0.35) if plan is not None else np.zeros((0, 2, 3))
 
 
-def camera_position(view: tuple[tuple[float, float, float], float]) -> tuple[float, float,
-                                                                             float]:
-    """Where the camera sits to look at ``view`` (look-at point, span [m])."""
-    (cx, cy, _), span = view
+View = tuple[tuple[float, float, float], float, float]
+"""What the camera frames: the look-at point [m], the width (x) and height (y) [m]."""
+
+DEFAULT_FOV_RAD = math.radians(75.0)  # viser's default vertical field of view
+DEFAULT_ASPECT = 1.4  # canvas width / height before a browser reports its own
+
+
+def camera_position(view: View, aspect: float = DEFAULT_ASPECT,
+                    fov_rad: float = DEFAULT_FOV_RAD) -> tuple[float, float, float]:
+    """Where the camera sits to frame ``view`` whole in a canvas of ``aspect`` (w / h)."""
+    (cx, cy, _), width, height = view
+    tan_half = math.tan(0.5 * fov_rad)
+    aspect = aspect if math.isfinite(aspect) and aspect > 0 else DEFAULT_ASPECT
+    dist = 1.08 * max(0.5 * height, 0.5 * width / aspect) / tan_half  # 8 % margin
     # Nearly top-down; a little tilt keeps viser's +z-up orbit camera well defined.
-    return (cx, cy - 0.1 * span, 0.45 * span)
+    return (cx, cy - 0.05 * dist, dist)
 
 
 __all__ = [
     "CAR_SIZE_M",
+    "DEFAULT_ASPECT",
+    "DEFAULT_FOV_RAD",
     "DEFAULT_RANGE_M",
     "EGO_RGB",
     "EXO_HIDDEN_RGB",
     "EXO_RGB",
     "FAN_HALF_ANGLE_RAD",
     "FAN_RGB",
+    "GOAL_RGB",
     "PED_SIZE_M",
     "PLAN_RGB",
     "PRED_RGB",
     "ROUTE_RGB",
     "SIGHT_RGB",
+    "View",
     "add_ego",
     "add_exo_boxes",
     "add_layout",

@@ -1,10 +1,13 @@
-"""Server-side tests of the replay viewer: loading, timeline, filters, tree, playback."""
+"""Server-side tests of the replay viewer: loading, timeline, filters, the belief tree (its
+collapse rule, node values and marks), the legend, panels per episode kind, playback."""
 
 from __future__ import annotations
 
+import html
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,6 +24,8 @@ from tests.viewer.conftest import (
     tree_for,
 )
 from viewer import geometry as geo
+from viewer import scene_view as sv
+from viewer import tree_view as tv
 from viewer.app import NO_EPISODE, ViewerApp
 from viewer.catalog import Catalog
 from viewer.tree_view import COLOR_MODES
@@ -131,12 +136,12 @@ def test_step_buttons_and_events_text(app: ViewerApp) -> None:
 
 def test_tree_node_selection_shows_bounds_weight_and_count(app: ViewerApp) -> None:
     app.set_step(7)
-    assert app.tree is not None and app.tree_layout is not None
-    assert app.tree_layout.n == N_TREE_NODES
+    assert app.tree is not None and app.tree_drawing is not None
+    assert app.tree_drawing.n == N_TREE_NODES
     app.node_input.value = 13  # what the browser's number input does
-    expected = tree_for(7)
+    expected = tree_for(7, confidence=True)
     text = app.node_markdown.content
-    assert "**Node 13**" in text
+    assert "**Node 13** of 15 (depth 4)" in text
     for field in ("L", "U", "weight", "n_scenarios"):
         value = float(np.float32(expected[field][13]))
         assert f"| {field} | {value:.3g} |" in text
@@ -154,8 +159,161 @@ def test_tree_node_selection_shows_bounds_weight_and_count(app: ViewerApp) -> No
     assert app.scene_handle("tree_chosen") is not None
     assert app.scene_handle("tree_pruned") is not None
     assert app.scene_handle("tree_blocked") is not None
+    assert app.scene_handle("tree_confidence") is not None
     app.tree_color.value = COLOR_MODES[1]  # colour by value instead of the bound gap
     assert app.scene_handle("tree_nodes") is not None and app.selected_node == 6
+    app.tree_color.value = COLOR_MODES[2]  # by confidence phi
+    assert app.scene_handle("tree_nodes") is not None and app.selected_node == 6
+
+
+def test_node_values_show_hyplan_confidence_arrays(app: ViewerApp) -> None:
+    app.set_step(3)
+    fields = app.select_node(12)
+    assert fields is not None
+    expected = tree_for(3, confidence=True)
+    low, up, phi = float(expected["L_tr"][12]), float(expected["U"][12]), 0.9
+    assert fields["closed_by_confidence"] is True
+    assert fields["L"] == pytest.approx((1 - phi) * low + phi * up, abs=1e-6)
+    # The bounds first, then HyPlan's values, in the panel's fixed order.
+    assert list(fields)[:8] == ["L", "U", "gap U-L", "L_tr", "phi", "mu_cal", "sd_cal",
+                                "closed_by_confidence"]
+    text = app.node_markdown.content
+    assert "**Node 12** of 15 (depth 3)" in text
+    assert f"| L | {(1 - phi) * low + phi * up:.3g} |" in text
+    assert f"| L_tr (hand-made lower bound) | {low:.3g} |" in text
+    assert "| phi (learner's confidence) | 0.9 |" in text
+    assert f"| mu_cal (critic's calibrated mean) | {up - 0.05:.3g} |" in text
+    assert "| sd_cal (critic's calibrated std) | 0.22 |" in text
+    assert "| closed_by_confidence (closed by the confidence blend) | True |" in text
+    assert "no children (a leaf)" in text
+    # A node the critic did not evaluate: NaN phi reads as such, not as a number.
+    app.select_node(5)
+    text = app.node_markdown.content
+    assert "| phi (learner's confidence) | — (not evaluated) |" in text
+    assert "| closed_by_confidence (closed by the confidence blend) | False |" in text
+
+
+def test_isdespotp_tree_shows_no_confidence_rows(run_app: ViewerApp) -> None:
+    run_app.filter_method.value = "IS-DESPOTp"
+    run_app.set_step(4)
+    fields = run_app.select_node(12)
+    assert fields is not None and "phi" not in fields and "L_tr" not in fields
+    text = run_app.node_markdown.content
+    assert "| L |" in text and "phi" not in text and "L_tr" not in text
+    assert run_app.scene_handle("tree_confidence") is None  # nothing to mark
+
+
+def test_collapse_rule_draws_heaviest_children_above_the_depth_limit() -> None:
+    tree = tree_for(0, confidence=True)
+
+    def drawn(**kw: object) -> list[int]:
+        return tv.plan_drawing(tree, **kw).nodes.tolist()  # type: ignore[arg-type]
+
+    # Depth limit 3: node 10 (depth 3) shows only its chosen child 13, not 14.
+    full = tv.plan_drawing(tree, open_depth=3, max_children=4)
+    assert full.nodes.tolist() == [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]
+    assert full.n_hidden[full.row(10)] == 1 and full.n_children[full.row(10)] == 2
+    assert full.layout.n == 14 and full.layout.depth.max() == 4
+    # Depth limit 1, two children: the root's heaviest (2, 3), plus the chosen path.
+    assert drawn(open_depth=1, max_children=2) == [0, 1, 2, 3, 4, 10, 13]
+    assert drawn(open_depth=1, max_children=1) == [0, 1, 2, 4, 10, 13]
+    # Depth limit 0: the chosen path alone.
+    assert drawn(open_depth=0) == [0, 1, 4, 10, 13]
+    # An expanded node shows all its children; a collapsed one only the chosen child.
+    assert drawn(open_depth=1, max_children=2, expanded={2, 10}) == [0, 1, 2, 3, 4, 6, 7,
+                                                                       10, 13, 14]
+    assert drawn(open_depth=3, collapsed={1}) == [0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11, 12, 13]
+    assert tv.ancestors(TREE_PARENT, 13) == [10, 4, 1, 0]
+
+
+def test_app_draws_the_collapsed_tree_and_expands_on_click(app: ViewerApp) -> None:
+    app.set_step(2)
+    drawing = app.tree_drawing
+    assert drawing is not None
+    # Default limits (depth 3, 4 children): all but node 14, which is not drawn at all.
+    assert tv.DEFAULT_OPEN_DEPTH == 3 and drawing.m == N_TREE_NODES - 1
+    assert np.isnan(app.tree_positions[14]).all()
+    assert app.scene_handle("tree_collapsed") is not None  # node 10's chevron
+    assert "14 of 15 nodes drawn" in app.tree_stats_markdown.content
+    app.open_depth.value = 1
+    app.max_children.value = 2
+    drawing = app.tree_drawing
+    assert drawing is not None and drawing.nodes.tolist() == [0, 1, 2, 3, 4, 10, 13]
+    # A click on node 3 (its children hidden) selects and expands it; viser names the
+    # clicked instance, a row of the drawn nodes.
+    app._on_tree_click(SimpleNamespace(instance_index=drawing.row(3),  # type: ignore[arg-type]
+                                       ray_origin=(0.0, 0.0, 50.0),
+                                       ray_direction=(0.0, 0.0, -1.0)))
+    drawing = app.tree_drawing
+    assert drawing is not None and app.selected_node == 3
+    assert drawing.nodes.tolist() == [0, 1, 2, 3, 4, 8, 9, 10, 13]
+    assert "2 children" in app.node_markdown.content
+    # Choosing a hidden node in the number input reveals it (its ancestors open).
+    app.node_input.value = 14
+    drawing = app.tree_drawing
+    assert drawing is not None and drawing.row(14) is not None and app.selected_node == 14
+    assert np.isfinite(app.tree_positions[14]).all()
+    # Collapsing node 10 hides 14 again and moves the selection up to 10.
+    app.collapse_node(10)
+    assert app.tree_drawing is not None and app.tree_drawing.row(14) is None
+    assert app.selected_node == 10
+    app.reset_tree_view()
+    assert app.tree_drawing is not None
+    assert app.tree_drawing.nodes.tolist() == [0, 1, 2, 3, 4, 10, 13]
+
+
+def test_legend_lists_every_colour_and_mark(app: ViewerApp) -> None:
+    entries = app.legend_entries()
+    labels = [e.label for e in entries]
+    colours = {e.rgb for e in entries}
+    for rgb in (sv.EGO_RGB, sv.EXO_RGB, sv.EXO_HIDDEN_RGB, sv.ROUTE_RGB, sv.GOAL_RGB,
+                sv.PLAN_RGB, sv.PRED_RGB, sv.SIGHT_RGB, sv.FAN_RGB, tv.EDGE_RGB, tv.CHOSEN_RGB,
+                tv.PRUNED_RGB, tv.BLOCKED_RGB, tv.CONFIDENCE_RGB, tv.COLLAPSED_RGB,
+                tv.SELECTED_RGB, *(geo.KIND_STYLE[k][0] for k in ("ROAD", "SIDEWALK",
+                                                                  "OBSTACLE"))):
+        assert rgb in colours, rgb
+    assert {"road", "sidewalk", "obstacle", "ego vehicle", "chosen action path",
+            "selected node"} <= set(labels)
+    marks = {e.label: e.mark for e in entries}
+    assert marks["pruned (gap closed, not expanded)"] == "cross"
+    assert marks["blocked"] == "square"
+    assert marks["closed by confidence: L = (1-phi) L_tr + phi U closed the gap"] == "diamond"
+    assert marks["has hidden children: click the node to expand"] == "chevron"
+    page = app.legend_html.content
+    for e in entries:
+        assert html.escape(e.label) in page
+    assert "bound gap U-L, small (blue)" in page
+    app.tree_color.value = COLOR_MODES[2]
+    assert "confidence phi, 0 (blue)" in app.legend_html.content
+
+
+def test_reactive_episode_shows_no_tree_or_image_panel(app: ViewerApp,
+                                                       reactive_file: Path) -> None:
+    assert app.tree_folder.visible and app.image_folder.visible
+    assert app.scene_handle("tree_label") is not None
+    assert app.load(reactive_file) and app.n_steps == 20
+    app.set_step(5)
+    assert not app.tree_folder.visible and not app.image_folder.visible
+    assert app.tree is None and app.tree_drawing is None
+    assert app.scene_handle("tree_nodes") is None and app.scene_handle("tree_label") is None
+    assert all(e.group == "scene" for e in app.legend_entries())
+    assert "Belief tree" not in app.legend_html.content
+    assert app.scene_handle("plan") is None  # no planned path either
+    # Back to the HyPlan episode: the panels return.
+    entry = app.catalog.entries[0]
+    assert app.load(entry)
+    assert app.tree_folder.visible and app.image_folder.visible
+    assert any(e.group == "tree" for e in app.legend_entries())
+
+
+def test_camera_frames_the_scene_in_the_canvas() -> None:
+    view = ((150.0, -20.0, 0.0), 300.0, 60.0)
+    tan_half = np.tan(0.5 * sv.DEFAULT_FOV_RAD)
+    for aspect in (0.6, 1.0, 2.5):
+        x, y, z = sv.camera_position(view, aspect)
+        assert x == 150.0 and y < -20.0
+        assert 2 * z * tan_half * aspect >= 300.0  # the width fits
+        assert 2 * z * tan_half >= 60.0  # and the height
 
 
 def test_play_advances_in_background_and_pause_stops(app: ViewerApp) -> None:
@@ -181,8 +339,11 @@ def test_filters_narrow_the_episode_list(run_app: ViewerApp) -> None:
     assert run_app.n_steps == 40  # the filtered-in episode was loaded
     run_app.filter_method.value = "all"
     run_app.filter_outcome.value = "near miss"
-    (label,) = run_app.episode_dropdown.options
-    assert "S1/test/0000" in label
+    # The goal episode; its truncated copy too when it kept the near miss of step 50
+    # (where the cut falls depends on the chunk sizes).
+    files = {label.rsplit(" | ", 1)[1] for label in run_app.episode_dropdown.options}
+    assert "HyPlan__S1-test-0000__seed0.mcap" in files
+    assert files <= {"HyPlan__S1-test-0000__seed0.mcap", "HyPlan__S1-test-0002__seed2.mcap"}
     run_app.filter_outcome.value = "incomplete"
     (label,) = run_app.episode_dropdown.options
     assert "HyPlan__S1-test-0002__seed2.mcap" in label  # a byte copy: its meta says 0000
