@@ -40,6 +40,7 @@ from planners.costmap import Costmap, PredictionTimeWindow, build_static_costmap
 from planners.path_planner import PathPlanner, PathPlannerConfig
 from planners.prediction import (
     ConstantVelocityPredictor,
+    PredictionContext,
     TrajectoryPredictor,
     velocity_from_history,
 )
@@ -70,6 +71,10 @@ class PipelineConfig:
             reaches within this many seconds of the agent's time there
             (:class:`planners.costmap.PredictionTimeWindow`); None (default) draws all,
             as every recorded result so far did.
+        predictor: the exo-path predictor when none is passed to the pipeline: ``"cv"``
+            (constant velocity, the default: the shipped networks were trained with it) or
+            ``"autobots"`` (:mod:`planners.autobots`, the shipped checkpoint, loaded once
+            per process when the first such pipeline is made).
         path: hybrid A* and path-reuse parameters.
     """
 
@@ -82,6 +87,7 @@ class PipelineConfig:
     past_len: int = 40
     render_image: bool = True
     prediction_time_window_s: float | None = None
+    predictor: str = "cv"
     path: PathPlannerConfig = field(default_factory=PathPlannerConfig)
 
 
@@ -153,7 +159,7 @@ class PerceptionPipeline:
     Args:
         config: pipeline parameters.
         sim_config: the simulator's configuration (ego geometry, decision time).
-        predictor: any :class:`TrajectoryPredictor` (default: constant velocity).
+        predictor: any :class:`TrajectoryPredictor` (default: ``config.predictor``'s).
         renderer: shared intention-image renderer (its static rasters are cached).
     """
 
@@ -166,7 +172,7 @@ class PerceptionPipeline:
     ) -> None:
         self.config = config or PipelineConfig()
         self.sim_config = sim_config
-        self.predictor: TrajectoryPredictor = predictor or ConstantVelocityPredictor()
+        self.predictor: TrajectoryPredictor = predictor or _named_predictor(self.config.predictor)
         self.renderer = renderer or IntentionRenderer()
         self.planner = PathPlanner(self.config.path)
         # The ego's last ``past_len`` positions, oldest first, in the first ``_past_count``
@@ -265,7 +271,13 @@ class PerceptionPipeline:
         t0 = time.perf_counter()
         dt = self.sim_config.timing.decision_dt_s
         vel, _known = velocity_from_history(exo_hist, exo_hist_visible, dt)
-        paths = self.predictor.predict(pos, vel, visible, cfg.horizon_steps, cfg.prediction_dt_s)
+        context = PredictionContext(
+            exo_hist, exo_hist_visible, self._past[: self._past_count].copy(),
+            float(pose[2]), float(ego[Ego.SPEED]), dt,
+        )  # fmt: skip
+        paths = self.predictor.predict(
+            pos, vel, visible, cfg.horizon_steps, cfg.prediction_dt_s, context=context
+        )
         times["predict"] = _ms(t0)
 
         t0 = time.perf_counter()
@@ -392,6 +404,17 @@ class PerceptionPipeline:
             ego_past=self._past[: self._past_count],
             ego_plan=plan[:, :2],
         )
+
+
+def _named_predictor(name: str) -> TrajectoryPredictor:
+    """The predictor of :attr:`PipelineConfig.predictor`."""
+    if name == "cv":
+        return ConstantVelocityPredictor()
+    if name == "autobots":
+        from planners.autobots import shipped_predictor  # torch and the weights on demand
+
+        return shipped_predictor()
+    raise ValueError(f"unknown predictor {name!r}; allowed: 'cv', 'autobots'")
 
 
 def _ms(t0: float) -> float:

@@ -18,14 +18,39 @@ import numpy as np
 
 __all__ = [
     "ConstantVelocityPredictor",
+    "PredictionContext",
     "TrajectoryPredictor",
     "velocity_from_history",
 ]
 
 
+@dataclass(frozen=True)
+class PredictionContext:
+    """What a learned predictor sees beyond the agents' current state (one decision).
+
+    Attributes:
+        history: ``[H, N, 2]`` m, the exo positions observed at the last ``H`` decisions,
+            oldest first, last row = now (any value where not visible).
+        history_visible: ``[H, N]`` bool, whether each history sample was observed.
+        ego_history: ``[He, 2]`` m, the ego's positions at the last ``He >= 1`` decisions,
+            oldest first, last row = now (shorter at the start of an episode).
+        ego_yaw: rad, the ego's heading now.
+        ego_speed: m/s, the ego's speed now.
+        dt_s: s, time between history rows (the decision time).
+    """
+
+    history: np.ndarray
+    history_visible: np.ndarray
+    ego_history: np.ndarray
+    ego_yaw: float
+    ego_speed: float
+    dt_s: float
+
+
 @runtime_checkable
 class TrajectoryPredictor(Protocol):
-    """Predicts the paths of ``N`` exo agents from their current state."""
+    """Predicts the paths of ``N`` exo agents from their current state (and, optionally,
+    their history and the ego's: :class:`PredictionContext`)."""
 
     def predict(
         self,
@@ -34,6 +59,8 @@ class TrajectoryPredictor(Protocol):
         visible: np.ndarray,
         horizon_steps: int,
         dt_s: float,
+        *,
+        context: PredictionContext | None = None,
     ) -> np.ndarray:
         """Predicted positions.
 
@@ -43,6 +70,8 @@ class TrajectoryPredictor(Protocol):
             visible: ``[N]`` bool, whether the ego observes each agent now.
             horizon_steps: ``T``, number of predicted steps.
             dt_s: time between predicted steps, s.
+            context: the histories a learned predictor needs; predictors that do not use
+                them (constant velocity) ignore it.
         Returns:
             ``[N, T, 2]`` m, the positions at times ``dt_s, 2 dt_s, ..., T dt_s``; NaN for
             agents that are not visible.
@@ -98,8 +127,11 @@ class ConstantVelocityPredictor:
         visible: np.ndarray,
         horizon_steps: int,
         dt_s: float,
+        *,
+        context: PredictionContext | None = None,
     ) -> np.ndarray:
-        """See :meth:`TrajectoryPredictor.predict`; ``[N, T, 2]`` m, NaN where not visible."""
+        """See :meth:`TrajectoryPredictor.predict`; ``[N, T, 2]`` m, NaN where not visible
+        (``context`` is ignored)."""
         positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
         velocities = np.asarray(velocities, dtype=np.float64).reshape(-1, 2)
         visible = np.asarray(visible, dtype=bool).reshape(-1)

@@ -259,6 +259,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"hyplan train: error: {e}", file=sys.stderr)
         return 2
     resume, overwrite = bool(args.resume), bool(getattr(args, "overwrite", False))
+    if config.method == "autobots":
+        return _train_autobots(config, args, overwrite)
     run_dir = Path(config.out_dir)
     try:
         check_run_dir(run_dir, resume, overwrite)
@@ -289,6 +291,42 @@ def cmd_train(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     return _summary(config, result)
+
+
+def _train_autobots(config: TrainConfig, args: argparse.Namespace, overwrite: bool) -> int:
+    """``hyplan train --method autobots``: :func:`hyplan.learning.autobots.train_autobots`
+    with the TrainConfig fields it shares (``lr`` and ``max_wall_s`` only when given, as
+    the NavPPO defaults do not fit it); the checkpoint is ``out_dir/autobots.pt``."""
+    import torch
+
+    from hyplan.learning.autobots import AutobotsTrainConfig, train_autobots
+
+    out = Path(config.out_dir) / "autobots.pt"
+    if args.resume:
+        print("hyplan train: error: --method autobots does not resume", file=sys.stderr)
+        return 2
+    if out.exists() and not overwrite:
+        print(f"hyplan train: error: {out} exists; pass --overwrite to replace it",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    given = {"seed": config.seed, "split": config.split, "families": config.families}
+    if hasattr(args, "lr"):
+        given["lr"] = config.lr
+    if hasattr(args, "max_wall_s") and config.max_wall_s is not None:
+        given["max_wall_s"] = config.max_wall_s
+    ab = dataclasses.replace(AutobotsTrainConfig(), **given)
+    torch.set_num_threads(config.threads)
+
+    def progress(step: int, parts: dict[str, float]) -> None:
+        print(f"step {step}: loss {parts['total']:.2f} nll {parts['nll']:.2f} "
+              f"ade {parts['ade']:.3f} m fde {parts['fde']:.3f} m", file=sys.stderr)  # fmt: skip
+
+    result = train_autobots(ab, out, progress=progress)
+    print(f"autobots: {result.windows} windows ({result.agents} agents), {result.steps} steps, "
+          f"record {result.record_s:.0f} s, train {result.train_s:.0f} s")  # fmt: skip
+    print(f"checkpoint: {result.checkpoint}")
+    last = result.log[-1] if result.log else None
+    return 0 if last is None or math.isfinite(last[1]) else 1
 
 
 def _summary(config: TrainConfig, result: TrainResult) -> int:

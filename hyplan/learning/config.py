@@ -19,7 +19,7 @@ from hyplan.models.navppo import NavPPOConfig
 
 __all__ = ["BACKENDS", "METHODS", "RESUMABLE_FIELDS", "Backend", "Method", "TrainConfig"]
 
-Method = Literal["hyplan", "navppo", "nava2c"]
+Method = Literal["hyplan", "navppo", "nava2c", "autobots"]
 Backend = Literal["direct", "process", "ray"]
 RewardName = Literal["hybrid", "reference", "legacy"]
 METHODS: tuple[str, ...] = typing.get_args(Method)
@@ -35,8 +35,11 @@ class TrainConfig:
     """One training run.
 
     Attributes:
-        method: ``hyplan`` (IS-DESPOT* drives, planner-ratio PPO), ``navppo`` (ClipPPO)
-            or ``nava2c`` (A2C).
+        method: ``hyplan`` (IS-DESPOT* drives, planner-ratio PPO), ``navppo`` (ClipPPO),
+            ``nava2c`` (A2C) or ``autobots`` (the exo-path predictor,
+            :mod:`hyplan.learning.autobots`: records the split's scenes and fits AutoBots;
+            it reads ``seed``, ``split``, ``families``, ``out_dir``, ``threads`` and, when
+            given, ``lr`` and ``max_wall_s``; its checkpoint is ``out_dir/autobots.pt``).
         episodes: episodes to train in total, the stopping rule of every method (a resumed
             run continues to this count). The learners count the episodes that end
             (``("next", "done")``) in each ``[num_envs, rollout_len]`` batch and stop after
