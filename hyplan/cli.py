@@ -337,6 +337,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "isdespotp_recording_overhead_pct": ("<=", 5.0),
         "median_ms": ("<=", 5.0),  # NN evaluation of 16 belief nodes x 10 dropout passes
         "perceive_total_ms_mean": ("<=", 1.0),  # training's 2,000 decisions/s on 2 cores
+        "hyplan_decision_ms_p50": ("<=", 30.0),  # issue 11: HyPlan's decision time
+        "ratio_p50": ("<=", 0.5),  # HyPlan / IS-DESPOTp (the paper's ratio is 0.64)
+        "hyplan_render_ms_per_node": ("<=", 0.05),
     }
     from hyplan.bench import bench_env, bench_recording_overhead
 
@@ -368,6 +371,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from hyplan.learning.bench import bench_train
 
         results["train"] = bench_train()
+    if args.what in ("hyplan", "all"):
+        from hyplan.bench_hyplan import bench_hyplan
+
+        results["hyplan"] = bench_hyplan()
     if args.what in ("planner", "all"):
         try:
             from hyplan.bench import bench_paper_trees, bench_planner
@@ -513,7 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")
     s.add_argument(
-        "what", choices=["env", "recording", "perception", "planner", "nn", "train", "all"],
+        "what", choices=["env", "recording", "perception", "planner", "nn", "train", "hyplan",
+                         "all"],
         nargs="?",
         default="env",
     )

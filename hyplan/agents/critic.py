@@ -97,6 +97,9 @@ class NodeCritic:
         net_ms: this decision's time inside the network's forward calls [ms] (Table II's
             NNET; node rendering, ``x_in`` and ``L_tr`` excluded); zeroed by ``begin`` and
             ``forget``.
+        render_ms, inputs_ms: this decision's time drawing node images, and preparing the
+            other node inputs (``x_in``, LSTM states, visibility) [ms]; ``rendered``: node
+            images drawn in this decision.
     """
 
     def __init__(
@@ -126,6 +129,9 @@ class NodeCritic:
         self.calls = 0
         self.nodes = 0
         self.net_ms = 0.0
+        self.render_ms = 0.0
+        self.inputs_ms = 0.0
+        self.rendered = 0
         self._model: DrivingModel | None = None
         self._ctx: CriticContext | None = None
         hid = net.config.lstm_hidden
@@ -146,7 +152,7 @@ class NodeCritic:
     def begin(self, ctx: CriticContext) -> None:
         """Start a decision: forget the node states of the previous search."""
         self._ctx = ctx
-        self.net_ms = 0.0
+        self._zero_times()
         self._evaluated[:] = False
         self._node_vals[:] = np.nan
         self._cache_ids = None
@@ -156,7 +162,11 @@ class NodeCritic:
         """Before a decision: no root state or value until this decision's root is evaluated."""
         self._evaluated[0] = False
         self.root_value = None
-        self.net_ms = 0.0
+        self._zero_times()
+
+    def _zero_times(self) -> None:
+        self.net_ms = self.render_ms = self.inputs_ms = 0.0
+        self.rendered = 0
 
     def bind(self, model: DrivingModel) -> None:
         """Use ``model`` (this decision's driving POMDP) for ``L_tr``."""
@@ -228,6 +238,8 @@ class NodeCritic:
         """``(images [m, 84, 84, 3] uint8, x_in [m, 5], (h [m, H], c [m, H]))`` of the nodes."""
         ctx = self._ctx
         assert ctx is not None
+        t_start = time.perf_counter()
+        render_s = 0.0
         m = query.num_nodes
         first = query.scenario_offsets[:-1]
         rows = np.asarray(query.states)[first]  # [m, C], each node's first scenario
@@ -255,11 +267,16 @@ class NodeCritic:
                 x_in[j] = torch.as_tensor(ctx.root_x_in, dtype=torch.float32)
                 h[j], c[j] = ctx.root_hidden
             else:
+                t0 = time.perf_counter()
                 images[j] = self._node_image(rows[j], model, None if vis is None else vis[j])
+                render_s += time.perf_counter() - t0
+                self.rendered += 1
                 p = int(parents[j])
                 if not self._evaluated[p]:
                     raise RuntimeError(f"parent node {p} has no LSTM state")
                 h[j], c[j] = self._h[p], self._c[p]
+        self.render_ms += 1e3 * render_s
+        self.inputs_ms += 1e3 * (time.perf_counter() - t_start - render_s)
         return torch.from_numpy(images), x_in, (h, c)
 
     # -- the bound callbacks -------------------------------------------------------------

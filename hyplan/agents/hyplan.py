@@ -268,6 +268,9 @@ class HyPlanAgent(DespotAgent):
         tree = rec.get("tree")
         if isinstance(tree, dict) and len(tree.get("parent", ())):
             rec["node_values"] = self._node_values(tree)
+        c = self.critic
+        rec["critic_ms"] = {"network": c.net_ms, "render": c.render_ms, "inputs": c.inputs_ms,
+                            "rendered": float(c.rendered)}  # fmt: skip
         dec = self.decision(acc, steer, rec)
         dec.value = self.critic.root_value
         dec.info["greedy_acc"] = int(greedy)

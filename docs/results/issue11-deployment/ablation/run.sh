@@ -1,0 +1,19 @@
+#!/bin/bash
+# The ablation table of issue 11: every HyPlan variant on the same stratified test scenes
+# (30 per scenario, scene seed 0), one torch thread per process, two processes (the machine
+# has two cores), wall-clock budget 0.1 s as in the paper's runs.
+#   docs/results/issue11-deployment/ablation/run.sh A   (full, no-calibration, training-planner)
+#   docs/results/issue11-deployment/ablation/run.sh B   (no-pruning, no-prediction)
+# then: hyplan metrics runs/ablation/* --same-scenes --out docs/results/issue11-deployment/ablation
+set -e
+cd "$(dirname "$0")/../../../.."
+LIMIT=${LIMIT:-30}
+case "$1" in
+  A) VARIANTS="full no-calibration training-planner" ;;
+  B) VARIANTS="no-pruning no-prediction" ;;
+  *) VARIANTS="$*" ;;
+esac
+for v in $VARIANTS; do
+  .venv/bin/hyplan evaluate --agent hyplan --variant "$v" --split test --limit "$LIMIT" \
+    --threads 1 --out "runs/ablation/$v" --json "runs/ablation/$v.json"
+done
