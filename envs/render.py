@@ -9,22 +9,29 @@ channel carries one kind of information so a CNN can tell them apart:
 
 The static layer of a layout is rasterised once in world coordinates and cached; each image
 warps it with one ``cv2.warpAffine`` and draws the dynamic parts on top.
+:meth:`IntentionRenderer.render_batch` draws the images of many search nodes in one call
+with compiled twins of those cv2 calls (:mod:`envs._render_kernels`), pixel for pixel.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
+from envs import _render_kernels as rk
+from envs.backend import resolve_backend
 from envs.geometry import box_corners
 from envs.scenarios import FAMILIES, SurfaceKind, layout
 
 STATIC_VALUES = {SurfaceKind.ROAD: 0, SurfaceKind.SIDEWALK: 120, SurfaceKind.OBSTACLE: 255}
 OUTSIDE_VALUE = 255
 EGO_PAST_VALUE, EGO_PLAN_VALUE, EGO_BOX_VALUE = 100, 200, 255
+EXO_BOX_VALUE = 255
 
 
 @dataclass(frozen=True)
@@ -57,6 +64,8 @@ class _StaticRaster:
             for c in corners[lay.kinds == kind]:
                 cv2.fillPoly(img, [self.to_px(c).astype(np.int32)], int(STATIC_VALUES[kind]))
         self.image = img
+        # With a ring of the border value, for render_batch's warp kernel.
+        self.padded = cv2.copyMakeBorder(img, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=OUTSIDE_VALUE)
 
     def to_px(self, xy: np.ndarray) -> np.ndarray:
         """World points to raster pixel coordinates (column = x, row = y)."""
@@ -126,12 +135,12 @@ class IntentionRenderer:
             # Python int pairs: cv2 parses them faster than numpy scalars (same pixels).
             pix = self._to_px(a, exo_paths.reshape(-1, 2)).reshape(exo_paths.shape).tolist()
             for seg in range(t - 1, 0, -1):  # far future first, so near future is on top
-                val = int(255 - 155 * seg / max(t - 1, 1))
+                val = _segment_value(seg, t)
                 for p in pix:
                     cv2.line(exo, tuple(p[seg - 1]), tuple(p[seg]), val, c.path_thickness_px)
         if exo_boxes is not None and len(exo_boxes):
             polys = self._to_px(a, _box_corners(exo_boxes).reshape(-1, 2)).reshape(-1, 4, 2)
-            cv2.fillPoly(exo, list(polys), 255)
+            cv2.fillPoly(exo, list(polys), EXO_BOX_VALUE)
         ego = np.zeros(size, np.uint8)
         if ego_past is not None and len(ego_past) > 1:
             cv2.polylines(
@@ -148,6 +157,174 @@ class IntentionRenderer:
     @staticmethod
     def _to_px(a: np.ndarray, xy: np.ndarray) -> np.ndarray:
         return np.rint(xy @ a[:, :2].T + a[:, 2]).astype(np.int32)
+
+    def render_batch(
+        self,
+        family: str,
+        ego_poses: np.ndarray,
+        ego_size: tuple[float, float] = (4.5, 1.8),
+        exo_boxes: np.ndarray | None = None,
+        exo_mask: np.ndarray | None = None,
+        exo_paths: np.ndarray | None = None,
+        ego_past: np.ndarray | None = None,
+        ego_now: np.ndarray | None = None,
+        ego_plan: np.ndarray | None = None,
+        backend: str | None = None,
+    ) -> np.ndarray:
+        """The intention images of m nodes of one scene: ``render`` of each, in one call.
+
+        Image j is ``render(family, ego_poses[j], ego_size, exo_boxes[j][exo_mask[j]],
+        exo_paths[j][exo_mask[j]], concatenate([ego_past, ego_now[j:j+1]]), ego_plan)``,
+        pixel for pixel (``tests/envs/test_render_batch.py``): the drawing kernels redo
+        cv2's integer line and polygon algorithms, the point transforms repeat render's
+        float operations, and the static layer is warped by the kernel except for the rare
+        image with a source coordinate at a rounding tie, which cv2 warps itself (see
+        :mod:`envs._render_kernels`). The equality rests on this build's cv2 (IPP's warp)
+        and numpy's BLAS (FMA kernels, checked once by a probe, else numpy's own matmul);
+        the tests check both.
+
+        The critic's new nodes, for example (rows ``[m, C]``, exo ``[m, N, len(Exo)]``)::
+
+            renderer.render_batch(
+                family, ego[:, [Ego.X, Ego.Y, Ego.YAW]], (length, width),
+                exo_boxes=boxes, exo_mask=exo[..., Exo.PRESENT] > 0.5, exo_paths=paths,
+                ego_past=ctx.ego_past, ego_now=ego[:, [Ego.X, Ego.Y]], ego_plan=ctx.plan,
+            )
+
+        Args:
+            family: the scene's layout (scenario family name).
+            ego_poses: ``[m, 3]`` (x m, y m, yaw rad) of each node's ego.
+            ego_size: (length m, width m) of the ego.
+            exo_boxes: ``[m, N, len(Box)]`` exo agents padded to N; None: none.
+            exo_mask: ``[m, N]`` bool, which of the N are drawn; None: all.
+            exo_paths: ``[m, N, T, 2]`` m predicted paths (the same mask); None: none.
+            ego_past: ``[H, 2]`` m, oldest first, shared by all nodes.
+            ego_now: ``[m, 2]`` m appended to ``ego_past`` per node (the node's ego
+                position); None: the shared past alone.
+            ego_plan: ``[P, 2]`` m, shared.
+            backend: ``"numba"`` (kernels) or ``"numpy"`` (``render`` per node, the
+                reference); None: :func:`envs.backend.get_backend`.
+        Returns:
+            ``uint8 [m, 84, 84, 3]``.
+        """
+        args = _batch_args(
+            ego_poses, ego_size, exo_boxes, exo_mask, exo_paths, ego_past, ego_now, ego_plan
+        )
+        m, s = args.poses.shape[0], self.config.size_px
+        if resolve_backend(backend) == "numba":
+            return self._render_batch_kernel(family, args)
+        out = np.empty((m, s, s, 3), np.uint8)
+        for j in range(m):
+            out[j] = self.render(
+                family, args.poses[j], args.size,
+                exo_boxes=None if exo_boxes is None else args.boxes[j][args.box_mask[j]],
+                exo_paths=None if exo_paths is None else args.paths[j][args.path_mask[j]],
+                ego_past=args.past[j], ego_plan=args.plan[0],
+            )  # fmt: skip
+        return out
+
+    def _render_batch_kernel(self, family: str, args: _BatchArgs) -> np.ndarray:
+        c = self.config
+        st = self.static(family)
+        poses, size, boxes, box_mask, mask, paths, past, plan = args
+        m, n, t = paths.shape[0], paths.shape[1], paths.shape[2]
+        out = np.empty((m, c.size_px, c.size_px, 3), np.uint8)
+        if m == 0:
+            return out
+        fused = _blas_is_fma()
+        a = self.world_to_image_batch(poses, fused)
+        # Static layer: raster pixel -> world -> image (inverted in the kernel).
+        w = a @ st.raster_to_world
+        ok = rk.warp_static_batch(out, st.padded, w, rk.TIE_EPS)  # zeroes channels 1, 2
+        dsize = (c.size_px, c.size_px)
+        for j in np.flatnonzero(~ok):  # a rounding tie: cv2's own warp decides
+            out[j, :, :, 0] = cv2.warpAffine(
+                st.image, w[j], dsize, flags=cv2.INTER_NEAREST, borderValue=OUTSIDE_VALUE
+            )
+        ego_box = np.empty((m, 5))
+        ego_box[:, :3] = poses
+        ego_box[:, 3], ego_box[:, 4] = size
+        # All points of a node in one array: paths, box corners, ego box, past, plan.
+        corners = _box_corners_batch(np.where(box_mask[:, :, None], boxes, 0.0))
+        parts = (
+            np.where(mask[:, :, None, None], paths, 0.0).reshape(m, n * t, 2),  # NaN pads
+            corners.reshape(m, n * 4, 2),
+            _box_corners_batch(ego_box),
+            past,
+            np.broadcast_to(plan, (m, *plan.shape[1:])),
+        )
+        ends = np.cumsum([p.shape[1] for p in parts])
+        pix = _points_to_px(np.concatenate(parts, axis=1), a, fused, ends)
+        exo_px = pix[:, : ends[0]].reshape(m, n, t, 2)
+        box_px = pix[:, ends[0] : ends[1]].reshape(m, n, 4, 2)
+        ego_px = pix[:, ends[1] : ends[2]]
+        past_px = pix[:, ends[2] : ends[3]]
+        plan_px = pix[:, ends[3] :]
+        seg_values = np.array([_segment_value(k, t) for k in range(t)], np.int64)
+        values = np.array([EXO_BOX_VALUE, EGO_PAST_VALUE, EGO_PLAN_VALUE, EGO_BOX_VALUE])
+        rk.draw_batch(
+            out, exo_px, mask, seg_values, box_px, box_mask, past_px, plan_px, ego_px, values
+        )
+        return out
+
+    def world_to_image_batch(self, poses: np.ndarray, fused: bool | None = None) -> np.ndarray:
+        """``[m, 2, 3]``: :meth:`world_to_image` of each pose ``[m, 3]``, bit for bit.
+
+        ``fused``: use the compiled twin of numpy's gemv (True), numpy's batched matmul
+        (False, one BLAS call per pose, as ``world_to_image``) or ask the probe (None).
+        """
+        c = self.config
+        k = 1.0 / c.metres_per_px
+        poses = np.ascontiguousarray(poses, dtype=np.float64)
+        cy, sy = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        centre = np.array([c.size_px / 2.0, float(c.ego_row_px)])
+        if fused if fused is not None else _blas_is_fma():
+            return rk.affines(poses, cy, sy, k, centre)
+        a = np.zeros((poses.shape[0], 2, 3))
+        a[:, 0, 0], a[:, 0, 1] = sy * k, -cy * k
+        a[:, 1, 0], a[:, 1, 1] = -cy * k, -sy * k
+        xy = np.ascontiguousarray(poses[:, :2])[:, :, None]
+        a[:, :, 2] = centre - (a[:, :, :2] @ xy)[:, :, 0]
+        return a
+
+
+def _points_to_px(xy: np.ndarray, a: np.ndarray, fused: bool, ends: np.ndarray) -> np.ndarray:
+    """``render``'s ``_to_px`` of points ``xy [m, K, 2]`` under each node's map, int64.
+
+    Fused: the compiled twin of numpy's gemm. Otherwise numpy's batched matmul, one call
+    per part (``ends``: the parts' end columns), the same BLAS calls as ``render``'s.
+    """
+    if fused:
+        return rk.to_px(np.ascontiguousarray(xy), a)
+    lin, off = a[:, :, :2].transpose(0, 2, 1), a[:, None, :, 2]
+    out = np.empty(xy.shape, np.int64)
+    for lo, hi in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True):
+        if hi > lo:
+            part = np.ascontiguousarray(xy[:, lo:hi])
+            out[:, lo:hi] = np.rint(part @ lin + off).astype(np.int32)
+    return out
+
+
+@functools.cache
+def _blas_is_fma() -> bool:
+    """Whether numpy's small matmuls here round as the fused kernels assume.
+
+    OpenBLAS's FMA kernels compute ``[K, 2] @ [2, 2]`` as ``fma(y, a1, x a0)`` and the
+    2x2 gemv as ``fma(x, a0, y a1)``; :mod:`envs._render_kernels` repeats that. Another
+    BLAS (or CPU) may round otherwise; then ``render_batch`` uses numpy's batched matmul
+    (slower, the same BLAS calls as ``render``).
+    """
+    rng = np.random.default_rng(0)
+    poses = np.stack([rng.uniform(-200, 200, 64), rng.uniform(-200, 200, 64),
+                      rng.uniform(-4, 4, 64)], axis=1)  # fmt: skip
+    r = IntentionRenderer()
+    a = np.stack([r.world_to_image(*p) for p in poses])
+    if not np.array_equal(a, r.world_to_image_batch(poses, fused=True)):
+        return False
+    xy = rng.uniform(-300, 300, (64, 9, 2))
+    want = np.stack([xy[j] @ a[j, :, :2].T + a[j, :, 2] for j in range(64)])
+    lin = rk.to_px_float(xy, a)
+    return bool(np.array_equal(lin, want))
 
 
 def _box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -171,3 +348,92 @@ def _box_corners(boxes: np.ndarray) -> np.ndarray:
             (x + ux - nx, y + uy - ny),
         )
     return out
+
+
+def _segment_value(seg: int, t: int) -> int:
+    """Value of the exo path segment ending at step ``seg`` of ``t``: fading with time."""
+    return int(255 - 155 * seg / max(t - 1, 1))
+
+
+def _box_corners_batch(boxes: np.ndarray) -> np.ndarray:
+    """:func:`_box_corners` of ``boxes [..., len(Box)]`` -> ``[..., 4, 2]``, compiled.
+
+    The same float operations in the same order (``np.cos`` equals ``math.cos``), so the
+    corners, and the pixels they round to, are the same.
+    """
+    flat = np.ascontiguousarray(boxes, dtype=np.float64).reshape(-1, boxes.shape[-1])
+    corners = rk.box_corners(flat, np.cos(flat[:, 2]), np.sin(flat[:, 2]))
+    return corners.reshape(*boxes.shape[:-1], 4, 2)
+
+
+class _BatchArgs(NamedTuple):
+    poses: np.ndarray  # [m, 3]
+    size: tuple[float, float]
+    boxes: np.ndarray  # [m, N, 5]
+    box_mask: np.ndarray  # [m, N] bool: boxes drawn
+    path_mask: np.ndarray  # [m, N] bool: paths drawn
+    paths: np.ndarray  # [m, N, T, 2]
+    past: np.ndarray  # [m, H', 2]
+    plan: np.ndarray  # [1, P, 2]
+
+
+def _shaped(name: str, value: object, shape: tuple[int | None, ...]) -> np.ndarray:
+    """``value`` as a float array of ``shape`` (None: any size); ValueError naming it."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+    ):
+        dims = ", ".join("*" if d is None else str(d) for d in shape)
+        raise ValueError(f"{name} must have shape [{dims}], got {list(arr.shape)}")
+    return arr
+
+
+def _batch_args(
+    ego_poses: object,
+    ego_size: object,
+    exo_boxes: object,
+    exo_mask: object,
+    exo_paths: object,
+    ego_past: object,
+    ego_now: object,
+    ego_plan: object,
+) -> _BatchArgs:
+    """Checked, padded arrays of :meth:`IntentionRenderer.render_batch`'s arguments.
+
+    Absent exo boxes are drawn by nobody (``box_mask`` False), absent paths have T = 0; the
+    per-node past is the shared past with ``ego_now`` appended.
+    """
+    poses = _shaped("ego_poses", ego_poses, (None, 3))
+    m = poses.shape[0]
+    size_arr = _shaped("ego_size", ego_size, (2,))
+    size = (float(size_arr[0]), float(size_arr[1]))
+    n = None
+    if exo_boxes is not None:
+        boxes = _shaped("exo_boxes", exo_boxes, (m, None, 5))
+        n = boxes.shape[1]
+    if exo_paths is not None:
+        paths = _shaped("exo_paths", exo_paths, (m, n, None, 2))
+        n = paths.shape[1]
+    else:
+        paths = np.zeros((m, 0 if n is None else n, 0, 2))
+    n = paths.shape[1]
+    if exo_boxes is None:
+        boxes = np.zeros((m, n, 5))
+    if exo_mask is None:
+        mask = np.ones((m, n), bool)
+    else:
+        mask = np.asarray(exo_mask)
+        if mask.shape != (m, n) or mask.dtype != np.bool_:
+            raise ValueError(
+                f"exo_mask must be a bool array of shape [{m}, {n}], got "
+                f"{mask.dtype} {list(mask.shape)}"
+            )
+    box_mask = mask if exo_boxes is not None else np.zeros((m, n), bool)
+    past = np.zeros((0, 2)) if ego_past is None else _shaped("ego_past", ego_past, (None, 2))
+    past_b = np.broadcast_to(past, (m, *past.shape))
+    if ego_now is not None:
+        now = _shaped("ego_now", ego_now, (m, 2))
+        past_b = np.concatenate([past_b, now[:, None, :]], axis=1)
+    plan = np.zeros((0, 2)) if ego_plan is None else _shaped("ego_plan", ego_plan, (None, 2))
+    past_b = np.ascontiguousarray(past_b)
+    return _BatchArgs(poses, size, boxes, box_mask, mask, paths, past_b, plan[None])

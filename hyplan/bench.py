@@ -4,7 +4,8 @@
 the TorchRL env and the intention image; :func:`bench_perception` the perception pipeline
 as training runs it (one pipeline per env slot); :func:`bench_recording_overhead` the same
 episodes with and without MCAP recording; the planning-effort benchmark of IS-DESPOTp
-(paper Table II; REFERENCE.md section 1) follows.
+(paper Table II; REFERENCE.md section 1) follows. :func:`bench_render` times the search
+nodes' intention images, one ``render`` per node against one ``render_batch`` call.
 
 :func:`bench_planner` drives IS-DESPOTp episodes on a few test scenes and reports, over the
 decisions in which a pedestrian is observed (the benchmark's definition of execution time):
@@ -39,6 +40,7 @@ __all__ = [
     "bench_perception",
     "bench_planner",
     "bench_recording_overhead",
+    "bench_render",
 ]
 
 PAPER_BNN = 543  # IS-DESPOTp belief nodes per decision in the paper's Table II
@@ -353,4 +355,82 @@ def bench_perception(
     out["perceive_replan_share"] = replans / n
     out["perceive_decisions"] = float(n)
     out["perceive_decisions_per_s_per_core"] = 1e3 / out["perceive_total_ms_mean"]
+    return out
+
+
+def _render_nodes(m: int, num_exo: int, rng: np.random.Generator) -> dict[str, Any]:
+    """``render_batch`` arguments of m belief nodes on S3, as HyPlan's critic builds them.
+
+    The ego drives along the road near x = 50 m; ``num_exo`` pedestrians (some of them
+    masked out, as unobserved agents are) within 35 m, with constant-velocity paths of 12
+    steps at 0.25 s; the past (8 points) and the plan (60 points) are shared.
+    """
+    from envs.scenarios import PEDESTRIAN_SIZE_M
+
+    poses = np.stack([50.0 + rng.uniform(0, 4, m), rng.normal(0, 0.3, m),
+                      rng.normal(0, 0.05, m)], axis=1)  # fmt: skip
+    ex = np.stack([poses[:, None, 0] + rng.uniform(-5, 35, (m, num_exo)),
+                   rng.uniform(-8, 8, (m, num_exo)),
+                   rng.uniform(-np.pi, np.pi, (m, num_exo))], axis=-1)  # fmt: skip
+    boxes = np.zeros((m, num_exo, 5))
+    boxes[..., :3] = ex
+    boxes[..., 3:] = PEDESTRIAN_SIZE_M
+    steps = np.arange(1, 13)[:, None] * 0.25
+    speed = rng.uniform(0, 2, (m, num_exo, 1))
+    vel = np.stack([np.cos(ex[..., 2]), np.sin(ex[..., 2])], -1) * speed
+    past = np.stack([np.linspace(40.0, 49.0, 8), np.zeros(8)], axis=1)
+    return {
+        "ego_poses": poses,
+        "ego_size": (4.5, 1.8),
+        "exo_boxes": boxes,
+        "exo_mask": rng.random((m, num_exo)) < 0.9,
+        "exo_paths": ex[..., None, :2] + steps * vel[..., None, :],
+        "ego_past": past,
+        "ego_now": poses[:, :2],
+        "ego_plan": np.stack([np.linspace(50.0, 80.0, 60), np.zeros(60)], axis=1),
+    }
+
+
+def bench_render(
+    min_s: float = 1.0, sizes: tuple[int, ...] = (16, 64), num_exo: int = 6, seed: int = 0
+) -> dict[str, float]:
+    """Intention images of search nodes: ``render`` per node vs one ``render_batch`` call.
+
+    For each m in ``sizes``, m nodes of :func:`_render_nodes` are drawn both ways in this
+    one run. Returns ``render_<m>_nodes_ms_per_node``, ``render_batch_<m>_nodes_ms_per_node``
+    and their ratio ``render_batch_<m>_nodes_speedup``, plus ``render_batch_exact`` (1.0
+    when the batch equals the per-node images pixel for pixel).
+    """
+    from envs import IntentionRenderer
+
+    r = IntentionRenderer()
+    rng = np.random.default_rng(seed)
+    out: dict[str, float] = {}
+    exact = True
+    for m in sizes:
+        kw = _render_nodes(m, num_exo, rng)
+        mask = kw["exo_mask"]
+        single = [
+            (kw["ego_poses"][j], kw["exo_boxes"][j][mask[j]], kw["exo_paths"][j][mask[j]],
+             np.concatenate([kw["ego_past"], kw["ego_now"][j : j + 1]]))
+            for j in range(m)
+        ]  # fmt: skip
+
+        def per_node(nodes=single, plan=kw["ego_plan"]) -> list[np.ndarray]:
+            return [
+                r.render("S3", pose, (4.5, 1.8), exo_boxes=b, exo_paths=p, ego_past=past,
+                         ego_plan=plan)
+                for pose, b, p, past in nodes
+            ]  # fmt: skip
+
+        def batch(kw=kw) -> np.ndarray:
+            return r.render_batch("S3", **kw)
+
+        exact &= bool(np.array_equal(np.stack(per_node()), batch()))
+        t_one = _time_per_call(per_node, min_s) / m
+        t_batch = _time_per_call(batch, min_s) / m
+        out[f"render_{m}_nodes_ms_per_node"] = 1e3 * t_one
+        out[f"render_batch_{m}_nodes_ms_per_node"] = 1e3 * t_batch
+        out[f"render_batch_{m}_nodes_speedup"] = t_one / t_batch
+    out["render_batch_exact"] = float(exact)
     return out

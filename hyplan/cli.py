@@ -375,6 +375,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from hyplan.bench_hyplan import bench_hyplan
 
         results["hyplan"] = bench_hyplan()
+    if args.what in ("render", "all"):
+        from hyplan.bench import bench_render
+
+        results["render"] = bench_render(args.seconds)
     if args.what in ("planner", "all"):
         try:
             from hyplan.bench import bench_paper_trees, bench_planner
@@ -521,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")
     s.add_argument(
         "what", choices=["env", "recording", "perception", "planner", "nn", "train", "hyplan",
-                         "all"],
+                         "render", "all"],
         nargs="?",
         default="env",
     )
