@@ -19,16 +19,16 @@ pixel (``tests/envs/test_render_batch.py`` holds them equal):
   ties that is exactly what cv2 returns. Where any source coordinate of an image lies within
   :data:`TIE_EPS` of a tie (yaw a multiple of 45 degrees and positions on a 1/8 m grid, for
   example) the rounding of the last bits decides, so the kernel flags the image and the
-  caller warps that one with cv2 itself.
-
-- :func:`affines`, :func:`to_px` and :func:`box_corners` repeat ``render``'s float
-  operations (world -> image maps, ``np.rint`` of the transformed points, box corners).
+  caller warps that one with cv2 itself (measured: no other pixel differs).
+- :func:`affines`, :func:`node_pixels` (:func:`to_px`, :func:`box_corners`) repeat
+  ``render``'s float operations (world -> image maps, box corners, ``np.rint`` of the
+  transformed points).
   numpy's 2x2 matmuls go to OpenBLAS, whose FMA kernels round each element once per
   product pair; the kernels use the same ``fma`` (``render_batch`` checks that once and
   otherwise transforms with numpy's own batched matmul). This matters at exact ties, which
-  the ego box meets in every image (its corners are 1.8 and 4.5 px from the ego).
+  the ego box meets in every image (its front and back are 4.5 px from the ego's row).
 
-:func:`draw_batch` draws in ``render``'s order (paths far future first, then boxes; past,
+:func:`render_nodes` draws in ``render``'s order (paths far future first, then boxes; past,
 plan, ego box), so later values overwrite earlier ones exactly as there.
 """
 
@@ -79,6 +79,20 @@ def affines(poses: np.ndarray, cos: np.ndarray, sin: np.ndarray, k: float,
     return a
 
 
+@njit(cache=True, inline="always")
+def _corners(
+    x: float, y: float, c: float, s: float, length: float, width: float, out: np.ndarray
+) -> None:
+    """``render``'s ``_box_corners`` of one box into ``out [4, 2]``: the same float ops."""
+    hl, hw = 0.5 * length, 0.5 * width
+    ux, uy = hl * c, hl * s
+    nx, ny = hw * -s, hw * c
+    out[0, 0], out[0, 1] = x + ux + nx, y + uy + ny
+    out[1, 0], out[1, 1] = x - ux + nx, y - uy + ny
+    out[2, 0], out[2, 1] = x - ux - nx, y - uy - ny
+    out[3, 0], out[3, 1] = x + ux - nx, y + uy - ny
+
+
 @njit(cache=True)
 def box_corners(boxes: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
     """``render``'s ``_box_corners`` of ``boxes [K, len(Box)]`` -> ``[K, 4, 2]``, bit for bit.
@@ -87,16 +101,71 @@ def box_corners(boxes: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarr
     """
     out = np.empty((boxes.shape[0], 4, 2))
     for i in range(boxes.shape[0]):
-        x, y = boxes[i, 0], boxes[i, 1]
-        c, s = cos[i], sin[i]
-        hl, hw = 0.5 * boxes[i, 3], 0.5 * boxes[i, 4]
-        ux, uy = hl * c, hl * s
-        nx, ny = hw * -s, hw * c
-        out[i, 0, 0], out[i, 0, 1] = x + ux + nx, y + uy + ny
-        out[i, 1, 0], out[i, 1, 1] = x - ux + nx, y - uy + ny
-        out[i, 2, 0], out[i, 2, 1] = x - ux - nx, y - uy - ny
-        out[i, 3, 0], out[i, 3, 1] = x + ux - nx, y + uy - ny
+        b = boxes[i]
+        _corners(b[0], b[1], cos[i], sin[i], b[3], b[4], out[i])
     return out
+
+
+@njit(cache=True, inline="always")
+def _px(a: np.ndarray, x: float, y: float, out: np.ndarray) -> None:
+    """One point's pixel under the map ``a [2, 3]``, as :func:`to_px`."""
+    for i in range(2):
+        out[i] = np.int32(np.rint(fma(y, a[i, 1], x * a[i, 0]) + a[i, 2]))
+
+
+@njit(cache=True)
+def node_pixels(
+    a: np.ndarray,
+    paths: np.ndarray,
+    path_mask: np.ndarray,
+    boxes: np.ndarray,
+    box_mask: np.ndarray,
+    box_cos: np.ndarray,
+    box_sin: np.ndarray,
+    poses: np.ndarray,
+    size: tuple[float, float],
+    pose_cos: np.ndarray,
+    pose_sin: np.ndarray,
+    past: np.ndarray,
+    plan: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every pixel :func:`render_nodes` needs, as ``render`` rounds them (:func:`to_px`).
+
+    Args:
+        a: ``[m, 2, 3]`` maps (:func:`affines`); paths ``[m, N, T, 2]`` with path_mask
+            ``[m, N]``; boxes ``[m, N, len(Box)]`` with box_mask and the yaws' box_cos,
+            box_sin ``[m, N]``; poses ``[m, 3]``, the ego's size and pose_cos, pose_sin;
+            past ``[m, H', 2]``; plan ``[P, 2]``.
+    Returns:
+        ``(exo [m, N, T, 2], boxes [m, N, 4, 2], ego box [m, 4, 2], past [m, H', 2],
+        plan [m, P, 2])`` int64; masked entries 0.
+    """
+    m, n, t = paths.shape[0], paths.shape[1], paths.shape[2]
+    exo_px = np.zeros((m, n, t, 2), np.int64)
+    box_px = np.zeros((m, n, 4, 2), np.int64)
+    ego_px = np.empty((m, 4, 2), np.int64)
+    past_px = np.empty((m, past.shape[1], 2), np.int64)
+    plan_px = np.empty((m, plan.shape[0], 2), np.int64)
+    corners = np.empty((4, 2))
+    for j in range(m):
+        aj = a[j]
+        for i in range(n):
+            if path_mask[j, i]:
+                for k in range(t):
+                    _px(aj, paths[j, i, k, 0], paths[j, i, k, 1], exo_px[j, i, k])
+            if box_mask[j, i]:
+                b = boxes[j, i]
+                _corners(b[0], b[1], box_cos[j, i], box_sin[j, i], b[3], b[4], corners)
+                for k in range(4):
+                    _px(aj, corners[k, 0], corners[k, 1], box_px[j, i, k])
+        _corners(poses[j, 0], poses[j, 1], pose_cos[j], pose_sin[j], size[0], size[1], corners)
+        for k in range(4):
+            _px(aj, corners[k, 0], corners[k, 1], ego_px[j, k])
+        for k in range(past.shape[1]):
+            _px(aj, past[j, k, 0], past[j, k, 1], past_px[j, k])
+        for k in range(plan.shape[0]):
+            _px(aj, plan[k, 0], plan[k, 1], plan_px[j, k])
+    return exo_px, box_px, ego_px, past_px, plan_px
 
 
 @njit(cache=True)
@@ -315,34 +384,47 @@ def warp_static(out: np.ndarray, padded: np.ndarray, minv: np.ndarray, eps: floa
     return ties == 0
 
 
+@njit(cache=True, inline="always")
+def _invert(a: np.ndarray, r: np.ndarray, minv: np.ndarray) -> None:
+    """``minv [6]``: the inverse of ``a [2, 3] @ r [3, 3]`` as ``cv::warpAffine`` takes it.
+
+    (The last bits of this rounding only matter at ties, which defer the node to cv2.)
+    """
+    w = np.empty((2, 3))
+    for i in range(2):
+        for c in range(3):
+            w[i, c] = a[i, 0] * r[0, c] + a[i, 1] * r[1, c] + a[i, 2] * r[2, c]
+    m0, m1, m2 = w[0, 0], w[0, 1], w[0, 2]
+    m3, m4, m5 = w[1, 0], w[1, 1], w[1, 2]
+    d = m0 * m4 - m1 * m3
+    d = 1.0 / d if d != 0.0 else 0.0
+    minv[0], minv[1], minv[3], minv[4] = m4 * d, m1 * -d, m3 * -d, m0 * d
+    minv[2] = -minv[0] * m2 - minv[1] * m5
+    minv[5] = -minv[3] * m2 - minv[4] * m5
+
+
 @njit(cache=True)
 def warp_static_batch(
-    images: np.ndarray, padded: np.ndarray, w: np.ndarray, eps: float
-) -> np.ndarray:
-    """cv2.warpAffine of the raster by each ``w [m, 2, 3]`` into channel 0 of ``images``.
+    images: np.ndarray, padded: np.ndarray, a: np.ndarray, raster_to_world: np.ndarray,
+    eps: float,
+) -> np.ndarray:  # fmt: skip
+    """cv2.warpAffine of the raster into channel 0 of ``images [m, S, S, 3]``, zeros in 1, 2.
 
-    ``w`` maps raster pixels to image pixels; it is inverted as ``cv::warpAffine`` does.
-    Channels 1 and 2 are zeroed.
-    Returns ``ok [m]`` bool (False: a tie, warp that one with cv2).
+    Node j's map from raster pixels to image pixels is ``a[j] @ raster_to_world``
+    (``a [m, 2, 3]``). Returns ``ok [m]`` bool (False: a tie, warp that one with cv2).
     """
     m = images.shape[0]
     ok = np.empty(m, np.bool_)
     minv = np.empty(6)
     for j in range(m):
-        m0, m1, m2 = w[j, 0, 0], w[j, 0, 1], w[j, 0, 2]
-        m3, m4, m5 = w[j, 1, 0], w[j, 1, 1], w[j, 1, 2]
-        d = m0 * m4 - m1 * m3
-        d = 1.0 / d if d != 0.0 else 0.0
-        minv[0], minv[1], minv[3], minv[4] = m4 * d, m1 * -d, m3 * -d, m0 * d
-        minv[2] = -minv[0] * m2 - minv[1] * m5
-        minv[5] = -minv[3] * m2 - minv[4] * m5
+        _invert(a[j], raster_to_world, minv)
         ok[j] = warp_static(images[j], padded, minv, eps)
     return ok
 
 
 @njit(cache=True)
-def draw_batch(
-    images: np.ndarray,
+def _draw_node(
+    img: np.ndarray,
     exo_px: np.ndarray,
     exo_mask: np.ndarray,
     seg_values: np.ndarray,
@@ -352,38 +434,78 @@ def draw_batch(
     plan_px: np.ndarray,
     ego_px: np.ndarray,
     values: np.ndarray,
+    sel: np.ndarray,
+    scratch: np.ndarray,
 ) -> None:
-    """Channels 1 and 2 of ``images [m, S, S, 3]`` (zeros so far), in render's order.
+    """Channels 1 and 2 of one node's ``img [S, S, 3]`` (zeros so far), in render's order.
+
+    The arrays are the node's rows of :func:`render_nodes`'; ``sel``, ``scratch``: work space.
+    """
+    n, t = exo_px.shape[0], exo_px.shape[1]
+    exo = img[:, :, 1]
+    for seg in range(t - 1, 0, -1):
+        v = seg_values[seg]
+        for a in range(n):
+            if exo_mask[a]:
+                p, q = exo_px[a, seg - 1], exo_px[a, seg]
+                draw_line(exo, p[0], p[1], q[0], q[1], v)
+    k = 0
+    for a in range(n):
+        if box_mask[a]:
+            sel[k] = box_px[a]
+            k += 1
+    if k:
+        fill_polys(exo, sel[:k], values[0], scratch)
+    ego = img[:, :, 2]
+    for i in range(1, past_px.shape[0]):
+        draw_line(ego, past_px[i - 1, 0], past_px[i - 1, 1], past_px[i, 0], past_px[i, 1],
+                  values[1])  # fmt: skip
+    for i in range(1, plan_px.shape[0]):
+        draw_line(ego, plan_px[i - 1, 0], plan_px[i - 1, 1], plan_px[i, 0], plan_px[i, 1],
+                  values[2])  # fmt: skip
+    fill_polys(ego, ego_px[None], values[3], scratch)
+
+
+@njit(cache=True)
+def render_nodes(
+    images: np.ndarray,
+    padded: np.ndarray,
+    a: np.ndarray,
+    raster_to_world: np.ndarray,
+    eps: float,
+    exo_px: np.ndarray,
+    exo_mask: np.ndarray,
+    seg_values: np.ndarray,
+    box_px: np.ndarray,
+    box_mask: np.ndarray,
+    past_px: np.ndarray,
+    plan_px: np.ndarray,
+    ego_px: np.ndarray,
+    values: np.ndarray,
+) -> np.ndarray:
+    """The whole of each node's image: :func:`warp_static` then :func:`_draw_node`.
+
+    One node at a time, so that its image is drawn while it is in cache.
 
     Args:
+        images: ``[m, S, S, 3]`` uint8 out; a ``[m, 2, 3]`` world -> image maps.
         exo_px: ``[m, N, T, 2]`` int path pixels (col, row); exo_mask ``[m, N]`` bool:
             the paths drawn; box_mask ``[m, N]``: the boxes drawn.
         seg_values: ``[T]`` value of the segment ending at step t (index 0 unused).
-        box_px: ``[m, N, 4, 2]`` exo box corners; past_px ``[m, H1, 2]``;
+        box_px: ``[m, N, 4, 2]`` exo box corners; past_px ``[m, H', 2]``;
             plan_px ``[m, P, 2]``; ego_px ``[m, 4, 2]``.
         values: ``(exo box, past, plan, ego box)`` values.
+    Returns:
+        ``ok [m]`` bool: False where the static layer met a tie (warp it with cv2).
     """
-    m, n, t = exo_px.shape[0], exo_px.shape[1], exo_px.shape[2]
+    m, n = exo_px.shape[0], exo_px.shape[1]
+    ok = np.empty(m, np.bool_)
+    minv = np.empty(6)
     sel = np.empty((n, 4, 2), np.int64)
     scratch = np.empty((5, 4 * max(n, 1)), np.int64)
     for j in range(m):
-        exo = images[j, :, :, 1]
-        for seg in range(t - 1, 0, -1):
-            v = seg_values[seg]
-            for a in range(n):
-                if exo_mask[j, a]:
-                    draw_line(exo, exo_px[j, a, seg - 1, 0], exo_px[j, a, seg - 1, 1],
-                              exo_px[j, a, seg, 0], exo_px[j, a, seg, 1], v)  # fmt: skip
-        k = 0
-        for a in range(n):
-            if box_mask[j, a]:
-                sel[k] = box_px[j, a]
-                k += 1
-        if k:
-            fill_polys(exo, sel[:k], values[0], scratch)
-        ego = images[j, :, :, 2]
-        for lines, val in ((past_px, values[1]), (plan_px, values[2])):
-            for i in range(1, lines.shape[1]):
-                draw_line(ego, lines[j, i - 1, 0], lines[j, i - 1, 1],
-                          lines[j, i, 0], lines[j, i, 1], val)  # fmt: skip
-        fill_polys(ego, ego_px[j : j + 1], values[3], scratch)
+        _invert(a[j], raster_to_world, minv)
+        ok[j] = warp_static(images[j], padded, minv, eps)
+        _draw_node(images[j], exo_px[j], exo_mask[j], seg_values, box_px[j], box_mask[j],
+                   past_px[j], plan_px[j], ego_px[j], values, sel, scratch)  # fmt: skip
+    return ok

@@ -223,48 +223,37 @@ class IntentionRenderer:
             )  # fmt: skip
         return out
 
-    def _render_batch_kernel(self, family: str, args: _BatchArgs) -> np.ndarray:
+    def _render_batch_kernel(
+        self, family: str, args: _BatchArgs, fused: bool | None = None
+    ) -> np.ndarray:
+        """The kernels' images; ``fused`` None asks the probe (:func:`_blas_is_fma`)."""
         c = self.config
         st = self.static(family)
         poses, size, boxes, box_mask, mask, paths, past, plan = args
-        m, n, t = paths.shape[0], paths.shape[1], paths.shape[2]
+        m, t = paths.shape[0], paths.shape[2]
         out = np.empty((m, c.size_px, c.size_px, 3), np.uint8)
         if m == 0:
             return out
-        fused = _blas_is_fma()
+        fused = _blas_is_fma() if fused is None else fused
         a = self.world_to_image_batch(poses, fused)
-        # Static layer: raster pixel -> world -> image (inverted in the kernel).
-        w = a @ st.raster_to_world
-        ok = rk.warp_static_batch(out, st.padded, w, rk.TIE_EPS)  # zeroes channels 1, 2
-        dsize = (c.size_px, c.size_px)
+        if fused:
+            pix = rk.node_pixels(
+                a, paths, mask, boxes, box_mask, np.cos(boxes[..., 2]), np.sin(boxes[..., 2]),
+                poses, size, np.cos(poses[:, 2]), np.sin(poses[:, 2]), past, plan[0],
+            )  # fmt: skip
+        else:
+            pix = _node_pixels_numpy(a, args)
+        exo_px, box_px, ego_px, past_px, plan_px = pix
+        values = np.array([EXO_BOX_VALUE, EGO_PAST_VALUE, EGO_PLAN_VALUE, EGO_BOX_VALUE])
+        ok = rk.render_nodes(
+            out, st.padded, a, st.raster_to_world, rk.TIE_EPS, exo_px, mask,
+            _segment_values(t), box_px, box_mask, past_px, plan_px, ego_px, values,
+        )  # fmt: skip
         for j in np.flatnonzero(~ok):  # a rounding tie: cv2's own warp decides
             out[j, :, :, 0] = cv2.warpAffine(
-                st.image, w[j], dsize, flags=cv2.INTER_NEAREST, borderValue=OUTSIDE_VALUE
-            )
-        ego_box = np.empty((m, 5))
-        ego_box[:, :3] = poses
-        ego_box[:, 3], ego_box[:, 4] = size
-        # All points of a node in one array: paths, box corners, ego box, past, plan.
-        corners = _box_corners_batch(np.where(box_mask[:, :, None], boxes, 0.0))
-        parts = (
-            np.where(mask[:, :, None, None], paths, 0.0).reshape(m, n * t, 2),  # NaN pads
-            corners.reshape(m, n * 4, 2),
-            _box_corners_batch(ego_box),
-            past,
-            np.broadcast_to(plan, (m, *plan.shape[1:])),
-        )
-        ends = np.cumsum([p.shape[1] for p in parts])
-        pix = _points_to_px(np.concatenate(parts, axis=1), a, fused, ends)
-        exo_px = pix[:, : ends[0]].reshape(m, n, t, 2)
-        box_px = pix[:, ends[0] : ends[1]].reshape(m, n, 4, 2)
-        ego_px = pix[:, ends[1] : ends[2]]
-        past_px = pix[:, ends[2] : ends[3]]
-        plan_px = pix[:, ends[3] :]
-        seg_values = np.array([_segment_value(k, t) for k in range(t)], np.int64)
-        values = np.array([EXO_BOX_VALUE, EGO_PAST_VALUE, EGO_PLAN_VALUE, EGO_BOX_VALUE])
-        rk.draw_batch(
-            out, exo_px, mask, seg_values, box_px, box_mask, past_px, plan_px, ego_px, values
-        )
+                st.image, a[j] @ st.raster_to_world, (c.size_px, c.size_px),
+                flags=cv2.INTER_NEAREST, borderValue=OUTSIDE_VALUE,
+            )  # fmt: skip
         return out
 
     def world_to_image_batch(self, poses: np.ndarray, fused: bool | None = None) -> np.ndarray:
@@ -288,21 +277,33 @@ class IntentionRenderer:
         return a
 
 
-def _points_to_px(xy: np.ndarray, a: np.ndarray, fused: bool, ends: np.ndarray) -> np.ndarray:
-    """``render``'s ``_to_px`` of points ``xy [m, K, 2]`` under each node's map, int64.
-
-    Fused: the compiled twin of numpy's gemm. Otherwise numpy's batched matmul, one call
-    per part (``ends``: the parts' end columns), the same BLAS calls as ``render``'s.
-    """
-    if fused:
-        return rk.to_px(np.ascontiguousarray(xy), a)
+def _node_pixels_numpy(
+    a: np.ndarray, args: _BatchArgs
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``rk.node_pixels`` by numpy's batched matmul: one BLAS call per node and part, as
+    ``render``'s (for a BLAS that does not round as the fused kernels assume)."""
+    poses, size, boxes, box_mask, mask, paths, past, plan = args
+    m, n, t = paths.shape[0], paths.shape[1], paths.shape[2]
     lin, off = a[:, :, :2].transpose(0, 2, 1), a[:, None, :, 2]
-    out = np.empty(xy.shape, np.int64)
-    for lo, hi in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True):
-        if hi > lo:
-            part = np.ascontiguousarray(xy[:, lo:hi])
-            out[:, lo:hi] = np.rint(part @ lin + off).astype(np.int32)
-    return out
+
+    def px(xy: np.ndarray) -> np.ndarray:
+        if xy.shape[1] == 0:
+            return np.zeros(xy.shape, np.int64)
+        return np.rint(np.ascontiguousarray(xy) @ lin + off).astype(np.int32).astype(np.int64)
+
+    ego_box = np.empty((m, 5))
+    ego_box[:, :3] = poses
+    ego_box[:, 3], ego_box[:, 4] = size
+    clean = np.where(box_mask[:, :, None], boxes, 0.0)
+    return (
+        px(np.where(mask[:, :, None, None], paths, 0.0).reshape(m, n * t, 2)).reshape(
+            m, n, t, 2
+        ),
+        px(_box_corners_batch(clean).reshape(m, n * 4, 2)).reshape(m, n, 4, 2),
+        px(_box_corners_batch(ego_box)),
+        px(past),
+        px(np.broadcast_to(plan, (m, *plan.shape[1:]))),
+    )
 
 
 @functools.cache
@@ -323,8 +324,7 @@ def _blas_is_fma() -> bool:
         return False
     xy = rng.uniform(-300, 300, (64, 9, 2))
     want = np.stack([xy[j] @ a[j, :, :2].T + a[j, :, 2] for j in range(64)])
-    lin = rk.to_px_float(xy, a)
-    return bool(np.array_equal(lin, want))
+    return bool(np.array_equal(rk.to_px_float(xy, a), want))
 
 
 def _box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -353,6 +353,12 @@ def _box_corners(boxes: np.ndarray) -> np.ndarray:
 def _segment_value(seg: int, t: int) -> int:
     """Value of the exo path segment ending at step ``seg`` of ``t``: fading with time."""
     return int(255 - 155 * seg / max(t - 1, 1))
+
+
+@functools.cache
+def _segment_values(t: int) -> np.ndarray:
+    """``[t]`` :func:`_segment_value` of each step (index 0 unused)."""
+    return np.array([_segment_value(k, t) for k in range(t)], np.int64)
 
 
 def _box_corners_batch(boxes: np.ndarray) -> np.ndarray:

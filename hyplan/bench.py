@@ -429,8 +429,8 @@ def bench_render(
         exact &= bool(np.array_equal(np.stack(per_node()), batch()))
         t_one = _time_per_call(per_node, min_s) / m
         t_batch = _time_per_call(batch, min_s) / m
-        out[f"render_{m}_nodes_ms_per_node"] = 1e3 * t_one
-        out[f"render_batch_{m}_nodes_ms_per_node"] = 1e3 * t_batch
-        out[f"render_batch_{m}_nodes_speedup"] = t_one / t_batch
+        one = out[f"render_{m}_nodes_ms_per_node"] = 1e3 * t_one
+        many = out[f"render_batch_{m}_nodes_ms_per_node"] = 1e3 * t_batch
+        out[f"render_batch_{m}_nodes_speedup"] = one / many
     out["render_batch_exact"] = float(exact)
     return out

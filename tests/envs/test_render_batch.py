@@ -12,7 +12,7 @@ import pytest
 
 from envs import FAMILIES, IntentionRenderer
 from envs import _render_kernels as rk
-from envs.render import OUTSIDE_VALUE, _blas_is_fma, _points_to_px
+from envs.render import OUTSIDE_VALUE, _batch_args, _blas_is_fma
 from envs.scenarios import PEDESTRIAN_SIZE_M
 
 RENDERER = IntentionRenderer()
@@ -97,7 +97,7 @@ def test_rounding_ties_equal_render(family: str) -> None:
     st = RENDERER.static(family)
     a = RENDERER.world_to_image_batch(kw["ego_poses"])  # type: ignore[arg-type]
     images = np.empty((32, 84, 84, 3), np.uint8)
-    ok = rk.warp_static_batch(images, st.padded, a @ st.raster_to_world, rk.TIE_EPS)
+    ok = rk.warp_static_batch(images, st.padded, a, st.raster_to_world, rk.TIE_EPS)
     assert not ok.all()  # some nodes did go to cv2's warp
 
 
@@ -107,7 +107,7 @@ def test_the_ordinary_node_is_warped_by_the_kernel() -> None:
     a = RENDERER.world_to_image_batch(kw["ego_poses"])  # type: ignore[arg-type]
     st = RENDERER.static("S3")
     images = np.empty((64, 84, 84, 3), np.uint8)
-    ok = rk.warp_static_batch(images, st.padded, a @ st.raster_to_world, rk.TIE_EPS)
+    ok = rk.warp_static_batch(images, st.padded, a, st.raster_to_world, rk.TIE_EPS)
     assert ok.mean() > 0.9
     for j in np.flatnonzero(ok):
         want = cv2.warpAffine(
@@ -228,11 +228,33 @@ def test_fused_transforms_equal_numpy_matmuls() -> None:
     np.testing.assert_array_equal(RENDERER.world_to_image_batch(poses, fused=False), want)
     xy = rng.uniform(-300, 300, (200, 13, 2))
     xy[:, :4] = np.round(xy[:, :4] * 4) / 4  # exact quarters: ties under yaw 0
-    ends = np.array([4, 9, 13])
-    fast = _points_to_px(xy, want, True, ends)
-    np.testing.assert_array_equal(fast, _points_to_px(xy, want, False, ends))
-    for j in range(0, 200, 17):
-        np.testing.assert_array_equal(fast[j, 4:9], RENDERER._to_px(want[j], xy[j, 4:9]))
+    fast = rk.to_px(xy, want)
+    for j in range(0, 200, 7):
+        np.testing.assert_array_equal(fast[j], RENDERER._to_px(want[j], xy[j]))
+
+
+def test_numpy_matmul_path_equals_the_fused_one() -> None:
+    # The path render_batch takes when the probe finds a BLAS that rounds otherwise.
+    kw = _nodes("S4", 16, 5, np.random.default_rng(10))
+    args = _batch_args(
+        *(
+            kw[k]
+            for k in (
+                "ego_poses",
+                "ego_size",
+                "exo_boxes",
+                "exo_mask",
+                "exo_paths",
+                "ego_past",
+                "ego_now",
+                "ego_plan",
+            )
+        )
+    )
+    fused = RENDERER._render_batch_kernel("S4", args, fused=True)
+    plain = RENDERER._render_batch_kernel("S4", args, fused=False)
+    np.testing.assert_array_equal(plain, fused)
+    np.testing.assert_array_equal(fused, _per_node("S4", kw))
 
 
 def test_line_and_polygon_kernels_equal_cv2() -> None:
