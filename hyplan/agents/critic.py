@@ -232,6 +232,34 @@ class NodeCritic:
             ego_plan=ctx.plan,
         )
 
+    def _node_images(
+        self, rows: np.ndarray, model: DrivingModel, visible: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``[k, 84, 84, 3]`` the images of ``_node_image`` for scenario rows ``[k, C]`` in
+        one :meth:`envs.render.IntentionRenderer.render_batch` call (pixel-identical)."""
+        ctx = self._ctx
+        assert ctx is not None
+        lay = model.layout
+        k = rows.shape[0]
+        ego = rows[:, lay.ego]
+        exo = rows[:, lay.exo].reshape(k, lay.num_exo, len(Exo))
+        mask = exo[..., Exo.PRESENT] > 0.5
+        if visible is not None:
+            mask &= visible
+        boxes = np.zeros((k, lay.num_exo, 5))
+        boxes[..., :3] = exo[..., [Exo.X, Exo.Y, Exo.YAW]]
+        boxes[..., 3:] = PEDESTRIAN_SIZE_M
+        steps = np.arange(1, 13)[:, None] * self.sim_config.timing.decision_dt_s
+        yaw = exo[..., Exo.YAW]
+        vel = np.stack([np.cos(yaw), np.sin(yaw)], -1) * exo[..., [Exo.SPEED]]
+        paths = exo[..., None, [Exo.X, Exo.Y]] + steps * vel[..., None, :]
+        ec = self.sim_config.ego
+        return self.renderer.render_batch(
+            ctx.family, ego[:, [Ego.X, Ego.Y, Ego.YAW]], (ec.length_m, ec.width_m),
+            exo_boxes=boxes, exo_mask=mask, exo_paths=paths, ego_past=ctx.ego_past,
+            ego_now=ego[:, [Ego.X, Ego.Y]], ego_plan=ctx.plan,
+        )  # fmt: skip
+
     def node_inputs(
         self, query: BoundQuery, model: DrivingModel
     ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
@@ -258,23 +286,25 @@ class NodeCritic:
         parents = np.asarray(query.parent_ids, np.int64)
         h = torch.empty(m, self._h.shape[1])
         c = torch.empty(m, self._c.shape[1])
-        vis = None
-        if self.visible_only and (parents >= 0).any():
-            vis = model.sim.observe(model.unpack(rows)).visible  # [m, N]
-        for j in range(m):
-            if parents[j] < 0:
-                images[j] = ctx.root_image
-                x_in[j] = torch.as_tensor(ctx.root_x_in, dtype=torch.float32)
-                h[j], c[j] = ctx.root_hidden
-            else:
-                t0 = time.perf_counter()
-                images[j] = self._node_image(rows[j], model, None if vis is None else vis[j])
-                render_s += time.perf_counter() - t0
-                self.rendered += 1
-                p = int(parents[j])
-                if not self._evaluated[p]:
-                    raise RuntimeError(f"parent node {p} has no LSTM state")
-                h[j], c[j] = self._h[p], self._c[p]
+        root = parents < 0
+        kids = np.flatnonzero(~root)
+        if root.any():
+            images[root] = ctx.root_image
+            x_in[torch.from_numpy(root)] = torch.as_tensor(ctx.root_x_in, dtype=torch.float32)
+            h[torch.from_numpy(root)], c[torch.from_numpy(root)] = ctx.root_hidden
+        if kids.size:
+            p = parents[kids]
+            if not self._evaluated[p].all():
+                raise RuntimeError(f"parent nodes {p[~self._evaluated[p]]} have no LSTM state")
+            idx = torch.from_numpy(kids)
+            h[idx], c[idx] = self._h[torch.from_numpy(p)], self._c[torch.from_numpy(p)]
+            vis = None
+            if self.visible_only:
+                vis = model.sim.observe(model.unpack(rows[kids])).visible  # [k, N]
+            t0 = time.perf_counter()
+            images[kids] = self._node_images(rows[kids], model, vis)
+            render_s = time.perf_counter() - t0
+            self.rendered += int(kids.size)
         self.render_ms += 1e3 * render_s
         self.inputs_ms += 1e3 * (time.perf_counter() - t_start - render_s)
         return torch.from_numpy(images), x_in, (h, c)

@@ -176,3 +176,28 @@ def test_variants_are_registered_with_their_settings() -> None:
     assert VARIANTS["no-calibration"]["calibration"] == "raw"
     assert VARIANTS["no-prediction"]["agent.pipeline.predictor"] == "cv"
     assert VARIANTS["training-planner"] == {}
+
+
+def test_batched_node_images_equal_the_per_node_images() -> None:
+    """node_inputs renders all new nodes in one render_batch call: the same pixels as
+    drawing each node alone (with and without the visibility rule)."""
+    for visible in (False, True):
+        agent = _agent(prune=False, visible=visible, trials=4)
+        critic = agent.critic
+        inputs = critic.node_inputs
+        checked = []
+
+        def spy(query, model, inputs=inputs, critic=critic, visible=visible, checked=checked):
+            images, x_in, hidden = inputs(query, model)
+            rows = np.asarray(query.states)[query.scenario_offsets[:-1]]
+            vis = model.sim.observe(model.unpack(rows)).visible if visible else None
+            for j, parent in enumerate(np.asarray(query.parent_ids)):
+                if parent >= 0:
+                    ref = critic._node_image(rows[j], model, None if vis is None else vis[j])
+                    checked.append(np.array_equal(ref, images[j].numpy()))
+            return images, x_in, hidden
+
+        critic.node_inputs = spy  # type: ignore[method-assign]
+        agent.act(_observation("S3", steps=16))
+        assert len(checked) > 5 and all(checked)
+        assert critic.rendered == len(checked)
