@@ -329,8 +329,8 @@ def train_autobots(
     while step < config.steps and time.perf_counter() - t0 < config.max_wall_s:
         idx = keep[rng.integers(0, len(keep), size=config.batch_size)]
         features, valid, anchor, future, target = _batch(windows, idx, config.model)
-        out = model(features, valid, anchor, target)
-        parts = autobots_loss(out, future, target, config.weights)
+        pred = model(features, valid, anchor, target)
+        parts = autobots_loss(pred, future, target, config.weights)
         opt.zero_grad(set_to_none=True)
         parts["total"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
