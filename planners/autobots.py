@@ -25,9 +25,11 @@ mode probabilities (what trains them), an entropy term on the mode probabilities
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -49,7 +51,10 @@ __all__ = [
     "bivariate_nll",
     "load_autobots",
     "min_ade_fde",
+    "scene_inputs",
     "shipped_predictor",
+    "to_ego_frame",
+    "to_world",
 ]
 
 AUTOBOTS_KIND = "autobots"
@@ -158,7 +163,7 @@ class _Attention(nn.Module):
         r, lq, d = x.shape
         h = self.heads
         q = self.q(x).reshape(r, lq, h, d // h).transpose(1, 2)
-        k, v = self.kv(memory).reshape(r, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        k, v = self.kv(memory).reshape(r, -1, 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
         scores = q @ k.transpose(-1, -2) * self.scale
         if mask is not None:
             scores = scores.masked_fill(~mask, -math.inf)
@@ -490,14 +495,22 @@ class AutobotsPredictor:
     samples, it predicts constant velocity (what the caller estimated); invisible agents
     get NaN.
 
+    A single decision's call runs the model traced and frozen (``torch.jit``), one trace per
+    input shape and number of decoded agents, built on first use: on the project's CPUs
+    that halves the model's time (its tensors are tiny, so the Python and dispatch overhead
+    of ~150 eager operations is most of it). The weights must not change afterwards.
+
     Args:
         model: trained weights (put in evaluation mode here).
+        traced: use the traced model for single decisions (the batched calls stay eager).
     """
 
-    def __init__(self, model: AutobotsModel) -> None:
+    def __init__(self, model: AutobotsModel, traced: bool = True) -> None:
         self.model = model.eval()
         self.config = model.config
+        self.traced = traced
         self._cv = ConstantVelocityPredictor()
+        self._traces: dict[tuple[int, ...], Any] = {}
 
     def predict(
         self,
@@ -554,12 +567,50 @@ class AutobotsPredictor:
         features, valid_t, anchor = agent_inputs(rel, valid, is_ego, self.config)
         if select is None:
             select = ~np.asarray(is_ego, bool) & (np.asarray(valid).sum(axis=-1) >= 2)
+        sel = torch.as_tensor(select)
         with torch.inference_mode():
-            out = self.model(features, valid_t, anchor, torch.as_tensor(select))
-            best = out.log_probs.argmax(dim=-1)  # [B, A]
-            idx = best[..., None, None, None].expand(*best.shape, 1, *out.mu.shape[-2:])
-            mean = out.mu.gather(2, idx).squeeze(2)
+            if self.traced and features.shape[0] == 1:
+                mu, log_probs = self._trace(features, valid_t, anchor, sel)(
+                    features, valid_t, anchor, sel
+                )
+            else:
+                out = self.model(features, valid_t, anchor, sel)
+                mu, log_probs = out.mu, out.log_probs
+            best = log_probs.argmax(dim=-1)  # [B, A]
+            idx = best[..., None, None, None].expand(*best.shape, 1, *mu.shape[-2:])
+            mean = mu.gather(2, idx).squeeze(2)
         return mean.numpy().astype(np.float64)
+
+    def _trace(self, *inputs: torch.Tensor) -> Any:
+        """The frozen trace of the model for inputs of this shape and selection count."""
+        key = (*inputs[0].shape, int(inputs[3].sum()))
+        found = self._traces.get(key)
+        if found is None:
+            with warnings.catch_warnings():  # shapes are constant per trace: keyed above
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                found = torch.jit.freeze(
+                    torch.jit.trace(_MeanAndModes(self.model).eval(), inputs, check_trace=False)
+                )
+            self._traces[key] = found
+        return found
+
+
+class _MeanAndModes(nn.Module):
+    """The model's ``(mu, log_probs)`` as a tuple (what ``torch.jit.trace`` can return)."""
+
+    def __init__(self, model: AutobotsModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        valid: torch.Tensor,
+        anchor: torch.Tensor,
+        select: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.model(features, valid, anchor, select)
+        return out.mu, out.log_probs
 
 
 def load_autobots(

@@ -259,11 +259,11 @@ class AutobotsTrainConfig:
     families: tuple[str, ...] | None = None
     scenes_per_family: int | None = None
     seed: int = 0
-    steps: int = 4000
+    steps: int = 3000
     batch_size: int = 128
     lr: float = 1e-3
     max_grad_norm: float = 1.0
-    max_wall_s: float = 840.0
+    max_wall_s: float = 870.0
     random_action_p: float = 0.1
     weights: LossWeights = field(default_factory=LossWeights)
     model: AutobotsConfig = field(default_factory=AutobotsConfig)

@@ -314,3 +314,20 @@ def test_recorded_windows_are_in_the_ego_frame_with_true_futures() -> None:
     step = np.linalg.norm(w.future[:, 1, 0] - w.rel[:, 1, -1], axis=-1)
     assert step.max() < 3.0 * 0.25 + 1e-4
     assert set(np.unique(w.kind[:, 1])) == {0}  # S1's one exo agent is the pedestrian
+
+
+def test_traced_single_decisions_equal_the_eager_model() -> None:
+    model = _model()
+    traced, eager = AutobotsPredictor(model), AutobotsPredictor(model, traced=False)
+    rng = np.random.default_rng(4)
+    for trial in range(4):  # one and two agents to decode: two traces
+        hist = rng.normal(0.0, 10.0, size=(8, 2, 2))
+        vis = rng.random((8, 2)) < 0.7
+        vis[-1] = [True, trial % 2 == 0]
+        vis[-2] = True
+        ctx = PredictionContext(hist, vis, np.cumsum(rng.normal(size=(8, 2)), 0), 0.3, 8.0, 0.25)
+        args = (hist[-1], np.zeros((2, 2)), vis[-1], 12, 0.25)
+        a = traced.predict(*args, context=ctx)
+        b = eager.predict(*args, context=ctx)
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    assert len(traced._traces) == 2

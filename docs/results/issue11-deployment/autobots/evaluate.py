@@ -80,7 +80,8 @@ def table(w: Windows, err: dict[str, np.ndarray], seed: int = 0) -> dict[str, di
 
 def per_call_ms(predictor: AutobotsPredictor, calls: int = 300) -> dict[str, float]:
     """Median ``predict`` time of a typical decision: S1's pedestrian seen for 8 decisions,
-    the ego's 8 last positions, the oncoming-car slot empty."""
+    the ego's 8 last positions, the oncoming-car slot empty; the deployed (traced) call,
+    the eager one and constant velocity."""
     hist = np.zeros((8, 2, 2))
     hist[:, 0] = [60.0, -6.0]
     vis = np.zeros((8, 2), bool)
@@ -89,7 +90,9 @@ def per_call_ms(predictor: AutobotsPredictor, calls: int = 300) -> dict[str, flo
     ctx = PredictionContext(hist, vis, ego, 0.0, 8.0, 0.25)
     pos, vel, visible = hist[-1], np.zeros((2, 2)), vis[-1]
     res = {}
-    for name, pred in (("autobots", predictor), ("cv", ConstantVelocityPredictor())):
+    eager = AutobotsPredictor(predictor.model, traced=False)
+    for name, pred in (("autobots", predictor), ("autobots_eager", eager),
+                       ("cv", ConstantVelocityPredictor())):  # fmt: skip
         for _ in range(20):
             pred.predict(pos, vel, visible, 12, 0.25, context=ctx)
         times = []
@@ -153,8 +156,10 @@ def figures(w: Windows, tab: dict, predictor: AutobotsPredictor) -> None:
     img = np.full((320, 480, 3), 255, np.uint8)
     pad, hh, ww = 50, 320, 480
     top = max(c[0].max() for c in curves) * 1.1
-    xy = lambda k, v: (int(pad + (ww - pad - 20) * k / (t - 1)),  # noqa: E731
-                       int(30 + (hh - 30 - pad) * (1 - v / top)))
+
+    def xy(k: float, v: float) -> tuple[int, int]:
+        return int(pad + (ww - pad - 20) * k / (t - 1)), int(30 + (hh - 30 - pad) * (1 - v / top))
+
     for e, colour, dashed in curves:
         pts = [xy(k, v) for k, v in enumerate(e)]
         for a, b in itertools.pairwise(pts):
@@ -169,7 +174,12 @@ def figures(w: Windows, tab: dict, predictor: AutobotsPredictor) -> None:
     for k in range(0, t, 2):
         _text(img, f"{steps[k]:.2f}", (xy(k, 0)[0] - 10, hh - pad + 15), 0.35)
     _text(img, "mean displacement error [m] vs prediction time [s]", (pad, 18), 0.45)
-    _text(img, "solid: all agents, dashed: starting pedestrians", (pad, hh - 10), 0.4)
+    _text(
+        img,
+        "blue: CV, red: AutoBots; solid: all, dashed: starting pedestrians",
+        (pad, hh - 10),
+        0.4,
+    )
     cv2.imwrite(str(HERE / "error_by_step.png"), img)
 
     idx = np.argwhere(w.starts)
@@ -180,7 +190,8 @@ def figures(w: Windows, tab: dict, predictor: AutobotsPredictor) -> None:
         pts = {"history": w.rel[i, j, w.valid[i, j]], "truth": w.future[i, j],
                "cv": cv[i, j], "ab": ab[i, j]}  # fmt: skip
         allp = np.concatenate(list(pts.values()))
-        lo, span = allp.min(axis=0) - 1.0, max(float(np.ptp(allp, axis=0).max()) + 2.0, 4.0)
+        span = max(float(np.ptp(allp, axis=0).max()) + 2.0, 4.0)
+        lo = 0.5 * (allp.min(axis=0) + allp.max(axis=0)) - 0.5 * span  # centred
         size = 240
         panel = np.full((size + 30, size, 3), 255, np.uint8)
         for name, colour in (("history", (0, 0, 0)), ("truth", (0, 150, 0)), ("cv", _CV),
