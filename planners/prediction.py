@@ -2,8 +2,9 @@
 
 HyPlan predicts the observed exo agents' paths with AutoBots (Girgis et al. 2021) and draws
 them into the costmap. This module fixes the interface every predictor fills,
-:class:`TrajectoryPredictor`, and gives the constant-velocity baseline that also serves as
-the fallback before AutoBots is trained.
+:class:`TrajectoryPredictor` (with the optional :class:`PredictionContext` of histories a
+learned predictor reads), and gives the constant-velocity baseline: the pipeline's default
+and the fallback of :class:`planners.autobots.AutobotsPredictor`.
 
 Shapes: ``N`` agents, ``T`` predicted steps, ``H`` history steps (oldest first). Agents the
 ego does not see get NaN paths, so a costmap draws nothing for them.
