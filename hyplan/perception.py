@@ -115,7 +115,7 @@ class PerceptionTransform(Transform):
     def _ensure(self, b: int) -> None:
         while len(self.pipelines) < b:
             self.pipelines.append(
-                PerceptionPipeline(self.pipeline_config, self.sim_config, renderer=self._renderer)
+                _pipeline(self.pipeline_config, self.sim_config, self._renderer)
             )
             self.last.append(None)
 
@@ -179,3 +179,14 @@ class PerceptionTransform(Transform):
             2, shape=(*bs, 1), dtype=torch.bool, device=observation_spec.device
         )
         return observation_spec
+
+
+def _pipeline(
+    config: PipelineConfig, sim_config: SimConfig, renderer: IntentionRenderer
+) -> PerceptionPipeline:
+    """A pipeline of ``config`` (its predictor's weights registered first, if shipped)."""
+    if config.predictor == "autobots":
+        from hyplan.models.autobots import ensure_predictor
+
+        ensure_predictor(config.predictor)
+    return PerceptionPipeline(config, sim_config, renderer=renderer)

@@ -27,8 +27,6 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from functools import cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,7 +38,6 @@ from planners.prediction import ConstantVelocityPredictor, PredictionContext
 
 __all__ = [
     "AUTOBOTS_KIND",
-    "SHIPPED_CHECKPOINT",
     "AutobotsConfig",
     "AutobotsModel",
     "AutobotsOutput",
@@ -49,10 +46,8 @@ __all__ = [
     "agent_inputs",
     "autobots_loss",
     "bivariate_nll",
-    "load_autobots",
     "min_ade_fde",
     "scene_inputs",
-    "shipped_predictor",
     "to_ego_frame",
     "to_world",
 ]
@@ -60,8 +55,6 @@ __all__ = [
 AUTOBOTS_KIND = "autobots"
 """The checkpoint ``kind`` of AutoBots weights."""
 
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "hyplan" / "checkpoints" / "autobots.pt"
-"""The trained weights shipped with the package (``hyplan train --method autobots``)."""
 
 _RHO_MAX = 0.9  # |rho| bound: keeps 1 - rho^2 away from 0
 _FEATURES = 6  # x, y, vx, vy (scaled), valid, is_ego
@@ -611,46 +604,3 @@ class _MeanAndModes(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.model(features, valid, anchor, select)
         return out.mu, out.log_probs
-
-
-def load_autobots(
-    path: str | Path | None = None, config: AutobotsConfig | None = None
-) -> AutobotsModel:
-    """The trained :class:`AutobotsModel` of a checkpoint, in evaluation mode.
-
-    Args:
-        path: the checkpoint (default: :data:`SHIPPED_CHECKPOINT`).
-        config: the expected config (default: ``AutobotsConfig()``); every field must match.
-
-    Raises:
-        FileNotFoundError: no file at ``path`` (the message names it and the training command).
-        hyplan.checkpoint.CheckpointMismatchError: another config (version), kind or schema;
-            the message names the file and each difference.
-    """
-    # planners does not need hyplan otherwise
-    from hyplan.checkpoint import CheckpointMismatchError, code_version, load_checkpoint
-
-    path = Path(path) if path is not None else SHIPPED_CHECKPOINT
-    if not path.exists():
-        raise FileNotFoundError(f"no AutoBots checkpoint {path}; train one with "
-                                "`hyplan train --method autobots`")  # fmt: skip
-    cfg = config or AutobotsConfig()
-    model = AutobotsModel(cfg)
-    ckpt = load_checkpoint(path, config=cfg, kind=AUTOBOTS_KIND, model=model,
-                           allow_version_mismatch=True)  # fmt: skip
-    running = code_version()
-    if _major_minor(ckpt.code_version) != _major_minor(running):  # as the shipped NavPPOs
-        raise CheckpointMismatchError(
-            path, [("code_version (major.minor)", ckpt.code_version, running)]
-        )
-    return model.eval()
-
-
-def _major_minor(version: str) -> tuple[str, ...]:
-    return tuple(version.split("+")[0].split(".")[:2])
-
-
-@cache
-def shipped_predictor() -> AutobotsPredictor:
-    """The predictor of the shipped checkpoint, loaded once per process."""
-    return AutobotsPredictor(load_autobots())

@@ -39,9 +39,9 @@ from envs.state import Ego
 from planners.costmap import Costmap, PredictionTimeWindow, build_static_costmap
 from planners.path_planner import PathPlanner, PathPlannerConfig
 from planners.prediction import (
-    ConstantVelocityPredictor,
     PredictionContext,
     TrajectoryPredictor,
+    named_predictor,
     velocity_from_history,
 )
 
@@ -407,14 +407,8 @@ class PerceptionPipeline:
 
 
 def _named_predictor(name: str) -> TrajectoryPredictor:
-    """The predictor of :attr:`PipelineConfig.predictor`."""
-    if name == "cv":
-        return ConstantVelocityPredictor()
-    if name == "autobots":
-        from planners.autobots import shipped_predictor  # torch and the weights on demand
-
-        return shipped_predictor()
-    raise ValueError(f"unknown predictor {name!r}; allowed: 'cv', 'autobots'")
+    """The predictor of :attr:`PipelineConfig.predictor` (:func:`named_predictor`)."""
+    return named_predictor(name)
 
 
 def _ms(t0: float) -> float:

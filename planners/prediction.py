@@ -12,6 +12,7 @@ ego does not see get NaN paths, so a costmap draws nothing for them.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -21,6 +22,8 @@ __all__ = [
     "ConstantVelocityPredictor",
     "PredictionContext",
     "TrajectoryPredictor",
+    "named_predictor",
+    "register_predictor",
     "velocity_from_history",
 ]
 
@@ -140,3 +143,28 @@ class ConstantVelocityPredictor:
         paths = positions[:, None, :] + velocities[:, None, :] * times[None, :, None]
         paths[~visible] = np.nan
         return paths
+
+
+_FACTORIES: dict[str, Callable[[], TrajectoryPredictor]] = {
+    "cv": ConstantVelocityPredictor,
+}
+
+
+def register_predictor(name: str, factory: Callable[[], TrajectoryPredictor]) -> None:
+    """Make ``PipelineConfig(predictor=name)`` build its predictor with ``factory()``.
+
+    ``hyplan`` registers ``"autobots"`` (its shipped checkpoint) on import: the weights'
+    file format lives there, and ``planners`` does not import ``hyplan``.
+    """
+    _FACTORIES[str(name)] = factory
+
+
+def named_predictor(name: str) -> TrajectoryPredictor:
+    """The predictor registered as ``name``; ValueError naming the registered ones."""
+    try:
+        factory = _FACTORIES[name]
+    except KeyError:
+        hint = " (import hyplan to register 'autobots')" if name == "autobots" else ""
+        raise ValueError(f"unknown predictor {name!r}; registered: "
+                         f"{', '.join(map(repr, _FACTORIES))}{hint}") from None  # fmt: skip
+    return factory()

@@ -135,6 +135,10 @@ class DespotAgent:
         # The simulator the planner's model steps: the env's, with the model's own step
         # reward (DrivingModelConfig.reward).
         self.model_sim = Simulator(model_sim_config(sim_config, self.config.model))
+        if predictor is None and self.config.pipeline.predictor == "autobots":
+            from hyplan.models.autobots import ensure_predictor  # registers "autobots"
+
+            ensure_predictor(self.config.pipeline.predictor)
         self.pipeline = PerceptionPipeline(self.config.pipeline, sim_config, predictor)
         self.belief = IntentionBelief(sim_config.max_exo, self.config.belief)
         self.bounds = bounds

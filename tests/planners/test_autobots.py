@@ -12,16 +12,15 @@ import torch
 
 from envs import Simulator, parse_scene_id
 from hyplan.checkpoint import CheckpointMismatchError, save_checkpoint
+from hyplan.models.autobots import SHIPPED_CHECKPOINT, load_autobots
 from planners.autobots import (
     AUTOBOTS_KIND,
-    SHIPPED_CHECKPOINT,
     AutobotsConfig,
     AutobotsModel,
     AutobotsPredictor,
     agent_inputs,
     autobots_loss,
     bivariate_nll,
-    load_autobots,
     min_ade_fde,
     scene_inputs,
     to_ego_frame,

@@ -23,7 +23,8 @@ import torch
 
 from envs.state import AgentKind
 from hyplan.learning.autobots import Windows, record_windows, window_errors
-from planners.autobots import SHIPPED_CHECKPOINT, AutobotsPredictor, load_autobots
+from hyplan.models.autobots import SHIPPED_CHECKPOINT, load_autobots
+from planners.autobots import AutobotsPredictor
 from planners.prediction import (
     ConstantVelocityPredictor,
     PredictionContext,

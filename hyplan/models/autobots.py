@@ -1,0 +1,71 @@
+"""The shipped AutoBots predictor: loading its checkpoint (the model is :mod:`planners.autobots`).
+
+``planners`` does not import ``hyplan`` (DESIGN.md's one-way arrows), so the checkpoint
+format and the shipped file live here; importing this module registers the name
+``"autobots"`` with :func:`planners.prediction.register_predictor`, which is how
+``PipelineConfig(predictor="autobots")`` finds it (:func:`ensure_predictor` imports it
+where a config names it).
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from pathlib import Path
+
+from hyplan.checkpoint import CheckpointMismatchError, code_version, load_checkpoint
+from planners.autobots import AUTOBOTS_KIND, AutobotsConfig, AutobotsModel, AutobotsPredictor
+from planners.prediction import register_predictor
+
+__all__ = ["SHIPPED_CHECKPOINT", "ensure_predictor", "load_autobots", "shipped_predictor"]
+
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "autobots.pt"
+"""The trained weights shipped with the package (``hyplan train --method autobots``)."""
+
+
+def load_autobots(
+    path: str | Path | None = None, config: AutobotsConfig | None = None
+) -> AutobotsModel:
+    """The trained :class:`AutobotsModel` of a checkpoint, in evaluation mode.
+
+    Args:
+        path: the checkpoint (default: :data:`SHIPPED_CHECKPOINT`).
+        config: the expected config (default: ``AutobotsConfig()``); every field must match.
+
+    Raises:
+        FileNotFoundError: no file at ``path`` (the message names it and the training command).
+        hyplan.checkpoint.CheckpointMismatchError: another config (version), kind or schema;
+            the message names the file and each difference.
+    """
+    path = Path(path) if path is not None else SHIPPED_CHECKPOINT
+    if not path.exists():
+        raise FileNotFoundError(f"no AutoBots checkpoint {path}; train one with "
+                                "`hyplan train --method autobots`")  # fmt: skip
+    cfg = config or AutobotsConfig()
+    model = AutobotsModel(cfg)
+    ckpt = load_checkpoint(path, config=cfg, kind=AUTOBOTS_KIND, model=model,
+                           allow_version_mismatch=True)  # fmt: skip
+    running = code_version()
+    if _major_minor(ckpt.code_version) != _major_minor(running):  # as the shipped NavPPOs
+        raise CheckpointMismatchError(
+            path, [("code_version (major.minor)", ckpt.code_version, running)]
+        )
+    return model.eval()
+
+
+def ensure_predictor(name: str) -> None:
+    """Nothing to do: importing this module registered ``"autobots"`` (call it where a
+    pipeline config names a predictor, so that the import is not an unused one)."""
+    del name
+
+
+def _major_minor(version: str) -> tuple[str, ...]:
+    return tuple(version.split("+")[0].split(".")[:2])
+
+
+@cache
+def shipped_predictor() -> AutobotsPredictor:
+    """The predictor of the shipped checkpoint, loaded once per process."""
+    return AutobotsPredictor(load_autobots())
+
+
+register_predictor("autobots", shipped_predictor)
