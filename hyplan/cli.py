@@ -535,7 +535,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     # `hyplan train` parses its own arguments (hyplan.learning.cli) so that the other commands do
     # not import torch; this entry only lists it in the help.
-    s = sub.add_parser("train", help="train HyPlan, NavPPO or NavA2C (hyplan train --help)",
+    s = sub.add_parser("train",
+                       help="train HyPlan, NavPPO, NavA2C or AutoBots (hyplan train --help)",
                        add_help=False)  # fmt: skip
     s.add_argument("rest", nargs=argparse.REMAINDER)
     s.set_defaults(fn=None)

@@ -305,8 +305,12 @@ def train(
             ``resume`` nor ``overwrite`` is set (nothing is changed).
         FileNotFoundError: ``resume`` without a checkpoint.
         CheckpointMismatchError: resuming a run of another config, kind or code version.
-        ValueError: both ``resume`` and ``overwrite``.
+        ValueError: both ``resume`` and ``overwrite``; ``method="autobots"`` (the predictor
+            trains with :func:`hyplan.learning.autobots.train_autobots`).
     """
+    if config.method == "autobots":
+        raise ValueError("train() trains NavPPO; AutoBots trains with "
+                         "hyplan.learning.autobots.train_autobots (hyplan train --method autobots)")
     run_dir = Path(config.out_dir)
     _prepare_run_dir(run_dir, resume, overwrite)
     # The direct backend collects in this process: it gets the collectors' thread count.
