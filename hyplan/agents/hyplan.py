@@ -188,7 +188,7 @@ class HyPlanAgent(DespotAgent):
             crude = hc.calibration == "crude"
             stats = calibration.calibrated if crude else calibration.uncalibrated
         self.critic = NodeCritic(net, self.critic_config, confidence, hc.mc_passes,
-                                 value_stats=stats, prune=hc.prune,
+                                 value_stats=stats, prune=hc.prune or confidence is not None,
                                  visible_only=hc.visible_only_nodes)  # fmt: skip
         self.action_rng = np.random.default_rng(self.hyplan_config.seed)
         self.training_days: float | None = getattr(net, "training_days", None)
