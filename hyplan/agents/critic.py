@@ -90,6 +90,8 @@ class NodeCritic:
         value_stats: deployment statistics (module docstring); overrides ``confidence``.
         prune: with ``value_stats``, blend the lower bound (vertical pruning); else L_tr.
         visible_only: node images show only the agents observable from the node.
+        frozen: evaluate with :meth:`NavPPO.frozen_evaluator` (less overhead per call; the
+            same outputs to float rounding).
 
     Attributes:
         calls: network evaluations so far (one per bound query, i.e. per expansion + root).
@@ -111,8 +113,11 @@ class NodeCritic:
         value_stats: ValueStats | None = None,
         prune: bool = True,
         visible_only: bool = False,
+        frozen: bool = False,
     ) -> None:
         self.net = net
+        # the network call: eager, or the frozen fast path for fixed weights (deployment)
+        self._frozen = net.frozen_evaluator() if frozen else None
         self.sim_config = sim_config
         self.confidence = confidence
         self.mc_passes = int(mc_passes)
@@ -322,9 +327,8 @@ class NodeCritic:
             d.active = use_mc
         t0 = time.perf_counter()
         try:
-            ev, (h1, c1) = self.net.evaluate_nodes_with_state(
-                images, x_in, hidden, self.mc_passes if use_mc else 1
-            )
+            evaluate = self._frozen or self.net.evaluate_nodes_with_state
+            ev, (h1, c1) = evaluate(images, x_in, hidden, self.mc_passes if use_mc else 1)
         finally:
             self.net_ms += 1e3 * (time.perf_counter() - t0)
             for d, a in zip(self._dropouts, before):

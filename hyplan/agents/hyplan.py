@@ -76,6 +76,8 @@ VARIANTS: dict[str, dict[str, str]] = {
                       "sample_action": "true", "agent.pipeline.predictor": "cv"},
     "training-planner": {},
 }  # fmt: skip
+for _settings in VARIANTS.values():  # the evaluated variants' weights are fixed
+    _settings["frozen_critic"] = "true"
 """The paper's ablations as settings of :class:`HyPlanConfig` (``--variant``): ``full``
 (Alg. 4: CRUDE-calibrated U, pruning, AutoBots, the sampled action); ``no-pruning``
 (calibrated U, L = L_tr); ``no-calibration`` (the raw MC-dropout mean and variance drive U
@@ -102,6 +104,8 @@ class HyPlanConfig:
             and phi: the no-calibration ablation).
         prune: vertical pruning (the confidence-blended L) where node values have a phi.
         visible_only_nodes: belief-node images show only the agents observable there.
+        frozen_critic: the critic's fast path for fixed weights (:meth:`NavPPO.frozen_evaluator`:
+            a traced encoder, the LSTM step's equations; equal outputs to float rounding).
     """
 
     agent: DespotAgentConfig = field(
@@ -114,6 +118,7 @@ class HyPlanConfig:
     calibration: str = "none"
     prune: bool = False
     visible_only_nodes: bool = False
+    frozen_critic: bool = False
 
     def __post_init__(self) -> None:
         if not self.agent.pipeline.render_image:
@@ -189,7 +194,8 @@ class HyPlanAgent(DespotAgent):
             stats = calibration.calibrated if crude else calibration.uncalibrated
         self.critic = NodeCritic(net, self.critic_config, confidence, hc.mc_passes,
                                  value_stats=stats, prune=hc.prune or confidence is not None,
-                                 visible_only=hc.visible_only_nodes)  # fmt: skip
+                                 visible_only=hc.visible_only_nodes,
+                                 frozen=hc.frozen_critic)  # fmt: skip
         self.action_rng = np.random.default_rng(self.hyplan_config.seed)
         self.training_days: float | None = getattr(net, "training_days", None)
         self._start_episode()

@@ -388,6 +388,11 @@ class NavPPO(nn.Module):
             var = torch.zeros_like(mean)
         return NodeEvaluation(mean, var, logits), (h1[0], c1[0])
 
+    def frozen_evaluator(self) -> FrozenNodeEvaluator:
+        """:meth:`evaluate_nodes_with_state` for fixed weights, with less overhead
+        (:class:`FrozenNodeEvaluator`; the search's deployment hot path)."""
+        return FrozenNodeEvaluator(self)
+
     def evaluate_nodes(
         self,
         images: torch.Tensor,
@@ -442,3 +447,75 @@ def make_navppo(config: NavPPOConfig | None = None) -> NavPPOModules:
     actor = avo.get_policy_operator()
     critic = avo.get_value_operator()
     return NavPPOModules(net, actor, critic, net.make_tensordict_primer())
+
+
+class FrozenNodeEvaluator:
+    """:meth:`NavPPO.evaluate_nodes_with_state` with the per-call overhead cut (deployment).
+
+    The search calls the critic once per expansion with a handful of nodes, so the Python
+    and dispatch overhead of the eager modules outweighs the arithmetic (4.7 ms per call of
+    3 nodes on the loaded 2-core machine, the encoder alone 3.6 ms). Here the image encoder
+    runs as a frozen ``torch.jit`` trace (one per batch size, made on first use), the one
+    LSTM step as its four gate equations (PyTorch's i, f, g, o order) and the heads as in
+    :meth:`NavPPO.evaluate_nodes_with_state` (the same dropout draws). Outputs equal the
+    eager ones to float rounding (tested).
+
+    The traces hold a copy of the weights: if any encoder weight changes in place (an
+    optimiser step) the traces are dropped and remade, so a training net stays correct.
+    """
+
+    def __init__(self, net: NavPPO) -> None:
+        self.net = net
+        self._traces: dict[int, torch.jit.ScriptModule] = {}
+        self._params = list(net.encoder.module.parameters())
+        self._stamp = self._versions()
+
+    def _versions(self) -> tuple[int, ...]:
+        return tuple(p._version for p in self._params)
+
+    def _encoder(self, images: torch.Tensor, x_in: torch.Tensor) -> torch.Tensor:
+        stamp = self._versions()
+        if stamp != self._stamp:
+            self._traces.clear()
+            self._stamp = stamp
+        n = int(images.shape[0])
+        fn = self._traces.get(n)
+        if fn is None:
+            import warnings
+
+            enc = self.net.encoder.module
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # tracer and deprecation notices
+                fn = torch.jit.freeze(torch.jit.trace(enc.eval(), (images, x_in),
+                                                      check_trace=False))  # fmt: skip
+            enc.train(self.net.training)
+            self._traces[n] = fn
+        return fn(images, x_in)
+
+    @torch.no_grad()
+    def __call__(
+        self, images: torch.Tensor, x_in: torch.Tensor,
+        hidden: tuple[torch.Tensor, torch.Tensor], passes: int | None = None,
+    ) -> tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
+        """See :meth:`NavPPO.evaluate_nodes_with_state`."""
+        net = self.net
+        f = net.config.mc_passes if passes is None else int(passes)
+        h, c = hidden
+        emb = self._encoder(images, x_in)
+        lstm = net.lstm.lstm
+        gates = F.linear(emb, lstm.weight_ih_l0, lstm.bias_ih_l0) + F.linear(
+            h, lstm.weight_hh_l0, lstm.bias_hh_l0
+        )
+        i, fg, g, o = gates.chunk(4, dim=-1)
+        c1 = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
+        h1 = torch.sigmoid(o) * torch.tanh(c1)
+        actor: Head = net.actor_head.module
+        logits = actor.linear(h1)
+        critic: Head = net.critic_head.module
+        if critic.dropout.active and critic.dropout.p > 0.0 and f > 1:
+            values = critic(h1.unsqueeze(1).expand(-1, f, -1)).squeeze(-1)
+            mean, var = values.mean(-1), values.var(-1, correction=1)
+        else:
+            mean = critic(h1).squeeze(-1)
+            var = torch.zeros_like(mean)
+        return NodeEvaluation(mean, var, logits), (h1, c1)

@@ -175,7 +175,7 @@ def test_variants_are_registered_with_their_settings() -> None:
     assert VARIANTS["no-pruning"]["prune"] == "false"
     assert VARIANTS["no-calibration"]["calibration"] == "raw"
     assert VARIANTS["no-prediction"]["agent.pipeline.predictor"] == "cv"
-    assert VARIANTS["training-planner"] == {}
+    assert VARIANTS["training-planner"] == {"frozen_critic": "true"}
 
 
 def test_batched_node_images_equal_the_per_node_images() -> None:
@@ -201,3 +201,19 @@ def test_batched_node_images_equal_the_per_node_images() -> None:
         agent.act(_observation("S3", steps=16))
         assert len(checked) > 5 and all(checked)
         assert critic.rendered == len(checked)
+
+
+def test_the_frozen_critic_plans_as_the_eager_one() -> None:
+    """frozen_critic changes the network call only: the same tree and values (to float
+    rounding) for one seeded decision."""
+    out = []
+    for frozen in (False, True):
+        agent = _agent(prune=True, trials=4)
+        agent.critic._frozen = agent.net.frozen_evaluator() if frozen else None
+        torch.manual_seed(3)  # the MC-dropout draws
+        dec = agent.act(_observation())
+        out.append(dec.planner.tree)
+    a, b = out
+    np.testing.assert_array_equal(a["parent"], b["parent"])
+    np.testing.assert_allclose(a["U"], b["U"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(a["phi"], b["phi"], rtol=1e-4, atol=1e-5)

@@ -227,3 +227,33 @@ def test_evaluate_nodes_dropout_statistics(modules: NavPPOModules) -> None:
     assert (one.value_var == 0).all()
     assert (mc.value_mean != det.value_mean).all()
     torch.testing.assert_close(mc.logits, det.logits)  # logits are the dropout-free pass
+
+
+def test_frozen_evaluator_equals_the_eager_one_and_follows_weight_changes() -> None:
+    """The deployment fast path (traced encoder, the LSTM step's gate equations) gives the
+    eager outputs, the same MC-dropout draws, and retraces after an in-place weight change."""
+    torch.manual_seed(0)
+    net = make_navppo().net
+    fast = net.frozen_evaluator()
+    for m, passes, mc in ((3, 10, True), (1, 1, False), (5, 10, True)):
+        imgs = torch.randint(0, 256, (m, 84, 84, 3), dtype=torch.uint8)
+        x = torch.randn(m, 5)
+        h, c = torch.randn(m, net.config.lstm_hidden), torch.randn(m, net.config.lstm_hidden)
+        net.set_mc_dropout(mc)
+        torch.manual_seed(7)
+        (ev, (h1, c1)) = net.evaluate_nodes_with_state(imgs, x, (h, c), passes)
+        torch.manual_seed(7)
+        (fv, (fh, fc)) = fast(imgs, x, (h, c), passes)
+        for a, b in ((ev.value_mean, fv.value_mean), (ev.value_var, fv.value_var),
+                     (ev.logits, fv.logits), (h1, fh), (c1, fc)):  # fmt: skip
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    net.set_mc_dropout(False)
+    imgs = torch.randint(0, 256, (2, 84, 84, 3), dtype=torch.uint8)
+    x, h = torch.randn(2, 5), torch.zeros(2, net.config.lstm_hidden)
+    before = fast(imgs, x, (h, h))[0].value_mean
+    with torch.no_grad():
+        next(net.encoder.module.parameters()).add_(0.5)  # an optimiser step, in place
+    after = fast(imgs, x, (h, h))[0].value_mean
+    eager = net.evaluate_nodes_with_state(imgs, x, (h, h), 1)[0].value_mean
+    torch.testing.assert_close(after, eager, rtol=1e-5, atol=1e-5)
+    assert not torch.equal(before, after)
