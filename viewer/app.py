@@ -86,6 +86,7 @@ class ViewerApp:
         self._view: sv.View = ((0.0, 0.0, 0.0), 50.0, 50.0)  # look-at point, width, height
         self._aimed: dict[int, float] = {}  # client id -> the canvas aspect it was aimed for
         self.has_tree = False  # whether the loaded episode records any tree
+        self._has_paths = False  # ... any predicted / planned paths
         self._legend_kinds: list[str] = list(geo.KIND_NAMES_DEFAULT)
 
         self.server = viser.ViserServer(host=host, port=port, label="HyPlan replay",
@@ -292,6 +293,7 @@ class ViewerApp:
         # Panels for what the episode has: reactive agents record neither trees nor
         # images, learners no trees.
         self.has_tree = bool(ep.tree_indices)
+        self._has_paths = bool(ep.path_indices)
         self.tree_folder.visible = self.has_tree
         self.image_folder.visible = bool(ep.image_indices)
         kinds = [k.removeprefix("layout/") for k in self._scene_handles
@@ -476,7 +478,7 @@ class ViewerApp:
     def legend_entries(self) -> list[legend.LegendEntry]:
         """The legend's rows for the loaded episode and the tree's colour mode."""
         return legend.legend_entries(self._legend_kinds, self.has_tree,
-                                     str(self.tree_color.value))
+                                     str(self.tree_color.value), self._has_paths)
 
     def _update_legend(self) -> None:
         self.legend_html.content = legend.legend_html(self.legend_entries())

@@ -41,8 +41,10 @@ _SCALE_TEXT: dict[str, str] = {
 
 
 def legend_entries(layout_kinds: Sequence[str] = geo.KIND_NAMES_DEFAULT, has_tree: bool = True,
-                   color_mode: str = tv.COLOR_MODES[0]) -> list[LegendEntry]:
-    """The legend's rows: the drawn layout kinds, the scene's objects, then the tree's."""
+                   color_mode: str = tv.COLOR_MODES[0],
+                   has_paths: bool = True) -> list[LegendEntry]:  # fmt: skip
+    """The legend's rows: the drawn layout kinds, the scene's objects (the path lines only
+    when the episode recorded paths), then the tree's."""
     rows = [LegendEntry("scene", f"{name.lower().replace('_', ' ')}",
                         geo.KIND_STYLE.get(name, geo.FALLBACK_STYLE)[0], "fill")
             for name in dict.fromkeys(k.upper() for k in layout_kinds)]
@@ -54,9 +56,12 @@ def legend_entries(layout_kinds: Sequence[str] = geo.KIND_NAMES_DEFAULT, has_tre
         LegendEntry("scene", "sensor range (fan)", sv.FAN_RGB, "fan"),
         LegendEntry("scene", "route", sv.ROUTE_RGB, "line"),
         LegendEntry("scene", "goal", sv.GOAL_RGB, "disc"),
-        LegendEntry("scene", "planned ego path", sv.PLAN_RGB, "line"),
-        LegendEntry("scene", "predicted agent paths", sv.PRED_RGB, "line"),
     ]
+    if has_paths:
+        rows += [
+            LegendEntry("scene", "planned ego path", sv.PLAN_RGB, "line"),
+            LegendEntry("scene", "predicted agent paths", sv.PRED_RGB, "line"),
+        ]
     if has_tree:
         rows += [
             LegendEntry("tree", _SCALE_TEXT.get(color_mode, color_mode), (0, 0, 0), "scale"),

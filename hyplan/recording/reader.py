@@ -205,6 +205,11 @@ class Episode:
     def tree_indices(self) -> list[int]:
         return sorted(self._trees)
 
+    @property
+    def path_indices(self) -> list[int]:
+        """The steps that recorded paths (predicted exo paths, planned ego path)."""
+        return sorted(self._paths)
+
     def image(self, index: int) -> np.ndarray | None:
         """The intention image of step ``index`` as uint8 [H, W, 3] RGB, or None."""
         raw = self._images.get(index)

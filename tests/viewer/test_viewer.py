@@ -299,11 +299,13 @@ def test_reactive_episode_shows_no_tree_or_image_panel(app: ViewerApp,
     assert all(e.group == "scene" for e in app.legend_entries())
     assert "Belief tree" not in app.legend_html.content
     assert app.scene_handle("plan") is None  # no planned path either
+    assert not any("path" in e.label for e in app.legend_entries())  # nor in the legend
     # Back to the HyPlan episode: the panels return.
     entry = app.catalog.entries[0]
     assert app.load(entry)
     assert app.tree_folder.visible and app.image_folder.visible
     assert any(e.group == "tree" for e in app.legend_entries())
+    assert any(e.label == "planned ego path" for e in app.legend_entries())
 
 
 def test_camera_frames_the_scene_in_the_canvas() -> None:
