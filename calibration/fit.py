@@ -28,7 +28,7 @@ from calibration.reliability import (
     expected_calibration_error,
     observed_fractions,
 )
-from calibration.stats import spearman
+from calibration.stats import share_explained_by_bins, spearman
 from calibration.store import Calibration
 from calibration.targets import lambda_returns, rewards_from_returns
 
@@ -108,17 +108,6 @@ def holdout_mask(scene_ids: np.ndarray) -> np.ndarray:
     return held
 
 
-def _explained_by_level(phi: np.ndarray, mu: np.ndarray, bins: int = 10) -> float:
-    """The share of phi's variance that the deciles of mu explain (between-bin / total)."""
-    if phi.size < bins or phi.var() == 0:
-        return math.nan
-    edges = np.quantile(mu, np.linspace(0, 1, bins + 1))
-    which = np.clip(np.searchsorted(edges, mu, side="right") - 1, 0, bins - 1)
-    means = np.array([phi[which == b].mean() if (which == b).any() else 0.0 for b in range(bins)])
-    between = np.mean((means[which] - phi.mean()) ** 2)
-    return float(between / phi.var())
-
-
 @dataclass(frozen=True)
 class CriticIdentity:
     """Which critic the samples came from: name, checkpoint SHA-256, F passes, and the
@@ -177,7 +166,7 @@ def fit_and_report(
                                           np.quantile(phi, [.05, .25, .5, .75, .95]).tolist())),
         "phi_mean_heldout": float(phi.mean()),
         "phi_raw_mean_heldout": float(phi_raw.mean()),
-        "phi_explained_by_mu_deciles": _explained_by_level(phi, test_s.mu),
+        "phi_explained_by_mu_deciles": share_explained_by_bins(phi, test_s.mu),
         "spearman_phi_err_heldout": spearman(phi, err),
         "phi_mean_crash_episodes": float(phi[test_s.crash].mean()) if test_s.crash.any()
         else math.nan,

@@ -53,17 +53,11 @@ class CollectConfig:
 
 
 def read_rows(path: str | Path) -> list[dict[str, Any]]:
-    """The episode rows of a collection JSONL file (a torn last line is dropped)."""
-    out: list[dict[str, Any]] = []
-    p = Path(path)
-    if not p.exists():
-        return out
-    for line in p.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
+    """The episode rows of a collection JSONL file, none if it does not exist yet (a torn
+    last line is dropped: :func:`hyplan.learning.plots.read_log`)."""
+    from hyplan.learning.plots import read_log
+
+    return read_log(path) if Path(path).exists() else []
 
 
 def collect(
@@ -130,7 +124,7 @@ def add_parser(sub: Any) -> None:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from calibration.fit import CriticIdentity, FitConfig, fit_and_report, samples_from_rows
     from calibration.store import file_sha256, save_calibration
-    from hyplan.agents.learners import checkpoint_path
+    from hyplan.agents.learners import calibration_path, checkpoint_path
     from hyplan.checkpoint import code_version, load_checkpoint
 
     critic_path = checkpoint_path(args.critic)
@@ -162,7 +156,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                             "rows_files": [str(rows_path), *args.rows]})  # fmt: skip
     cal, report = fit_and_report(samples, FitConfig(mapping=args.mapping), ident,
                                  out / "reliability.png")  # fmt: skip
-    dest = Path(args.save) if args.save else critic_path.with_name(f"{args.critic}.crude.json")
+    dest = Path(args.save) if args.save else calibration_path(args.critic)
     save_calibration(dest, cal, code_version())
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     print(f"{args.critic}: {report['n_samples']} decisions of {report['n_scenes']} scenes; "

@@ -207,12 +207,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from hyplan.agents import default_run_dir, make_agent, run_scenes
 
     if getattr(args, "variant", None):
-        if args.agent not in ("hyplan", *(f"hyplan_{v.replace('-', '_')}" for v in
-                                          ("no-pruning", "no-calibration", "no-prediction",
-                                           "training-planner"))):  # fmt: skip
+        from hyplan.agents.registry import HYPLAN_VARIANT_AGENTS
+
+        if args.agent not in HYPLAN_VARIANT_AGENTS.values():
             raise CliError(f"--variant is HyPlan's; --agent is {args.agent!r}")
-        args.agent = "hyplan" if args.variant == "full" else \
-            f"hyplan_{args.variant.replace('-', '_')}"
+        if args.variant not in HYPLAN_VARIANT_AGENTS:
+            raise CliError(f"unknown --variant {args.variant!r}; "
+                           f"allowed: {', '.join(HYPLAN_VARIANT_AGENTS)}")  # fmt: skip
+        args.agent = HYPLAN_VARIANT_AGENTS[args.variant]
     _check_agents([args.agent])
     chosen = _select_scenes(args)
     from hyplan.agents.overrides import OverrideError, parse_overrides
@@ -429,10 +431,12 @@ def demo_scenes(limit: int, scene_seed: int = 0) -> list:
 def cmd_demo(args: argparse.Namespace) -> int:
     from envs import Simulator
     from hyplan.agents import agent_names, default_run_dir, make_agent, run_scenes
+    from hyplan.agents.registry import HYPLAN_VARIANT_AGENTS
     from hyplan.metrics import metrics_from_run
 
-    # default: every method once (HyPlan's ablation variants, hyplan_*, only when named)
-    methods = ([m for m in agent_names() if not m.startswith("hyplan_")] if args.agents is None
+    # default: every method once (HyPlan's ablation variants only when named)
+    ablations = set(HYPLAN_VARIANT_AGENTS.values()) - {"hyplan"}
+    methods = ([m for m in agent_names() if m not in ablations] if args.agents is None
                else [m for m in args.agents.split(",") if m])  # fmt: skip
     if not methods:
         raise CliError("--agents names no agent")
@@ -480,10 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--agent", default="reactive",
                        help="a registered agent (hyplan.agents.AGENTS); a wrong name lists them")
-        s.add_argument("--variant", choices=["full", "no-pruning", "no-calibration",
-                                              "no-prediction", "training-planner"],
-                       help="with --agent hyplan: the ablation variant (registered as "
-                            "hyplan_<variant>; full = hyplan)")  # fmt: skip
+        s.add_argument("--variant",
+                       help="with --agent hyplan: the ablation variant (full, no-pruning, ...; "
+                            "a wrong name lists them)")  # fmt: skip
         s.add_argument("--scenario", action="append", help="family, repeatable (default all 9)")
         s.add_argument("--scene", action="append", help="scene id such as S3/test/0412")
         s.add_argument("--split", default="test", choices=["train", "calibration", "test"])

@@ -186,7 +186,7 @@ def _pipeline(
 ) -> PerceptionPipeline:
     """A pipeline of ``config`` (its predictor's weights registered first, if shipped)."""
     if config.predictor == "autobots":
-        from hyplan.models.autobots import ensure_predictor
+        from hyplan.models.autobots import register_shipped_predictor
 
-        ensure_predictor(config.predictor)
+        register_shipped_predictor()
     return PerceptionPipeline(config, sim_config, renderer=renderer)

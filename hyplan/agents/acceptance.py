@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from calibration.stats import rank, spearman
+from calibration.stats import quantile_bins, rank, spearman
 from envs.actions import Action
 from envs.config import DISCOUNT, RewardConfig
 from envs.scenarios import LANE_WIDTH_M, Scene, layout
@@ -323,8 +323,7 @@ def dropout_spread_stats(
     ok = np.isfinite(mu) & np.isfinite(sd) & np.isfinite(target)
     mu, sd, target, crash = mu[ok], sd[ok], target[ok], crash[ok]
     err = np.abs(mu - target)
-    edges = np.quantile(mu, np.linspace(0.0, 1.0, bins + 1)) if mu.size else np.zeros(2)
-    which = np.clip(np.searchsorted(edges, mu, side="right") - 1, 0, bins - 1)
+    which = quantile_bins(mu, bins)
     rs, re = [], []
     for b in range(bins):
         sel = which == b

@@ -84,7 +84,8 @@ class NodeCritic:
     Args:
         net: the NavPPO network.
         sim_config: ego geometry and reward weights (for the node images and ``x_in``).
-        confidence: ``phi`` for the deployment lower bound; None gives ``L = L_tr``.
+        confidence: a raw ``phi(mean, var)`` that blends the lower bound (the simple hook;
+            implies ``prune``); None and no ``value_stats`` give ``L = L_tr``.
         mc_passes: ``F`` passes when ``confidence`` or ``value_stats`` is given (MC dropout
             switched on).
         value_stats: deployment statistics (module docstring); overrides ``confidence``.
@@ -119,13 +120,13 @@ class NodeCritic:
         # the network call: eager, or the frozen fast path for fixed weights (deployment)
         self._frozen = net.frozen_evaluator() if frozen else None
         self.sim_config = sim_config
-        self.confidence = confidence
         self.mc_passes = int(mc_passes)
-        if value_stats is None and confidence is not None:
+        if value_stats is None and confidence is not None:  # the raw hook: phi blends L
 
             def value_stats(mean: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, ...]:
                 return mean, var, np.asarray(confidence(mean, var), np.float64)
 
+            prune = True
         self.value_stats = value_stats
         self.prune = bool(prune) if value_stats is not None else False
         self.visible_only = bool(visible_only)
@@ -148,8 +149,6 @@ class NodeCritic:
         self._cache_ids: np.ndarray | None = None
         self._cache_ltr: np.ndarray | None = None
         self._cache_upper: np.ndarray | None = None
-        self._cache_mean: np.ndarray | None = None
-        self._cache_var: np.ndarray | None = None
         self._cache_phi: np.ndarray | None = None
         self.root_value: float | None = None
 
@@ -207,7 +206,8 @@ class NodeCritic:
         self, row: np.ndarray, model: DrivingModel, visible: np.ndarray | None = None
     ) -> np.ndarray:
         """Intention image of a scenario row: its ego pose, its exo agents (those in
-        ``visible [N]`` when given), the plan."""
+        ``visible [N]`` when given), the plan. The per-node reference of
+        :meth:`_node_images` (the search uses that one; a test holds them equal)."""
         ctx = self._ctx
         assert ctx is not None
         lay = model.layout
@@ -352,7 +352,7 @@ class NodeCritic:
         if int(ids.min()) == 0:
             self.root_value = float(mean[int(np.argmin(ids))])
         self._cache_ids, self._cache_ltr, self._cache_upper = ids.copy(), ltr, upper
-        self._cache_mean, self._cache_var, self._cache_phi = mean, var, phi
+        self._cache_phi = phi
         self._node_vals[ids, 0] = ltr
         if phi is not None:
             self._node_vals[ids, 1] = phi

@@ -136,9 +136,9 @@ class DespotAgent:
         # reward (DrivingModelConfig.reward).
         self.model_sim = Simulator(model_sim_config(sim_config, self.config.model))
         if predictor is None and self.config.pipeline.predictor == "autobots":
-            from hyplan.models.autobots import ensure_predictor  # registers "autobots"
+            from hyplan.models.autobots import register_shipped_predictor
 
-            ensure_predictor(self.config.pipeline.predictor)
+            register_shipped_predictor()
         self.pipeline = PerceptionPipeline(self.config.pipeline, sim_config, predictor)
         self.belief = IntentionBelief(sim_config.max_exo, self.config.belief)
         self.bounds = bounds

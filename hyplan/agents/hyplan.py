@@ -27,7 +27,6 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,6 +43,7 @@ from hyplan.agents.base import AgentObservation, Decision
 from hyplan.agents.critic import ConfidenceFn, CriticContext, NodeCritic
 from hyplan.agents.despot import DecisionContext, DespotAgent, DespotAgentConfig
 from hyplan.agents.learners import (
+    calibration_path,
     checkpoint_path,
     load_network,
     observed_prev_reward,
@@ -51,6 +51,7 @@ from hyplan.agents.learners import (
 )
 from hyplan.agents.overrides import apply_overrides
 from hyplan.agents.policy import AgentPolicy
+from hyplan.agents.registry import HYPLAN_VARIANT_AGENTS
 from hyplan.checkpoint import code_version
 from hyplan.keys import PLANNER_VALUE_KEY
 from hyplan.models.navppo import CELL_KEY, HIDDEN_KEY, LOG_PROB_KEY, LOGITS_KEY, NavPPO, build_x_in
@@ -65,24 +66,26 @@ __all__ = ["VARIANTS", "HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy", "m
 
 CALIBRATIONS = ("none", "crude", "raw")
 
+_DEPLOYED = {"visible_only_nodes": "true", "sample_action": "true", "frozen_critic": "true"}
+
 VARIANTS: dict[str, dict[str, str]] = {
-    "full": {"calibration": "crude", "prune": "true", "visible_only_nodes": "true",
-             "sample_action": "true", "agent.pipeline.predictor": "autobots"},
-    "no-pruning": {"calibration": "crude", "prune": "false", "visible_only_nodes": "true",
-                   "sample_action": "true", "agent.pipeline.predictor": "autobots"},
-    "no-calibration": {"calibration": "raw", "prune": "true", "visible_only_nodes": "true",
-                       "sample_action": "true", "agent.pipeline.predictor": "autobots"},
-    "no-prediction": {"calibration": "crude", "prune": "true", "visible_only_nodes": "true",
-                      "sample_action": "true", "agent.pipeline.predictor": "cv"},
-    "training-planner": {},
+    "full": {**_DEPLOYED, "calibration": "crude", "prune": "true",
+             "agent.pipeline.predictor": "autobots"},
+    "no-pruning": {**_DEPLOYED, "calibration": "crude", "prune": "false",
+                   "agent.pipeline.predictor": "autobots"},
+    "no-calibration": {**_DEPLOYED, "calibration": "raw", "prune": "true",
+                       "agent.pipeline.predictor": "autobots"},
+    "no-prediction": {**_DEPLOYED, "calibration": "crude", "prune": "true",
+                      "agent.pipeline.predictor": "cv"},
+    "training-planner": {"frozen_critic": "true"},
 }  # fmt: skip
-for _settings in VARIANTS.values():  # the evaluated variants' weights are fixed
-    _settings["frozen_critic"] = "true"
-"""The paper's ablations as settings of :class:`HyPlanConfig` (``--variant``): ``full``
-(Alg. 4: CRUDE-calibrated U, pruning, AutoBots, the sampled action); ``no-pruning``
-(calibrated U, L = L_tr); ``no-calibration`` (the raw MC-dropout mean and variance drive U
-and phi); ``no-prediction`` (constant-velocity prediction); ``training-planner`` (Alg. 2's
-planner as trained: L = L_tr, one deterministic pass, all node agents drawn, argmax)."""
+"""The paper's ablations as settings of :class:`HyPlanConfig` (``--variant``; their agents:
+:data:`hyplan.agents.registry.HYPLAN_VARIANT_AGENTS`): ``full`` (Alg. 4: CRUDE-calibrated
+U, pruning, AutoBots, the sampled action); ``no-pruning`` (calibrated U, L = L_tr);
+``no-calibration`` (the raw MC-dropout mean and variance drive U and phi);
+``no-prediction`` (constant-velocity prediction); ``training-planner`` (Alg. 2's planner
+as trained: L = L_tr, one deterministic pass, all node agents drawn, argmax). Every one
+uses the frozen critic (the evaluated weights are fixed)."""
 
 
 @dataclass(frozen=True)
@@ -193,7 +196,7 @@ class HyPlanAgent(DespotAgent):
             crude = hc.calibration == "crude"
             stats = calibration.calibrated if crude else calibration.uncalibrated
         self.critic = NodeCritic(net, self.critic_config, confidence, hc.mc_passes,
-                                 value_stats=stats, prune=hc.prune or confidence is not None,
+                                 value_stats=stats, prune=hc.prune,
                                  visible_only=hc.visible_only_nodes,
                                  frozen=hc.frozen_critic)  # fmt: skip
         self.action_rng = np.random.default_rng(self.hyplan_config.seed)
@@ -339,13 +342,8 @@ def make_variant(
     if cfg.calibration != "none":
         cal = load_calibration(calibration_path(cfg.critic), critic_path=path,
                                mc_passes=cfg.mc_passes, code_version=code_version())  # fmt: skip
-    name = "hyplan" if variant == "full" else f"hyplan_{variant.replace('-', '_')}"
-    return HyPlanAgent(net, cfg, sim.config, name=name, calibration=cal)
-
-
-def calibration_path(critic: str) -> Path:
-    """The shipped calibration file of a shipped critic (``<critic>.crude.json``)."""
-    return checkpoint_path(critic).with_name(f"{critic}.crude.json")
+    return HyPlanAgent(net, cfg, sim.config, name=HYPLAN_VARIANT_AGENTS[variant],
+                       calibration=cal)
 
 
 def make_hyplan(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:

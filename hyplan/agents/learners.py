@@ -35,6 +35,7 @@ from planners.pipeline import PerceptionPipeline, PipelineConfig
 __all__ = [
     "CHECKPOINT_DIR",
     "LearnerAgent",
+    "calibration_path",
     "checkpoint_path",
     "load_network",
     "make_learner",
@@ -48,6 +49,12 @@ CHECKPOINT_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
 def checkpoint_path(method: str) -> Path:
     """The shipped checkpoint of ``method`` ("navppo", "nava2c", "hyplan")."""
     return CHECKPOINT_DIR / f"{method}.pt"
+
+
+def calibration_path(critic: str) -> Path:
+    """The CRUDE calibration file of a shipped critic (``<critic>.crude.json``; written by
+    ``hyplan calibrate``, read by HyPlan's deployment planner)."""
+    return CHECKPOINT_DIR / f"{critic}.crude.json"
 
 
 def _major_minor(version: str) -> tuple[str, ...]:

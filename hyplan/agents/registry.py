@@ -16,7 +16,8 @@ from collections.abc import Callable, Mapping
 from envs.sim import Simulator
 from hyplan.agents.base import Agent
 
-__all__ = ["AGENTS", "UnknownAgentError", "agent_factory", "agent_names", "make_agent"]
+__all__ = ["AGENTS", "HYPLAN_VARIANT_AGENTS", "UnknownAgentError", "agent_factory", "agent_names",
+           "make_agent"]
 
 AGENTS: dict[str, str] = {
     "hyplan": "hyplan.agents.hyplan:make_hyplan",
@@ -31,6 +32,16 @@ AGENTS: dict[str, str] = {
     "oracle": "hyplan.agents.oracle:OracleAgent",
 }
 """Every method's factory, in the order the tables list them."""
+
+HYPLAN_VARIANT_AGENTS: dict[str, str] = {
+    "full": "hyplan",
+    "no-pruning": "hyplan_no_pruning",
+    "no-calibration": "hyplan_no_calibration",
+    "no-prediction": "hyplan_no_prediction",
+    "training-planner": "hyplan_training_planner",
+}
+"""HyPlan's ablation variants (``--variant``; :data:`hyplan.agents.hyplan.VARIANTS`) and the
+registered agent of each."""
 
 
 class UnknownAgentError(ValueError):

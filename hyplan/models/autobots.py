@@ -1,10 +1,10 @@
 """The shipped AutoBots predictor: loading its checkpoint (the model is :mod:`planners.autobots`).
 
 ``planners`` does not import ``hyplan`` (DESIGN.md's one-way arrows), so the checkpoint
-format and the shipped file live here; importing this module registers the name
-``"autobots"`` with :func:`planners.prediction.register_predictor`, which is how
-``PipelineConfig(predictor="autobots")`` finds it (:func:`ensure_predictor` imports it
-where a config names it).
+format and the shipped file live here. :func:`register_shipped_predictor` registers the
+name ``"autobots"`` with :func:`planners.prediction.register_predictor`, which is how
+``PipelineConfig(predictor="autobots")`` finds it; the agents and the perception transform
+call it where their config names that predictor.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ from hyplan.checkpoint import CheckpointMismatchError, code_version, load_checkp
 from planners.autobots import AUTOBOTS_KIND, AutobotsConfig, AutobotsModel, AutobotsPredictor
 from planners.prediction import register_predictor
 
-__all__ = ["SHIPPED_CHECKPOINT", "ensure_predictor", "load_autobots", "shipped_predictor"]
+__all__ = ["SHIPPED_CHECKPOINT", "load_autobots", "register_shipped_predictor",
+           "shipped_predictor"]  # fmt: skip
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "autobots.pt"
 """The trained weights shipped with the package (``hyplan train --method autobots``)."""
@@ -52,12 +53,6 @@ def load_autobots(
     return model.eval()
 
 
-def ensure_predictor(name: str) -> None:
-    """Nothing to do: importing this module registered ``"autobots"`` (call it where a
-    pipeline config names a predictor, so that the import is not an unused one)."""
-    del name
-
-
 def _major_minor(version: str) -> tuple[str, ...]:
     return tuple(version.split("+")[0].split(".")[:2])
 
@@ -68,4 +63,7 @@ def shipped_predictor() -> AutobotsPredictor:
     return AutobotsPredictor(load_autobots())
 
 
-register_predictor("autobots", shipped_predictor)
+def register_shipped_predictor() -> None:
+    """Register ``"autobots"`` (the shipped checkpoint, loaded on first use) for
+    ``PipelineConfig.predictor``; calling it again changes nothing."""
+    register_predictor("autobots", shipped_predictor)

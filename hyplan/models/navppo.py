@@ -374,19 +374,23 @@ class NavPPO(nn.Module):
         h, c = hidden
         emb = self.encoder.module(images, x_in)  # [n, E]
         out, (h1, c1) = self.lstm.lstm(emb.unsqueeze(1), (h.unsqueeze(0), c.unsqueeze(0)))
-        feats = out[:, 0]  # [n, H]
+        return self.node_heads(out[:, 0], f), (h1[0], c1[0])
+
+    def node_heads(self, feats: torch.Tensor, passes: int) -> NodeEvaluation:
+        """The heads on the LSTM output ``feats [n, H]``: the dropout-free actor logits and
+        the mean / variance of ``passes`` critic passes (one when dropout is off)."""
         actor: Head = self.actor_head.module
         # Inverted dropout keeps the expectation, so the dropout-free pass is the mean logit.
         logits = actor.linear(feats)
         critic: Head = self.critic_head.module
-        if critic.dropout.active and critic.dropout.p > 0.0 and f > 1:
-            values = critic(feats.unsqueeze(1).expand(-1, f, -1)).squeeze(-1)  # [n, F]
+        if critic.dropout.active and critic.dropout.p > 0.0 and passes > 1:
+            values = critic(feats.unsqueeze(1).expand(-1, passes, -1)).squeeze(-1)  # [n, F]
             mean, var = values.mean(-1), values.var(-1, correction=1)
         else:
             # Without dropout the F passes are equal: one pass, zero variance.
             mean = critic(feats).squeeze(-1)
             var = torch.zeros_like(mean)
-        return NodeEvaluation(mean, var, logits), (h1[0], c1[0])
+        return NodeEvaluation(mean, var, logits)
 
     def frozen_evaluator(self) -> FrozenNodeEvaluator:
         """:meth:`evaluate_nodes_with_state` for fixed weights, with less overhead
@@ -456,8 +460,8 @@ class FrozenNodeEvaluator:
     and dispatch overhead of the eager modules outweighs the arithmetic (4.7 ms per call of
     3 nodes on the loaded 2-core machine, the encoder alone 3.6 ms). Here the image encoder
     runs as a frozen ``torch.jit`` trace (one per batch size, made on first use), the one
-    LSTM step as its four gate equations (PyTorch's i, f, g, o order) and the heads as in
-    :meth:`NavPPO.evaluate_nodes_with_state` (the same dropout draws). Outputs equal the
+    LSTM step as its four gate equations (PyTorch's i, f, g, o order) and the heads by
+    :meth:`NavPPO.node_heads`, as the eager call (the same dropout draws). Outputs equal the
     eager ones to float rounding (tested).
 
     The traces hold a copy of the weights: if any encoder weight changes in place (an
@@ -509,13 +513,4 @@ class FrozenNodeEvaluator:
         i, fg, g, o = gates.chunk(4, dim=-1)
         c1 = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
         h1 = torch.sigmoid(o) * torch.tanh(c1)
-        actor: Head = net.actor_head.module
-        logits = actor.linear(h1)
-        critic: Head = net.critic_head.module
-        if critic.dropout.active and critic.dropout.p > 0.0 and f > 1:
-            values = critic(h1.unsqueeze(1).expand(-1, f, -1)).squeeze(-1)
-            mean, var = values.mean(-1), values.var(-1, correction=1)
-        else:
-            mean = critic(h1).squeeze(-1)
-            var = torch.zeros_like(mean)
-        return NodeEvaluation(mean, var, logits), (h1, c1)
+        return net.node_heads(h1, f), (h1, c1)

@@ -204,3 +204,14 @@ def test_fit_and_report_on_rows(tmp_path) -> None:
     assert (tmp_path / "rel.png").stat().st_size > 0
     np.testing.assert_allclose(full.crude.z, np.sort(normalised_errors(s.mu, s.sd, s.y)))
     assert full.confidence.v_hi == pytest.approx(float(np.var(s.y)))
+
+
+def test_quantile_bins_and_the_share_they_explain_by_hand() -> None:
+    from calibration.stats import quantile_bins, share_explained_by_bins
+
+    x = np.array([0.0, 1.0, 2.0, 3.0])  # edges 0, 1.5, 3; the maximum in the last bin
+    np.testing.assert_array_equal(quantile_bins(x, 2), [0, 0, 1, 1])
+    assert quantile_bins(np.zeros(0), 2).size == 0
+    assert share_explained_by_bins(np.array([1.0, 1.0, 3.0, 3.0]), x, 2) == 1.0
+    assert share_explained_by_bins(np.array([1.0, 3.0, 1.0, 3.0]), x, 2) == 0.0
+    assert np.isnan(share_explained_by_bins(np.ones(4), x, 2))

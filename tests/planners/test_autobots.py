@@ -12,7 +12,7 @@ import torch
 
 from envs import Simulator, parse_scene_id
 from hyplan.checkpoint import CheckpointMismatchError, save_checkpoint
-from hyplan.models.autobots import SHIPPED_CHECKPOINT, load_autobots
+from hyplan.models.autobots import SHIPPED_CHECKPOINT, load_autobots, register_shipped_predictor
 from planners.autobots import (
     AUTOBOTS_KIND,
     AutobotsConfig,
@@ -273,6 +273,7 @@ def test_shipped_checkpoint_loads_and_is_small() -> None:
 def test_pipeline_with_autobots_predicts_finite_paths_for_visible_agents() -> None:
     sim = Simulator()
     st = sim.reset([parse_scene_id("S1/test/0100")])
+    register_shipped_predictor()
     pp = PerceptionPipeline(PipelineConfig(render_image=False, predictor="autobots"))
     assert isinstance(pp.predictor, AutobotsPredictor)
     hist = np.zeros((8, 2, 2))

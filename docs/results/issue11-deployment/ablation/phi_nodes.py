@@ -15,14 +15,8 @@ import sys
 
 import numpy as np
 
+from calibration.stats import share_explained_by_bins
 from hyplan.recording import iter_run
-
-
-def _explained(phi: np.ndarray, mu: np.ndarray, bins: int = 10) -> float:
-    edges = np.quantile(mu, np.linspace(0, 1, bins + 1))
-    which = np.clip(np.searchsorted(edges, mu, side="right") - 1, 0, bins - 1)
-    means = np.array([phi[which == b].mean() if (which == b).any() else 0.0 for b in range(bins)])
-    return float(np.mean((means[which] - phi.mean()) ** 2) / phi.var())
 
 
 def summarise(run: str) -> dict[str, float]:
@@ -47,7 +41,7 @@ def summarise(run: str) -> dict[str, float]:
         "evaluated_nodes": int(phi.size), "tree_nodes": nodes,
         "phi_mean": float(phi.mean()), **{f"phi_q{int(p * 100):02d}": float(v)
                                           for p, v in zip([.05, .25, .5, .75, .95], q)},
-        "phi_var_explained_by_mu_deciles": _explained(phi, mu),
+        "phi_var_explained_by_mu_deciles": share_explained_by_bins(phi, mu),
         "closed_by_confidence_share": closed / max(nodes, 1),
         "phi_mean_crash_episodes": float(phi[cr].mean()) if cr.any() else float("nan"),
         "phi_mean_other_episodes": float(phi[~cr].mean()),
