@@ -6,7 +6,10 @@ time of each component: exo prediction, costmap + hybrid A* (path), the root int
 image, the belief update, the node images (render; HyPlan only), the other node inputs,
 the network (NNET), the search itself (PT minus the bound callbacks), and the rest.
 The ratio of the medians is the paper's speed claim (HyPlan 0.64 x IS-DESPOTp's PT);
-``hyplan_settled`` is the full planner with the settled-root stopping rule (ours).
+``hyplan_settled`` is the full planner with the settled-root stopping rule (ours),
+``hyplan_minmax`` the full planner with the reference code's min-max confidence mapping.
+``hyplan bench hyplan --agents a,b,...`` times any registered agents the same way (the
+first is the ratios' reference), e.g. every planner of the benchmark side by side.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ def _components(rec: dict[str, Any]) -> dict[str, float]:
 
 def bench_hyplan(
     scenes: tuple[str, ...] = DEFAULT_HYPLAN_BENCH_SCENES,
-    agents: tuple[str, ...] = ("isdespotp", "hyplan", "hyplan_settled"),
+    agents: tuple[str, ...] = ("isdespotp", "hyplan", "hyplan_settled", "hyplan_minmax"),
     max_decisions: int = 400,
 ) -> dict[str, float]:
     """Drive each agent over ``scenes`` (through the one episode loop) and time it.

@@ -156,7 +156,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                             "rows_files": [str(rows_path), *args.rows]})  # fmt: skip
     cal, report = fit_and_report(samples, FitConfig(mapping=args.mapping), ident,
                                  out / "reliability.png")  # fmt: skip
-    dest = Path(args.save) if args.save else calibration_path(args.critic)
+    dest = Path(args.save) if args.save else calibration_path(args.critic, args.mapping)
     save_calibration(dest, cal, code_version())
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     print(f"{args.critic}: {report['n_samples']} decisions of {report['n_scenes']} scenes; "

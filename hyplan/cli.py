@@ -531,6 +531,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "ratio_p50": ("<=", 0.5),  # HyPlan / IS-DESPOTp (the paper's ratio is 0.64)
         "hyplan_settled_decision_ms_p50": ("<=", 30.0),  # the settled-stop option
         "hyplan_settled_ratio_p50": ("<=", 0.5),
+        "hyplan_minmax_decision_ms_p50": ("<=", 30.0),  # the reference's confidence mapping
+        "hyplan_minmax_ratio_p50": ("<=", 0.5),
         "hyplan_render_ms_per_node": ("<=", 0.05),
     }
     from hyplan.bench import bench_env, bench_recording_overhead
@@ -566,7 +568,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what in ("hyplan", "all"):
         from hyplan.bench_hyplan import bench_hyplan
 
-        results["hyplan"] = bench_hyplan()
+        if args.agents:
+            names = tuple(a for a in args.agents.split(",") if a)
+            _check_agents(list(names))
+            results["hyplan"] = bench_hyplan(agents=names)
+        else:
+            results["hyplan"] = bench_hyplan()
     if args.what in ("render", "all"):
         from hyplan.bench import bench_render
 
@@ -749,6 +756,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
     s.add_argument("--json", help="also write the figures to this JSON file")
+    s.add_argument("--agents", help="`bench hyplan`: comma-separated agents to time, the "
+                   "first is the reference of the ratios (default: isdespotp, hyplan, "
+                   "hyplan_settled, hyplan_minmax)")  # fmt: skip
     s.set_defaults(fn=cmd_bench)
 
     # `hyplan train` parses its own arguments (hyplan.learning.cli) so that the other commands do

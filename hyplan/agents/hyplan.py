@@ -65,6 +65,7 @@ __all__ = ["VARIANTS", "HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy", "m
            "make_variant"]  # fmt: skip
 
 CALIBRATIONS = ("none", "crude", "raw")
+CONFIDENCES = ("relative", "minmax")  # calibration.confidence.MAPPINGS
 
 _DEPLOYED = {"visible_only_nodes": "true", "sample_action": "true", "frozen_critic": "true"}
 
@@ -80,6 +81,8 @@ VARIANTS: dict[str, dict[str, str]] = {
     "training-planner": {"frozen_critic": "true"},
     "settled": {**_DEPLOYED, "calibration": "crude", "prune": "true",
                 "agent.pipeline.predictor": "autobots", "agent.search.stop_when_settled": "true"},
+    "minmax-confidence": {**_DEPLOYED, "calibration": "crude", "prune": "true",
+                          "agent.pipeline.predictor": "autobots", "confidence": "minmax"},
 }  # fmt: skip
 """The paper's ablations as settings of :class:`HyPlanConfig` (``--variant``; their agents:
 :data:`hyplan.agents.registry.HYPLAN_VARIANT_AGENTS`): ``full`` (Alg. 4: CRUDE-calibrated
@@ -89,8 +92,12 @@ U, pruning, AutoBots, the sampled action); ``no-pruning`` (calibrated U, L = L_t
 as trained: L = L_tr, one deterministic pass, all node agents drawn, argmax); and ours,
 ``settled`` (``full`` whose search stops once the root's choice cannot change,
 :attr:`planners.search.DespotConfig.stop_when_settled`: the paper's description of how
-pruning ends the planning, kept as an option measured against ``full``). Every one uses
-the frozen critic (the evaluated weights are fixed)."""
+pruning ends the planning, kept as an option measured against ``full``); and
+``minmax-confidence``, ``full`` with the reference code's getConfidence (the calibrated
+variance min-max scaled over the calibration data, REFERENCE.md 3) instead of our
+``relative`` mapping: a far higher phi (median 0.88 against 0.54 on held-out calibration
+decisions), so more pruning. Every one uses the frozen critic (the evaluated weights are
+fixed)."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +118,9 @@ class HyPlanConfig:
             the calibrated variance), ``"raw"`` (F passes, raw mean and variance drive U
             and phi: the no-calibration ablation).
         prune: vertical pruning (the confidence-blended L) where node values have a phi.
+        confidence: getConfidence's mapping, which picks the calibration file
+            (:func:`~hyplan.agents.learners.calibration_path`): ``"relative"``
+            (``phi = 1 - sigma~^2 / Var(y)``, default) or ``"minmax"`` (the reference's).
         visible_only_nodes: belief-node images show only the agents observable there.
         frozen_critic: the critic's fast path for fixed weights (:meth:`NavPPO.frozen_evaluator`:
             a traced encoder, the LSTM step's equations; equal outputs to float rounding).
@@ -125,6 +135,7 @@ class HyPlanConfig:
     critic: str = "hyplan"
     calibration: str = "none"
     prune: bool = False
+    confidence: str = "relative"
     visible_only_nodes: bool = False
     frozen_critic: bool = False
 
@@ -134,6 +145,9 @@ class HyPlanConfig:
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"unknown calibration {self.calibration!r}; "
                              f"allowed: {', '.join(CALIBRATIONS)}")  # fmt: skip
+        if self.confidence not in CONFIDENCES:
+            raise ValueError(f"unknown confidence mapping {self.confidence!r}; "
+                             f"allowed: {', '.join(CONFIDENCES)}")  # fmt: skip
 
     @staticmethod
     def for_training(
@@ -348,8 +362,13 @@ def make_variant(
     net = load_network("hyplan", path)
     cal = None
     if cfg.calibration != "none":
-        cal = load_calibration(calibration_path(cfg.critic), critic_path=path,
-                               mc_passes=cfg.mc_passes, code_version=code_version())  # fmt: skip
+        cal_path = calibration_path(cfg.critic, cfg.confidence)
+        cal = load_calibration(cal_path, critic_path=path, mc_passes=cfg.mc_passes,
+                               code_version=code_version())  # fmt: skip
+        fitted = cal.config.get("mapping", "relative")
+        if fitted != cfg.confidence:
+            raise ValueError(f"{cal_path} was fitted with the {fitted!r} confidence mapping, "
+                             f"not {cfg.confidence!r}")  # fmt: skip
     return HyPlanAgent(net, cfg, sim.config, name=HYPLAN_VARIANT_AGENTS[variant],
                        calibration=cal)
 
@@ -388,6 +407,13 @@ def make_training_planner(
 def make_settled(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
     """``full`` with the settled-root stopping rule (ours, measured against ``full``)."""
     return make_variant("settled", sim, overrides)
+
+
+def make_minmax_confidence(
+    sim: Simulator, overrides: Mapping[str, str] | None = None
+) -> HyPlanAgent:
+    """``full`` with the reference code's min-max confidence mapping (measured against it)."""
+    return make_variant("minmax-confidence", sim, overrides)
 
 
 class HyPlanTrainingPolicy(AgentPolicy):

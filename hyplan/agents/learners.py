@@ -51,10 +51,13 @@ def checkpoint_path(method: str) -> Path:
     return CHECKPOINT_DIR / f"{method}.pt"
 
 
-def calibration_path(critic: str) -> Path:
-    """The CRUDE calibration file of a shipped critic (``<critic>.crude.json``; written by
-    ``hyplan calibrate``, read by HyPlan's deployment planner)."""
-    return CHECKPOINT_DIR / f"{critic}.crude.json"
+def calibration_path(critic: str, mapping: str = "relative") -> Path:
+    """The CRUDE calibration file of a shipped critic (written by ``hyplan calibrate``, read
+    by HyPlan's deployment planner): ``<critic>.crude.json`` for getConfidence's default
+    ``"relative"`` mapping, ``<critic>.<mapping>.crude.json`` for another
+    (:data:`calibration.confidence.MAPPINGS`)."""
+    return CHECKPOINT_DIR / (f"{critic}.crude.json" if mapping == "relative"
+                             else f"{critic}.{mapping}.crude.json")  # fmt: skip
 
 
 def _major_minor(version: str) -> tuple[str, ...]:

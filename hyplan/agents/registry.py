@@ -26,6 +26,7 @@ AGENTS: dict[str, str] = {
     "hyplan_no_prediction": "hyplan.agents.hyplan:make_no_prediction",
     "hyplan_training_planner": "hyplan.agents.hyplan:make_training_planner",
     "hyplan_settled": "hyplan.agents.hyplan:make_settled",
+    "hyplan_minmax": "hyplan.agents.hyplan:make_minmax_confidence",
     "isdespotp": "hyplan.agents.isdespotp:make_isdespotp",
     "navppo": "hyplan.agents.learners:make_navppo",
     "nava2c": "hyplan.agents.learners:make_nava2c",
@@ -44,6 +45,7 @@ HYPLAN_VARIANT_AGENTS: dict[str, str] = {
     "no-prediction": "hyplan_no_prediction",
     "training-planner": "hyplan_training_planner",
     "settled": "hyplan_settled",
+    "minmax-confidence": "hyplan_minmax",
 }
 """HyPlan's ablation variants (``--variant``; :data:`hyplan.agents.hyplan.VARIANTS`) and the
 registered agent of each."""

@@ -37,6 +37,7 @@ ABLATION_VARIANTS: dict[str, str] = {
     "hyplan_no_prediction": "no prediction (constant velocity)",
     "hyplan_training_planner": "training planner (L = L_tr, argmax)",
     "hyplan_settled": "full, search stops when the root is settled (ours)",
+    "hyplan_minmax": "full, the reference's min-max confidence",
 }
 """HyPlan's ablation variants as the report's table names them."""
 

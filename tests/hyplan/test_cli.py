@@ -350,3 +350,20 @@ def test_demo_crossing_scenes_put_the_pedestrian_in_front_of_the_ego(sid: str) -
 
     run_episode(sim, parse_scene_id(sid), make_agent("reactive", sim), on_step=look)
     assert ahead
+
+
+def test_bench_hyplan_refuses_an_unknown_agent_by_name(capsys) -> None:
+    assert main(["bench", "hyplan", "--agents", "isdespotp,hyplan_typo"]) == 2
+    err = capsys.readouterr().err
+    assert "hyplan_typo" in err and "hyplan_minmax" in err  # the allowed names are listed
+
+
+def test_bench_hyplan_times_the_named_agents_with_ratios_to_the_first() -> None:
+    from hyplan.bench_hyplan import bench_hyplan
+
+    out = bench_hyplan(scenes=("S6/test/0100",), agents=("isdespotp", "hyplan_minmax"),
+                       max_decisions=3)  # fmt: skip
+    assert out["isdespotp_decisions"] >= 1 and out["hyplan_minmax_decisions"] >= 1
+    assert out["hyplan_minmax_ratio_p50"] == pytest.approx(
+        out["hyplan_minmax_decision_ms_p50"] / out["isdespotp_decision_ms_p50"])
+    assert out["isdespotp_network_ms"] == 0.0 and out["hyplan_minmax_network_ms"] > 0.0

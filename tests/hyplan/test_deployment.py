@@ -234,3 +234,36 @@ def test_settled_variant_is_full_with_the_settled_stop() -> None:
     same = dataclasses.replace(cfg, agent=dataclasses.replace(
         cfg.agent, search=dataclasses.replace(cfg.agent.search, stop_when_settled=False)))
     assert same == full.hyplan_config
+
+
+def test_minmax_confidence_variant_reads_the_reference_mapping(monkeypatch) -> None:
+    """``hyplan_minmax`` is ``full`` with the reference's min-max getConfidence, read from
+    ``hyplan.minmax.crude.json``: phi falls linearly from 1 at the least calibrated
+    variance of the calibration data to 0 at the largest; a file fitted with the other
+    mapping is refused by name."""
+    import json
+
+    from envs import Simulator
+    from hyplan.agents import hyplan as hyplan_module
+    from hyplan.agents import make_agent
+    from hyplan.agents.learners import calibration_path
+
+    assert calibration_path("hyplan").name == "hyplan.crude.json"
+    assert calibration_path("hyplan", "minmax").name == "hyplan.minmax.crude.json"
+    sim = Simulator()
+    full, mm = make_agent("hyplan", sim), make_agent("hyplan_minmax", sim)
+    assert mm.name == "hyplan_minmax"
+    assert dataclasses.replace(mm.hyplan_config, confidence="relative") == full.hyplan_config
+    doc = json.loads(calibration_path("hyplan", "minmax").read_text())
+    lo, hi = doc["confidence"]["v_lo"], doc["confidence"]["v_hi"]
+    assert doc["config"]["mapping"] == "minmax" and 0 <= lo < hi
+    cal = mm.calibration
+    assert cal is not None
+    var = np.array([lo, 0.75 * lo + 0.25 * hi, hi, 2 * hi])
+    np.testing.assert_allclose(cal.confidence(var), [1.0, 0.75, 0.0, 0.0])
+    with pytest.raises(ValueError, match="unknown confidence mapping 'cubic'"):
+        HyPlanConfig(confidence="cubic")
+    monkeypatch.setattr(hyplan_module, "calibration_path",
+                        lambda critic, mapping="relative": calibration_path(critic))
+    with pytest.raises(ValueError, match="fitted with the 'relative' confidence mapping"):
+        make_agent("hyplan_minmax", sim)
