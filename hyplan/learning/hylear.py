@@ -177,6 +177,14 @@ class HyLEARSettings:
             one-step TD target). More propagates delayed rewards (the goal, about 50
             decisions ahead) n times faster per update, at the price of the guided
             behaviour's bias.
+        unobserved: the guide's action where no exo agent is visible: ``"planner"`` (the
+            search's, default) or ``"accelerate"`` (the reference's training rule: it
+            consults IS-DESPOT only while a pedestrian is observable and opens the throttle
+            otherwise; the perception still runs for the learner's image).
+        reinit_actor: with ``TrainConfig.init_from``, load the earlier phase's twin Q
+            networks (and temperature) but start a freshly initialised actor, so that a
+            policy collapsed onto one action (a saturated softmax has almost no gradient
+            towards the others) can follow the critic again.
         max_trials: the planner's trial cap when ``TrainConfig.max_trials`` is None.
         planner_budget_s: the planner's time cap, s, set high so that the trial cap binds.
         net: the networks' sizes.
@@ -194,6 +202,8 @@ class HyLEARSettings:
     fixed_alpha: bool = False
     reward_clip: float = 1.0
     n_step: int = 1
+    unobserved: Literal["planner", "accelerate"] = "planner"
+    reinit_actor: bool = False
     max_trials: int = 3
     planner_budget_s: float = 1.0
     net: HyLEARNetConfig = field(default_factory=HyLEARNetConfig)
@@ -203,6 +213,10 @@ class HyLEARSettings:
             raise ValueError(f"guide_prob must be in [0, 1], got {self.guide_prob}")
         if self.otherwise not in ("other", "learner"):
             raise ValueError(f"otherwise must be 'other' or 'learner', got {self.otherwise!r}")
+        if self.unobserved not in ("planner", "accelerate"):
+            raise ValueError(
+                f"unobserved must be 'planner' or 'accelerate', got {self.unobserved!r}"
+            )
         if self.warmup_steps < 0 or self.max_trials < 1 or self.planner_budget_s <= 0:
             raise ValueError("warmup_steps >= 0, max_trials >= 1, planner_budget_s > 0 required")
         if min(self.buffer_size, self.batch_size, self.update_every, self.n_step) < 1:
@@ -372,6 +386,8 @@ def collect_episode(
     while not state.done[0] and ep.length < cfg.timing.max_decisions:
         view = AgentObservation.from_history(scene.family, state, obs, hist)
         planner_acc, steer, rec = planner.plan(view)
+        if settings.unobserved == "accelerate" and not np.any(view.exo_visible):
+            planner_acc = int(Action.ACCELERATE)
         image = rec.get("image")
         if image is None:  # perception failed: the planner steers along the route
             image, ep.image_fallbacks = blank, ep.image_fallbacks + 1
@@ -500,7 +516,10 @@ def _train(
     counters = {"episodes": 0, "frames": 0, "updates": 0, "wall_ms": 0}
     path = run_dir / CHECKPOINT_NAME
     if config.init_from is not None and not resume:  # a later phase: the networks only
+        fresh_actor = loss.actor_network_params.detach().clone()
         load_checkpoint(config.init_from, config=settings.net, kind=RUN_KIND, model=loss)
+        if settings.reinit_actor:
+            loss.actor_network_params.data.update_(fresh_actor)
         if settings.fixed_alpha:
             loss.log_alpha.fill_(math.log(settings.alpha_init))
     # SoftUpdate's constructor copies the online Q networks into the targets: a new phase

@@ -98,6 +98,8 @@ def test_bad_settings_are_refused() -> None:
         HyLEARSettings(batch_size=100, buffer_size=10)
     with pytest.raises(ValueError, match="n_step"):
         HyLEARSettings(n_step=0)
+    with pytest.raises(ValueError, match="unobserved must be 'planner' or 'accelerate'"):
+        HyLEARSettings(unobserved="brake")  # type: ignore[arg-type]
 
 
 # -- the SAC loss, by hand --------------------------------------------------------------
@@ -249,6 +251,35 @@ def test_collection_records_who_chose_each_action(tmp_path: Path) -> None:
         assert bool(nstep[t]["next", "terminated"]) == bool(stored[t + k - 1]["next", "terminated"])
 
 
+def test_unobserved_accelerate_guides_with_accelerate_while_no_exo_agent_is_visible(
+    tmp_path: Path,
+) -> None:
+    """The reference's training rule: the guide is IS-DESPOT's action while an exo agent is
+    visible and ACCELERATE otherwise (guide_prob 1: every executed action is the guide's)."""
+    cfg = _config(tmp_path)
+    s = HyLEARSettings(warmup_steps=0, guide_prob=1.0, unobserved="accelerate")
+    planner = _make_planner(cfg, s)
+    seen: list[tuple[bool, int]] = []
+    plan = planner.plan
+
+    def spy(view):
+        acc, steer, rec = plan(view)
+        seen.append((bool(np.any(view.exo_visible)), int(acc)))
+        return acc, steer, rec
+
+    planner.plan = spy  # type: ignore[method-assign]
+    stored: list[TensorDict] = []
+    ep = collect_episode(Simulator(cfg.sim_config()), scene("S4", "train", 0), planner,
+                         make_actor(), s, np.random.default_rng(0), 0, stored.append,
+                         seed=0)  # fmt: skip
+    executed = [int(t["acc"]) for t in stored]
+    expected = [acc if visible else int(Action.ACCELERATE) for visible, acc in seen]
+    assert executed == expected[: len(executed)] and len(seen) == ep.length
+    visible = [v for v, _ in seen]
+    assert any(visible) and not all(visible)  # both cases occur in this scene
+    assert any(not v and a != int(Action.ACCELERATE) for v, a in seen)  # the rule mattered
+
+
 def test_training_resume_export_and_the_factory(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -296,6 +327,19 @@ def test_training_resume_export_and_the_factory(
         elif k != "log_alpha":
             assert torch.equal(second[k], v), k
     assert float(second["log_alpha"]) == pytest.approx(math.log(0.002))
+    # reinit_actor: the earlier phase's Q networks, the actor as freshly initialised
+    phase3 = dataclasses.replace(phase2, out_dir=str(tmp_path / "p3"))
+    s3 = dataclasses.replace(s2, reinit_actor=True)
+    third = load_checkpoint(train_hylear(phase3, s3).checkpoint,
+                            allow_version_mismatch=True).model  # fmt: skip
+    torch.manual_seed(phase3.seed)
+    fresh = make_loss(s3, phase3.gamma).state_dict()
+    actor_keys = [k for k in trained if k.startswith("actor_network_params")]
+    assert actor_keys and all(torch.equal(third[k], fresh[k]) for k in actor_keys)
+    assert not all(torch.equal(third[k], trained[k]) for k in actor_keys)
+    for k in trained:
+        if k.startswith("qvalue_network_params"):
+            assert torch.equal(third[k], trained[k]), k
     both = export_checkpoint(res3.checkpoint, tmp_path / "both.pt", earlier=[shipped])
     exported2 = load_checkpoint(both, allow_version_mismatch=True)
     for key in ("episodes", "frames", "wall_ms"):
