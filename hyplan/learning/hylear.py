@@ -73,6 +73,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import DiscreteSACLoss, SoftUpdate
@@ -181,6 +182,10 @@ class HyLEARSettings:
             search's, default) or ``"accelerate"`` (the reference's training rule: it
             consults IS-DESPOT only while a pedestrian is observable and opens the throttle
             otherwise; the perception still runs for the learner's image).
+        alpha_lr: the learning rate of the temperature's log (None: the run's ``lr``, one
+            Adam over all parameters). The log moves about this much per update, so with
+            3e-4 and a few thousand updates a learned temperature cannot follow the policy's
+            entropy when the actor collapses within a few hundred updates.
         reinit_actor: with ``TrainConfig.init_from``, load the earlier phase's twin Q
             networks (and temperature) but start a freshly initialised actor, so that a
             policy collapsed onto one action (a saturated softmax has almost no gradient
@@ -204,6 +209,7 @@ class HyLEARSettings:
     n_step: int = 1
     unobserved: Literal["planner", "accelerate"] = "planner"
     reinit_actor: bool = False
+    alpha_lr: float | None = None
     max_trials: int = 3
     planner_budget_s: float = 1.0
     net: HyLEARNetConfig = field(default_factory=HyLEARNetConfig)
@@ -223,6 +229,8 @@ class HyLEARSettings:
             raise ValueError("buffer_size, batch_size, update_every and n_step must be >= 1")
         if self.batch_size > self.buffer_size:
             raise ValueError("batch_size cannot exceed buffer_size")
+        if self.alpha_lr is not None and not self.alpha_lr > 0:
+            raise ValueError(f"alpha_lr must be > 0 (or None), got {self.alpha_lr}")
         if not 0.0 < self.tau <= 1.0 or self.alpha_init <= 0 or self.reward_clip <= 0:
             raise ValueError("tau in (0, 1], alpha_init > 0 and reward_clip > 0 required")
         if not 0.0 <= self.target_entropy_ratio <= 1.0:
@@ -512,7 +520,14 @@ def _train(
 ) -> HyLEARResult:  # fmt: skip
     torch.manual_seed(config.seed)
     loss = make_loss(settings, config.gamma)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    if settings.alpha_lr is None:
+        optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    else:
+        others = [p for p in loss.parameters() if p is not loss.log_alpha]
+        groups = [{"params": others}]
+        if isinstance(loss.log_alpha, nn.Parameter):  # not with fixed_alpha (a buffer)
+            groups.append({"params": [loss.log_alpha], "lr": settings.alpha_lr})
+        optimizer = torch.optim.Adam(groups, lr=config.lr)
     counters = {"episodes": 0, "frames": 0, "updates": 0, "wall_ms": 0}
     path = run_dir / CHECKPOINT_NAME
     if config.init_from is not None and not resume:  # a later phase: the networks only

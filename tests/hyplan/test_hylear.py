@@ -364,3 +364,20 @@ def test_a_shipped_evaluation_episode_runs_without_fallback() -> None:
     out = run_episode(sim, scene("S1", "test", 0), agent, max_steps=12)
     assert out.steps == 12 and out.fallbacks == 0
     assert agent.training_days is not None and agent.training_days > 0
+
+
+def test_alpha_lr_gives_the_temperature_its_own_learning_rate(tmp_path: Path) -> None:
+    """With ``alpha_lr`` the temperature's log is a second Adam group at that rate; it moved
+    by about that rate per update (Adam's step is about lr while the gradient keeps its sign)."""
+    s = dataclasses.replace(SMALL, alpha_lr=0.05, alpha_init=0.1, target_entropy_ratio=0.01)
+    res = train_hylear(_config(tmp_path, episodes=1), s)
+    ckpt = load_checkpoint(res.checkpoint, allow_version_mismatch=True)
+    assert ckpt.optimizer is not None
+    groups = ckpt.optimizer["param_groups"]
+    assert [g["lr"] for g in groups] == [pytest.approx(3e-4), pytest.approx(0.05)]
+    assert len(groups[1]["params"]) == 1
+    updates = res.counters["updates"]
+    moved = abs(float(ckpt.model["log_alpha"]) - math.log(0.1))
+    assert updates > 0 and 0.5 * 0.05 * updates < moved <= 1.01 * 0.05 * updates
+    with pytest.raises(ValueError, match="alpha_lr must be > 0"):
+        HyLEARSettings(alpha_lr=0.0)
