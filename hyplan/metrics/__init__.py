@@ -48,6 +48,7 @@ from hyplan.metrics.aggregate import (
     effort_unit,
     episode_outcome,
     mean_interval,
+    paired_difference,
     wilson_interval,
 )
 from hyplan.metrics.compute import compute_metrics, metrics_from_run, run_completeness
@@ -67,6 +68,7 @@ __all__ = [
     "episode_outcome",
     "mean_interval",
     "metrics_from_run",
+    "paired_difference",
     "run_completeness",
     "wilson_interval",
 ]

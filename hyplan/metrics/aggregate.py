@@ -276,3 +276,61 @@ def _method_metrics(method: str, rows: list[ScenarioMetrics], training_days: flo
 def _natural_key(s: str) -> list[Any]:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
 
+
+
+# --- paired comparisons ---
+
+def _paired_value(o: EpisodeOutcome, name: str) -> float:
+    """A flag in % (``crash``, ``near_miss``, ``goal``, ``timeout``), a planning-effort
+    statistic (``BNN``, ...) or another numeric outcome (``exec_ms``, ``end_s``)."""
+    if name in ("crash", "near_miss", "goal", "timeout"):
+        return 100.0 * float(getattr(o, name))
+    if name in EFFORT_NAMES:
+        return float(o.effort.get(name, math.nan))
+    return float(getattr(o, name))
+
+
+def paired_difference(
+    a: Sequence[EpisodeOutcome],
+    b: Sequence[EpisodeOutcome],
+    name: str = "crash",
+    *,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, Interval, int]:
+    """``a`` minus ``b`` on the episodes they share (same scene and seed), with a paired
+    bootstrap interval.
+
+    The difference is averaged the way the tables average a method: per scenario, then
+    over scenarios (each weighs the same). The interval resamples the shared scenes with
+    replacement within each scenario (``n_boot`` times, the same scenes for both methods),
+    so that the scenes' difficulty, common to both, cancels: far narrower than the two
+    methods' own intervals when their outcomes are correlated.
+
+    Returns ``(difference, (low, high), number of shared episodes)``; NaNs when none are
+    shared. A value NaN in either episode (no planner statistic) drops that pair.
+    """
+    key = {(o.scene_id, o.seed): o for o in b}
+    diffs: dict[str, list[float]] = defaultdict(list)
+    for o in a:
+        other = key.get((o.scene_id, o.seed))
+        if other is None:
+            continue
+        d = _paired_value(o, name) - _paired_value(other, name)
+        if math.isfinite(d):
+            diffs[o.scenario].append(d)
+    n = sum(len(v) for v in diffs.values())
+    if n == 0:
+        return math.nan, _NAN_CI, 0
+    groups = [np.asarray(diffs[s]) for s in sorted(diffs, key=_natural_key)]
+    point = float(np.mean([g.mean() for g in groups]))
+    rng = np.random.default_rng(seed)
+    boot = np.zeros(n_boot)
+    for g in groups:
+        idx = rng.integers(0, g.size, size=(n_boot, g.size))
+        boot += g[idx].mean(axis=1)
+    boot /= len(groups)
+    tail = (1.0 - level) / 2.0
+    lo, hi = np.quantile(boot, [tail, 1.0 - tail])
+    return point, (float(lo), float(hi)), n

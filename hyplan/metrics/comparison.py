@@ -24,7 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hyplan.metrics.aggregate import MethodMetrics
+from hyplan.metrics.aggregate import MethodMetrics, paired_difference
 from hyplan.metrics.paper import CLAIMS, PAPER_METHOD_NAMES, PAPER_TABLE_I, PAPER_TABLE_II, Claim
 from hyplan.metrics.report import _PALETTE, MetricsReport
 
@@ -161,19 +161,30 @@ def table_ii(report: MetricsReport) -> list[str]:
 
 
 def ablation_table(report: MetricsReport) -> list[str]:
-    """HyPlan's variants (those present) in Table I / II columns."""
+    """HyPlan's variants (those present) in Table I / II columns, and each variant's crash
+    rate and BNN against the full planner's, paired by scene (:func:`paired_difference`:
+    the shared scenes' difficulty cancels, so the interval is the difference's own)."""
     by = {m.method: m for m in report.methods}
+    full = report.outcomes_of("hyplan")
     rows = []
     for key, label in ABLATION_VARIANTS.items():
         m = by.get(key)
         if m is None:
             continue
+        paired = ["", ""]
+        if key != "hyplan" and full:
+            mine = report.outcomes_of(key)
+            d, ci, _ = paired_difference(mine, full, "crash")
+            paired[0] = f"{d:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]"
+            d, ci, _ = paired_difference(mine, full, "BNN")
+            paired[1] = f"{d:+.1f} [{ci[0]:+.1f}, {ci[1]:+.1f}]"
         rows.append([label, _ci(m.crash_pct, m.crash_ci), _ci(m.near_miss_pct, m.near_miss_ci),
                      _ci(m.goal_pct, m.goal_ci), _f(m.ttg_s), _f(m.exec_ms, 1),
                      *(_f(m.effort.get(n, math.nan)) for n in ("PT", "BNN", "PTN", "PTD")),
-                     str(m.n_episodes)])  # fmt: skip
+                     *paired, str(m.n_episodes)])  # fmt: skip
     return _md_table(["variant", "crash %", "near-miss %", "goal %", "TTG s", "exec ms",
-                      "PT ms", "BNN", "PTN", "PTD", "episodes"], rows)
+                      "PT ms", "BNN", "PTN", "PTD", "crash vs full (pp, paired)",
+                      "BNN vs full (paired)", "episodes"], rows)
 
 
 def claims_table(checks: Sequence[ClaimCheck]) -> list[str]:

@@ -80,7 +80,9 @@ def compute_metrics(
         method_rows.append(_method_metrics(method, rows, None if d is None else float(d), z))
     return MetricsReport(methods=method_rows, scenarios=scen_rows, problems=problem_list,
                          notes=notes, run_dir=None if run_dir is None else str(run_dir),
-                         warnings=list(warnings))
+                         warnings=list(warnings),
+                         outcomes=[o for m in methods for (mm, _), group in groups.items()
+                                   if mm == m for o in group])  # fmt: skip
 
 
 def run_completeness(episodes: Iterable[Episode], manifest: dict[str, Any] | None) -> str | None:

@@ -21,6 +21,7 @@ import numpy as np
 from hyplan.metrics.aggregate import (
     _RATES,
     EFFORT_NAMES,
+    EpisodeOutcome,
     Interval,
     MethodMetrics,
     ScenarioMetrics,
@@ -50,6 +51,11 @@ class MetricsReport:
     notes: list[str] = field(default_factory=list)
     run_dir: str | None = None
     warnings: list[str] = field(default_factory=list)  # shown first in every output
+    outcomes: list[EpisodeOutcome] = field(default_factory=list)  # the counted episodes
+
+    def outcomes_of(self, method: str) -> list[EpisodeOutcome]:
+        """The counted episodes of ``method`` (for paired comparisons)."""
+        return [o for o in self.outcomes if o.method == method]
 
     def method(self, name: str) -> MethodMetrics:
         for m in self.methods:

@@ -138,3 +138,6 @@ def test_report_compares_the_ablation_on_its_own_common_scenes(run_dir: Path,
     abl = text.split("## HyPlan's ablation", 1)[1].split("##", 1)[0]
     # full HyPlan on S1/0000-0001: one crash (k < 1) of 2; the variant 2 of 2
     assert "| full (Alg. 4) | 50.00 [" in abl and "| no vertical pruning | 100.00 [" in abl
+    # paired with the full planner on those 2 scenes: crash differences (0, 100) pp, mean
+    # 50, resampled means 0 / 50 / 100 (1/4, 1/2, 1/4); BNN 4 x PT: 240 - 200 on both
+    assert "| +50.00 [+0.00, +100.00] | +40.0 [+40.0, +40.0] | 2 |" in abl

@@ -367,3 +367,32 @@ def test_table2_effort_over_decisions_with_a_pedestrian_visible(tmp_path: Path) 
     names = [c.strip() for c in head.strip("|").split("|")]
     assert cells[next(i for i, n in enumerate(names) if n.startswith("NNET"))] == "-"
     assert "-" in report.to_terminal().split("Table II")[1]
+
+
+def test_paired_difference_by_hand() -> None:
+    """Crash of a minus b on the shared (scene, seed) pairs: S1 (1, 0) - (0, 0), S2 1 - 0 ->
+    per scenario 50 and 100 pp, mean 75; resampling S1's two differences gives 0 / 50 /
+    100 (1/4, 1/2, 1/4), so the bootstrap means are 50 / 75 / 100 and the 95 % interval
+    [50, 100]. Unshared episodes (another scene, another seed) are left out."""
+    from hyplan.metrics import EpisodeOutcome, paired_difference
+
+    def o(method: str, scene: str, crash: bool, seed: int = 0, bnn: float = 10.0):
+        return EpisodeOutcome(file="", method=method, scenario=scene.split("/")[0],
+                              scene_id=scene, seed=seed, crash=crash, near_miss=False,
+                              goal=not crash, timeout=False, ttg_s=1.0, end_s=1.0,
+                              exec_ms=1.0, effort={"BNN": bnn})  # fmt: skip
+
+    a = [o("a", "S1/test/0000", True, bnn=14.0), o("a", "S1/test/0001", False),
+         o("a", "S2/test/0000", True), o("a", "S2/test/0009", True),
+         o("a", "S1/test/0002", True, seed=1)]  # fmt: skip
+    b = [o("b", "S1/test/0000", False), o("b", "S1/test/0001", False),
+         o("b", "S2/test/0000", False), o("b", "S1/test/0002", False)]  # fmt: skip
+    d, (lo, hi), n = paired_difference(a, b, "crash")
+    assert n == 3 and d == pytest.approx(75.0)
+    assert (lo, hi) == (pytest.approx(50.0), pytest.approx(100.0))
+    d, (lo, hi), n = paired_difference(a, b, "BNN")  # S1 (4, 0) -> 2, S2 0 -> mean 1
+    assert d == pytest.approx(1.0) and lo == pytest.approx(0.0) and hi == pytest.approx(2.0)
+    same, ci, _ = paired_difference(b, b, "goal")
+    assert same == 0.0 and ci == (0.0, 0.0)
+    none = paired_difference(a[:1], b[1:2], "crash")
+    assert none[2] == 0 and math.isnan(none[0])
