@@ -57,7 +57,8 @@ def bench_hyplan(
     Returns a flat dict: ``<agent>_decision_ms_p50`` / ``_mean``, ``<agent>_<component>_ms``
     (means), ``<agent>_bnn_mean``, ``<agent>_render_ms_per_node``, ``<agent>_decisions``
     ``<agent>_ratio_p50`` for every agent after the first (its median over the first's)
-    and ``ratio_p50``, the second agent's (HyPlan's, the paper's claim).
+    and, where ``hyplan`` is timed after the first, ``ratio_p50``: its ratio (the paper's
+    claim).
     """
     import torch
 
@@ -96,6 +97,6 @@ def bench_hyplan(
         medians.append(out[f"{name}_decision_ms_p50"])
     for name, m in zip(agents[1:], medians[1:], strict=True):
         out[f"{name}_ratio_p50"] = m / medians[0]
-    if len(medians) >= 2:
-        out["ratio_p50"] = medians[1] / medians[0]
+    if "hyplan" in agents[1:]:  # the paper's claim: HyPlan's median over the reference's
+        out["ratio_p50"] = out["hyplan_ratio_p50"]
     return out

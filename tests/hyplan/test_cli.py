@@ -367,3 +367,4 @@ def test_bench_hyplan_times_the_named_agents_with_ratios_to_the_first() -> None:
     assert out["hyplan_minmax_ratio_p50"] == pytest.approx(
         out["hyplan_minmax_decision_ms_p50"] / out["isdespotp_decision_ms_p50"])
     assert out["isdespotp_network_ms"] == 0.0 and out["hyplan_minmax_network_ms"] > 0.0
+    assert "ratio_p50" not in out  # the paper's claim is HyPlan's ratio; hyplan not timed
