@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hyplan.agents.overrides import OverrideError, parse_overrides
 from hyplan.checkpoint import CheckpointError, load_checkpoint
 from hyplan.learning.config import TrainConfig
 from hyplan.learning.loop import (
@@ -63,7 +64,11 @@ ALIASES: dict[str, tuple[str, ...]] = {
 
 BASELINE_METHODS: tuple[str, ...] = ("hyleap", "leader", "hylear")
 """Methods trained by their own module ``hyplan.learning.<method>``, whose
-``run_from_cli(config, resume, overwrite) -> int`` is the command."""
+``run_from_cli(config, resume, overwrite, overrides) -> int`` is the command."""
+
+SETTINGS_CLASSES: dict[str, str] = {"hylear": "HyLEARSettings", "leader": "LeaderSettings"}
+"""The baselines with settings of their own beyond :class:`TrainConfig` (``--set``), the
+class in ``hyplan.learning.<method>``."""
 
 _SECTIONS = ("Attributes:", "Args:")
 _ENTRY = re.compile(r"^(\w+(?:\s*,\s*\w+)*)\s*:\s*(.*)$")
@@ -235,6 +240,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--overwrite", action="store_true",
                      help="start afresh: delete the run in --out (checkpoint, log, curves, "
                           "episodes) first")  # fmt: skip
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE",
+        help="a setting of the method's own settings class, repeatable: "
+             + ", ".join(f"{m} ({c})" for m, c in SETTINGS_CLASSES.items())
+             + " (e.g. --set n_step=10 --set alpha_lr=3e-3)",
+    )  # fmt: skip
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -265,11 +276,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     resume, overwrite = bool(args.resume), bool(getattr(args, "overwrite", False))
     if config.method == "autobots":
         return _train_autobots(config, args, overwrite)
+    overrides: dict[str, str] = {}
+    if getattr(args, "set", None):
+        if config.method not in SETTINGS_CLASSES:
+            print(f"hyplan train: error: --set: method {config.method!r} has no settings "
+                  f"beyond the options; --set applies to {', '.join(SETTINGS_CLASSES)}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        try:
+            overrides = parse_overrides(args.set)
+        except OverrideError as e:
+            print(f"hyplan train: error: {e}", file=sys.stderr)
+            return 2
     if config.method in BASELINE_METHODS:
         import importlib
 
         module = importlib.import_module(f"hyplan.learning.{config.method}")
-        return module.run_from_cli(config, resume=resume, overwrite=overwrite)
+        return module.run_from_cli(config, resume=resume, overwrite=overwrite,
+                                   overrides=overrides)  # fmt: skip
     run_dir = Path(config.out_dir)
     try:
         check_run_dir(run_dir, resume, overwrite)

@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -408,9 +408,18 @@ def _train(
     return TrainResult(run_dir, run_dir / CHECKPOINT_NAME, run_dir / LOG_NAME, counters, run.logs)
 
 
-def run_from_cli(config: TrainConfig, resume: bool = False, overwrite: bool = False) -> int:
+def run_from_cli(
+    config: TrainConfig,
+    resume: bool = False,
+    overwrite: bool = False,
+    overrides: Mapping[str, str] | None = None,
+) -> int:
     """``hyplan train --method hyleap``: train, print a summary; 2 on a refused run folder,
-    an unusable checkpoint or a bad config, 1 on a non-finite return, else 0."""
+    an unusable checkpoint or a bad config, 1 on a non-finite return, else 0. HyLEAP has
+    no settings beyond :class:`TrainConfig` (``overrides`` must be empty: the command
+    refuses ``--set`` for it first)."""
+    if overrides:
+        raise ValueError(f"HyLEAP has no settings to override: {sorted(overrides)}")
 
     def progress(log: EpisodeLog) -> None:
         print(f"episode {log.episode} {log.scene_id}: return {log.ret:.3f}, {log.length} "

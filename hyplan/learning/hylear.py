@@ -63,7 +63,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
@@ -84,6 +84,7 @@ from envs.sim import Simulator, counted_near_miss
 from hyplan.agents.base import AgentObservation, ObservationHistory
 from hyplan.agents.despot import DespotAgent, hand_made_bounds
 from hyplan.agents.isdespotp import isdespotp_config
+from hyplan.agents.overrides import apply_overrides
 from hyplan.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
@@ -650,17 +651,29 @@ def _phase(ckpt: Any) -> dict[str, Any]:
             "hylear": ckpt.extra.get("hylear")}  # fmt: skip
 
 
-def run_from_cli(config: TrainConfig, resume: bool = False, overwrite: bool = False) -> int:
-    """``hyplan train --method hylear``: train with the default :class:`HyLEARSettings`,
-    a progress bar on stderr, then print the summary.
+def run_from_cli(
+    config: TrainConfig,
+    resume: bool = False,
+    overwrite: bool = False,
+    overrides: Mapping[str, str] | None = None,
+) -> int:
+    """``hyplan train --method hylear [--set FIELD=VALUE ...]``: train with
+    :class:`HyLEARSettings` (the defaults, with ``overrides`` applied), a progress bar on
+    stderr, then print the summary.
 
     Returns 0, 1 when the last episodes' mean return is not finite, or 2 (a message on
-    stderr) for a run folder that holds a run without ``--resume`` / ``--overwrite``, a
-    missing checkpoint to resume or one of another config.
+    stderr) for a setting that names no field or takes no such value, a run folder that
+    holds a run without ``--resume`` / ``--overwrite``, a missing checkpoint to resume or
+    one of another config or other settings.
     """
     from tqdm import tqdm
 
     done = 0
+    try:
+        settings = apply_overrides(HyLEARSettings(), overrides or {})
+    except ValueError as e:  # OverrideError, or a value the settings' checks refuse
+        print(f"hyplan train: error: {e}", file=sys.stderr)
+        return 2
     try:
         check_run_dir(Path(config.out_dir), resume, overwrite)
         if resume:
@@ -677,7 +690,8 @@ def run_from_cli(config: TrainConfig, resume: bool = False, overwrite: bool = Fa
                         guided=f"{log.planner.get('planner_share', 0):.2f}")  # fmt: skip
 
     try:
-        result = train_hylear(config, resume=resume, overwrite=overwrite, progress=progress)
+        result = train_hylear(config, settings, resume=resume, overwrite=overwrite,
+                              progress=progress)  # fmt: skip
     except (CheckpointError, ValueError) as e:
         bar.close()
         print(f"hyplan train: error: {e}", file=sys.stderr)

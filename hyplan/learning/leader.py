@@ -43,7 +43,7 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +55,7 @@ from envs.sim import Simulator
 from hyplan.agents.despot import DespotAgentConfig
 from hyplan.agents.leader import LEADER_KIND, LeaderAgent, LeaderSample, leader_config
 from hyplan.agents.loop import run_episode
+from hyplan.agents.overrides import apply_overrides
 from hyplan.checkpoint import (
     CheckpointMismatchError,
     config_to_dict,
@@ -397,9 +398,21 @@ def _update(
     return sums
 
 
-def run_from_cli(config: TrainConfig, resume: bool = False, overwrite: bool = False) -> int:
-    """``hyplan train --method leader``: train, print a summary; 0, or 2 with a message."""
+def run_from_cli(
+    config: TrainConfig,
+    resume: bool = False,
+    overwrite: bool = False,
+    overrides: Mapping[str, str] | None = None,
+) -> int:
+    """``hyplan train --method leader [--set FIELD=VALUE ...]``: train with
+    :class:`LeaderSettings` (the defaults, ``overrides`` applied), print a summary; 0, or 2
+    with a message."""
     done = [0]
+    try:
+        settings = apply_overrides(LeaderSettings(), overrides or {})
+    except ValueError as e:  # OverrideError, or a value the settings' checks refuse
+        print(f"hyplan train: error: {e}", file=sys.stderr)
+        return 2
 
     def progress(log: EpisodeLog) -> None:
         done[0] += 1
@@ -412,7 +425,8 @@ def run_from_cli(config: TrainConfig, resume: bool = False, overwrite: bool = Fa
         )
 
     try:
-        res = train_leader(config, resume=resume, overwrite=overwrite, progress=progress)
+        res = train_leader(config, settings, resume=resume, overwrite=overwrite,
+                           progress=progress)  # fmt: skip
     except TRAIN_ERRORS as e:
         return report_train_error(e)
     eps = res.episodes

@@ -381,3 +381,39 @@ def test_alpha_lr_gives_the_temperature_its_own_learning_rate(tmp_path: Path) ->
     assert updates > 0 and 0.5 * 0.05 * updates < moved <= 1.01 * 0.05 * updates
     with pytest.raises(ValueError, match="alpha_lr must be > 0"):
         HyLEARSettings(alpha_lr=0.0)
+
+
+def _train_args(*argv: str):
+    import argparse
+
+    from hyplan.learning.cli import add_train_arguments
+
+    p = argparse.ArgumentParser(prog="hyplan train")
+    add_train_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_cli_set_gives_hylear_its_settings_and_refuses_bad_ones(tmp_path: Path, capsys) -> None:
+    """``hyplan train --method hylear --set FIELD=VALUE``: the run's settings (stored with
+    its checkpoint) are the defaults with those fields replaced; an unknown field, a bad
+    value, or ``--set`` for a method without settings exits 2 naming it, creating nothing."""
+    from hyplan.learning.cli import cmd_train
+
+    run = tmp_path / "run"
+    base = ["--method", "hylear", "--episodes", "1", "--families", "S4", "--out", str(run),
+            "--num-scenarios", "30", "--max-trials", "2", "--reward", "reference",
+            "--no-record"]  # fmt: skip
+    assert cmd_train(_train_args(*base, "--set", "bogus=1")) == 2
+    assert "HyLEARSettings has no field 'bogus'" in capsys.readouterr().err
+    assert cmd_train(_train_args(*base, "--set", "unobserved=brake")) == 2
+    assert "unobserved must be 'planner' or 'accelerate'" in capsys.readouterr().err
+    nav = ["--method", "navppo", "--out", str(run), "--set", "n_step=2"]
+    assert cmd_train(_train_args(*nav)) == 2
+    assert "method 'navppo' has no settings" in capsys.readouterr().err
+    assert not run.exists()
+    sets = ["warmup_steps=5", "batch_size=8", "buffer_size=400", "n_step=2", "alpha_lr=0.01",
+            "unobserved=accelerate"]  # fmt: skip
+    assert cmd_train(_train_args(*base, *[a for s in sets for a in ("--set", s)])) == 0
+    saved = load_checkpoint(run / "checkpoint.pt", allow_version_mismatch=True).extra["hylear"]
+    assert (saved["n_step"], saved["alpha_lr"], saved["unobserved"]) == (2, 0.01, "accelerate")
+    assert saved["guide_prob"] == HyLEARSettings().guide_prob  # the rest: the defaults

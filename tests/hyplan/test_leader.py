@@ -281,3 +281,19 @@ def test_leader_config_is_isdespotp_with_the_exo_proposals() -> None:
     assert cfg.model.use_proposals and cfg.pipeline.render_image
     with pytest.raises(ValueError):
         LeaderAgent(LeaderNet(), explore_sigma=-1.0)
+
+
+def test_cli_set_names_leaders_settings(tmp_path: Path, capsys) -> None:
+    """``hyplan train --method leader --set``: an unknown field exits 2 naming
+    LeaderSettings and its fields, before any run folder is made."""
+    import argparse
+
+    from hyplan.learning.cli import add_train_arguments, cmd_train
+
+    p = argparse.ArgumentParser(prog="hyplan train")
+    add_train_arguments(p)
+    run = tmp_path / "run"
+    args = p.parse_args(["--method", "leader", "--out", str(run), "--set", "bogus=1"])
+    assert cmd_train(args) == 2
+    assert "LeaderSettings has no field 'bogus'" in capsys.readouterr().err
+    assert not run.exists()
