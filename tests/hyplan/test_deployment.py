@@ -167,11 +167,13 @@ def test_node_images_show_only_what_the_node_could_observe() -> None:
 
 
 def test_variants_are_registered_with_their_settings() -> None:
-    from hyplan.agents.registry import AGENTS
+    from hyplan.agents.registry import AGENTS, HYPLAN_VARIANT_AGENTS
 
+    assert set(HYPLAN_VARIANT_AGENTS) == set(VARIANTS)
     for v in VARIANTS:
-        name = "hyplan" if v == "full" else f"hyplan_{v.replace('-', '_')}"
-        assert name in AGENTS
+        assert HYPLAN_VARIANT_AGENTS[v] in AGENTS
+    assert HYPLAN_VARIANT_AGENTS["full"] == "hyplan"
+    assert HYPLAN_VARIANT_AGENTS["minmax-confidence"] == "hyplan_minmax"
     assert VARIANTS["no-pruning"]["prune"] == "false"
     assert VARIANTS["no-calibration"]["calibration"] == "raw"
     assert VARIANTS["no-prediction"]["agent.pipeline.predictor"] == "cv"
