@@ -669,11 +669,10 @@ def run_from_cli(
     from tqdm import tqdm
 
     done = 0
-    try:
+    try:  # an OverrideError (a ValueError), or a value the settings' own checks refuse
         settings = apply_overrides(HyLEARSettings(), overrides or {})
-    except ValueError as e:  # OverrideError, or a value the settings' checks refuse
-        print(f"hyplan train: error: {e}", file=sys.stderr)
-        return 2
+    except ValueError as e:
+        return report_train_error(e)
     try:
         check_run_dir(Path(config.out_dir), resume, overwrite)
         if resume:

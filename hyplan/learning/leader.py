@@ -408,11 +408,10 @@ def run_from_cli(
     :class:`LeaderSettings` (the defaults, ``overrides`` applied), print a summary; 0, or 2
     with a message."""
     done = [0]
-    try:
+    try:  # an OverrideError (a ValueError), or a value the settings' own checks refuse
         settings = apply_overrides(LeaderSettings(), overrides or {})
-    except ValueError as e:  # OverrideError, or a value the settings' checks refuse
-        print(f"hyplan train: error: {e}", file=sys.stderr)
-        return 2
+    except ValueError as e:
+        return report_train_error(e)
 
     def progress(log: EpisodeLog) -> None:
         done[0] += 1
