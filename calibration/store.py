@@ -112,7 +112,7 @@ def _major_minor(v: str) -> tuple[str, ...]:
 
 def load_calibration(
     path: str | os.PathLike[str], critic_path: str | os.PathLike[str] | None = None,
-    mc_passes: int | None = None, code_version: str | None = None,
+    mc_passes: int | None = None, code_version: str | None = None, mapping: str | None = None,
 ) -> Calibration:  # fmt: skip
     """Read and check a calibration file.
 
@@ -120,11 +120,14 @@ def load_calibration(
         critic_path: the critic checkpoint it must belong to (its SHA-256 is compared).
         mc_passes: the F the deployment will use (must equal the calibration's).
         code_version: the running code's version (its major.minor must match the file's).
+        mapping: the getConfidence mapping the deployment expects (must equal the one the
+            file was fitted with, ``config["mapping"]``; files without one are "relative").
 
     Raises:
         FileNotFoundError: no file (the message says how to make one).
         CalibrationFileError: not JSON, another schema, another code major.minor version,
-            another critic's weights or another F; the message names the difference.
+            another critic's weights, another F or another confidence mapping; the message
+            names the difference.
     """
     path = Path(path)
     if not path.exists():
@@ -164,5 +167,10 @@ def load_calibration(
     if mc_passes is not None and int(mc_passes) != cal.mc_passes:
         raise CalibrationFileError(
             f"{path}: calibrated with F = {cal.mc_passes} passes, deployment uses {mc_passes}"
+        )
+    fitted = cal.config.get("mapping", "relative")
+    if mapping is not None and fitted != mapping:
+        raise CalibrationFileError(
+            f"{path} was fitted with the {fitted!r} confidence mapping, not {mapping!r}"
         )
     return cal

@@ -362,13 +362,9 @@ def make_variant(
     net = load_network("hyplan", path)
     cal = None
     if cfg.calibration != "none":
-        cal_path = calibration_path(cfg.critic, cfg.confidence)
-        cal = load_calibration(cal_path, critic_path=path, mc_passes=cfg.mc_passes,
-                               code_version=code_version())  # fmt: skip
-        fitted = cal.config.get("mapping", "relative")
-        if fitted != cfg.confidence:
-            raise ValueError(f"{cal_path} was fitted with the {fitted!r} confidence mapping, "
-                             f"not {cfg.confidence!r}")  # fmt: skip
+        cal = load_calibration(calibration_path(cfg.critic, cfg.confidence), critic_path=path,
+                               mc_passes=cfg.mc_passes, code_version=code_version(),
+                               mapping=cfg.confidence)  # fmt: skip
     return HyPlanAgent(net, cfg, sim.config, name=HYPLAN_VARIANT_AGENTS[variant],
                        calibration=cal)
 

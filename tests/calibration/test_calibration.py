@@ -176,6 +176,9 @@ def test_calibration_file_round_trip_and_checks(tmp_path) -> None:
         load_calibration(path, code_version="1.3.0")
     with pytest.raises(CalibrationFileError, match="F = 10"):
         load_calibration(path, mc_passes=5)
+    assert load_calibration(path, mapping="relative").crude.z.size == 4  # no mapping: relative
+    with pytest.raises(CalibrationFileError, match="'relative' confidence mapping, not 'minmax'"):
+        load_calibration(path, mapping="minmax")
     critic.write_bytes(b"other weights")
     with pytest.raises(CalibrationFileError, match="recalibrate"):
         load_calibration(path, critic_path=critic)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from calibration import Calibration, Crude
+from calibration import Calibration, CalibrationFileError, Crude
 from calibration.confidence import relative_confidence
 from envs.scenarios import scenes
 from envs.torchrl_env import CTS2Env
@@ -267,5 +267,5 @@ def test_minmax_confidence_variant_reads_the_reference_mapping(monkeypatch) -> N
         HyPlanConfig(confidence="cubic")
     monkeypatch.setattr(hyplan_module, "calibration_path",
                         lambda critic, mapping="relative": calibration_path(critic))
-    with pytest.raises(ValueError, match="fitted with the 'relative' confidence mapping"):
+    with pytest.raises(CalibrationFileError, match="fitted with the 'relative' confidence mapping"):
         make_agent("hyplan_minmax", sim)
