@@ -40,6 +40,7 @@ from hyplan.learning.loop import (
     RunExistsError,
     TrainResult,
     check_run_dir,
+    report_train_error,
     train,
 )
 from hyplan.learning.plots import read_log
@@ -271,23 +272,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
     except ValueError as e:
-        print(f"hyplan train: error: {e}", file=sys.stderr)
-        return 2
+        return report_train_error(e)
     resume, overwrite = bool(args.resume), bool(getattr(args, "overwrite", False))
     if config.method == "autobots":
         return _train_autobots(config, args, overwrite)
     overrides: dict[str, str] = {}
     if getattr(args, "set", None):
-        if config.method not in SETTINGS_CLASSES:
-            print(f"hyplan train: error: --set: method {config.method!r} has no settings "
-                  f"beyond the options; --set applies to {', '.join(SETTINGS_CLASSES)}",
-                  file=sys.stderr)  # fmt: skip
-            return 2
         try:
+            if config.method not in SETTINGS_CLASSES:
+                raise OverrideError(
+                    f"--set: method {config.method!r} has no settings beyond the options; "
+                    f"--set applies to {', '.join(SETTINGS_CLASSES)}"
+                )
             overrides = parse_overrides(args.set)
         except OverrideError as e:
-            print(f"hyplan train: error: {e}", file=sys.stderr)
-            return 2
+            return report_train_error(e)
     if config.method in BASELINE_METHODS:
         import importlib
 
@@ -301,13 +300,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         if resume:
             ckpt = load_checkpoint(run_dir / CHECKPOINT_NAME, allow_version_mismatch=True)
             done = ckpt.counters.get("episodes", 0)
-    except RunExistsError as e:
-        print(f"hyplan train: error: {e}; pass --resume to continue it or --overwrite to "
-              "start afresh", file=sys.stderr)  # fmt: skip
-        return 2
-    except (CheckpointError, FileNotFoundError) as e:
-        print(f"hyplan train: error: {e}", file=sys.stderr)
-        return 2
+    except (RunExistsError, CheckpointError, FileNotFoundError) as e:
+        return report_train_error(e)
     bar = tqdm(total=config.episodes, initial=done, file=sys.stderr,
                desc=f"train {config.method}")  # fmt: skip
 
@@ -319,8 +313,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         result = train(config, progress=progress, resume=resume, overwrite=overwrite)
     except CheckpointError as e:  # a resumed run of another config or code version
         bar.close()  # first, so that the message gets a line of its own
-        print(f"hyplan train: error: {e}", file=sys.stderr)
-        return 2
+        return report_train_error(e)
     finally:
         bar.close()
     return _summary(config, result)

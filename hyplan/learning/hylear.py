@@ -669,11 +669,9 @@ def run_from_cli(
     from tqdm import tqdm
 
     done = 0
-    try:  # an OverrideError (a ValueError), or a value the settings' own checks refuse
-        settings = apply_overrides(HyLEARSettings(), overrides or {})
-    except ValueError as e:
-        return report_train_error(e)
     try:
+        # an OverrideError or a value the settings' own checks refuse: both ValueErrors
+        settings = apply_overrides(HyLEARSettings(), overrides or {})
         check_run_dir(Path(config.out_dir), resume, overwrite)
         if resume:
             ckpt = load_checkpoint(Path(config.out_dir) / CHECKPOINT_NAME,
@@ -692,9 +690,8 @@ def run_from_cli(
         result = train_hylear(config, settings, resume=resume, overwrite=overwrite,
                               progress=progress)  # fmt: skip
     except (CheckpointError, ValueError) as e:
-        bar.close()
-        print(f"hyplan train: error: {e}", file=sys.stderr)
-        return 2
+        bar.close()  # first, so that the message gets a line of its own
+        return report_train_error(e)
     finally:
         bar.close()
     c = result.counters

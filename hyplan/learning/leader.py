@@ -408,10 +408,6 @@ def run_from_cli(
     :class:`LeaderSettings` (the defaults, ``overrides`` applied), print a summary; 0, or 2
     with a message."""
     done = [0]
-    try:  # an OverrideError (a ValueError), or a value the settings' own checks refuse
-        settings = apply_overrides(LeaderSettings(), overrides or {})
-    except ValueError as e:
-        return report_train_error(e)
 
     def progress(log: EpisodeLog) -> None:
         done[0] += 1
@@ -424,6 +420,8 @@ def run_from_cli(
         )
 
     try:
+        # an OverrideError or a value the settings' own checks refuse: both ValueErrors
+        settings = apply_overrides(LeaderSettings(), overrides or {})
         res = train_leader(config, settings, resume=resume, overwrite=overwrite,
                            progress=progress)  # fmt: skip
     except TRAIN_ERRORS as e:
