@@ -51,6 +51,7 @@ def compute_metrics(
     problem_list = list(problems)
     notes: list[str] = []
     groups: dict[tuple[str, str], list[EpisodeOutcome]] = defaultdict(list)
+    counted: list[EpisodeOutcome] = []
     seen: set[tuple[str, str, int]] = set()
     for ep in episodes:
         if not ep.complete:
@@ -65,6 +66,7 @@ def compute_metrics(
         notes.extend(f"{ep.path.name}: {w}" for w in ep.warnings)
         o = episode_outcome(ep)
         groups[(o.method, o.scenario)].append(o)
+        counted.append(o)
 
     listed = [str(m) for m in (manifest or {}).get("methods", [])]
     found = {m for m, _ in groups}
@@ -80,9 +82,7 @@ def compute_metrics(
         method_rows.append(_method_metrics(method, rows, None if d is None else float(d), z))
     return MetricsReport(methods=method_rows, scenarios=scen_rows, problems=problem_list,
                          notes=notes, run_dir=None if run_dir is None else str(run_dir),
-                         warnings=list(warnings),
-                         outcomes=[o for m in methods for (mm, _), group in groups.items()
-                                   if mm == m for o in group])  # fmt: skip
+                         warnings=list(warnings), outcomes=counted)
 
 
 def run_completeness(episodes: Iterable[Episode], manifest: dict[str, Any] | None) -> str | None:
