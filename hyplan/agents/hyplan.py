@@ -34,6 +34,7 @@ import torch
 from tensordict import TensorDictBase
 from torch.nn import functional as F
 
+from calibration.confidence import MAPPINGS
 from calibration.store import Calibration, load_calibration
 from envs.actions import NUM_ACTIONS, Action
 from envs.config import DEFAULT_CONFIG, DISCOUNT, SimConfig
@@ -65,7 +66,6 @@ __all__ = ["VARIANTS", "HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy", "m
            "make_variant"]  # fmt: skip
 
 CALIBRATIONS = ("none", "crude", "raw")
-CONFIDENCES = ("relative", "minmax")  # calibration.confidence.MAPPINGS
 
 _DEPLOYED = {"visible_only_nodes": "true", "sample_action": "true", "frozen_critic": "true"}
 
@@ -145,9 +145,9 @@ class HyPlanConfig:
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"unknown calibration {self.calibration!r}; "
                              f"allowed: {', '.join(CALIBRATIONS)}")  # fmt: skip
-        if self.confidence not in CONFIDENCES:
+        if self.confidence not in MAPPINGS:
             raise ValueError(f"unknown confidence mapping {self.confidence!r}; "
-                             f"allowed: {', '.join(CONFIDENCES)}")  # fmt: skip
+                             f"allowed: {', '.join(MAPPINGS)}")  # fmt: skip
 
     @staticmethod
     def for_training(
