@@ -203,6 +203,14 @@ def _print_table(results: list) -> None:
         print("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)))
 
 
+def _agent_list(text: str) -> list[str]:
+    """The agents of an ``--agents a,b,...`` option, in order; an empty list is an error."""
+    names = [m for m in text.split(",") if m]
+    if not names:
+        raise CliError("--agents names no agent")
+    return names
+
+
 def _evaluation_methods(args: argparse.Namespace) -> list[str] | None:
     """The methods of a many-method evaluation (``--all`` / ``--agents``), else None."""
     from hyplan.agents import agent_names
@@ -210,10 +218,7 @@ def _evaluation_methods(args: argparse.Namespace) -> list[str] | None:
     if getattr(args, "all", False):
         return agent_names()
     if getattr(args, "agents", None):
-        names = [m for m in args.agents.split(",") if m]
-        if not names:
-            raise CliError("--agents names no agent")
-        return list(dict.fromkeys(names))
+        return list(dict.fromkeys(_agent_list(args.agents)))
     return None
 
 
@@ -569,9 +574,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from hyplan.bench_hyplan import bench_hyplan
 
         if args.agents:
-            names = tuple(a for a in args.agents.split(",") if a)
-            _check_agents(list(names))
-            results["hyplan"] = bench_hyplan(agents=names)
+            names = _agent_list(args.agents)
+            _check_agents(names)
+            results["hyplan"] = bench_hyplan(agents=tuple(names))
         else:
             results["hyplan"] = bench_hyplan()
     if args.what in ("render", "all"):
@@ -634,9 +639,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # default: every method once (HyPlan's ablation variants only when named)
     ablations = set(HYPLAN_VARIANT_AGENTS.values()) - {"hyplan"}
     methods = ([m for m in agent_names() if m not in ablations] if args.agents is None
-               else [m for m in args.agents.split(",") if m])  # fmt: skip
-    if not methods:
-        raise CliError("--agents names no agent")
+               else _agent_list(args.agents))  # fmt: skip
     _check_agents(methods)
     sim = Simulator()
     # Every agent first: a missing checkpoint fails now, not after the other methods ran.
