@@ -462,7 +462,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not report.methods:
         raise CliError("no episodes (of scenes common to every method) in "
                        + ", ".join(map(str, paths)), status=1)
-    ablation = None
+    ablation, abl_scenes = None, None
     if len(variants) > 1:
         abl_scenes = None if args.all_scenes else _common(by, variants)
         ablation = metrics_from_run(paths, scenes=abl_scenes, methods=variants)
@@ -481,11 +481,10 @@ def cmd_report(args: argparse.Namespace) -> int:
         per = Counter(s.split("/")[0] for s in scenes)
         settings["scenes (common to every method)"] = (
             f"{len(scenes)}: " + ", ".join(f"{k} {v}" for k, v in sorted(per.items())))
-    if ablation is not None and not args.all_scenes:
-        abl = _common(by, variants)
-        per = Counter(s.split("/")[0] for s in abl)
+    if abl_scenes is not None:
+        per = Counter(s.split("/")[0] for s in abl_scenes)
         settings["ablation scenes (common to HyPlan's variants)"] = (
-            f"{len(abl)}: " + ", ".join(f"{k} {v}" for k, v in sorted(per.items())))
+            f"{len(abl_scenes)}: " + ", ".join(f"{k} {v}" for k, v in sorted(per.items())))
     commands = Path(args.commands).read_text().splitlines() if args.commands else []
     discussion = Path(args.discussion).read_text() if args.discussion else None
     readme = write_benchmark_report(report, args.out, commands=commands, settings=settings,
