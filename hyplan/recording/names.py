@@ -29,6 +29,12 @@ def episode_filename(method: str, scene_id: str, seed: int) -> str:
     name back.
     """
     scenario, split, index = split_scene_id(scene_id)
+    for field_name, text in (("method", method), ("scene id", scene_id)):
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError:  # a lone surrogate: no file name can hold it
+            raise ValueError(f"episode file name: the {field_name} {text!r} is not valid "
+                             "UTF-8 text") from None  # fmt: skip
     q = urllib.parse.quote
     # "_" is escaped right of the method so that the last two "__" always separate fields,
     # and "-" inside the split so that the last two "-" of the scene part do.

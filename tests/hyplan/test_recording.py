@@ -4,6 +4,7 @@ the scene parameters a file carries, and every channel's schema against Foxglove
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -275,8 +276,9 @@ def test_run_writer_and_iter_run(tmp_path: Path) -> None:
 
 
 @settings(max_examples=40, deadline=None)
-@given(method=st.text(min_size=1, max_size=12),
-       scenario=st.text(st.characters(blacklist_characters="/"), min_size=1, max_size=6),
+@given(method=st.text(st.characters(blacklist_categories=("Cs",)), min_size=1, max_size=12),
+       scenario=st.text(st.characters(blacklist_characters="/", blacklist_categories=("Cs",)),
+                        min_size=1, max_size=6),
        split=st.sampled_from(["train", "test", "calibration", "val-2"]),
        index=st.integers(0, 99999), seed=st.integers(-5, 10**6))
 @example(method="a__b", scenario="S__1-x", split="val-2", index=3, seed=-1)
@@ -291,6 +293,13 @@ def test_file_names_are_safe_and_reversible(method: str, scenario: str, split: s
 
 def test_file_name_example() -> None:
     assert episode_filename("HyPlan", "S3/test/0412", 3) == "HyPlan__S3-test-0412__seed3.mcap"
+
+
+def test_a_name_that_is_not_utf8_text_is_refused_by_name() -> None:
+    with pytest.raises(ValueError, match=re.escape("the method '\\ud800' is not valid UTF-8")):
+        episode_filename("\ud800", "S3/test/0412", 3)
+    with pytest.raises(ValueError, match="scene id"):
+        episode_filename("HyPlan", "S\ud800/test/0412", 3)
 
 
 def test_bench_recording_runs() -> None:
