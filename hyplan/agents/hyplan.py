@@ -412,6 +412,21 @@ def make_minmax_confidence(
     return make_variant("minmax-confidence", sim, overrides)
 
 
+class _SlotAgents:
+    """Slot ``i``'s :class:`HyPlanAgent` (seed ``config.seed + 7919 (i + 1)``), sharing
+    ``net``. A class rather than a closure, so that the policy pickles into a collector's
+    worker process."""
+
+    def __init__(self, net: NavPPO, config: HyPlanConfig, sim_config: SimConfig,
+                 confidence: ConfidenceFn | None) -> None:  # fmt: skip
+        self.net, self.config = net, config
+        self.sim_config, self.confidence = sim_config, confidence
+
+    def __call__(self, i: int) -> HyPlanAgent:
+        cfg = replace(self.config, seed=self.config.seed + 7919 * (i + 1))
+        return HyPlanAgent(self.net, cfg, self.sim_config, self.confidence)
+
+
 class HyPlanTrainingPolicy(AgentPolicy):
     """HyPlan as the collector policy of ``hyplan train`` (paper Alg. 2 and 3).
 
@@ -442,11 +457,7 @@ class HyPlanTrainingPolicy(AgentPolicy):
         confidence: ConfidenceFn | None = None,
     ) -> None:
         cfg = config or HyPlanConfig()
-
-        def make(i: int) -> HyPlanAgent:
-            return HyPlanAgent(net, replace(cfg, seed=cfg.seed + 7919 * (i + 1)), sim_config,
-                               confidence)  # fmt: skip
-
+        make = _SlotAgents(net, cfg, sim_config, confidence)
         super().__init__(make, planner=True, sim_config=sim_config)
         self.config = cfg
         self.net = net

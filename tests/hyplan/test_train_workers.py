@@ -75,3 +75,41 @@ def test_process_workers_receive_weights(tmp_path) -> None:
 )
 def test_ray_workers_receive_weights(tmp_path) -> None:
     _check_backend("ray", tmp_path)
+
+
+def _constant_critic(modules, value: float) -> None:
+    """The critic head outputs ``value`` for every input (zero weights, that bias)."""
+    head = modules.net.critic_head.module.linear
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.fill_(value)
+
+
+def test_hyplan_process_workers_plan_with_the_learners_critic(tmp_path) -> None:
+    """HyPlan's training policy (IS-DESPOT* with the critic's bounds) pickles into worker
+    processes (it did not: its agent factory was a closure), and a critic the trainer
+    changes reaches the workers' searches: the root value they record becomes the
+    constant the trainer set."""
+    cfg = TrainConfig(method="hyplan", episodes=4, num_collectors=2, backend="process",
+                      out_dir=str(tmp_path), families=("S1",), seed=3, num_scenarios=10,
+                      max_trials=1, time_budget_s=1.0)  # fmt: skip
+    torch.manual_seed(0)
+    modules = make_navppo(cfg.net)
+    _constant_critic(modules, 0.25)
+    collector = make_collector(cfg, modules, make_policy(cfg, modules), scene_order(cfg))
+    values = []
+    try:
+        it = iter(collector)
+        first = next(it)  # one whole episode of one worker
+        assert torch.allclose(first["planner_value"], torch.full_like(first["planner_value"],
+                                                                      0.25))  # fmt: skip
+        _constant_critic(modules, 0.75)
+        collector.update_policy_weights_()
+        for _ in range(6):  # episodes in flight ran on the old weights
+            ep = next(it)
+            values.append(round(float(ep["planner_value"].mean()), 4))
+            if values[-2:] == [0.75, 0.75]:
+                break
+    finally:
+        collector.shutdown()
+    assert values[-2:] == [0.75, 0.75], values

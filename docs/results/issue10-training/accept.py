@@ -3,7 +3,7 @@
     .venv/bin/python docs/results/issue10-training/accept.py learners OUT_DIR \
         [--per-family 20] [--navppo CKPT] [--nava2c CKPT]
     .venv/bin/python docs/results/issue10-training/accept.py hyplan OUT_DIR \
-        [--per-family 20] [--hyplan CKPT] [--name hyplan]
+        [--per-family 20] [--hyplan CKPT] [--name hyplan] [--kind hyplan|navppo]
 
 ``learners``: the trained NavPPO and NavA2C (greedy, and sampled from the actor seeded
 per episode), NavPPO at five
@@ -168,6 +168,9 @@ def main() -> None:
     ap.add_argument("--nava2c", default=None)
     ap.add_argument("--hyplan", default=None)
     ap.add_argument("--name", default="hyplan")
+    ap.add_argument("--kind", default="hyplan", choices=["hyplan", "navppo"],
+                    help="hyplan: the checkpoint's method (navppo: NavPPO's critic as "
+                         "HyPlan's, as a warm start would begin)")
     ap.add_argument("--max-trials", type=int, default=None,
                     help="hyplan: a trial cap (with a 1 s budget that does not bind): "
                          "load-independent; default: 0.1 s wall-clock, no cap")
@@ -203,7 +206,7 @@ def main() -> None:
                 _untrained(s), "navppo", sim.config, sample=True, seed=0), None,
                 learner_reward))  # fmt: skip
     else:
-        net = load_network("hyplan", args.hyplan)
+        net = load_network(args.kind, args.hyplan)
         budget = 0.1 if args.max_trials is None else 1.0
         cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=budget,
                                         max_trials=args.max_trials, sample_action=False)
