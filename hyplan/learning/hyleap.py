@@ -27,14 +27,17 @@ discount), ``max_grad_norm``, ``reward`` (the reward learned from and the ``r_{t
 input), ``init_from`` (warm start from another NavPPO checkpoint's weights), ``threads``,
 ``seed``, ``split``, ``families``, ``num_scenarios`` (K), ``max_trials`` (the trial cap,
 default :data:`TRAIN_TRIALS`), ``max_depth``, ``checkpoint_every``, ``max_wall_s``,
-``out_dir``, ``record``, ``net``. Not read: ``time_budget_s`` (the training searches are
-trial-capped; :data:`TRAIN_SAFETY_BUDGET_S` only guards against a runaway search), and the
-PPO / learner fields (``gae_lambda``, ``ppo_epochs``, ``update_every``, ``num_envs``,
-``rollout_len``, ``minibatches``, the entropy terms, ``normalize_advantage``,
-``mc_dropout_in_training``); ``num_collectors`` / ``backend`` must be 1 / ``direct``.
+``out_dir``, ``record``, ``net``, ``num_collectors`` and ``backend`` (``process``: that many
+episodes per round in worker processes, :mod:`hyplan.learning.episode_pool`; one update per
+episode, in episode order, after each round). Not read: ``time_budget_s`` (the training
+searches are trial-capped; :data:`TRAIN_SAFETY_BUDGET_S` only guards against a runaway
+search), and the PPO / learner fields (``gae_lambda``, ``ppo_epochs``, ``update_every``,
+``num_envs``, ``rollout_len``, ``minibatches``, the entropy terms, ``normalize_advantage``,
+``mc_dropout_in_training``).
 
-Simplified, and why: one process drives one scene at a time (the reference ran its C++
-planner beside the learner over sockets, REFERENCE.md 8); the search is trial-capped
+Simplified, and why: the episodes run in rounds of ``num_collectors`` (one process each)
+with the weights of the round's start (the reference ran its C++ planner beside the
+learner over sockets, REFERENCE.md 8); the search is trial-capped
 instead of 100 ms so that the machine's load does not change what is learned (the stopping
 rule of 5 root trials stays on); the node images are the project's (NodeCritic's), and
 ``r_{t-1}`` is the part of the reward the ego observes (speed term and action cost), as for
@@ -61,6 +64,7 @@ from hyplan.agents.base import Decision, StepRecord
 from hyplan.agents.hyleap import NAME, ROOT_X_IN_KEY, HyLEAPAgent, hyleap_config
 from hyplan.checkpoint import config_to_dict
 from hyplan.learning.config import TrainConfig
+from hyplan.learning.episode_pool import EpisodePool, pool_workers
 from hyplan.learning.factories import scene_order, torch_threads
 from hyplan.learning.loop import (
     CHECKPOINT_NAME,
@@ -293,13 +297,60 @@ def update_episode(
 # --------------------------------------------------------------------------- the run
 
 
-def _check_config(config: TrainConfig) -> None:
+def _check_config(config: TrainConfig) -> int:
+    """The run's episode workers (:func:`~hyplan.learning.episode_pool.pool_workers`)."""
     if config.method != NAME:
         raise ValueError(f"train_hyleap trains method 'hyleap', got {config.method!r}")
-    if config.num_collectors != 1 or config.backend != "direct":
-        raise ValueError("HyLEAP trains in one process: num_collectors=1, backend='direct'")
     if config.max_trials is not None and config.max_trials < 1:
         raise ValueError(f"max_trials must be >= 1, got {config.max_trials}")
+    return pool_workers(config.num_collectors, config.backend, NAME, config.record)
+
+
+class HyLEAPEpisodes:
+    """An :class:`~hyplan.learning.episode_pool.EpisodeJob`: HyLEAP's planner drives
+    episode ``e`` (scene ``order[e % len]``, search seed :func:`episode_seed`) with the
+    given weights; returns ``(scene_id, EpisodeData, wall_s)``.
+
+    Args:
+        config: the run.
+        max_steps: decisions per episode at most (tests).
+        recorder: write each episode to this run's MCAP folder (one worker only).
+    """
+
+    def __init__(self, config: TrainConfig, max_steps: int | None = None,
+                 recorder: RunWriter | None = None) -> None:  # fmt: skip
+        self.config, self.max_steps, self.recorder = config, max_steps, recorder
+
+    def setup(self) -> None:
+        config = self.config
+        self.net = make_navppo(config.net).net.eval()
+        self.net.set_mc_dropout(False)
+        self.net.train_reward = config.reward  # the r_{t-1} input's terms
+        self.sim = Simulator(config.sim_config())
+        cfg = hyleap_config(
+            num_scenarios=config.num_scenarios, time_budget_s=TRAIN_SAFETY_BUDGET_S,
+            max_trials=config.max_trials or TRAIN_TRIALS, max_depth=config.max_depth,
+            discount=config.gamma, seed=config.seed, frozen_critic=False,
+        )  # fmt: skip
+        self.agent = HyLEAPAgent(self.net, cfg, self.sim.config)
+        self.order = scene_order(config)
+        # numba compiles here, not inside the first episode's searches
+        warm_up(self.agent, self.order[0], self.sim)
+
+    def __call__(self, weights: Mapping[str, torch.Tensor], e: int
+                 ) -> tuple[str, EpisodeData, float]:  # fmt: skip
+        t0 = time.perf_counter()
+        self.net.load_state_dict(weights)
+        scene, seed = self.order[e % len(self.order)], episode_seed(self.config, e)
+        writer = None
+        if self.recorder is not None:
+            writer = self.recorder.episode({"method": NAME, "scene_id": scene.scene_id,
+                                            "scenario": scene.family, "split": scene.split,
+                                            "seed": seed}, overwrite=True)  # fmt: skip
+        with torch.no_grad():
+            data = collect_episode(self.agent, self.sim, scene, seed, self.config.gamma,
+                                   writer, self.max_steps)  # fmt: skip
+        return scene.scene_id, data, time.perf_counter() - t0
 
 
 def train_hyleap(
@@ -308,6 +359,7 @@ def train_hyleap(
     resume: bool = False,
     overwrite: bool = False,
     max_steps: int | None = None,
+    processes: bool = True,
 ) -> TrainResult:
     """Train HyLEAP's network for ``config.episodes`` episodes (module docstring).
 
@@ -317,19 +369,23 @@ def train_hyleap(
         resume: continue the run in ``config.out_dir`` from its checkpoint.
         overwrite: start afresh in a folder that holds a run.
         max_steps: decisions per episode at most (tests; default: the 25 s timeout).
+        processes: with ``num_collectors > 1`` (``backend="process"``), drive each round's
+            episodes in worker processes; False drives the same rounds in this process
+            (the same run; tests).
 
     Raises:
-        ValueError: another method, several collectors, both ``resume`` and ``overwrite``.
+        ValueError: another method, Ray, ``direct`` with several collectors, recording
+            with several, both ``resume`` and ``overwrite``.
         RunExistsError: the folder holds a run and neither ``resume`` nor ``overwrite``.
         FileNotFoundError: ``resume`` without a checkpoint.
         CheckpointMismatchError: resuming another config's run, or ``init_from`` a
             checkpoint of another network config or kind.
     """
-    _check_config(config)
+    workers = _check_config(config)
     run_dir = Path(config.out_dir)
     prepare_run_dir(run_dir, resume, overwrite)
     with torch_threads(config.threads):
-        return _train(config, run_dir, progress, resume, max_steps)
+        return _train(config, run_dir, progress, resume, max_steps, workers, processes)
 
 
 def _train(
@@ -338,6 +394,8 @@ def _train(
     progress: Callable[[EpisodeLog], None] | None,
     resume: bool,
     max_steps: int | None,
+    workers: int,
+    processes: bool,
 ) -> TrainResult:
     torch.manual_seed(config.seed)
     modules = make_navppo(config.net)
@@ -350,14 +408,6 @@ def _train(
         init_weights(config, modules)
     net.set_mc_dropout(False)
     net.train_reward = config.reward  # the r_{t-1} input's terms (trained_reward_config)
-    sim = Simulator(config.sim_config())
-    cfg = hyleap_config(
-        num_scenarios=config.num_scenarios, time_budget_s=TRAIN_SAFETY_BUDGET_S,
-        max_trials=config.max_trials or TRAIN_TRIALS, max_depth=config.max_depth,
-        discount=config.gamma, seed=config.seed, frozen_critic=False,
-    )  # fmt: skip
-    agent = HyLEAPAgent(net, cfg, sim.config)
-    order = scene_order(config)
     run = TrainingRun(config, run_dir, modules, optimizer, None, list(net.parameters()), None, None,
                counters, progress)  # fmt: skip
     recorder = None
@@ -368,41 +418,35 @@ def _train(
              "train_config": config_to_dict(config), "training": True},
             exist_ok=True,
         )  # fmt: skip
-    if counters["episodes"] < config.episodes:
-        # numba compiles here, not inside the first episode's (timed) searches
-        warm_up(agent, order[counters["episodes"] % len(order)], sim)
-    while counters["episodes"] < config.episodes:
-        t_ep = time.perf_counter()
-        e = counters["episodes"]
-        scene, seed = order[e % len(order)], episode_seed(config, e)
-        writer = None
-        if recorder is not None:
-            writer = recorder.episode({"method": NAME, "scene_id": scene.scene_id,
-                                       "scenario": scene.family, "split": scene.split,
-                                       "seed": seed}, overwrite=True)  # fmt: skip
-        net.eval()
-        with torch.no_grad():
-            data = collect_episode(agent, sim, scene, seed, config.gamma, writer, max_steps)
-        net.train()
-        losses = update_episode(net, optimizer, data, config.max_grad_norm)
-        net.eval()
-        counters["updates"] += 1
-        counters["episodes"] += 1
-        counters["frames"] += int(data.outcome.steps)
-        out = data.outcome
-        finite = data.values[np.isfinite(data.values)]
-        run.log(EpisodeLog(
-            episode=counters["episodes"], scene_id=scene.scene_id, ret=float(out.ret),
-            length=int(out.steps), crash=bool(out.crash), near_miss=bool(out.near_miss),
-            goal=bool(out.goal), wall_s=time.perf_counter() - t_ep, losses=losses,
-            planner={**out.effort, "fallbacks": float(out.fallbacks)},
-            value_mean=float(finite.mean()) if finite.size else None,
-        ))  # fmt: skip
-        done = counters["episodes"] >= config.episodes or run.out_of_time()
-        if done or counters["episodes"] % config.checkpoint_every == 0:
-            run.save()
-        if done:
-            break
+    job = HyLEAPEpisodes(config, max_steps, recorder)
+    done = counters["episodes"] >= config.episodes
+    with EpisodePool(job, workers, processes and not done, config.threads) as pool:
+        while not done:
+            t_round = time.perf_counter()
+            e0 = counters["episodes"]
+            todo = list(range(e0, min(e0 + workers, config.episodes)))
+            results = pool.round(net.state_dict(), todo)
+            share = (time.perf_counter() - t_round) / len(todo)  # a round's wall per episode
+            for scene_id, data, _ in results:
+                net.train()
+                losses = update_episode(net, optimizer, data, config.max_grad_norm)
+                net.eval()
+                counters["updates"] += 1
+                counters["episodes"] += 1
+                counters["frames"] += int(data.outcome.steps)
+                out = data.outcome
+                finite = data.values[np.isfinite(data.values)]
+                run.log(EpisodeLog(
+                    episode=counters["episodes"], scene_id=scene_id, ret=float(out.ret),
+                    length=int(out.steps), crash=bool(out.crash), near_miss=bool(out.near_miss),
+                    goal=bool(out.goal), wall_s=share, losses=losses,
+                    planner={**out.effort, "fallbacks": float(out.fallbacks)},
+                    value_mean=float(finite.mean()) if finite.size else None,
+                ))  # fmt: skip
+            done = counters["episodes"] >= config.episodes or run.out_of_time()
+            n = counters["episodes"]
+            if done or n // config.checkpoint_every > (n - len(todo)) // config.checkpoint_every:
+                run.save()
     if (run_dir / LOG_NAME).exists():
         plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
     return TrainResult(run_dir, run_dir / CHECKPOINT_NAME, run_dir / LOG_NAME, counters, run.logs)

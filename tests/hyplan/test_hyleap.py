@@ -303,6 +303,48 @@ def test_training_writes_a_loadable_checkpoint_and_resumes(tmp_path: Path) -> No
     assert run_from_cli(_train_config(tmp_path / "a", 2)) == 2
 
 
+@pytest.mark.slow
+def test_training_rounds_in_worker_processes_equal_the_same_rounds_in_process(
+    tmp_path: Path,
+) -> None:
+    """Two collectors: each round drives two episodes with the round's weights, in two
+    spawned processes; the run (weights and log) equals the same rounds driven one after
+    the other in this process, and differs from the sequential run (whose second episode
+    sees the first update)."""
+
+    def cfg(out: str, n: int) -> TrainConfig:
+        return dataclasses.replace(_train_config(tmp_path / out, 4), num_collectors=n,
+                                   backend="process" if n > 1 else "direct")  # fmt: skip
+
+    procs = train_hyleap(cfg("procs", 2), max_steps=4)
+    local = train_hyleap(cfg("local", 2), max_steps=4, processes=False)
+    seq = train_hyleap(cfg("seq", 1), max_steps=4)
+    assert procs.counters == {**local.counters, "wall_ms": procs.counters["wall_ms"]}
+    assert procs.counters["episodes"] == procs.counters["updates"] == 4
+    rows = read_log(tmp_path / "procs" / "log.jsonl")
+    assert [_untimed(r) for r in rows] == [
+        _untimed(r) for r in read_log(tmp_path / "local" / "log.jsonl")
+    ]
+    order = scene_order(cfg("procs", 2))
+    assert [r["scene_id"] for r in rows] == [sc.scene_id for sc in order[:4]]
+    a = load_checkpoint(procs.checkpoint, allow_version_mismatch=True).model
+    b = load_checkpoint(local.checkpoint, allow_version_mismatch=True).model
+    c = load_checkpoint(seq.checkpoint, allow_version_mismatch=True).model
+    for k, v in a.items():
+        torch.testing.assert_close(b[k], v, rtol=0, atol=0)
+    assert any(not torch.equal(c[k], v) for k, v in a.items())
+
+
+def test_training_workers_are_checked_by_name(tmp_path: Path) -> None:
+    base = _train_config(tmp_path / "x", 2)
+    with pytest.raises(ValueError, match="ray"):
+        train_hyleap(dataclasses.replace(base, num_collectors=2, backend="ray"))
+    with pytest.raises(ValueError, match="--no-record"):
+        train_hyleap(dataclasses.replace(base, num_collectors=2, backend="process",
+                                         record=True))  # fmt: skip
+    assert not (tmp_path / "x").exists()
+
+
 def test_factory_names_the_missing_checkpoint(tmp_path: Path) -> None:
     missing = tmp_path / "hyleap.pt"
     with pytest.raises(CheckpointError, match=str(missing)):
