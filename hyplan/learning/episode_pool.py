@@ -103,8 +103,9 @@ class EpisodePool:
         if processes and workers > 1:
             ctx = multiprocessing.get_context("spawn")
             self._pool = ctx.Pool(workers, initializer=_init, initargs=(job, threads))
-        else:
-            job.setup()
+        else:  # the job's network initialisation must not move the learner's torch RNG
+            with torch.random.fork_rng(devices=[]):
+                job.setup()
 
     def round(self, weights: Mapping[str, torch.Tensor], episodes: Sequence[int]) -> list[Any]:
         """Drive ``episodes`` (at most ``workers``) with ``weights``; results in order."""

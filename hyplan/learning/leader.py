@@ -26,8 +26,11 @@ search's discount), ``max_grad_norm``, ``seed`` (scene order, planner and explor
 seeds: episode ``e`` is seeded ``seed + e``), ``split``, ``families``, ``num_scenarios``,
 ``time_budget_s``, ``max_trials`` (cap the trials so that the machine's load does not
 change what is learned), ``max_depth``, ``checkpoint_every``, ``max_wall_s``, ``out_dir``,
-``threads``. Not read: the NavPPO / PPO fields, ``reward`` (the planner's model reward is
-its own), ``record`` (training episodes are not written to MCAP), the collector fields.
+``threads``, ``num_collectors`` and ``backend`` (``process``: that many episodes per round
+in worker processes with the round's weights, :mod:`hyplan.learning.episode_pool`; their
+samples enter the buffer and the updates follow in episode order). Not read: the NavPPO /
+PPO fields, ``reward`` (the planner's model reward is its own), ``record`` (training
+episodes are not written to MCAP).
 
 The run folder follows :mod:`hyplan.learning.loop`: ``checkpoint.pt`` (both networks, the
 optimizer, counters, the identity of the config), ``log.jsonl`` (one
@@ -54,7 +57,7 @@ import torch
 from envs.sim import Simulator
 from hyplan.agents.despot import DespotAgentConfig
 from hyplan.agents.leader import LEADER_KIND, LeaderAgent, LeaderSample, leader_config
-from hyplan.agents.loop import run_episode
+from hyplan.agents.loop import EpisodeOutcome, run_episode
 from hyplan.agents.overrides import apply_overrides
 from hyplan.checkpoint import (
     CheckpointMismatchError,
@@ -63,6 +66,7 @@ from hyplan.checkpoint import (
     save_checkpoint,
 )
 from hyplan.learning.config import TrainConfig
+from hyplan.learning.episode_pool import EpisodePool, pool_workers
 from hyplan.learning.factories import scene_order, torch_threads
 from hyplan.learning.loop import (
     CHECKPOINT_NAME,
@@ -260,23 +264,55 @@ def train_leader(
     resume: bool = False,
     overwrite: bool = False,
     progress: Callable[[EpisodeLog], None] | None = None,
+    processes: bool = True,
 ) -> LeaderResult:
     """Train LEADER's generator and critic for ``config.episodes`` episodes (see the
-    module docstring).
+    module docstring). ``processes=False`` drives the rounds of ``num_collectors > 1``
+    in this process (the same run; tests).
 
     Raises:
         RunExistsError: the folder holds a run and neither ``resume`` nor ``overwrite``.
         FileNotFoundError: ``resume`` without a checkpoint.
         CheckpointMismatchError: resuming a run of another config or settings.
-        ValueError: ``config.method`` is not ``"leader"``; both ``resume`` and ``overwrite``.
+        ValueError: ``config.method`` is not ``"leader"``; both ``resume`` and ``overwrite``;
+            Ray, or ``direct`` with several collectors.
     """
     if config.method != "leader":
         raise ValueError(f"train_leader trains method 'leader', got {config.method!r}")
+    workers = pool_workers(config.num_collectors, config.backend, "leader", record=False)
     settings = settings or LeaderSettings()
     run_dir = Path(config.out_dir)
     prepare_run_dir(run_dir, resume, overwrite, extra_files=(REPLAY_NAME,))
     with torch_threads(config.threads):
-        return _train(config, settings, run_dir, resume, progress)
+        return _train(config, settings, run_dir, resume, progress, workers, processes)
+
+
+class LeaderEpisodes:
+    """An :class:`~hyplan.learning.episode_pool.EpisodeJob`: LEADER's agent (the given
+    generator weights, exploration noise) drives episode ``e`` (scene ``order[e % len]``,
+    seed ``seed + e``); returns ``(scene_id, outcome, samples, wall_s)``."""
+
+    def __init__(self, config: TrainConfig, settings: LeaderSettings) -> None:
+        self.config, self.settings = config, settings
+
+    def setup(self) -> None:
+        self.net = LeaderNet(self.settings.net).eval()
+        self.sim = Simulator(self.config.sim_config())
+        self.agent = LeaderAgent(
+            self.net, planner_config(self.config), self.sim.config,
+            explore_sigma=self.settings.explore_sigma, collect=True,
+        )  # fmt: skip
+        self.order = scene_order(self.config)
+
+    def __call__(self, weights: Mapping[str, torch.Tensor], e: int
+                 ) -> tuple[str, EpisodeOutcome, list[LeaderSample], float]:  # fmt: skip
+        t0 = time.perf_counter()
+        self.net.load_state_dict(weights)
+        self.net.eval()
+        scene = self.order[e % len(self.order)]
+        self.agent.samples = []
+        out = run_episode(self.sim, scene, self.agent, seed=self.config.seed + e)
+        return scene.scene_id, out, self.agent.samples, time.perf_counter() - t0
 
 
 def _train(
@@ -285,6 +321,8 @@ def _train(
     run_dir: Path,
     resume: bool,
     progress: Callable[[EpisodeLog], None] | None,
+    workers: int = 1,
+    processes: bool = True,
 ) -> LeaderResult:
     t_run = time.perf_counter()
     torch.manual_seed(config.seed)
@@ -306,12 +344,6 @@ def _train(
         if (run_dir / REPLAY_NAME).exists():
             buffer.load(torch.load(run_dir / REPLAY_NAME, weights_only=True))
     wall0 = counters["wall_ms"]
-    order = scene_order(config)
-    sim = Simulator(config.sim_config())
-    agent = LeaderAgent(
-        net, planner_config(config), sim.config, explore_sigma=settings.explore_sigma,
-        collect=True,
-    )  # fmt: skip
     logs: list[EpisodeLog] = []
 
     def save() -> None:
@@ -329,40 +361,43 @@ def _train(
             },
         )  # fmt: skip
 
-    while counters["episodes"] < config.episodes:
-        e = counters["episodes"]
-        scene = order[e % len(order)]
-        t_ep = time.perf_counter()
-        agent.samples = []
-        net.eval()
-        out = run_episode(sim, scene, agent, seed=config.seed + e)
-        buffer.add(agent.samples)
-        losses = _update(net, optimizer, buffer, config, settings, e)
-        counters["episodes"] += 1
-        counters["decisions"] += out.steps
-        counters["samples"] += len(agent.samples)
-        counters["updates"] += settings.steps_per_episode if losses else 0
-        values = [s.value for s in agent.samples]
-        log = EpisodeLog(
-            episode=counters["episodes"], scene_id=scene.scene_id, ret=out.ret,
-            length=out.steps, crash=out.crash, near_miss=out.near_miss, goal=out.goal,
-            wall_s=time.perf_counter() - t_ep, losses=losses,
-            planner={**out.effort, "fallbacks": float(out.fallbacks)},
-            value_mean=float(np.mean(values)) if values else None,
-        )  # fmt: skip
-        logs.append(log)
-        with (run_dir / LOG_NAME).open("a") as fh:
-            fh.write(json.dumps(dataclasses.asdict(log)) + "\n")
-        if progress is not None:
-            progress(log)
-        out_of_time = (
-            config.max_wall_s is not None and time.perf_counter() - t_run >= config.max_wall_s
-        )
-        done = counters["episodes"] >= config.episodes or out_of_time
-        if done or counters["episodes"] % config.checkpoint_every == 0:
-            save()
-        if out_of_time:
-            break
+    done = counters["episodes"] >= config.episodes
+    with EpisodePool(LeaderEpisodes(config, settings), workers, processes and not done,
+                     config.threads) as pool:  # fmt: skip
+        while not done:
+            t_round = time.perf_counter()
+            e0 = counters["episodes"]
+            todo = list(range(e0, min(e0 + workers, config.episodes)))
+            results = pool.round(net.state_dict(), todo)
+            share = (time.perf_counter() - t_round) / len(todo)  # a round's wall per episode
+            for e, (scene_id, out, samples, _) in zip(todo, results, strict=True):
+                t_up = time.perf_counter()
+                buffer.add(samples)
+                losses = _update(net, optimizer, buffer, config, settings, e)
+                counters["episodes"] += 1
+                counters["decisions"] += out.steps
+                counters["samples"] += len(samples)
+                counters["updates"] += settings.steps_per_episode if losses else 0
+                values = [smp.value for smp in samples]
+                log = EpisodeLog(
+                    episode=counters["episodes"], scene_id=scene_id, ret=out.ret,
+                    length=out.steps, crash=out.crash, near_miss=out.near_miss, goal=out.goal,
+                    wall_s=share + time.perf_counter() - t_up, losses=losses,
+                    planner={**out.effort, "fallbacks": float(out.fallbacks)},
+                    value_mean=float(np.mean(values)) if values else None,
+                )  # fmt: skip
+                logs.append(log)
+                with (run_dir / LOG_NAME).open("a") as fh:
+                    fh.write(json.dumps(dataclasses.asdict(log)) + "\n")
+                if progress is not None:
+                    progress(log)
+            out_of_time = (
+                config.max_wall_s is not None and time.perf_counter() - t_run >= config.max_wall_s
+            )
+            n = counters["episodes"]
+            done = n >= config.episodes or out_of_time
+            if done or n // config.checkpoint_every > (n - len(todo)) // config.checkpoint_every:
+                save()
     if not ckpt_path.exists():  # episodes == 0: still leave a loadable checkpoint
         save()
     if (run_dir / LOG_NAME).exists():

@@ -3,6 +3,7 @@ gradient through the critic, an episode, a training run, its checkpoint and its 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -268,6 +269,38 @@ def test_two_episode_training_writes_a_checkpoint_the_factory_loads(
     assert [r["episode"] for r in rows] == [1, 2, 3]
     assert [r["scene_id"] for r in rows] == [order[i].scene_id for i in range(3)]
     assert len({r["scene_id"] for r in rows}) == 3
+
+
+@pytest.mark.slow
+def test_training_rounds_in_worker_processes_equal_the_same_rounds_in_process(
+    tmp_path: Path,
+) -> None:
+    """Two collectors, four episodes in two rounds: the worker processes' run (weights,
+    log, buffer) equals the same rounds driven in this process."""
+    settings = LeaderSettings(min_buffer=2, steps_per_episode=2, batch_size=16)
+
+    def cfg(out: str) -> TrainConfig:
+        return dataclasses.replace(_small_train_config(tmp_path / out, 4), num_collectors=2,
+                                   backend="process")  # fmt: skip
+
+    procs = train_leader(cfg("procs"), settings)
+    local = train_leader(cfg("local"), settings, processes=False)
+    assert procs.counters["episodes"] == 4 and procs.counters["samples"] > 0
+    assert {k: v for k, v in procs.counters.items() if k != "wall_ms"} == {
+        k: v for k, v in local.counters.items() if k != "wall_ms"
+    }
+
+    def untimed(out: str) -> list[dict]:
+        rows = [json.loads(x) for x in (tmp_path / out / "log.jsonl").read_text().splitlines()]
+        for r in rows:
+            r.pop("wall_s")
+            r["planner"] = {k: v for k, v in r["planner"].items() if k not in ("PT", "NNET")}
+        return rows
+
+    assert untimed("procs") == untimed("local")
+    torch.testing.assert_close(load_leader_net(procs.checkpoint)[0].state_dict(),
+                               load_leader_net(local.checkpoint)[0].state_dict(),
+                               rtol=0, atol=0)  # fmt: skip
 
 
 def test_the_shipped_checkpoint_loads() -> None:
