@@ -20,8 +20,9 @@ episode is driven with lag by up to ``n - 1`` episodes' updates, as in any async
 actor-learner scheme (the reference ran its planner beside the learner, REFERENCE.md 8).
 
 A job (:class:`EpisodeJob`) is a picklable object: ``setup()`` builds the worker's state
-once (network, agent, simulator, numba warm-up), ``job(weights, episode)`` drives episode
-``episode`` with ``weights`` (a state dict) and returns a picklable result.
+once (network, agent, simulator, numba warm-up), ``job(weights, task)`` drives the episode
+``task`` names (its index, or a tuple that starts with it) with ``weights`` (a state dict)
+and returns a picklable result.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class EpisodeJob(Protocol):
 
     def setup(self) -> None: ...
 
-    def __call__(self, weights: Mapping[str, torch.Tensor], episode: int) -> Any: ...
+    def __call__(self, weights: Mapping[str, torch.Tensor], task: Any) -> Any: ...
 
 
 def pool_workers(num_collectors: int, backend: str, method: str, record: bool) -> int:
@@ -75,9 +76,9 @@ def _init(job: EpisodeJob, threads: int) -> None:
     _JOB = job
 
 
-def _run(args: tuple[Mapping[str, torch.Tensor], int]) -> Any:
-    weights, episode = args
-    return _JOB(weights, episode)
+def _run(args: tuple[Mapping[str, torch.Tensor], Any]) -> Any:
+    weights, task = args
+    return _JOB(weights, task)
 
 
 class EpisodePool:
@@ -107,15 +108,16 @@ class EpisodePool:
             with torch.random.fork_rng(devices=[]):
                 job.setup()
 
-    def round(self, weights: Mapping[str, torch.Tensor], episodes: Sequence[int]) -> list[Any]:
-        """Drive ``episodes`` (at most ``workers``) with ``weights``; results in order."""
-        if len(episodes) > self.workers:
+    def round(self, weights: Mapping[str, torch.Tensor], tasks: Sequence[Any]) -> list[Any]:
+        """Drive the episodes ``tasks`` name (at most ``workers``) with ``weights``;
+        the results in the order of ``tasks``."""
+        if len(tasks) > self.workers:
             raise ValueError(f"a round drives at most {self.workers} episodes")
         # a copy: the learner's updates must not reach an episode of this round
         frozen = {k: v.detach().clone() for k, v in weights.items()}
         if self._pool is None:
-            return [self.job(frozen, e) for e in episodes]
-        return self._pool.map(_run, [(frozen, e) for e in episodes], chunksize=1)
+            return [self.job(frozen, t) for t in tasks]
+        return self._pool.map(_run, [(frozen, t) for t in tasks], chunksize=1)
 
     def close(self) -> None:
         if self._pool is not None:

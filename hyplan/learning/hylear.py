@@ -30,8 +30,16 @@ and an empty buffer).
 Not read: the NavPPO and
 PPO fields, ``time_budget_s`` (the search is trial-capped under the non-binding
 :attr:`HyLEARSettings.planner_budget_s`, so that the machine's load does not change what
-is learned), ``record`` (no MCAP episodes), the collector backends (one scene at a time:
-the planner's search per decision dominates).
+is learned), ``record`` (no MCAP episodes).
+
+``num_collectors`` N > 1 with ``backend="process"``: the episodes run in rounds of N in
+worker processes (:mod:`hyplan.learning.episode_pool`), each with the actor's weights of
+the round's start; the learner then adds each episode's transitions to the buffer and
+runs the SAC updates that episode's decisions call for (one per ``update_every``
+decisions after the warm-up, as in one process), in episode order. So the updates follow
+their episode instead of interleaving with its decisions, and the warm-up's decision
+count (:func:`guided_action`) of a round's episodes starts at the round's start. One
+collector keeps the sequential loop, updates between decisions.
 
 ``HyLEARSettings.n_step`` > 1 (default 1, the reference's TD(0)) stores n-step
 transitions, the way TorchRL's ``MultiStep`` transform does: the clipped rewards of up to
@@ -95,6 +103,7 @@ from hyplan.checkpoint import (
 )
 from hyplan.keys import PLANNER_STATS
 from hyplan.learning.config import TrainConfig
+from hyplan.learning.episode_pool import EpisodePool, pool_workers
 from hyplan.learning.factories import scene_order, torch_threads
 from hyplan.learning.loop import (
     CHECKPOINT_NAME,
@@ -490,8 +499,11 @@ def train_hylear(
     resume: bool = False,
     overwrite: bool = False,
     progress: Callable[[EpisodeLog], None] | None = None,
+    processes: bool = True,
 ) -> HyLEARResult:
     """Train HyLEAR for ``config.episodes`` episodes in ``config.out_dir`` (module docstring).
+    ``processes=False`` drives the rounds of ``num_collectors > 1`` in this process (the
+    same run; tests).
 
     The run folder holds ``checkpoint.pt`` (kind :data:`RUN_KIND`: the loss module's
     state, the optimizer, counters episodes / frames / updates / wall_ms, the torch RNG
@@ -504,20 +516,57 @@ def train_hylear(
         RunExistsError: the folder holds a run, and neither ``resume`` nor ``overwrite``.
         FileNotFoundError: ``resume`` without a checkpoint.
         CheckpointMismatchError: resuming a run of another config, settings or kind.
-        ValueError: ``config.method`` is not ``"hylear"``; both ``resume`` and ``overwrite``.
+        ValueError: ``config.method`` is not ``"hylear"``; both ``resume`` and ``overwrite``;
+            Ray, or ``direct`` with several collectors.
     """
     if config.method != "hylear":
         raise ValueError(f"train_hylear trains method 'hylear', got {config.method!r}")
+    workers = pool_workers(config.num_collectors, config.backend, "hylear", record=False)
     settings = settings or HyLEARSettings()
     run_dir = Path(config.out_dir)
     prepare_run_dir(run_dir, resume, overwrite)
     with torch_threads(config.threads):
-        return _train(config, settings, run_dir, resume, progress)
+        return _train(config, settings, run_dir, resume, progress, workers, processes)
+
+
+class HyLEAREpisodes:
+    """An :class:`~hyplan.learning.episode_pool.EpisodeJob` of the rounds: the task
+    ``(e, step0)`` drives episode ``e`` (scene ``order[e % len]``, planner seed
+    ``seed + e``, guidance generator ``[seed, e]``) with the given actor weights, its
+    warm-up count starting at ``step0``; returns ``(scene_id, episode, transitions
+    stacked [n], wall_s)``."""
+
+    def __init__(self, config: TrainConfig, settings: HyLEARSettings) -> None:
+        self.config, self.settings = config, settings
+
+    def setup(self) -> None:
+        self.actor = make_actor(self.settings.net)
+        self.sim = Simulator(self.config.sim_config())
+        self.planner = _make_planner(self.config, self.settings)
+        self.order = scene_order(self.config)
+
+    def __call__(self, weights: Mapping[str, torch.Tensor], task: tuple[int, int]
+                 ) -> tuple[str, _Episode, TensorDict | None, float]:  # fmt: skip
+        t0 = time.perf_counter()
+        e, step0 = task
+        actor_net(self.actor).load_state_dict(weights)
+        scene = self.order[e % len(self.order)]
+        rng = np.random.default_rng([self.config.seed, e])
+        stored: list[TensorDict] = []
+        # the learner's sampled actions (otherwise="learner") from a stream of the episode's
+        # own, the same in a worker process as in the learner's (kept as it was)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(np.random.default_rng([self.config.seed, e, 1]).integers(2**31)))
+            ep = collect_episode(self.sim, scene, self.planner, self.actor, self.settings, rng,
+                                 step0, stored.append, None, seed=self.config.seed + e,
+                                 gamma=self.config.gamma)  # fmt: skip
+        batch = torch.stack(stored) if stored else None  # a few tensors through the pipe
+        return scene.scene_id, ep, batch, time.perf_counter() - t0
 
 
 def _train(
     config: TrainConfig, settings: HyLEARSettings, run_dir: Path, resume: bool,
-    progress: Callable[[EpisodeLog], None] | None,
+    progress: Callable[[EpisodeLog], None] | None, workers: int = 1, processes: bool = True,
 ) -> HyLEARResult:  # fmt: skip
     torch.manual_seed(config.seed)
     loss = make_loss(settings, config.gamma)
@@ -577,18 +626,11 @@ def _train(
                    "hylear": config_to_dict(settings), "rng": {"torch": torch.get_rng_state()}},
         )  # fmt: skip
 
-    while counters["episodes"] < config.episodes:
-        e = counters["episodes"]
-        scene = order[e % len(order)]
-        t_ep = time.perf_counter()
-        # One generator per episode: a resumed run draws what the uninterrupted one would.
-        rng = np.random.default_rng([config.seed, e])
-        ep = collect_episode(sim, scene, planner, loss.actor_network, settings, rng,
-                             counters["frames"], buffer.add, after_step,
-                             seed=config.seed + e, gamma=config.gamma)  # fmt: skip
+    def finish(scene_id: str, ep: _Episode, wall_s: float) -> bool:
+        """Count and log one episode; save when due; True when the run is done."""
         counters["episodes"] += 1
         counters["frames"] += ep.length
-        log = _episode_log(counters["episodes"], scene.scene_id, ep, time.perf_counter() - t_ep)
+        log = _episode_log(counters["episodes"], scene_id, ep, wall_s)
         logs.append(log)
         with (run_dir / LOG_NAME).open("a") as fh:
             fh.write(json.dumps(dataclasses.asdict(log)) + "\n")
@@ -599,8 +641,43 @@ def _train(
         done = counters["episodes"] >= config.episodes or out_of_time
         if done or counters["episodes"] % config.checkpoint_every == 0:
             save()
-        if done:
-            break
+        return done
+
+    if workers == 1:
+        while counters["episodes"] < config.episodes:
+            e = counters["episodes"]
+            scene = order[e % len(order)]
+            t_ep = time.perf_counter()
+            # One generator per episode: a resumed run draws what the uninterrupted one would.
+            rng = np.random.default_rng([config.seed, e])
+            ep = collect_episode(sim, scene, planner, loss.actor_network, settings, rng,
+                                 counters["frames"], buffer.add, after_step,
+                                 seed=config.seed + e, gamma=config.gamma)  # fmt: skip
+            if finish(scene.scene_id, ep, time.perf_counter() - t_ep):
+                break
+    elif counters["episodes"] < config.episodes:
+        with EpisodePool(HyLEAREpisodes(config, settings), workers, processes,
+                         config.threads) as pool:  # fmt: skip
+            done = False
+            while not done:
+                t_round = time.perf_counter()
+                e0, step0 = counters["episodes"], counters["frames"]
+                todo = [(e, step0) for e in range(e0, min(e0 + workers, config.episodes))]
+                weights = actor_net(loss.actor_network).state_dict()
+                results = pool.round(weights, todo)
+                share = (time.perf_counter() - t_round) / len(todo)
+                for scene_id, ep, batch, _ in results:
+                    t_up = time.perf_counter()
+                    if batch is not None:
+                        buffer.extend(batch)
+                    start = counters["frames"]
+                    for step in range(start + 1, start + ep.length + 1):
+                        losses = after_step(step)
+                        if losses is not None:
+                            ep.losses.append(losses)
+                    done = finish(scene_id, ep, share + time.perf_counter() - t_up)
+                    if done:
+                        break
     if (run_dir / LOG_NAME).exists():
         plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
     return HyLEARResult(run_dir, path, run_dir / LOG_NAME, dict(counters), logs)

@@ -280,6 +280,48 @@ def test_unobserved_accelerate_guides_with_accelerate_while_no_exo_agent_is_visi
     assert any(not v and a != int(Action.ACCELERATE) for v, a in seen)  # the rule mattered
 
 
+@pytest.mark.slow
+def test_training_rounds_in_worker_processes_equal_the_same_rounds_in_process(
+    tmp_path: Path,
+) -> None:
+    """Two collectors, four episodes in two rounds (the learner's sampled actions, so the
+    episodes' own torch streams matter): the worker processes' run (the loss module's
+    state, counters, log) equals the same rounds in this process; every episode's
+    decisions get their updates."""
+    settings = dataclasses.replace(SMALL, otherwise="learner")
+
+    def run(out: str, processes: bool):
+        cfg = TrainConfig(method="hylear", episodes=4, out_dir=str(tmp_path / out),
+                          reward="reference", num_scenarios=30, max_trials=2,
+                          families=("S4",), checkpoint_every=1, record=False,
+                          num_collectors=2, backend="process")  # fmt: skip
+        return train_hylear(cfg, settings, processes=processes)
+
+    procs, local = run("procs", True), run("local", False)
+    strip = {"wall_ms"}
+    assert {k: v for k, v in procs.counters.items() if k not in strip} == {
+        k: v for k, v in local.counters.items() if k not in strip
+    }
+    frames = procs.counters["frames"]
+    # one update per update_every decisions after the warm-up, as in one process
+    expected = sum(1 for t in range(1, frames + 1)
+                   if t > settings.warmup_steps and t % settings.update_every == 0)  # fmt: skip
+    assert procs.counters["updates"] == expected > 0
+
+    def untimed(res) -> list[dict]:
+        rows = [json.loads(x) for x in res.log.read_text().splitlines()]
+        for r in rows:
+            r.pop("wall_s")
+            r["planner"] = {k: v for k, v in r["planner"].items() if k not in ("PT", "NNET")}
+        return rows
+
+    assert untimed(procs) == untimed(local)
+    a = load_checkpoint(procs.checkpoint, allow_version_mismatch=True).model
+    b = load_checkpoint(local.checkpoint, allow_version_mismatch=True).model
+    for k, v in a.items():
+        torch.testing.assert_close(b[k], v, rtol=0, atol=0)
+
+
 def test_training_resume_export_and_the_factory(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
