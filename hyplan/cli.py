@@ -538,6 +538,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "hyplan_minmax_decision_ms_p50": ("<=", 30.0),  # the reference's confidence mapping
         "hyplan_minmax_ratio_p50": ("<=", 0.5),
         "hyplan_render_ms_per_node": ("<=", 0.05),
+        # issue 10: training throughput (both cores)
+        "navppo_2proc_b16_decisions_per_s": (">=", 2000.0),
+        "navppo_update_decisions_per_s": (">=", 20000.0),
+        "hyplan_2proc_decisions_per_s": (">=", 100.0),
     }
     from hyplan.bench import bench_env, bench_recording_overhead
 

@@ -25,7 +25,7 @@ from hyplan.learning.factories import (
 )
 from hyplan.models.navppo import make_navppo
 
-__all__ = ["bench_nn", "bench_train"]
+__all__ = ["bench_episode_pool", "bench_nn", "bench_train"]
 
 
 def bench_nn(nodes: int = 16, passes: int = 10, repeats: int = 50) -> dict[str, float]:
@@ -112,14 +112,18 @@ def bench_train(
     * The NavPPO and NavA2C updates (:func:`update_batch`, default epochs and
       minibatches) on a collected ``[16, 32]`` batch, one untimed update first.
     * HyPlan's training collection (IS-DESPOT*, K = 100, 75 ms budget, untrained critic)
-      on one scene: ``warmup`` untimed decisions, then 40 timed ones.
+      on one scene: ``warmup`` untimed decisions, then 40 timed ones; and, when
+      ``workers > 1``, through ``workers`` process collectors (whole episodes, each
+      worker's first untimed, then episodes until ``decisions // 2`` decisions).
+    * The hybrid baselines' episode pool (:func:`bench_episode_pool`, HyLEAP).
 
     Returns:
         ``navppo_b1_decisions_per_s``, ``navppo_b16_decisions_per_s``,
         ``navppo_{workers}proc_b16_decisions_per_s`` (decisions per second of
         collection), ``navppo_update_decisions_per_s`` and
         ``nava2c_update_decisions_per_s`` (collected decisions per second of update wall
-        time), ``hyplan_decisions_per_s``.
+        time), ``hyplan_decisions_per_s``, ``hyplan_{workers}proc_decisions_per_s``,
+        and :func:`bench_episode_pool`'s figures.
     """
     out: dict[str, float] = {}
     with torch_threads(1):
@@ -148,4 +152,42 @@ def bench_train(
             t0 = time.perf_counter()
             env.rollout(40, policy, break_when_any_done=False)
             out["hyplan_decisions_per_s"] = 40 / (time.perf_counter() - t0)
+        if workers > 1:
+            procs = dataclasses.replace(cfg, num_collectors=workers, backend="process")
+            rate, _ = _collector_rate(procs, decisions // 2, workers)
+            out[f"hyplan_{workers}proc_decisions_per_s"] = rate
+            out.update(bench_episode_pool(workers, seed=seed))
+    return out
+
+
+def bench_episode_pool(
+    workers: int = 2, rounds: int = 2, max_steps: int = 16, seed: int = 0
+) -> dict[str, float]:
+    """Episodes per second of the hybrid baselines' training episodes (HyLEAP's job,
+    :class:`~hyplan.learning.hyleap.HyLEAPEpisodes`, 3 trials per search), driven by
+    :class:`~hyplan.learning.episode_pool.EpisodePool` in this process (one worker) and
+    in ``workers`` processes: one untimed round each (process start, numba), then
+    ``rounds`` rounds of episodes of ``max_steps`` decisions at most, the same episodes.
+
+    Returns:
+        ``hyleap_pool_1_episodes_per_s``, ``hyleap_pool_{workers}proc_episodes_per_s`` and
+        their ratio ``hyleap_pool_speedup``.
+    """
+    from hyplan.learning.episode_pool import EpisodePool
+    from hyplan.learning.hyleap import HyLEAPEpisodes
+
+    cfg = TrainConfig(method="hyleap", seed=seed, out_dir="", record=False, max_trials=3)
+    weights = make_navppo(cfg.net).net.state_dict()
+    episodes = list(range(rounds * workers))  # the same episodes for both
+    out: dict[str, float] = {}
+    for n, processes, key in ((1, False, "hyleap_pool_1_episodes_per_s"),
+                              (workers, True, f"hyleap_pool_{workers}proc_episodes_per_s")):
+        with EpisodePool(HyLEAPEpisodes(cfg, max_steps), n, processes) as pool:
+            pool.round(weights, [len(episodes) + i for i in range(n)])  # untimed
+            t0 = time.perf_counter()
+            for i in range(0, len(episodes), n):
+                pool.round(weights, episodes[i : i + n])
+            out[key] = len(episodes) / (time.perf_counter() - t0)
+    out["hyleap_pool_speedup"] = out[f"hyleap_pool_{workers}proc_episodes_per_s"] / out[
+        "hyleap_pool_1_episodes_per_s"]
     return out
