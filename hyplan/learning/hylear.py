@@ -113,6 +113,7 @@ from hyplan.learning.loop import (
     EpisodeLog,
     TrainResult,
     check_run_dir,
+    merge_phases,
     prepare_run_dir,
     report_train_error,
 )
@@ -706,26 +707,16 @@ def export_checkpoint(
     extra = {k: v for k, v in ckpt.extra.items() if k != "rng"}
     counters = dict(ckpt.counters)
     if earlier:
-        phases = []
+        prevs = []
         for prev_path in earlier:
-            prev = load_checkpoint(prev_path, allow_version_mismatch=True)
-            if prev.kind not in (RUN_KIND, ACTOR_KIND):
+            prevs.append(load_checkpoint(prev_path, allow_version_mismatch=True))
+            if prevs[-1].kind not in (RUN_KIND, ACTOR_KIND):
                 raise CheckpointMismatchError(
-                    Path(prev_path), [("kind", prev.kind, f"{RUN_KIND} or {ACTOR_KIND}")]
+                    Path(prev_path), [("kind", prevs[-1].kind, f"{RUN_KIND} or {ACTOR_KIND}")]
                 )
-            phases.append(prev.extra.get("phases") or [_phase(prev)])
-            for k, v in prev.counters.items():
-                counters[k] = counters.get(k, 0) + int(v)
-        extra["phases"] = [ph for group in phases for ph in group] + [_phase(ckpt)]
+        counters, extra["phases"] = merge_phases(ckpt, prevs, ("train_config", "hylear"))
     return save_checkpoint(out_path, net, settings.net, kind=ACTOR_KIND,
                            counters=counters, extra=extra)  # fmt: skip
-
-
-def _phase(ckpt: Any) -> dict[str, Any]:
-    """One training phase's record in an exported checkpoint's ``extra["phases"]``."""
-    return {"kind": ckpt.kind, "counters": dict(ckpt.counters),
-            "train_config": ckpt.extra.get("train_config"),
-            "hylear": ckpt.extra.get("hylear")}  # fmt: skip
 
 
 def run_from_cli(

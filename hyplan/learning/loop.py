@@ -546,7 +546,7 @@ def export_checkpoint(
             NavPPO's weights), oldest first: their counters (episodes,
             frames, updates, wall time) are added to the run's, so Table I's training
             time covers every phase; ``extra["phases"]`` lists each phase's counters and
-            training config.
+            training config (:func:`merge_phases`).
     """
     ckpt = load_checkpoint(run_checkpoint, allow_version_mismatch=True)
     net_config = config_from_dict(NavPPOConfig, ckpt.config)
@@ -555,17 +555,39 @@ def export_checkpoint(
     extra = {k: v for k, v in ckpt.extra.items() if k != "rng"}
     counters = dict(ckpt.counters)
     if earlier:
-        phases = []
+        prevs = []
         for path in earlier:
-            prev = load_checkpoint(path, allow_version_mismatch=True)
-            _require_navppo_kind(prev.kind, path)
-            phases.append({"kind": prev.kind, "counters": dict(prev.counters),
-                           "train_config": prev.extra.get("train_config")})  # fmt: skip
-            for k, v in prev.counters.items():
-                counters[k] = counters.get(k, 0) + int(v)
-        phases.append({"kind": ckpt.kind, "counters": dict(ckpt.counters),
-                       "train_config": ckpt.extra.get("train_config")})  # fmt: skip
-        extra["phases"] = phases
+            prevs.append(load_checkpoint(path, allow_version_mismatch=True))
+            _require_navppo_kind(prevs[-1].kind, path)
+        counters, extra["phases"] = merge_phases(ckpt, prevs)
     return save_checkpoint(
         out_path, modules.net, net_config, kind=ckpt.kind, counters=counters, extra=extra
     )
+
+
+def merge_phases(
+    ckpt: Any, earlier: Sequence[Any], keys: Sequence[str] = ("train_config",)
+) -> tuple[dict[str, int], list[dict[str, Any]]]:
+    """The counters of a run and of the earlier phases of its weights, summed, and the
+    list of every phase, oldest first (Table I's training time covers them all).
+
+    Each phase is recorded as ``{"kind", "counters", <keys of its extra>}``; an earlier
+    checkpoint that is itself an export with ``extra["phases"]`` contributes its own
+    phases (each phase appears once, however many exports it went through).
+
+    Args:
+        ckpt: the run's checkpoint (the last phase).
+        earlier: the earlier phases' checkpoints, oldest first.
+        keys: the ``extra`` entries each phase record keeps.
+    """
+    def record(c: Any) -> dict[str, Any]:
+        return {"kind": c.kind, "counters": dict(c.counters),
+                **{k: c.extra.get(k) for k in keys}}  # fmt: skip
+
+    counters = {k: int(v) for k, v in ckpt.counters.items()}
+    phases: list[dict[str, Any]] = []
+    for prev in earlier:
+        phases += prev.extra.get("phases") or [record(prev)]
+        for k, v in prev.counters.items():
+            counters[k] = counters.get(k, 0) + int(v)
+    return counters, [*phases, record(ckpt)]

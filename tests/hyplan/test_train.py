@@ -691,6 +691,15 @@ def test_export_adds_the_earlier_phases_counters(tmp_path: Path) -> None:
     assert out.counters == {"episodes": 14, "frames": 700, "updates": 4, "wall_ms": 1250}
     assert [p["counters"] for p in out.extra["phases"]] == [c1, c2]
     assert [p["train_config"]["seed"] for p in out.extra["phases"]] == [0, 1]
+    # a third phase on top of the export: every phase listed once, the counters summed
+    three = tmp_path / "3.pt"
+    c3 = {"episodes": 2, "frames": 90, "updates": 2, "wall_ms": 40}
+    save_checkpoint(three, net, NavPPOConfig(), kind="navppo/hyplan", counters=c3,
+                    extra={"train_config": {"reward": "reference", "seed": 2}})  # fmt: skip
+    out3 = load_checkpoint(export_checkpoint(three, tmp_path / "ship3.pt", [tmp_path / "ship.pt"]))
+    assert out3.counters == {"episodes": 16, "frames": 790, "updates": 6, "wall_ms": 1290}
+    assert [p["counters"] for p in out3.extra["phases"]] == [c1, c2, c3]
+    assert [p["kind"] for p in out3.extra["phases"]] == ["navppo/navppo"] * 2 + ["navppo/hyplan"]
     save_checkpoint(other, net, NavPPOConfig(), kind="autobots/x", counters=c1)
     with pytest.raises(CheckpointMismatchError, match="kind"):
         export_checkpoint(two, tmp_path / "bad.pt", [other])
