@@ -540,6 +540,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "hyplan_render_ms_per_node": ("<=", 0.05),
         # issue 10: training throughput (both cores)
         "navppo_2proc_b16_decisions_per_s": (">=", 2000.0),
+        "navppo_2proc_b32_decisions_per_s": (">=", 2000.0),
         "navppo_update_decisions_per_s": (">=", 20000.0),
         "hyplan_2proc_decisions_per_s": (">=", 100.0),
     }

@@ -106,9 +106,9 @@ def bench_train(
     * NavPPO collection through the training's own ``Collector`` (perception + policy +
       env + TorchRL's per-step machinery) with one env of ``B = 1`` (``T = 32``) and of
       ``B = 16`` scenes (``T = 32``), and, when ``workers > 1``, ``workers`` process
-      collectors of ``B = 16`` each (``T = 16``; the learner receives their batches,
-      ``2 * decisions`` timed). One batch (each worker's first) is untimed, then batches
-      until ``decisions``.
+      collectors of ``B = 16`` and of ``B = 32`` each (``T = 16``; the learner receives
+      their batches, ``4 * decisions`` timed). One batch (each worker's first) is
+      untimed, then batches until ``decisions``.
     * The NavPPO and NavA2C updates (:func:`update_batch`, default epochs and
       minibatches) on a collected ``[16, 32]`` batch, one untimed update first.
     * HyPlan's training collection (IS-DESPOT*, K = 100, 75 ms budget, untrained critic)
@@ -119,7 +119,7 @@ def bench_train(
 
     Returns:
         ``navppo_b1_decisions_per_s``, ``navppo_b16_decisions_per_s``,
-        ``navppo_{workers}proc_b16_decisions_per_s`` (decisions per second of
+        ``navppo_{workers}proc_b{16,32}_decisions_per_s`` (decisions per second of
         collection), ``navppo_update_decisions_per_s`` and
         ``nava2c_update_decisions_per_s`` (collected decisions per second of update wall
         time), ``hyplan_decisions_per_s``, ``hyplan_{workers}proc_decisions_per_s``,
@@ -136,11 +136,12 @@ def bench_train(
         a2c = dataclasses.replace(b16, method="nava2c")
         out["nava2c_update_decisions_per_s"] = _update_rate(a2c, batches[0], batches[1])
         if workers > 1:  # last: the worker processes may take a moment to wind down
-            procs = dataclasses.replace(
-                base, num_envs=16, rollout_len=16, num_collectors=workers, backend="process"
-            )
-            rate, _ = _collector_rate(procs, 2 * decisions, workers)
-            out[f"navppo_{workers}proc_b16_decisions_per_s"] = rate
+            for b in (16, 32):
+                procs = dataclasses.replace(
+                    base, num_envs=b, rollout_len=16, num_collectors=workers, backend="process"
+                )
+                rate, _ = _collector_rate(procs, 4 * decisions, workers)
+                out[f"navppo_{workers}proc_b{b}_decisions_per_s"] = rate
 
         cfg = TrainConfig(method="hyplan", seed=seed, out_dir="")
         torch.manual_seed(seed)
