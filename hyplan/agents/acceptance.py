@@ -43,6 +43,7 @@ __all__ = [
     "ConstantActionAgent",
     "EpisodeMeasure",
     "dropout_spread_stats",
+    "value_return_by_outcome",
     "lane_entry_speed",
     "measure_episodes",
     "rank",
@@ -350,3 +351,38 @@ def dropout_spread_stats(
         "err_crash": mean(err[crash]),
         "err_other": mean(err[~crash]),
     }
+
+
+def value_return_by_outcome(
+    value: np.ndarray, target: np.ndarray, crash_episode: np.ndarray, goal_episode: np.ndarray
+) -> dict[str, float]:
+    """Where r(V, G) is lost: the decisions split by how their episode ended.
+
+    Args:
+        value, target: ``[n]`` the critic's value and the realised return ``G_t``.
+        crash_episode, goal_episode: ``[n]`` bool, the decision's episode ended in a crash /
+            at the goal (neither: the timeout).
+
+    Returns:
+        ``r_all`` (Pearson over every decision with a finite value), ``r_without_crash``
+        (over the decisions of the episodes without a crash), ``r_goal`` (goal episodes
+        only); for each outcome ``o`` of ``crash``, ``timeout`` and ``goal``: ``share_o``
+        (its share of the decisions), ``value_o`` and ``return_o`` (their means).
+    """
+    v, g = np.asarray(value, float), np.asarray(target, float)
+    crash, goal = np.asarray(crash_episode, bool), np.asarray(goal_episode, bool)
+    ok = np.isfinite(v) & np.isfinite(g)
+    v, g, crash = v[ok], g[ok], crash[ok]
+    goal = goal[ok] & ~crash
+
+    def r(sel: np.ndarray) -> float:
+        if sel.sum() < 3 or np.std(v[sel]) == 0.0 or np.std(g[sel]) == 0.0:
+            return math.nan
+        return float(np.corrcoef(v[sel], g[sel])[0, 1])
+
+    out = {"r_all": r(np.ones_like(crash)), "r_without_crash": r(~crash), "r_goal": r(goal)}
+    for name, sel in (("crash", crash), ("timeout", ~crash & ~goal), ("goal", goal)):
+        out[f"share_{name}"] = float(sel.mean()) if sel.size else math.nan
+        out[f"value_{name}"] = float(v[sel].mean()) if sel.any() else math.nan
+        out[f"return_{name}"] = float(g[sel].mean()) if sel.any() else math.nan
+    return out

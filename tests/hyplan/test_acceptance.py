@@ -17,6 +17,7 @@ from hyplan.agents.acceptance import (
     rank,
     route_frame,
     spearman,
+    value_return_by_outcome,
 )
 
 # An L-shaped route: 10 m along +x, then 10 m along -y (a right turn).
@@ -145,3 +146,20 @@ def test_root_mc_probe_spreads_and_restores_the_dropout():
     # the dropout mean scatters around the deterministic root value, within a few sd
     z = (ten.mc_mean - ten.values) / (ten.mc_std / np.sqrt(10))
     assert np.median(np.abs(z)) < 3.0
+
+
+def test_value_return_by_outcome_by_hand():
+    # two goal episodes' decisions, one timeout's, one crash's (its value stays high)
+    v = np.array([0.2, 0.4, 0.6, 0.3, 0.3, 0.5, 0.5, np.nan])
+    g = np.array([0.3, 0.5, 0.6, -0.1, -0.2, -1.5, -1.6, 0.0])
+    crash = np.array([0, 0, 0, 0, 0, 1, 1, 0], bool)
+    goal = np.array([1, 1, 1, 0, 0, 0, 0, 1], bool)
+    s = value_return_by_outcome(v, g, crash, goal)
+    ok = slice(0, 7)
+    assert s["r_all"] == pytest.approx(np.corrcoef(v[ok], g[ok])[0, 1])
+    assert s["r_without_crash"] == pytest.approx(np.corrcoef(v[:5], g[:5])[0, 1])
+    assert s["r_goal"] == pytest.approx(np.corrcoef(v[:3], g[:3])[0, 1])
+    assert s["r_goal"] > 0.9 and s["r_all"] < 0.2  # the crash decisions cost the r
+    assert s["share_crash"] == pytest.approx(2 / 7) and s["share_timeout"] == pytest.approx(2 / 7)
+    assert s["value_crash"] == pytest.approx(0.5) and s["return_crash"] == pytest.approx(-1.55)
+    assert s["value_goal"] == pytest.approx(0.4) and s["return_timeout"] == pytest.approx(-0.15)

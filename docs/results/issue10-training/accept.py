@@ -46,6 +46,7 @@ from hyplan.agents.acceptance import (
     dropout_spread_stats,
     measure_episodes,
     root_mc_probe,
+    value_return_by_outcome,
 )
 from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
 from hyplan.agents.learners import LearnerAgent, load_network
@@ -109,6 +110,10 @@ def summarise(eps: list[EpisodeMeasure]) -> dict[str, object]:
     if ok.sum() > 2:
         out["value_return_r"] = float(np.corrcoef(v[ok], g[ok])[0, 1])
         out["value_return_r_ci"] = _bootstrap_r(eps)
+        per = [np.full((len(e.values), 2), (e.crash, e.goal)) for e in eps]
+        out["by_outcome"] = value_return_by_outcome(
+            v, g, np.concatenate([p[:, 0] for p in per]), np.concatenate([p[:, 1] for p in per])
+        )
     mu = np.concatenate([e.mc_mean for e in eps]) if eps else np.zeros(0)
     if mu.size:
         sd = np.concatenate([e.mc_std for e in eps])
