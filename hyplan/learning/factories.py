@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import pickle
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -300,6 +301,16 @@ def _episode_collector(
     return _worker_collector(config, makers, policy, common, per_worker)
 
 
+def _check_picklable(policy: Any) -> None:
+    """Refuse, by name, a policy that cannot travel to a worker: TorchRL's collector would
+    start the workers, which fail to unpickle it, and wait for them forever."""
+    try:
+        pickle.dumps(policy)
+    except (pickle.PicklingError, AttributeError, TypeError) as e:
+        raise RuntimeError(f"the collector policy {type(policy).__name__} cannot be sent to "
+                           f"worker processes (it does not pickle: {e})") from e  # fmt: skip
+
+
 def _worker_collector(
     config: TrainConfig,
     makers: list[_EnvMaker],
@@ -313,6 +324,7 @@ def _worker_collector(
     """
     if config.backend == "ray" and importlib.util.find_spec("ray") is None:
         raise RuntimeError("backend='ray' needs the optional Ray extra: pip install 'hyplan[ray]'")
+    _check_picklable(policy)
     n = len(makers)
     if config.backend == "ray":
         return Collector(

@@ -113,3 +113,13 @@ def test_hyplan_process_workers_plan_with_the_learners_critic(tmp_path) -> None:
     finally:
         collector.shutdown()
     assert values[-2:] == [0.75, 0.75], values
+
+
+def test_a_policy_that_does_not_pickle_is_refused_before_workers_start(tmp_path) -> None:
+    cfg = TrainConfig(method="navppo", episodes=1, num_collectors=2, backend="process",
+                      out_dir=str(tmp_path), families=("S1",), num_envs=1)  # fmt: skip
+    modules = make_navppo(cfg.net)
+    policy = make_policy(cfg, modules)
+    policy.not_picklable = lambda x: x  # a closure: the failure HyPlan's policy once had
+    with pytest.raises(RuntimeError, match="does not pickle"):
+        make_collector(cfg, modules, policy, scene_order(cfg))
