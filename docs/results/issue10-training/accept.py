@@ -1,7 +1,8 @@
 """The training issue's acceptance figures on the calibration split; from the repo root:
 
     .venv/bin/python docs/results/issue10-training/accept.py learners OUT_DIR \
-        [--per-family 20] [--navppo CKPT] [--nava2c CKPT]
+        [--per-family 20] [--navppo CKPT] [--nava2c CKPT] [--only-trained] \
+        [--methods navppo,nava2c] [--sampled-only] [--tag SUFFIX]
     .venv/bin/python docs/results/issue10-training/accept.py hyplan OUT_DIR \
         [--per-family 20] [--hyplan CKPT] [--name hyplan] [--kind hyplan|navppo]
 
@@ -181,6 +182,12 @@ def main() -> None:
                          "load-independent; default: 0.1 s wall-clock, no cap")
     ap.add_argument("--only-trained", action="store_true",
                     help="learners: the trained networks only (no untrained, no accelerate)")
+    ap.add_argument("--methods", default="navppo,nava2c",
+                    help="learners: which trained networks (comma-separated)")
+    ap.add_argument("--sampled-only", action="store_true",
+                    help="learners: the sampled rows only (as evaluated), not the greedy ones")
+    ap.add_argument("--tag", default="",
+                    help="learners: suffix of the rows' names (another checkpoint's rows)")
     args = ap.parse_args()
     if args.group == "summary":
         write_summary(args.out)
@@ -194,11 +201,13 @@ def main() -> None:
         # the reward the shipped learners were trained on: every learner-group row's ret_g
         learner_reward = RewardConfig.named(load_network("navppo", args.navppo).train_reward)
     if args.group == "learners":
-        for m in ("navppo", "nava2c"):
+        for m in args.methods.split(","):
             net = load_network(m, getattr(args, m))
-            agents.append((f"{m}_trained", LearnerAgent(net, m, sim.config, sample=False),
-                           None, RewardConfig.named(net.train_reward)))  # fmt: skip
-            agents.append((f"{m}_trained_sampled",
+            if not args.sampled_only:
+                agents.append((f"{m}_trained{args.tag}",
+                               LearnerAgent(net, m, sim.config, sample=False),
+                               None, RewardConfig.named(net.train_reward)))  # fmt: skip
+            agents.append((f"{m}_trained_sampled{args.tag}",
                            LearnerAgent(net, m, sim.config, sample=True, seed=0), None,
                            RewardConfig.named(net.train_reward)))  # fmt: skip
         if not args.only_trained:
