@@ -28,12 +28,13 @@ and returns a picklable result.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 import torch
 
-__all__ = ["EpisodeJob", "EpisodePool", "pool_workers"]
+__all__ = ["EpisodeJob", "EpisodePool", "checkpoint_due", "pool_workers"]
 
 
 class EpisodeJob(Protocol):
@@ -64,6 +65,12 @@ def pool_workers(num_collectors: int, backend: str, method: str, record: bool) -
         raise ValueError(f"{method}: recording training episodes (--record) needs one "
                          "collector; pass --no-record with --num-collectors > 1")  # fmt: skip
     return n
+
+
+def checkpoint_due(before: int, after: int, every: int) -> bool:
+    """A round took the episode count from ``before`` to ``after``: did it pass a multiple
+    of ``every`` (the checkpoint is written then, as after every ``every`` episodes)?"""
+    return after // every > before // every
 
 
 _JOB: Any = None  # the worker process's job (set by _init)
@@ -118,6 +125,25 @@ class EpisodePool:
         if self._pool is None:
             return [self.job(frozen, t) for t in tasks]
         return self._pool.map(_run, [(frozen, t) for t in tasks], chunksize=1)
+
+    def next_round(
+        self,
+        weights: Mapping[str, torch.Tensor],
+        first: int,
+        stop: int,
+        task: Callable[[int], Any] = lambda e: e,
+    ) -> tuple[list[int], list[Any], float]:
+        """Drive the next round: episodes ``first, first + 1, ...`` (at most ``workers``,
+        none from ``stop`` on), each named to its job by ``task(e)``.
+
+        Returns:
+            The round's episode indices, their results in that order, and the round's wall
+            time per episode (s).
+        """
+        t0 = time.perf_counter()
+        episodes = list(range(first, min(first + self.workers, stop)))
+        results = self.round(weights, [task(e) for e in episodes])
+        return episodes, results, (time.perf_counter() - t0) / max(len(episodes), 1)
 
     def close(self) -> None:
         if self._pool is not None:

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,7 +63,7 @@ from hyplan.agents.base import Decision, StepRecord
 from hyplan.agents.hyleap import NAME, ROOT_X_IN_KEY, HyLEAPAgent, hyleap_config
 from hyplan.checkpoint import config_to_dict
 from hyplan.learning.config import TrainConfig
-from hyplan.learning.episode_pool import EpisodePool, pool_workers
+from hyplan.learning.episode_pool import EpisodePool, checkpoint_due, pool_workers
 from hyplan.learning.factories import scene_order, torch_threads
 from hyplan.learning.loop import (
     CHECKPOINT_NAME,
@@ -309,7 +308,7 @@ def _check_config(config: TrainConfig) -> int:
 class HyLEAPEpisodes:
     """An :class:`~hyplan.learning.episode_pool.EpisodeJob`: HyLEAP's planner drives
     episode ``e`` (scene ``order[e % len]``, search seed :func:`episode_seed`) with the
-    given weights; returns ``(scene_id, EpisodeData, wall_s)``.
+    given weights; returns ``(scene_id, EpisodeData)``.
 
     Args:
         config: the run.
@@ -338,8 +337,7 @@ class HyLEAPEpisodes:
         warm_up(self.agent, self.order[0], self.sim)
 
     def __call__(self, weights: Mapping[str, torch.Tensor], e: int
-                 ) -> tuple[str, EpisodeData, float]:  # fmt: skip
-        t0 = time.perf_counter()
+                 ) -> tuple[str, EpisodeData]:  # fmt: skip
         self.net.load_state_dict(weights)
         scene, seed = self.order[e % len(self.order)], episode_seed(self.config, e)
         writer = None
@@ -350,7 +348,7 @@ class HyLEAPEpisodes:
         with torch.no_grad():
             data = collect_episode(self.agent, self.sim, scene, seed, self.config.gamma,
                                    writer, self.max_steps)  # fmt: skip
-        return scene.scene_id, data, time.perf_counter() - t0
+        return scene.scene_id, data
 
 
 def train_hyleap(
@@ -422,12 +420,9 @@ def _train(
     done = counters["episodes"] >= config.episodes
     with EpisodePool(job, workers, processes and not done, config.threads) as pool:
         while not done:
-            t_round = time.perf_counter()
             e0 = counters["episodes"]
-            todo = list(range(e0, min(e0 + workers, config.episodes)))
-            results = pool.round(net.state_dict(), todo)
-            share = (time.perf_counter() - t_round) / len(todo)  # a round's wall per episode
-            for scene_id, data, _ in results:
+            _, results, share = pool.next_round(net.state_dict(), e0, config.episodes)
+            for scene_id, data in results:
                 net.train()
                 losses = update_episode(net, optimizer, data, config.max_grad_norm)
                 net.eval()
@@ -444,8 +439,7 @@ def _train(
                     value_mean=float(finite.mean()) if finite.size else None,
                 ))  # fmt: skip
             done = counters["episodes"] >= config.episodes or run.out_of_time()
-            n = counters["episodes"]
-            if done or n // config.checkpoint_every > (n - len(todo)) // config.checkpoint_every:
+            if done or checkpoint_due(e0, counters["episodes"], config.checkpoint_every):
                 run.save()
     if (run_dir / LOG_NAME).exists():
         plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)

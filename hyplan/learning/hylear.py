@@ -535,7 +535,7 @@ class HyLEAREpisodes:
     ``(e, step0)`` drives episode ``e`` (scene ``order[e % len]``, planner seed
     ``seed + e``, guidance generator ``[seed, e]``) with the given actor weights, its
     warm-up count starting at ``step0``; returns ``(scene_id, episode, transitions
-    stacked [n], wall_s)``."""
+    stacked [n])``."""
 
     def __init__(self, config: TrainConfig, settings: HyLEARSettings) -> None:
         self.config, self.settings = config, settings
@@ -547,8 +547,7 @@ class HyLEAREpisodes:
         self.order = scene_order(self.config)
 
     def __call__(self, weights: Mapping[str, torch.Tensor], task: tuple[int, int]
-                 ) -> tuple[str, _Episode, TensorDict | None, float]:  # fmt: skip
-        t0 = time.perf_counter()
+                 ) -> tuple[str, _Episode, TensorDict | None]:  # fmt: skip
         e, step0 = task
         actor_net(self.actor).load_state_dict(weights)
         scene = self.order[e % len(self.order)]
@@ -562,7 +561,7 @@ class HyLEAREpisodes:
                                  step0, stored.append, None, seed=self.config.seed + e,
                                  gamma=self.config.gamma)  # fmt: skip
         batch = torch.stack(stored) if stored else None  # a few tensors through the pipe
-        return scene.scene_id, ep, batch, time.perf_counter() - t0
+        return scene.scene_id, ep, batch
 
 
 def _train(
@@ -661,13 +660,12 @@ def _train(
                          config.threads) as pool:  # fmt: skip
             done = False
             while not done:
-                t_round = time.perf_counter()
-                e0, step0 = counters["episodes"], counters["frames"]
-                todo = [(e, step0) for e in range(e0, min(e0 + workers, config.episodes))]
-                weights = actor_net(loss.actor_network).state_dict()
-                results = pool.round(weights, todo)
-                share = (time.perf_counter() - t_round) / len(todo)
-                for scene_id, ep, batch, _ in results:
+                step0 = counters["frames"]
+                _, results, share = pool.next_round(
+                    actor_net(loss.actor_network).state_dict(), counters["episodes"],
+                    config.episodes, task=lambda e, step0=step0: (e, step0),
+                )  # fmt: skip
+                for scene_id, ep, batch in results:
                     t_up = time.perf_counter()
                     if batch is not None:
                         buffer.extend(batch)

@@ -66,7 +66,7 @@ from hyplan.checkpoint import (
     save_checkpoint,
 )
 from hyplan.learning.config import TrainConfig
-from hyplan.learning.episode_pool import EpisodePool, pool_workers
+from hyplan.learning.episode_pool import EpisodePool, checkpoint_due, pool_workers
 from hyplan.learning.factories import scene_order, torch_threads
 from hyplan.learning.loop import (
     CHECKPOINT_NAME,
@@ -290,7 +290,7 @@ def train_leader(
 class LeaderEpisodes:
     """An :class:`~hyplan.learning.episode_pool.EpisodeJob`: LEADER's agent (the given
     generator weights, exploration noise) drives episode ``e`` (scene ``order[e % len]``,
-    seed ``seed + e``); returns ``(scene_id, outcome, samples, wall_s)``."""
+    seed ``seed + e``); returns ``(scene_id, outcome, samples)``."""
 
     def __init__(self, config: TrainConfig, settings: LeaderSettings) -> None:
         self.config, self.settings = config, settings
@@ -305,14 +305,13 @@ class LeaderEpisodes:
         self.order = scene_order(self.config)
 
     def __call__(self, weights: Mapping[str, torch.Tensor], e: int
-                 ) -> tuple[str, EpisodeOutcome, list[LeaderSample], float]:  # fmt: skip
-        t0 = time.perf_counter()
+                 ) -> tuple[str, EpisodeOutcome, list[LeaderSample]]:  # fmt: skip
         self.net.load_state_dict(weights)
         self.net.eval()
         scene = self.order[e % len(self.order)]
         self.agent.samples = []
         out = run_episode(self.sim, scene, self.agent, seed=self.config.seed + e)
-        return scene.scene_id, out, self.agent.samples, time.perf_counter() - t0
+        return scene.scene_id, out, self.agent.samples
 
 
 def _train(
@@ -365,12 +364,9 @@ def _train(
     with EpisodePool(LeaderEpisodes(config, settings), workers, processes and not done,
                      config.threads) as pool:  # fmt: skip
         while not done:
-            t_round = time.perf_counter()
             e0 = counters["episodes"]
-            todo = list(range(e0, min(e0 + workers, config.episodes)))
-            results = pool.round(net.state_dict(), todo)
-            share = (time.perf_counter() - t_round) / len(todo)  # a round's wall per episode
-            for e, (scene_id, out, samples, _) in zip(todo, results, strict=True):
+            todo, results, share = pool.next_round(net.state_dict(), e0, config.episodes)
+            for e, (scene_id, out, samples) in zip(todo, results, strict=True):
                 t_up = time.perf_counter()
                 buffer.add(samples)
                 losses = _update(net, optimizer, buffer, config, settings, e)
@@ -394,9 +390,8 @@ def _train(
             out_of_time = (
                 config.max_wall_s is not None and time.perf_counter() - t_run >= config.max_wall_s
             )
-            n = counters["episodes"]
-            done = n >= config.episodes or out_of_time
-            if done or n // config.checkpoint_every > (n - len(todo)) // config.checkpoint_every:
+            done = counters["episodes"] >= config.episodes or out_of_time
+            if done or checkpoint_due(e0, counters["episodes"], config.checkpoint_every):
                 save()
     if not ckpt_path.exists():  # episodes == 0: still leave a loadable checkpoint
         save()
