@@ -43,13 +43,13 @@ __all__ = [
     "ConstantActionAgent",
     "EpisodeMeasure",
     "dropout_spread_stats",
-    "value_return_by_outcome",
     "lane_entry_speed",
     "measure_episodes",
     "rank",
     "rescore_reward",
     "route_frame",
     "spearman",
+    "value_return_by_outcome",
 ]
 
 LANE_HALF_WIDTH_M = 0.5 * LANE_WIDTH_M

@@ -111,10 +111,9 @@ def summarise(eps: list[EpisodeMeasure]) -> dict[str, object]:
     if ok.sum() > 2:
         out["value_return_r"] = float(np.corrcoef(v[ok], g[ok])[0, 1])
         out["value_return_r_ci"] = _bootstrap_r(eps)
-        per = [np.full((len(e.values), 2), (e.crash, e.goal)) for e in eps]
-        out["by_outcome"] = value_return_by_outcome(
-            v, g, np.concatenate([p[:, 0] for p in per]), np.concatenate([p[:, 1] for p in per])
-        )
+        crash = np.concatenate([np.full(len(e.values), e.crash) for e in eps])
+        goal = np.concatenate([np.full(len(e.values), e.goal) for e in eps])
+        out["by_outcome"] = value_return_by_outcome(v, g, crash, goal)
     mu = np.concatenate([e.mc_mean for e in eps]) if eps else np.zeros(0)
     if mu.size:
         sd = np.concatenate([e.mc_std for e in eps])
