@@ -604,8 +604,6 @@ def _train(
             torch.set_rng_state(ckpt.extra["rng"]["torch"])
     buffer = ReplayBuffer(storage=LazyTensorStorage(settings.buffer_size),
                           batch_size=settings.batch_size)  # fmt: skip
-    sim = Simulator(config.sim_config())
-    planner = _make_planner(config, settings)
     order = scene_order(config)
     wall0, t_run = counters["wall_ms"], time.perf_counter()
     logs: list[EpisodeLog] = []
@@ -644,6 +642,8 @@ def _train(
         return done
 
     if workers == 1:
+        sim = Simulator(config.sim_config())
+        planner = _make_planner(config, settings)
         while counters["episodes"] < config.episodes:
             e = counters["episodes"]
             scene = order[e % len(order)]
