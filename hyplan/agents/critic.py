@@ -51,7 +51,7 @@ from envs.config import DEFAULT_CONFIG, SimConfig
 from envs.render import IntentionRenderer
 from envs.scenarios import PEDESTRIAN_SIZE_M
 from envs.state import Ego, Exo
-from hyplan.models.navppo import NavPPO, build_x_in
+from hyplan.models.navppo import NavPPO, NodeEvaluation, build_x_in
 from planners.driving_model import DrivingModel
 from planners.model import BoundQuery
 from planners.search import vertical_pruning_lower
@@ -93,6 +93,10 @@ class NodeCritic:
         visible_only: node images show only the agents observable from the node.
         frozen: evaluate with :meth:`NavPPO.frozen_evaluator` (less overhead per call; the
             same outputs to float rounding).
+        evaluator: the network call to use instead (a
+            :class:`~hyplan.agents.lockstep.LockstepEvaluator` shared by several scenes'
+            searches; it switches MC dropout itself, by the number of passes). A
+            decision's ``net_ms`` then includes the wait for the other searches' calls.
 
     Attributes:
         calls: network evaluations so far (one per bound query, i.e. per expansion + root).
@@ -115,8 +119,11 @@ class NodeCritic:
         prune: bool = True,
         visible_only: bool = False,
         frozen: bool = False,
+        evaluator: Callable[..., tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]]
+        | None = None,
     ) -> None:
         self.net = net
+        self._evaluator = evaluator
         # the network call: eager, or the frozen fast path for fixed weights (deployment)
         self._frozen = net.frozen_evaluator() if frozen else None
         self.sim_config = sim_config
@@ -322,17 +329,24 @@ class NodeCritic:
         assert model is not None, "bind(model) first"
         images, x_in, hidden = self.node_inputs(query, model)
         use_mc = self.value_stats is not None
-        before = [d.active for d in self._dropouts]
-        for d in self._dropouts:  # MC dropout only for the deployment confidence
-            d.active = use_mc
+        passes = self.mc_passes if use_mc else 1
         t0 = time.perf_counter()
-        try:
-            evaluate = self._frozen or self.net.evaluate_nodes_with_state
-            ev, (h1, c1) = evaluate(images, x_in, hidden, self.mc_passes if use_mc else 1)
-        finally:
-            self.net_ms += 1e3 * (time.perf_counter() - t0)
-            for d, a in zip(self._dropouts, before):
-                d.active = a
+        if self._evaluator is not None:  # shared by several searches; sets MC dropout itself
+            try:
+                ev, (h1, c1) = self._evaluator(images, x_in, hidden, passes)
+            finally:
+                self.net_ms += 1e3 * (time.perf_counter() - t0)
+        else:
+            before = [d.active for d in self._dropouts]
+            for d in self._dropouts:  # MC dropout only for the deployment confidence
+                d.active = use_mc
+            try:
+                evaluate = self._frozen or self.net.evaluate_nodes_with_state
+                ev, (h1, c1) = evaluate(images, x_in, hidden, passes)
+            finally:
+                self.net_ms += 1e3 * (time.perf_counter() - t0)
+                for d, a in zip(self._dropouts, before):
+                    d.active = a
         self.calls += 1
         self.nodes += query.num_nodes
         ids = np.asarray(query.node_ids, np.int64)

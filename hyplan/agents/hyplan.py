@@ -50,6 +50,7 @@ from hyplan.agents.learners import (
     observed_prev_reward,
     trained_reward_config,
 )
+from hyplan.agents.lockstep import LockstepEvaluator, LockstepRunner
 from hyplan.agents.overrides import apply_overrides
 from hyplan.agents.policy import AgentPolicy
 from hyplan.agents.registry import HYPLAN_VARIANT_AGENTS
@@ -184,6 +185,8 @@ class HyPlanAgent(DespotAgent):
         name: the method's name in the results.
         calibration: CRUDE and getConfidence (:func:`calibration.load_calibration`); needed
             when ``config.calibration`` is not ``"none"``.
+        evaluator: a :class:`~hyplan.agents.lockstep.LockstepEvaluator` shared with other
+            agents planning at the same time in other threads (their critic calls batched).
 
     Attributes:
         action_rng: the generator the executed action is sampled with (not reset per
@@ -199,6 +202,7 @@ class HyPlanAgent(DespotAgent):
         confidence: ConfidenceFn | None = None,
         name: str = "hyplan",
         calibration: Calibration | None = None,
+        evaluator: LockstepEvaluator | None = None,
     ) -> None:
         self.hyplan_config = config or HyPlanConfig()
         super().__init__(name, self.hyplan_config.agent, sim_config)
@@ -217,7 +221,7 @@ class HyPlanAgent(DespotAgent):
         self.critic = NodeCritic(net, self.critic_config, confidence, hc.mc_passes,
                                  value_stats=stats, prune=hc.prune,
                                  visible_only=hc.visible_only_nodes,
-                                 frozen=hc.frozen_critic)  # fmt: skip
+                                 frozen=hc.frozen_critic, evaluator=evaluator)  # fmt: skip
         self.action_rng = np.random.default_rng(self.hyplan_config.seed)
         self.training_days: float | None = getattr(net, "training_days", None)
         self._start_episode()
@@ -414,17 +418,20 @@ def make_minmax_confidence(
 
 class _SlotAgents:
     """Slot ``i``'s :class:`HyPlanAgent` (seed ``config.seed + 7919 (i + 1)``), sharing
-    ``net``. A class rather than a closure, so that the policy pickles into a collector's
-    worker process."""
+    ``net`` (and ``evaluator``, when the slots plan in lockstep). A class rather than a
+    closure, so that the policy pickles into a collector's worker process."""
 
     def __init__(self, net: NavPPO, config: HyPlanConfig, sim_config: SimConfig,
-                 confidence: ConfidenceFn | None) -> None:  # fmt: skip
+                 confidence: ConfidenceFn | None,
+                 evaluator: LockstepEvaluator | None = None) -> None:  # fmt: skip
         self.net, self.config = net, config
         self.sim_config, self.confidence = sim_config, confidence
+        self.evaluator = evaluator
 
     def __call__(self, i: int) -> HyPlanAgent:
         cfg = replace(self.config, seed=self.config.seed + 7919 * (i + 1))
-        return HyPlanAgent(self.net, cfg, self.sim_config, self.confidence)
+        return HyPlanAgent(self.net, cfg, self.sim_config, self.confidence,
+                           evaluator=self.evaluator)  # fmt: skip
 
 
 class HyPlanTrainingPolicy(AgentPolicy):
@@ -446,6 +453,9 @@ class HyPlanTrainingPolicy(AgentPolicy):
         actor: NavPPO's TorchRL actor (``make_navppo(...).actor``).
         config: agent settings (slot ``i`` gets seed ``config.seed + 7919 (i + 1)``).
         confidence: optional deployment ``phi`` (default: training bounds, ``L = L_tr``).
+        lockstep: with a batched env, plan the slots' decisions in threads whose critic
+            calls share forward passes (:mod:`hyplan.agents.lockstep`); else one after
+            the other. The searches' budgets then count each other's time: use a trial cap.
     """
 
     def __init__(
@@ -455,10 +465,13 @@ class HyPlanTrainingPolicy(AgentPolicy):
         config: HyPlanConfig | None = None,
         sim_config: SimConfig = DEFAULT_CONFIG,
         confidence: ConfidenceFn | None = None,
+        lockstep: bool = False,
     ) -> None:
         cfg = config or HyPlanConfig()
-        make = _SlotAgents(net, cfg, sim_config, confidence)
+        evaluator = LockstepEvaluator(net) if lockstep else None
+        make = _SlotAgents(net, cfg, sim_config, confidence, evaluator)
         super().__init__(make, planner=True, sim_config=sim_config)
+        self.lockstep = LockstepRunner(evaluator) if evaluator is not None else None
         self.config = cfg
         self.net = net
         self.actor = actor

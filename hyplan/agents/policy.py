@@ -24,6 +24,7 @@ from envs.config import DEFAULT_CONFIG, SimConfig
 from envs.control import safe_steer
 from envs.scenarios import FAMILIES, layout
 from hyplan.agents.base import Agent, AgentObservation, Decision
+from hyplan.agents.lockstep import LockstepRunner
 from hyplan.keys import PLANNER_PI_KEY, PLANNER_STAT_KEYS, PLANNER_STATS, planner_stat_key
 from hyplan.perception import EnvObservation, family_of
 
@@ -70,6 +71,8 @@ class AgentPolicy(TensorDictModuleBase):
             self.out_keys += [PLANNER_PI_KEY, *PLANNER_STAT_KEYS]
         self.last_decisions: list[Decision] = []
         self._routes = _padded_routes()
+        # slots planned in threads with batched critic calls (hyplan.agents.lockstep)
+        self.lockstep: LockstepRunner | None = None
 
     def _ensure(self, b: int) -> None:
         while len(self.agents) < b:
@@ -112,11 +115,13 @@ class AgentPolicy(TensorDictModuleBase):
         b = len(obs)
         self._ensure(b)
         starts = self.episode_starts(td, b)
-        decisions = []
         for i in range(b):  # one agent per scene; each plans over its own K scenarios
             if starts[i]:
                 self.agents[i].reset(None, self.episode_seed(i))
-            decisions.append(self.decide(i, obs[i]))
+        if self.lockstep is not None:
+            decisions = self.lockstep.map(self.decide, obs)
+        else:
+            decisions = [self.decide(i, o) for i, o in enumerate(obs)]
         self.last_decisions = decisions
         return decisions
 

@@ -26,6 +26,7 @@ METHODS: tuple[str, ...] = typing.get_args(Method)
 BACKENDS: tuple[str, ...] = typing.get_args(Backend)
 RESUMABLE_FIELDS: tuple[str, ...] = (
     "episodes", "out_dir", "checkpoint_every", "max_wall_s", "record", "threads",
+    "planner_envs",
 )  # fmt: skip
 """Fields that may change between a run and its resumption (not part of its identity)."""
 
@@ -98,6 +99,13 @@ class TrainConfig:
         time_budget_s: planning budget per decision during HyPlan training, s.
         max_trials: trial cap of the search (None = budget only).
         max_depth: D of the search.
+        planner_envs: HyPlan: scenes each collector drives at once; with more than one,
+            their searches run in lockstep threads whose critic calls share one forward
+            pass per round (:mod:`hyplan.agents.lockstep`). The searches' budgets then
+            count each other's time, so more than one needs ``max_trials``. Episodes end
+            out of scene order: a resumed run starts at the scene after the episodes
+            done, so the scenes in flight at the checkpoint may be driven again or
+            skipped.
         checkpoint_every: write the checkpoint every this many episodes (and at the end).
         max_wall_s: stop (with a checkpoint) after this much wall time in this call, s.
         out_dir: the run folder (checkpoint, log, curves, episodes).
@@ -133,6 +141,7 @@ class TrainConfig:
     time_budget_s: float = 0.075
     max_trials: int | None = None
     max_depth: int = 20
+    planner_envs: int = 1
     checkpoint_every: int = 10
     max_wall_s: float | None = None
     out_dir: str = "runs/train"
@@ -158,6 +167,14 @@ class TrainConfig:
             raise ValueError("num_envs, rollout_len and minibatches must be >= 1")
         if min(self.entropy_coef, self.entropy_coef_final or 0.0) < 0.0:
             raise ValueError("entropy coefficients must be >= 0")
+        if self.planner_envs < 1:
+            raise ValueError(f"planner_envs must be >= 1, got {self.planner_envs}")
+        if self.method == "hyplan" and self.planner_envs > 1 and self.max_trials is None:
+            raise ValueError(
+                f"planner_envs={self.planner_envs} plans the scenes' searches in lockstep, so "
+                "their wall-clock budgets count each other's time: set max_trials (a trial "
+                "cap, with a time budget that does not bind)"
+            )
 
     def sim_config(self) -> SimConfig:
         """The training env's simulator configuration (``reward`` applied)."""

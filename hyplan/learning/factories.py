@@ -223,6 +223,7 @@ def make_policy(config: TrainConfig, modules: NavPPOModules) -> TensorDictModule
                 discount=config.gamma,
                 seed=config.seed,
             ),
+            lockstep=config.planner_envs > 1,
         )
     return TensorDictSequential(modules.actor, _steer_module())
 
@@ -286,15 +287,17 @@ def make_collector(
 def _episode_collector(
     config: TrainConfig, modules: NavPPOModules, policy: Any, pool: list[Scene]
 ) -> Any:
-    """HyPlan's collector of whole episodes (one per batch) over ``pool``."""
-    common: dict[str, Any] = {"frames_per_batch": 1}
+    """HyPlan's collector of whole episodes (one per batch) over ``pool``; each env
+    drives ``config.planner_envs`` scenes at once (one unbatched scene for 1)."""
+    b = config.planner_envs if config.planner_envs > 1 else None
+    common: dict[str, Any] = {"frames_per_batch": b or 1}
     per_worker = {"trajs_per_batch": 1, "traj_format": "cat"}
     if config.backend == "direct":
-        env = make_env(modules, pool, config.seed, sim_config=config.sim_config())
+        env = make_env(modules, pool, config.seed, b, sim_config=config.sim_config())
         return Collector(env, policy, total_frames=-1, **common, **per_worker)
     n = config.num_collectors
     makers = [
-        _EnvMaker(config.net, pool[w::n], config.seed + w, config.threads,
+        _EnvMaker(config.net, pool[w::n], config.seed + w, config.threads, b,
                   sim_config=config.sim_config())
         for w in range(n)
     ]  # fmt: skip

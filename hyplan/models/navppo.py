@@ -376,6 +376,22 @@ class NavPPO(nn.Module):
         out, (h1, c1) = self.lstm.lstm(emb.unsqueeze(1), (h.unsqueeze(0), c.unsqueeze(0)))
         return self.node_heads(out[:, 0], f), (h1[0], c1[0])
 
+    def lstm_step(
+        self, emb: torch.Tensor, hidden: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One LSTM step as its four gate equations (PyTorch's i, f, g, o order): the
+        same as the module's to float rounding, at a fraction of its per-call cost for a
+        few rows (``emb [n, E]``, ``(h, c) [n, H]`` -> ``(h', c')``)."""
+        lstm = self.lstm.lstm
+        h, c = hidden
+        gates = F.linear(emb, lstm.weight_ih_l0, lstm.bias_ih_l0) + F.linear(
+            h, lstm.weight_hh_l0, lstm.bias_hh_l0
+        )
+        i, fg, g, o = gates.chunk(4, dim=-1)
+        c1 = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
+        h1 = torch.sigmoid(o) * torch.tanh(c1)
+        return h1, c1
+
     def node_heads(self, feats: torch.Tensor, passes: int) -> NodeEvaluation:
         """The heads on the LSTM output ``feats [n, H]``: the dropout-free actor logits and
         the mean / variance of ``passes`` critic passes (one when dropout is off)."""
@@ -505,12 +521,5 @@ class FrozenNodeEvaluator:
         net = self.net
         f = net.config.mc_passes if passes is None else int(passes)
         h, c = hidden
-        emb = self._encoder(images, x_in)
-        lstm = net.lstm.lstm
-        gates = F.linear(emb, lstm.weight_ih_l0, lstm.bias_ih_l0) + F.linear(
-            h, lstm.weight_hh_l0, lstm.bias_hh_l0
-        )
-        i, fg, g, o = gates.chunk(4, dim=-1)
-        c1 = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
-        h1 = torch.sigmoid(o) * torch.tanh(c1)
+        h1, c1 = net.lstm_step(self._encoder(images, x_in), (h, c))
         return net.node_heads(h1, f), (h1, c1)

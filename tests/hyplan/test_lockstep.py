@@ -1,0 +1,154 @@
+"""Lockstep planning: several searches' critic calls in one forward pass.
+
+The evaluator is checked against the network's own per-call evaluation (each thread's
+rows are its own nodes' values and states, to float rounding), its round count against
+the calls the threads made, and the HyPlan training policy in lockstep against the same
+policy planning the slots one after the other (the same actions and trees).
+"""
+
+from __future__ import annotations
+
+import pickle
+import threading
+
+import pytest
+import torch
+
+from hyplan.agents.lockstep import LockstepEvaluator, LockstepRunner
+from hyplan.learning import TrainConfig, make_policy, scene_order
+from hyplan.learning.factories import make_env
+from hyplan.models.navppo import NavPPO, make_navppo
+
+
+def _inputs(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (n, 84, 84, 3), dtype=torch.uint8, generator=g)
+    x_in = torch.randn(n, 5, generator=g)
+    h, c = torch.randn(n, 128, generator=g), torch.randn(n, 128, generator=g)
+    return images, x_in, (h, c)
+
+
+def _run_threads(ev: LockstepEvaluator, plans: list[list[int]]) -> list[list]:
+    """Thread t makes calls of plans[t] nodes, one after the other; returns each thread's
+    (inputs, outputs) per call."""
+    out: list[list] = [[] for _ in plans]
+
+    def work(t: int) -> None:
+        try:
+            for k, n in enumerate(plans[t]):
+                args = _inputs(n, 100 * t + k)
+                out[t].append((args, ev(*args, passes=1)))
+        finally:
+            ev.leave()
+
+    for _ in plans:
+        ev.join()
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(len(plans))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=60)
+        assert not th.is_alive(), "a lockstep thread hung"
+    return out
+
+
+def test_each_thread_gets_its_own_nodes_values_from_shared_passes() -> None:
+    torch.manual_seed(0)
+    net = NavPPO().eval()
+    ev = LockstepEvaluator(net)
+    # Thread 2 leaves after one call: the second round must not wait for it.
+    plans = [[3, 1], [2, 4], [5]]
+    out = _run_threads(ev, plans)
+    assert (ev.calls, ev.requests, ev.nodes) == (2, 5, 15)
+    with torch.no_grad():
+        for calls in out:
+            for (images, x_in, hidden), (got, (h1, c1)) in calls:
+                want, (h2, c2) = net.evaluate_nodes_with_state(images, x_in, hidden, 1)
+                assert got.value_mean.shape == (images.shape[0],)
+                torch.testing.assert_close(got.value_mean, want.value_mean, atol=1e-5, rtol=0)
+                torch.testing.assert_close(got.logits, want.logits, atol=1e-5, rtol=0)
+                torch.testing.assert_close(h1, h2, atol=1e-5, rtol=0)
+                torch.testing.assert_close(c1, c2, atol=1e-5, rtol=0)
+                assert torch.equal(got.value_var, torch.zeros_like(got.value_var))
+
+
+def test_mc_dropout_passes_are_switched_by_the_evaluator_and_restored() -> None:
+    torch.manual_seed(0)
+    net = NavPPO().eval()
+    ev = LockstepEvaluator(net)
+    images, x_in, hidden = _inputs(4, 0)
+    got, _ = ev(images, x_in, hidden, passes=10)  # no thread joined: evaluated at once
+    assert bool((got.value_var > 0).all())  # ten dropout passes disagree
+    assert not any(d.active for d in net.mc_dropout_layers())
+    one, _ = ev(images, x_in, hidden, passes=1)
+    assert torch.equal(one.value_var, torch.zeros(4))
+
+
+def test_a_failing_forward_pass_reaches_every_thread_that_waited() -> None:
+    net = NavPPO().eval()
+    ev = LockstepEvaluator(net)
+    net.encoder.module.forward = None  # type: ignore[assignment]  # calling it raises
+    errors: list[BaseException] = []
+
+    def work(t: int) -> None:
+        try:
+            ev(*_inputs(2, t), passes=1)
+        except TypeError as exc:
+            errors.append(exc)
+        finally:
+            ev.leave()
+
+    for _ in range(3):
+        ev.join()
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=60)
+    assert len(errors) == 3
+    with pytest.raises(RuntimeError, match="without a join"):
+        ev.leave()
+
+
+def test_the_runner_keeps_slot_order_and_pickles_without_its_threads() -> None:
+    ev = LockstepEvaluator(NavPPO().eval())
+    runner = LockstepRunner(ev)
+    assert runner.map(lambda i, x: (i, x * 2), [5, 6, 7]) == [(0, 10), (1, 12), (2, 14)]
+    assert ev._active == 0  # every slot left
+    clone = pickle.loads(pickle.dumps(runner))
+    assert clone.map(lambda i, x: i + x, [1, 1]) == [1, 2]
+    runner.close()
+
+
+def test_lockstep_needs_a_trial_cap() -> None:
+    with pytest.raises(ValueError, match=r"planner_envs=4 .* set max_trials"):
+        TrainConfig(method="hyplan", planner_envs=4)
+    TrainConfig(method="hyplan", planner_envs=4, max_trials=2)  # accepted
+    with pytest.raises(ValueError, match="planner_envs must be >= 1"):
+        TrainConfig(method="hyplan", planner_envs=0)
+
+
+def _rollout(cfg: TrainConfig, steps: int) -> tuple[list, object]:
+    torch.manual_seed(0)
+    modules = make_navppo(cfg.net)
+    policy = make_policy(cfg, modules)
+    env = make_env(modules, scene_order(cfg), cfg.seed, 3, sim_config=cfg.sim_config())
+    with torch.no_grad():
+        td = env.rollout(steps, policy, break_when_any_done=False)
+    return td, policy
+
+
+def test_the_training_policy_in_lockstep_plans_as_one_slot_after_the_other() -> None:
+    """Three scenes, trial-capped searches: the lockstep policy takes the same actions with
+    the same trees (node counts) and root values as the sequential one, while its critic
+    evaluates the three searches' nodes in shared passes."""
+    base = dict(method="hyplan", seed=1, num_scenarios=20, max_trials=2, time_budget_s=5.0,
+                families=("S1", "S6"), out_dir="")  # fmt: skip
+    seq, _ = _rollout(TrainConfig(**base), 6)
+    lock, policy = _rollout(TrainConfig(**base, planner_envs=3), 6)
+    assert torch.equal(seq["acc"], lock["acc"])
+    assert torch.equal(seq["planner_bnn"], lock["planner_bnn"])
+    torch.testing.assert_close(seq["planner_value"], lock["planner_value"], atol=1e-5, rtol=0)
+    ev = policy.lockstep.evaluator
+    assert ev.requests > ev.calls  # several searches' calls answered per pass
+    assert ev._active == 0
