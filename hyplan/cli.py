@@ -543,7 +543,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "navppo_2proc_b32_decisions_per_s": (">=", 2000.0),
         "navppo_update_decisions_per_s": (">=", 20000.0),
         "hyplan_2proc_decisions_per_s": (">=", 100.0),
-        "hyplan_2proc_trials2_b8_decisions_per_s": (">=", 100.0),  # lockstep, 2 trials
+        "hyplan_2proc_trials2_b32_decisions_per_s": (">=", 100.0),  # lockstep, 2 trials
     }
     from hyplan.bench import bench_env, bench_recording_overhead
 

@@ -72,11 +72,14 @@ class LockstepEvaluator:
         self._cond = threading.Condition()
         self._active = 0
         self._pending: list[_Request] = []
+        self._turn = threading.Lock()
+        self._holder: int | None = None
         self.calls = self.requests = self.nodes = 0
 
     def __getstate__(self) -> dict[str, Any]:  # a policy with it pickles into workers
         state = dict(self.__dict__)
-        del state["_cond"], state["_pending"]
+        for k in ("_cond", "_pending", "_turn", "_holder"):
+            del state[k]
         state["_active"] = 0
         return state
 
@@ -84,6 +87,23 @@ class LockstepEvaluator:
         self.__dict__.update(state)
         self._cond = threading.Condition()
         self._pending = []
+        self._turn = threading.Lock()
+        self._holder = None
+
+    def take_turn(self) -> None:
+        """Wait until no other planning thread runs, then run (see :class:`LockstepRunner`).
+
+        One thread at a time does its search's work; a thread gives its turn up while it
+        waits for a forward pass. Threads that all ran at once would contend for the
+        GIL at every numpy and torch call (measured: a third more wall time than one
+        thread doing all the work)."""
+        self._turn.acquire()
+        self._holder = threading.get_ident()
+
+    def give_turn(self) -> None:
+        """Let another planning thread run."""
+        self._holder = None
+        self._turn.release()
 
     def join(self) -> None:
         """Count one more planning thread."""
@@ -107,8 +127,15 @@ class LockstepEvaluator:
         with self._cond:
             self._pending.append(req)
             self._run_if_complete()
-            while not req.done:
-                self._cond.wait()
+        if not req.done:
+            mine = self._holder == threading.get_ident()
+            if mine:  # the others' searches run up to their own calls meanwhile
+                self.give_turn()
+            with self._cond:
+                while not req.done:
+                    self._cond.wait()
+            if mine:
+                self.take_turn()
         if req.error is not None:
             raise req.error
         assert req.result is not None
@@ -159,6 +186,10 @@ class LockstepEvaluator:
 class LockstepRunner:
     """Runs one call per slot in threads, each registered with a :class:`LockstepEvaluator`.
 
+    The threads take turns (:meth:`LockstepEvaluator.take_turn`): one runs until its
+    search asks the critic, then the next, until every search has asked; one forward
+    pass answers them all; then again.
+
     ``map(fn, items)`` returns ``[fn(i, item) for i, item in enumerate(items)]`` (in
     order), computed in up to ``len(items)`` threads that share ``evaluator``. The thread
     pool is made on first use and not pickled (a policy holding a runner pickles).
@@ -193,10 +224,12 @@ class LockstepRunner:
             ev.join()
 
         def slot(i: int) -> T:
+            ev.take_turn()
             try:
                 return fn(i, items[i])
             finally:
                 ev.leave()
+                ev.give_turn()
 
         pool = self._executor(n)
         futures = []

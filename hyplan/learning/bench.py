@@ -111,14 +111,15 @@ def bench_train(
       untimed, then batches until ``decisions``.
     * The NavPPO and NavA2C updates (:func:`update_batch`, default epochs and
       minibatches) on a collected ``[16, 32]`` batch, one untimed update first.
-    * HyPlan's training collection (IS-DESPOT*, K = 100, untrained critic) on one scene
-      with the 75 ms budget and with a cap of 2 trials (the long run's ``--max-trials
-      2``): ``warmup`` untimed decisions, then 40 timed ones; capped, with
-      :data:`LOCKSTEP_SCENES` scenes in lockstep (their critic calls batched,
-      :mod:`hyplan.agents.lockstep`): 2 untimed steps, then 10; and, when
-      ``workers > 1``, through ``workers`` process collectors (whole episodes, each
-      worker's first untimed, then episodes until ``decisions // 2`` decisions, budget;
-      ``decisions``, capped in lockstep).
+    * HyPlan's training collection (IS-DESPOT*, K = 100): an untrained critic on one
+      scene with the 75 ms budget, ``warmup`` untimed decisions then 40 timed ones, and,
+      when ``workers > 1``, through ``workers`` process collectors (whole episodes, each
+      worker's first untimed, then episodes until ``decisions // 2`` decisions); and the
+      shipped critic with a cap of 2 trials (the long run's ``--max-trials 2``) on
+      :data:`LOCKSTEP_SCENES` scenes at once, 2 untimed steps then 10: their slots one
+      after the other (``_seq``), in lockstep (their critic calls batched,
+      :mod:`hyplan.agents.lockstep`) and, when ``workers > 1``, in lockstep in
+      ``workers`` processes at once (the sum of their rates).
     * The hybrid baselines' episode pool (:func:`bench_episode_pool`, HyLEAP).
 
     Returns:
@@ -126,9 +127,9 @@ def bench_train(
         ``navppo_{workers}proc_b{16,32}_decisions_per_s`` (decisions per second of
         collection), ``navppo_update_decisions_per_s`` and
         ``nava2c_update_decisions_per_s`` (collected decisions per second of update wall
-        time), ``hyplan_decisions_per_s``, ``hyplan_trials2_decisions_per_s``,
-        ``hyplan_trials2_b8_decisions_per_s``, ``hyplan_{workers}proc_decisions_per_s``,
-        ``hyplan_{workers}proc_trials2_b8_decisions_per_s``,
+        time), ``hyplan_decisions_per_s``, ``hyplan_trials2_b32_seq_decisions_per_s``,
+        ``hyplan_trials2_b32_decisions_per_s``, ``hyplan_{workers}proc_decisions_per_s``,
+        ``hyplan_{workers}proc_trials2_b32_decisions_per_s``,
         and :func:`bench_episode_pool`'s figures.
     """
     out: dict[str, float] = {}
@@ -151,38 +152,64 @@ def bench_train(
 
         cfg = TrainConfig(method="hyplan", seed=seed, out_dir="")
         out["hyplan_decisions_per_s"] = _hyplan_rate(cfg, warmup, 40)
-        capped = dataclasses.replace(cfg, max_trials=2, time_budget_s=1.0)
-        out["hyplan_trials2_decisions_per_s"] = _hyplan_rate(capped, warmup, 40)
-        lock = dataclasses.replace(capped, planner_envs=LOCKSTEP_SCENES)
-        out[f"hyplan_trials2_b{LOCKSTEP_SCENES}_decisions_per_s"] = _hyplan_rate(lock, 2, 10)
+        capped = dataclasses.replace(cfg, max_trials=2, time_budget_s=1.0,
+                                     planner_envs=LOCKSTEP_SCENES)  # fmt: skip
+        b = LOCKSTEP_SCENES
+        out[f"hyplan_trials2_b{b}_seq_decisions_per_s"] = _hyplan_rate(capped, 2, 10, False)
+        out[f"hyplan_trials2_b{b}_decisions_per_s"] = _hyplan_rate(capped, 2, 10)
         if workers > 1:
             procs = dataclasses.replace(cfg, num_collectors=workers, backend="process")
             rate, _ = _collector_rate(procs, decisions // 2, workers)
             out[f"hyplan_{workers}proc_decisions_per_s"] = rate
-            procs = dataclasses.replace(lock, num_collectors=workers, backend="process")
-            rate, _ = _collector_rate(procs, decisions, workers)
-            out[f"hyplan_{workers}proc_trials2_b{LOCKSTEP_SCENES}_decisions_per_s"] = rate
+            out[f"hyplan_{workers}proc_trials2_b{b}_decisions_per_s"] = _hyplan_rate_procs(
+                capped, workers, 2, 10
+            )
             out.update(bench_episode_pool(workers, seed=seed))
     return out
 
 
-LOCKSTEP_SCENES = 8
-"""Scenes per collector of the lockstep HyPlan figures of :func:`bench_train`."""
+LOCKSTEP_SCENES = 32
+"""Scenes per collector of the trial-capped HyPlan figures of :func:`bench_train`."""
 
 
-def _hyplan_rate(cfg: TrainConfig, warmup: int, steps: int) -> float:
+def _hyplan_rate(cfg: TrainConfig, warmup: int, steps: int, lockstep: bool = True) -> float:
     """Decisions per second of HyPlan's training policy stepping its env (``planner_envs``
-    scenes) ``steps`` times after ``warmup`` untimed steps (an untrained critic)."""
+    scenes) ``steps`` times after ``warmup`` untimed steps. An untrained critic for the
+    budgeted figure; the shipped critic (its trees) for the trial-capped ones, whose
+    slots plan in lockstep, or one after the other when ``lockstep`` is False."""
+    from hyplan.agents.learners import checkpoint_path
+    from hyplan.checkpoint import load_checkpoint
+
+    torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
     modules = make_navppo(cfg.net)
-    policy = make_policy(cfg, modules)
     b = cfg.planner_envs
+    if b > 1:
+        shipped = load_checkpoint(checkpoint_path("hyplan"), config=cfg.net,
+                                  allow_version_mismatch=True)  # fmt: skip
+        modules.net.load_state_dict(shipped.model)
+    policy = make_policy(cfg, modules)
+    if not lockstep:
+        policy.lockstep = None
     env = make_env(modules, scene_order(cfg), cfg.seed, b if b > 1 else None)
     with torch.no_grad():
         env.rollout(warmup, policy, break_when_any_done=False)
         t0 = time.perf_counter()
         env.rollout(steps, policy, break_when_any_done=False)
         return b * steps / (time.perf_counter() - t0)
+
+
+def _hyplan_rate_procs(cfg: TrainConfig, workers: int, warmup: int, steps: int) -> float:
+    """:func:`_hyplan_rate` in ``workers`` processes at once (each its own scenes, the
+    seeds ``cfg.seed + w``, as the collectors' envs): the sum of their rates."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    cfgs = [dataclasses.replace(cfg, seed=cfg.seed + w) for w in range(workers)]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        rates = list(pool.map(_hyplan_rate, cfgs, [warmup] * workers, [steps] * workers))
+    return float(sum(rates))
 
 
 def bench_episode_pool(

@@ -152,3 +152,24 @@ def test_the_training_policy_in_lockstep_plans_as_one_slot_after_the_other() -> 
     ev = policy.lockstep.evaluator
     assert ev.requests > ev.calls  # several searches' calls answered per pass
     assert ev._active == 0
+
+
+def test_a_training_run_in_lockstep_logs_whole_episodes_of_the_pool(tmp_path) -> None:
+    """``hyplan train --planner-envs 3``: whole episodes of distinct scenes of the pool, one
+    update each; a resumed run may change the number of scenes in lockstep."""
+    from hyplan.learning import LOG_NAME, train
+
+    cfg = TrainConfig(method="hyplan", episodes=3, out_dir=str(tmp_path), families=("S1",),
+                      num_scenarios=16, max_trials=1, time_budget_s=30.0, max_depth=5,
+                      planner_envs=3, checkpoint_every=1, record=False)  # fmt: skip
+    res = train(cfg)
+    assert res.counters["episodes"] == 3 and res.counters["updates"] == 3
+    ids = [e.scene_id for e in res.episodes]
+    pool = [s.scene_id for s in scene_order(cfg)]
+    assert len(set(ids)) == 3 and set(ids) <= set(pool[:3])  # the three slots' scenes
+    assert res.counters["frames"] == sum(e.length for e in res.episodes)
+    import dataclasses
+
+    more = train(dataclasses.replace(cfg, episodes=4, planner_envs=1), resume=True)
+    assert more.counters["episodes"] == 4
+    assert len((tmp_path / LOG_NAME).read_text().splitlines()) == 4
