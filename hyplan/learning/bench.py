@@ -152,7 +152,8 @@ def bench_train(
 
         cfg = TrainConfig(method="hyplan", seed=seed, out_dir="")
         out["hyplan_decisions_per_s"] = _hyplan_rate(cfg, warmup, 40)
-        capped = dataclasses.replace(cfg, max_trials=2, time_budget_s=1.0,
+        # A budget that does not bind: in lockstep a search's wall time spans the round's.
+        capped = dataclasses.replace(cfg, max_trials=2, time_budget_s=60.0,
                                      planner_envs=LOCKSTEP_SCENES)  # fmt: skip
         b = LOCKSTEP_SCENES
         out[f"hyplan_trials2_b{b}_seq_decisions_per_s"] = _hyplan_rate(capped, 2, 10, False)

@@ -102,7 +102,9 @@ class TrainConfig:
         planner_envs: HyPlan: scenes each collector drives at once; with more than one,
             their searches run in lockstep threads whose critic calls share one forward
             pass per round (:mod:`hyplan.agents.lockstep`). The searches' budgets then
-            count each other's time, so more than one needs ``max_trials``. Episodes end
+            count each other's time (a search's wall time spans its round, about B times
+            its own work), so more than one needs ``max_trials`` and a ``time_budget_s``
+            that does not bind. Episodes end
             out of scene order: a resumed run starts at the scene after the episodes
             done, so the scenes in flight at the checkpoint may be driven again or
             skipped.

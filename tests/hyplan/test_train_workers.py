@@ -85,14 +85,16 @@ def _constant_critic(modules, value: float) -> None:
         head.bias.fill_(value)
 
 
-def test_hyplan_process_workers_plan_with_the_learners_critic(tmp_path) -> None:
+@pytest.mark.parametrize("planner_envs", [1, 2])
+def test_hyplan_process_workers_plan_with_the_learners_critic(tmp_path, planner_envs) -> None:
     """HyPlan's training policy (IS-DESPOT* with the critic's bounds) pickles into worker
     processes (it did not: its agent factory was a closure), and a critic the trainer
     changes reaches the workers' searches: the root value they record becomes the
-    constant the trainer set."""
+    constant the trainer set. With two scenes per worker in lockstep too (the shared
+    evaluator's network is the policy's, which the trainer's weights reach)."""
     cfg = TrainConfig(method="hyplan", episodes=4, num_collectors=2, backend="process",
                       out_dir=str(tmp_path), families=("S1",), seed=3, num_scenarios=10,
-                      max_trials=1, time_budget_s=1.0)  # fmt: skip
+                      max_trials=1, time_budget_s=1.0, planner_envs=planner_envs)  # fmt: skip
     torch.manual_seed(0)
     modules = make_navppo(cfg.net)
     _constant_critic(modules, 0.25)
@@ -105,7 +107,7 @@ def test_hyplan_process_workers_plan_with_the_learners_critic(tmp_path) -> None:
                                                                       0.25))  # fmt: skip
         _constant_critic(modules, 0.75)
         collector.update_policy_weights_()
-        for _ in range(6):  # episodes in flight ran on the old weights
+        for _ in range(12):  # episodes in flight ran on the old weights
             ep = next(it)
             values.append(round(float(ep["planner_value"].mean()), 4))
             if values[-2:] == [0.75, 0.75]:
