@@ -7,8 +7,9 @@ project's CPU whatever its batch (the convolutions' set-up, the LSTM step and th
 ``hyplan bench nn``). With B scenes per collector (``hyplan train --planner-envs B``) the
 B decisions of a step run in B threads; a search's critic call waits until every search
 still planning has asked too (or finished), and one forward pass evaluates all their
-nodes. Python's GIL keeps the searches' own work serial, so what is saved is the
-network's per-call cost, not the rest.
+nodes. The threads take turns (one runs until its search asks the critic, then the
+next), so the searches' own work stays serial: what is saved is the network's per-call
+cost, not the rest (``docs/training.md``, "HyPlan's collection in lockstep").
 
 Each search's result depends only on its own tree and the values of its own nodes; a
 node's value does not depend on the other nodes of the batch (tested, to float rounding).
@@ -94,9 +95,9 @@ class LockstepEvaluator:
         """Wait until no other planning thread runs, then run (see :class:`LockstepRunner`).
 
         One thread at a time does its search's work; a thread gives its turn up while it
-        waits for a forward pass. Threads that all ran at once would contend for the
-        GIL at every numpy and torch call (measured: a third more wall time than one
-        thread doing all the work)."""
+        waits for a forward pass. Threads that all ran at once contended for the GIL at
+        every numpy and torch call: at B = 8 they were no faster (18.5 decisions/s) than
+        planning the scenes one after the other (18.9), the batching's saving lost."""
         self._turn.acquire()
         self._holder = threading.get_ident()
 
