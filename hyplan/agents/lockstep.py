@@ -164,17 +164,10 @@ class LockstepEvaluator:
         x_in = torch.cat([r.x_in for r in reqs])
         h = torch.cat([r.hidden[0] for r in reqs])
         c = torch.cat([r.hidden[1] for r in reqs])
-        layers = self.net.mc_dropout_layers()
-        before = [d.active for d in layers]
-        for d in layers:
-            d.active = passes > 1
-        try:
-            net = self.net
+        net = self.net
+        with net.mc_dropout(passes > 1):
             h1, c1 = net.lstm_step(net.encoder.module(images, x_in), (h, c))
             ev = net.node_heads(h1, passes)
-        finally:
-            for d, a in zip(layers, before, strict=True):
-                d.active = a
         self.calls += 1
         self.requests += len(reqs)
         self.nodes += sum(sizes)
