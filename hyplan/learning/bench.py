@@ -156,8 +156,12 @@ def bench_train(
         capped = dataclasses.replace(cfg, max_trials=2, time_budget_s=60.0,
                                      planner_envs=LOCKSTEP_SCENES)  # fmt: skip
         b = LOCKSTEP_SCENES
-        out[f"hyplan_trials2_b{b}_seq_decisions_per_s"] = _hyplan_rate(capped, 2, 10, False)
-        out[f"hyplan_trials2_b{b}_decisions_per_s"] = _hyplan_rate(capped, 2, 10)
+        out[f"hyplan_trials2_b{b}_seq_decisions_per_s"] = _hyplan_rate(
+            capped, 2, 10, lockstep=False, shipped_critic=True
+        )
+        out[f"hyplan_trials2_b{b}_decisions_per_s"] = _hyplan_rate(
+            capped, 2, 10, shipped_critic=True
+        )
         if workers > 1:
             procs = dataclasses.replace(cfg, num_collectors=workers, backend="process")
             rate, _ = _collector_rate(procs, decisions // 2, workers)
@@ -173,11 +177,14 @@ LOCKSTEP_SCENES = 32
 """Scenes per collector of the trial-capped HyPlan figures of :func:`bench_train`."""
 
 
-def _hyplan_rate(cfg: TrainConfig, warmup: int, steps: int, lockstep: bool = True) -> float:
+def _hyplan_rate(
+    cfg: TrainConfig, warmup: int, steps: int, lockstep: bool = True,
+    shipped_critic: bool = False,
+) -> float:  # fmt: skip
     """Decisions per second of HyPlan's training policy stepping its env (``planner_envs``
-    scenes) ``steps`` times after ``warmup`` untimed steps. An untrained critic for the
-    budgeted figure; the shipped critic (its trees) for the trial-capped ones, whose
-    slots plan in lockstep, or one after the other when ``lockstep`` is False."""
+    scenes) ``steps`` times after ``warmup`` untimed steps, with an untrained critic or
+    the shipped one (``shipped_critic``: its trees). With several scenes their slots plan
+    in lockstep, or one after the other when ``lockstep`` is False."""
     from hyplan.agents.learners import checkpoint_path
     from hyplan.checkpoint import load_checkpoint
 
@@ -185,7 +192,7 @@ def _hyplan_rate(cfg: TrainConfig, warmup: int, steps: int, lockstep: bool = Tru
     torch.manual_seed(cfg.seed)
     modules = make_navppo(cfg.net)
     b = cfg.planner_envs
-    if b > 1:
+    if shipped_critic:
         shipped = load_checkpoint(checkpoint_path("hyplan"), config=cfg.net,
                                   allow_version_mismatch=True)  # fmt: skip
         modules.net.load_state_dict(shipped.model)
@@ -201,15 +208,17 @@ def _hyplan_rate(cfg: TrainConfig, warmup: int, steps: int, lockstep: bool = Tru
 
 
 def _hyplan_rate_procs(cfg: TrainConfig, workers: int, warmup: int, steps: int) -> float:
-    """:func:`_hyplan_rate` in ``workers`` processes at once (each its own scenes, the
-    seeds ``cfg.seed + w``, as the collectors' envs): the sum of their rates."""
+    """:func:`_hyplan_rate` in lockstep with the shipped critic in ``workers`` processes at
+    once (each its own scenes, the seeds ``cfg.seed + w``, as the collectors' envs): the
+    sum of their rates."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     cfgs = [dataclasses.replace(cfg, seed=cfg.seed + w) for w in range(workers)]
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        rates = list(pool.map(_hyplan_rate, cfgs, [warmup] * workers, [steps] * workers))
+        rates = list(pool.map(_hyplan_rate, cfgs, [warmup] * workers, [steps] * workers,
+                              [True] * workers, [True] * workers))  # fmt: skip
     return float(sum(rates))
 
 
