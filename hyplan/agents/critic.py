@@ -321,6 +321,22 @@ class NodeCritic:
         self.inputs_ms += 1e3 * (time.perf_counter() - t_start - render_s)
         return torch.from_numpy(images), x_in, (h, c)
 
+    def _evaluate_own(
+        self, images: torch.Tensor, x_in: torch.Tensor,
+        hidden: tuple[torch.Tensor, torch.Tensor], passes: int, use_mc: bool,
+    ) -> tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
+        """This critic's network call (eager or frozen), MC dropout on only for the
+        deployment confidence (``use_mc``) and restored after."""
+        before = [d.active for d in self._dropouts]
+        for d in self._dropouts:
+            d.active = use_mc
+        try:
+            evaluate = self._frozen or self.net.evaluate_nodes_with_state
+            return evaluate(images, x_in, hidden, passes)
+        finally:
+            for d, a in zip(self._dropouts, before):
+                d.active = a
+
     # -- the bound callbacks -------------------------------------------------------------
     def upper(self, query: BoundQuery) -> np.ndarray:
         """``U(b) = max(V_theta(b), L_tr(b))`` for all new nodes, one network call
@@ -331,22 +347,13 @@ class NodeCritic:
         use_mc = self.value_stats is not None
         passes = self.mc_passes if use_mc else 1
         t0 = time.perf_counter()
-        if self._evaluator is not None:  # shared by several searches; sets MC dropout itself
-            try:
+        try:
+            if self._evaluator is not None:  # shared by several searches; sets MC dropout
                 ev, (h1, c1) = self._evaluator(images, x_in, hidden, passes)
-            finally:
-                self.net_ms += 1e3 * (time.perf_counter() - t0)
-        else:
-            before = [d.active for d in self._dropouts]
-            for d in self._dropouts:  # MC dropout only for the deployment confidence
-                d.active = use_mc
-            try:
-                evaluate = self._frozen or self.net.evaluate_nodes_with_state
-                ev, (h1, c1) = evaluate(images, x_in, hidden, passes)
-            finally:
-                self.net_ms += 1e3 * (time.perf_counter() - t0)
-                for d, a in zip(self._dropouts, before):
-                    d.active = a
+            else:
+                ev, (h1, c1) = self._evaluate_own(images, x_in, hidden, passes, use_mc)
+        finally:
+            self.net_ms += 1e3 * (time.perf_counter() - t0)
         self.calls += 1
         self.nodes += query.num_nodes
         ids = np.asarray(query.node_ids, np.int64)
