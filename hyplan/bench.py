@@ -94,7 +94,12 @@ def bench_planner(
         ``belief_ms_p50``, ``belief_ms_p95``, ``share_search``, ``share_bounds``,
         ``share_belief``, ``share_path``, ``share_other``, ``decisions``,
         ``big_tree_decisions`` (BNN >= 543) and ``pt_ms_per_paper_tree_p50`` (their PT
-        scaled to 543 nodes).
+        scaled to 543 nodes); over every search of the episodes (a pedestrian observed or
+        not): ``searches``, ``pt_ms_max``, ``pt_overrun_ms_max`` (the largest PT minus the
+        budget, negative when every search ended early) and ``pt_overrun_5pct_share``
+        (the share of searches whose PT exceeded the budget by more than 5 %). The
+        overrun is measured here, under the machine's real load; the test suite checks
+        the budget rule itself on a controlled clock (tests/planners/test_search_budget.py).
     """
     base = DespotAgentConfig()
     cfg = replace(
@@ -106,6 +111,7 @@ def bench_planner(
     )
     agent = DespotAgent("isdespotp", cfg)
     pt, dec, bnn, ptn, ptd, obf, astar, bel = [], [], [], [], [], [], [], []
+    pt_all: list[float] = []  # every search, for the overrun of the budget
     t_search = t_bounds = t_belief = t_path = t_total = 0.0
     for records in _episodes(agent, scenes, n_decisions, lambda: len(pt) >= n_decisions):
         for rec in records:
@@ -114,6 +120,8 @@ def bench_planner(
             assert isinstance(timings, dict)
             if rec.get("replanned"):
                 astar.append(float(timings.get("path", 0.0)))
+            if isinstance(stats, dict):
+                pt_all.append(float(stats["pt_ms"]))
             if not isinstance(stats, dict) or len(pt) >= n_decisions:
                 continue
             paths = rec.get("exo_paths")
@@ -135,7 +143,14 @@ def bench_planner(
     # Time a paper-sized tree takes: PT scaled to 543 nodes over the decisions whose tree
     # grew at least that large (the rest closed their bound gap earlier).
     big = [p * PAPER_BNN / n for p, n in zip(pt, bnn, strict=True) if n >= PAPER_BNN]
+    budget_ms = time_budget_s * 1e3
     return {
+        "searches": float(len(pt_all)),
+        "pt_ms_max": max(pt_all, default=float("nan")),
+        "pt_overrun_ms_max": max(pt_all, default=float("nan")) - budget_ms,
+        "pt_overrun_5pct_share": (
+            float(np.mean(np.asarray(pt_all) > 1.05 * budget_ms)) if pt_all else float("nan")
+        ),
         "big_tree_decisions": float(len(big)),
         "pt_ms_per_paper_tree_p50": _pct(big, 50),
         "decisions": float(len(pt)),

@@ -40,7 +40,8 @@ class DespotConfig:
             (root-weighted, discounted) value units; 0 switches regularisation off.
         discount: gamma in (0, 1], per decision step (0.25 s); default
             :data:`envs.config.DISCOUNT`, the project's one value.
-        time_budget_s: wall-clock budget of one search [s] (``time.perf_counter``).
+        time_budget_s: wall-clock budget of one search [s] (``time.perf_counter``, or the
+            ``clock`` passed to :func:`~planners.search.loop.search`).
         max_trials: trial cap (``None`` = unlimited; set it with a large budget for
             deterministic runs).
         target_gap: stop once the root's U - L is at most this (value units).

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import gc
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import ModuleType
 
@@ -189,6 +190,7 @@ class _Run:
         root_step: the root expansion's rewards and weights (for pi).
         out_of_time: an expansion was skipped because it would have overrun the budget.
         storage_full: an expansion was skipped because it might not fit the storage.
+        clock: the search's clock [s] (:func:`search`'s ``clock``).
     """
 
     model: DespotModel
@@ -211,10 +213,11 @@ class _Run:
     out_of_time: bool = False
     storage_full: bool = False
     root_trials: int = 0  # consecutive trials that expanded nothing below the root
+    clock: Callable[[], float] = time.perf_counter
 
     def over_budget(self, ahead_s: float = 0.0) -> bool:
         """The budget is spent, or would be after ``ahead_s`` more seconds."""
-        return time.perf_counter() - self.t_start + ahead_s >= self.cfg.time_budget_s
+        return self.clock() - self.t_start + ahead_s >= self.cfg.time_budget_s
 
     def node_limit_reached(self) -> bool:
         limit = self.cfg.max_belief_nodes
@@ -242,9 +245,11 @@ def _start(
     rng: np.random.Generator,
     t_start: float,
     storage: TreeStorage | None = None,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> _Run:
     """Sample the root's scenarios and their random numbers, store and bound the root
-    (in ``storage``, reset; a new one sized by ``config`` if None)."""
+    (in ``storage``, reset; a new one sized by ``config`` if None); ``t_start`` is a
+    reading of ``clock``."""
     num_actions = int(model.num_actions)
     if num_actions < 1:
         raise ValueError(f"model.num_actions must be >= 1, got {num_actions}")
@@ -285,7 +290,7 @@ def _start(
 
     run = _Run(
         model, lower_bound, upper_bound, config, consts, bookkeeping(), t_start, tree,
-        uniforms, path=np.zeros(config.max_depth + 2, dtype=np.int64),
+        uniforms, path=np.zeros(config.max_depth + 2, dtype=np.int64), clock=clock,
     )  # fmt: skip
     one = np.array([root], dtype=np.int64)
     _evaluate(
@@ -341,11 +346,11 @@ def _evaluate(run: _Run, new: Expansion) -> None:
             new.node_weights, upper,
         )  # fmt: skip
 
-    t0 = time.perf_counter()
+    t0 = run.clock()
     # Upper first: a pruning lower bound L = (1 - phi) L_tr + phi U reuses it.
     upper_raw = _as_values(run.upper_fn(query(None)), m, "upper_bound")
     lower_raw = _as_values(run.lower_fn(query(upper_raw.copy())), m, "lower_bound")
-    run.nnet_s += time.perf_counter() - t0
+    run.nnet_s += run.clock() - t0
     run.bound_calls += 1
     run.ops.store_bounds(t, new.first_row, m, lower_raw, upper_raw, run.consts, run.counts)
 
@@ -431,9 +436,9 @@ def _trial(run: _Run) -> tuple[int, bool]:
             if not t.has_room(c.num_actions * n, c.num_actions * n):
                 run.storage_full = True
                 break
-        t0 = time.perf_counter()
+        t0 = run.clock()
         _expand(run, cur)
-        run.cost.add(n, time.perf_counter() - t0)
+        run.cost.add(n, run.clock() - t0)
         changed = fresh = True
         deep = deep or cur != ROOT_INDEX
     run.root_trials = 0 if deep else run.root_trials + 1
@@ -498,6 +503,7 @@ def search(
     config: DespotConfig,
     rng: np.random.Generator,
     storage: TreeStorage | None = None,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> SearchResult:
     """Run one IS-DESPOT* search from the model's current belief.
 
@@ -515,6 +521,8 @@ def search(
             on either backend.
         storage: the planner's tree storage (:meth:`TreeStorage.for_config`), reset and
             reused; None allocates one for this search. The returned tree is a copy.
+        clock: what the budget, PT and NNET are read from [s]; tests pass a controlled
+            clock to check the budget rule exactly.
 
     Returns:
         The chosen action, pi, root bounds, greedy path, the tree and the statistics.
@@ -525,12 +533,12 @@ def search(
             or ``storage`` does not fit the model (actions) or the root's expansion.
     """
     if not (config.pause_gc and gc.isenabled()):
-        return _search(model, lower_bound, upper_bound, config, rng, storage)
+        return _search(model, lower_bound, upper_bound, config, rng, storage, clock)
     # A full collection of a large process (measured: 116-149 ms in a loaded test run)
     # must not fall inside the budget; the search's own objects are freed by refcount.
     gc.disable()
     try:
-        return _search(model, lower_bound, upper_bound, config, rng, storage)
+        return _search(model, lower_bound, upper_bound, config, rng, storage, clock)
     finally:
         gc.enable()
 
@@ -542,9 +550,10 @@ def _search(
     config: DespotConfig,
     rng: np.random.Generator,
     storage: TreeStorage | None,
+    clock: Callable[[], float],
 ) -> SearchResult:
-    t_start = time.perf_counter()
-    run = _start(model, lower_bound, upper_bound, config, rng, t_start, storage)
+    t_start = clock()
+    run = _start(model, lower_bound, upper_bound, config, rng, t_start, storage, clock)
     trials = 0
     depths: list[int] = []
     reason: StopReason | None = None
@@ -553,7 +562,7 @@ def _search(
         trials += 1
         depths.append(depth)
         reason = _stop_reason(run, trials, changed)
-    elapsed_ms = (time.perf_counter() - t_start) * 1e3
+    elapsed_ms = (clock() - t_start) * 1e3
 
     t = run.tree
     root = ROOT_INDEX

@@ -8,7 +8,6 @@ returns.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -411,21 +410,26 @@ def test_vertical_pruning_with_full_confidence_ends_at_first_layer() -> None:
 
 
 def test_time_budget_kept_with_slow_callback() -> None:
+    """A network that takes 5 ms a call on the search's clock (the only thing that moves
+    it): its time counts in NNET and in the 50 ms budget, which it overruns by at most
+    one call (an expansion's cost is predicted from the slowest seen, per scenario)."""
     params = TigerParams(horizon=20, reset_on_open=True)
     model = TigerModel(params)
+    now = [0.0]
 
     def slow_upper(q: BoundQuery) -> np.ndarray:
-        time.sleep(0.005)  # a slow network
+        now[0] += 0.005  # a slow network
         return model.upper_bound(q)
 
     cfg = DespotConfig(num_scenarios=500, max_depth=20, discount=0.95, time_budget_s=0.05)
-    t0 = time.perf_counter()
-    result = search(model, model.lower_bound, slow_upper, cfg, np.random.default_rng(0))
-    wall_ms = (time.perf_counter() - t0) * 1e3
-    assert result.stats.ptn >= 1
-    assert result.stats.stop_reason == StopReason.TIME_BUDGET
-    assert wall_ms < 150.0 and result.stats.pt_ms < 150.0
-    assert result.stats.nnet_ms >= 5.0 * result.stats.num_bound_calls * 0.9
+    result = search(model, model.lower_bound, slow_upper, cfg, np.random.default_rng(0),
+                    clock=lambda: now[0])  # fmt: skip
+    s = result.stats
+    assert s.ptn >= 1
+    assert s.stop_reason == StopReason.TIME_BUDGET
+    assert s.nnet_ms == pytest.approx(5.0 * s.num_bound_calls)
+    assert s.pt_ms == pytest.approx(s.nnet_ms) and s.pt_ms == pytest.approx(now[0] * 1e3)
+    assert s.pt_ms <= 55.0 + 1e-9
 
 
 @pytest.mark.parametrize("limit", [1, 40, 300])

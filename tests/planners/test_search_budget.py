@@ -4,8 +4,9 @@ pi tempered by the scenario-sampling error of the root's Q values.
 
 The depth cap is checked on Tiger against the full enumeration of the sampled tree, the
 storage by the identity of its buffers across searches (and by the same trees from a
-reused, dirty storage as from a fresh one, on both backends), the budget over 200 driving
-searches by their own PT, and pi against hand computations.
+reused, dirty storage as from a fresh one, on both backends), the budget rule on a
+controlled clock (trial and expansion counts by hand; the overrun measured in real time
+is a figure of ``hyplan bench planner``), and pi against hand computations.
 """
 
 from __future__ import annotations
@@ -20,8 +21,6 @@ import pytest
 from envs import Ego, Simulator, use_backend
 from hyplan.agents import AgentObservation
 from hyplan.agents.despot import PI_ENTROPY_KEY, DespotAgent, DespotAgentConfig
-from planners.belief import IntentionBelief
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
 from planners.model import BoundQuery, ScenarioBatch, StepBatch
 from planners.search import (
     DespotConfig,
@@ -188,43 +187,106 @@ def test_agent_holds_one_storage_and_records_pi_entropy() -> None:
 # --------------------------------------------------------------------------- time budget
 
 
-def _driving_model(sim: Simulator, ahead_m: float) -> DrivingModel:
-    """One decision of the driving model, a pedestrian standing ``ahead_m`` in the lane."""
-    st = open_road_state(sim, speed=8.0)
-    st.ego[0, Ego.X] = st.ego[0, Ego.S] = 30.0
-    place_pedestrian(st, 30.0 + ahead_m, 0.0)
-    obs = sim.observe(st)
-    belief = IntentionBelief(sim.config.max_exo)
-    belief.update(obs.exo_pos[0], obs.visible[0])
-    world = DrivingWorld.from_layout("S1", st.ego[0], float(st.time_s[0]))
-    return DrivingModel(world, belief, DrivingModelConfig(), sim, DespotConfig().discount)
+class FakeClock:
+    """A clock [s] that moves only when a test moves it: the budget rule is then exact."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
 
 
-@pytest.mark.slow
-def test_time_budget_kept_over_200_driving_searches() -> None:
-    """K = 500, 0.1 s: every search's own PT stays within 5 % of the budget.
+@dataclass
+class TimedCorridor:
+    """K scenarios, one observation, reward 0, no end: every node holds all K scenarios,
+    so the tree's shape is known by hand. Expansion ``i`` (its ``step`` call) moves
+    ``clock`` by ``costs_s[i]`` (the last entry repeats); nothing else takes time."""
 
-    Before issue 9 the storage grew inside the timed loop (one doubling took 198 ms) and a
-    trial could start a 5-10 ms expansion just before the deadline: 1-7 of 200 searches
-    overran by more than 5 %. The search now never grows its storage and skips an
-    expansion that, at this search's slowest per-scenario cost, would end past the budget.
+    clock: FakeClock
+    costs_s: tuple[float, ...]
+    num_actions: int = 3
+    num_random: int = 0
+    fallback_lower: float = 0.0
+    steps: int = 0
+
+    def sample_scenarios(self, num_scenarios: int, rng: np.random.Generator) -> ScenarioBatch:
+        return ScenarioBatch(states=np.zeros(num_scenarios, np.int64),
+                             weights=np.ones(num_scenarios))  # fmt: skip
+
+    def step(
+        self, states: np.ndarray, actions: np.ndarray, uniforms: np.ndarray, depth: int
+    ) -> StepBatch:
+        self.clock.now += self.costs_s[min(self.steps, len(self.costs_s) - 1)]
+        self.steps += 1
+        n = states.shape[0]
+        return StepBatch(states.copy(), np.zeros(n), np.zeros(n, bool), np.zeros(n, np.int64))
+
+
+def _one(q: BoundQuery) -> np.ndarray:
+    return np.ones(q.num_nodes)
+
+
+def _timed_search(costs_s: tuple[float, ...], budget_s: float) -> tuple[SearchResult, float]:
+    """The corridor with depth cap 2, L = 0 and U = 1 for every new node; returns the
+    result and the clock at its end.
+
+    By hand: trial 1 expands the root and then its action-0 child (its children sit at
+    the cap, U := L = 0, so that child closes); trials 2 and 3 expand the action-1 and
+    action-2 children (the highest Q upper bound first, WEU (1 - xi) gamma > 0); then the
+    root's gap is 0. Four expansions in three trials, when the budget lets them run.
     """
-    sim = Simulator()
-    models = [_driving_model(sim, d) for d in (12.0, 20.0, 30.0)]
-    cfg = DespotConfig(num_scenarios=500, time_budget_s=0.1)
-    storage = TreeStorage.for_config(cfg, models[0].num_actions)
-    rng = np.random.default_rng(0)
-    for m in models:  # warm-up: compiled kernels loaded, storage pages touched
-        search(m, m.lower_tr, m.upper_heuristic, cfg, rng, storage)
-    pts, stops = [], []
-    for i in range(200):
-        m = models[i % len(models)]
-        result = search(m, m.lower_tr, m.upper_heuristic, cfg, rng, storage)
-        pts.append(result.stats.pt_ms)
-        stops.append(result.stats.stop_reason)
-    assert max(pts) <= 105.0, sorted(pts)[-5:]
-    assert stops.count(StopReason.TIME_BUDGET) >= 100  # the budget, not convergence, binds
-    assert storage.growths == 0
+    clock = FakeClock()
+    model = TimedCorridor(clock, costs_s)
+    cfg = DespotConfig(num_scenarios=4, max_depth=2, time_budget_s=budget_s)
+    result = search(model, _zero, _one, cfg, np.random.default_rng(0), clock=clock)
+    assert result.stats.num_expansions == model.steps
+    return result, clock.now
+
+
+@pytest.mark.parametrize(
+    ("budget_s", "expansions", "trials", "stop"),
+    [
+        (10.0, 4, 3, StopReason.TARGET_GAP),  # the budget does not bind: 1.0 s in all
+        (0.8, 3, 3, StopReason.TIME_BUDGET),  # at 0.75 s a 4th would end at 1.0: skipped
+        (0.75, 2, 2, StopReason.TIME_BUDGET),  # at 0.5 s a 3rd would end at 0.75: not < 0.75
+        (0.3, 1, 1, StopReason.TIME_BUDGET),  # at 0.25 s a 2nd would end at 0.5
+        (0.0, 1, 1, StopReason.TIME_BUDGET),  # the root is always expanded
+    ],
+)
+def test_no_expansion_started_that_would_end_past_the_budget(
+    budget_s: float, expansions: int, trials: int, stop: StopReason
+) -> None:
+    """Every expansion takes 0.25 s on the search's clock: the search expands while the
+    clock plus 0.25 s stays below the budget, and its PT is that clock, exactly."""
+    result, end_s = _timed_search((0.25,), budget_s)
+    s = result.stats
+    assert (s.num_expansions, s.ptn, s.stop_reason) == (expansions, trials, stop)
+    assert end_s == 0.25 * expansions
+    assert s.pt_ms == 250.0 * expansions
+    assert s.nnet_ms == 0.0  # the bounds took no time on this clock
+    assert s.timed_out_in_trial == (stop == StopReason.TIME_BUDGET)
+    assert end_s <= budget_s or expansions == 1  # the root's expansion is never skipped
+
+
+def test_the_slowest_expansion_so_far_predicts_the_next() -> None:
+    """Costs 0.125, 0.25, 0.125, ... s and a 0.7 s budget: after the third expansion (at
+    0.5 s) the prediction is the slowest so far, 0.25 s, and 0.75 > 0.7 stops the search;
+    the last cost (0.125 s, ending at 0.625) would have let a fourth one start."""
+    result, end_s = _timed_search((0.125, 0.25, 0.125), 0.7)
+    s = result.stats
+    assert (s.num_expansions, s.ptn, s.stop_reason) == (3, 3, StopReason.TIME_BUDGET)
+    assert end_s == 0.5 and s.pt_ms == 500.0
+    # Without the budget the fourth expansion runs and the root's gap closes.
+    result, end_s = _timed_search((0.125, 0.25, 0.125), 10.0)
+    assert (result.stats.num_expansions, result.stats.stop_reason) == (4, StopReason.TARGET_GAP)
+    assert end_s == 0.625 and result.root_upper == result.root_lower == 0.0
+
+
+def test_the_search_reads_perf_counter_by_default() -> None:
+    import inspect
+
+    assert inspect.signature(search).parameters["clock"].default is time.perf_counter
 
 
 # --------------------------------------------------------------------------- pi
