@@ -419,18 +419,12 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scenes_by_method(paths: list[Path]) -> dict[str, set[str]]:
-    """Each method's scene ids in the runs (from the file names)."""
-    from hyplan.recording import parse_episode_filename
-
+def _scenes_by_method(table) -> dict[str, set[str]]:
+    """Each method's scene ids among the table's counted episodes: the files that read as
+    complete episodes, never a truncated or aborted one (its name alone counts nothing)."""
     by: dict[str, set[str]] = {}
-    for path in paths:
-        for f in [path] if path.is_file() else path.glob("*.mcap"):
-            try:
-                method, scene_id, _ = parse_episode_filename(f.name)
-            except ValueError:
-                continue
-            by.setdefault(method, set()).add(scene_id)
+    for o in table.outcomes:
+        by.setdefault(o.method, set()).add(o.scene_id)
     return by
 
 
@@ -439,25 +433,45 @@ def _common(by: dict[str, set[str]], methods: Iterable[str]) -> set[str]:
     return set.intersection(*sets) if sets else set()
 
 
+def _report_table(paths: list[Path]):
+    """The per-episode rows of ``hyplan report``'s inputs: one episode table file, or run
+    folders whose MCAP files are read (:mod:`hyplan.metrics.table`)."""
+    from hyplan.metrics.table import EpisodeTableError, read_table, table_from_runs
+
+    for p in paths:
+        if not p.exists():
+            raise CliError(f"no such run folder or episode table: {p}")
+    files = [p for p in paths if not p.is_dir()]
+    if not files:
+        return table_from_runs(paths)
+    if len(paths) > 1:
+        raise CliError("give one episode table or run folders, not both: "
+                       + ", ".join(map(str, paths)))
+    try:
+        return read_table(files[0])
+    except EpisodeTableError as e:
+        raise CliError(str(e)) from None
+
+
 def cmd_report(args: argparse.Namespace) -> int:
-    """``hyplan report``: the benchmark report (:mod:`hyplan.metrics.comparison`)."""
+    """``hyplan report``: the benchmark report (:mod:`hyplan.metrics.comparison`) from the
+    per-episode rows, read from run folders or from their written ``episodes.csv.gz``."""
     from collections import Counter
 
-    from hyplan.metrics import metrics_from_run
+    from hyplan.metrics import metrics_from_table
     from hyplan.metrics.comparison import ABLATION_VARIANTS, write_benchmark_report
-    from hyplan.recording import load_manifest
+    from hyplan.metrics.table import write_table
 
     paths = [Path(p) for p in args.run_dir]
-    for p in paths:
-        if not p.is_dir():
-            raise CliError(f"no such run folder: {p}")
+    table = _report_table(paths)
     # Two comparisons, each on the scenes all its methods have: the methods (HyPlan's
     # variants aside) and HyPlan's ablation (the full planner and its variants).
-    by = _scenes_by_method(paths)
+    by = _scenes_by_method(table)
     main = [m for m in by if m not in ABLATION_VARIANTS or m == "hyplan"]
     variants = [m for m in by if m in ABLATION_VARIANTS]
     scenes = None if args.all_scenes else _common(by, main)
-    report = metrics_from_run(paths, scenes=scenes, methods=main)
+    report = metrics_from_table(table, scenes=scenes, methods=main,
+                                problems_of_every_scene=True)
     _print_problems(report.problems)
     if not report.methods:
         raise CliError("no episodes (of scenes common to every method) in "
@@ -465,22 +479,21 @@ def cmd_report(args: argparse.Namespace) -> int:
     ablation, abl_scenes = None, None
     if len(variants) > 1:
         abl_scenes = None if args.all_scenes else _common(by, variants)
-        ablation = metrics_from_run(paths, scenes=abl_scenes, methods=variants)
+        ablation = metrics_from_table(table, scenes=abl_scenes, methods=variants,
+                                      problems_of_every_scene=True)
     settings: dict[str, object] = {}
-    for p in paths:
-        m = load_manifest(p) or {}
-        ev = m.get("evaluation", {})
-        settings[f"run {p.name}"] = (
-            f"split {m.get('split')}, seed {m.get('seed')}, code {m.get('code_version')}, "
-            f"methods {', '.join(m.get('methods', []))}")
-        caps = {k: o.get("search.max_trials") for k, o in (ev.get("methods") or {}).items()
-                if o.get("search.max_trials")}
-        if caps:
-            settings[f"trial caps ({p.name})"] = ", ".join(f"{k} {v}" for k, v in caps.items())
+    for r in table.runs:
+        settings[f"run {Path(r.run).name}"] = (
+            f"split {r.split}, seed {r.seed}, code {r.code_version}, "
+            f"methods {', '.join(r.methods)}")
     if scenes is not None:
         per = Counter(s.split("/")[0] for s in scenes)
         settings["scenes (common to every method)"] = (
             f"{len(scenes)}: " + ", ".join(f"{k} {v}" for k, v in sorted(per.items())))
+        short = {m: len(by[m]) for m in main if len(by[m]) > len(scenes)}
+        if short:  # say what the intersection left out, and whose episodes it was
+            settings["scenes per method (complete episodes read)"] = ", ".join(
+                f"{m} {len(by[m])}" for m in main)
     if abl_scenes is not None:
         per = Counter(s.split("/")[0] for s in abl_scenes)
         settings["ablation scenes (common to HyPlan's variants)"] = (
@@ -490,9 +503,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     readme = write_benchmark_report(report, args.out, commands=commands, settings=settings,
                                     reliability_png=args.reliability, discussion=discussion,
                                     ablation=ablation)  # fmt: skip
-    report.to_json(Path(args.out) / "metrics.json")
-    report.to_csv(Path(args.out) / "metrics.csv")
-    print(f"written: {readme} (+ rates.png, pt_vs_bnn.png, metrics.json, metrics.csv)")
+    out = Path(args.out)
+    report.to_json(out / "metrics.json")
+    report.to_csv(out / "metrics.csv")
+    table_path = out / "episodes.csv.gz"
+    if not (table_path.exists() and paths[0].resolve() == table_path.resolve()):
+        write_table(table, table_path)
+    print(f"written: {readme} (+ rates.png, pt_vs_bnn.png, metrics.json, metrics.csv, "
+          f"{table_path.name}: {len(table.outcomes)} episodes)")
     return 0
 
 
@@ -739,8 +757,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("report", help="the benchmark report: Tables I and II beside the "
                                       "paper's, the ablation, orderings, figures")
-    s.add_argument("run_dir", nargs="+", help="run folders (one report)")
-    s.add_argument("--out", default="results", help="folder for README.md and the figures")
+    s.add_argument("run_dir", nargs="+", metavar="RUN_DIR|TABLE",
+                   help="run folders (one report), or one per-episode table "
+                        "(episodes.csv.gz, written by an earlier report) in their place")
+    s.add_argument("--out", default="results",
+                   help="folder for README.md, the figures, metrics.* and episodes.csv.gz")
     s.add_argument("--all-scenes", action="store_true",
                    help="every episode (default: only the scenes every method has)")
     s.add_argument("--commands", help="a text file with the commands that made the runs")

@@ -32,9 +32,14 @@ whose manifest promises more episodes than it holds (a killed run) gets a warnin
 ("incomplete run: 174 of 360 scenes") in ``MetricsReport.warnings``, which every output
 format shows first.
 
+Every report starts from per-episode rows (:class:`EpisodeTable`): read from the MCAP files
+(:func:`table_from_runs`) or from a written table (:func:`read_table`, ``episodes.csv.gz``),
+so a report of the run folders and one of their table are the same.
+
 Modules: ``aggregate`` (per-episode outcomes, per-scenario and per-method aggregation,
-intervals), ``report`` (:class:`MetricsReport` and its terminal, Markdown, CSV, JSON and
-PNG renderings), ``compute`` (episodes or run folders to a report).
+intervals), ``table`` (the per-episode rows, their settings, their CSV file), ``report``
+(:class:`MetricsReport` and its terminal, Markdown, CSV, JSON and PNG renderings),
+``compute`` (rows, episodes or run folders to a report).
 """
 
 from hyplan.metrics.aggregate import (
@@ -51,14 +56,28 @@ from hyplan.metrics.aggregate import (
     paired_difference,
     wilson_interval,
 )
-from hyplan.metrics.compute import compute_metrics, metrics_from_run, run_completeness
+from hyplan.metrics.compute import (
+    compute_metrics,
+    metrics_from_run,
+    metrics_from_table,
+    run_completeness,
+)
 from hyplan.metrics.report import MetricsReport
+from hyplan.metrics.table import (
+    EpisodeTable,
+    EpisodeTableError,
+    read_table,
+    table_from_runs,
+    write_table,
+)
 
 __all__ = [
     "EFFORT_NAMES",
     "SI90_MAX_FAIL",
     "Z95",
     "EpisodeOutcome",
+    "EpisodeTable",
+    "EpisodeTableError",
     "Interval",
     "MethodMetrics",
     "MetricsReport",
@@ -68,7 +87,11 @@ __all__ = [
     "episode_outcome",
     "mean_interval",
     "metrics_from_run",
+    "metrics_from_table",
     "paired_difference",
+    "read_table",
     "run_completeness",
+    "table_from_runs",
     "wilson_interval",
+    "write_table",
 ]

@@ -78,6 +78,14 @@ class EpisodeOutcome:
     end_s: float
     exec_ms: float
     effort: dict[str, float]
+    split: str = ""
+    off_road: bool = False
+    ret: float = math.nan  # the episode's return (the summary's sum of rewards)
+    steps: int = 0
+    run: str = ""  # the run folder (or episode file) it was read from, as given
+    variant: str = ""  # HyPlan's ablation variant ("full", "no-pruning", ...), else ""
+    settings: dict[str, str] = field(default_factory=dict)  # SETTING_NAMES -> value ("" unknown)
+    notes: tuple[str, ...] = ()  # the reader's warnings about the file
 
     @property
     def fail(self) -> bool:
@@ -113,7 +121,10 @@ def episode_outcome(ep: Episode) -> EpisodeOutcome:
         file=ep.path.name, method=ep.method, scenario=ep.scenario, scene_id=ep.scene_id,
         seed=ep.seed, crash=crash, near_miss=near_miss, goal=goal, timeout=timeout,
         ttg_s=float(ttg) if goal and ttg is not None else math.nan, end_s=float(end_s),
-        exec_ms=float(visible.mean()) if visible.size else math.nan, effort=effort)
+        exec_ms=float(visible.mean()) if visible.size else math.nan, effort=effort,
+        split=ep.split, off_road=bool(s.get("off_road", False)),
+        ret=float(s["return"]) if s.get("return") is not None else math.nan,
+        steps=int(s.get("steps", len(st))), notes=tuple(ep.warnings))
 
 
 # --- per scenario and per method ---

@@ -2,7 +2,8 @@
 paper's orderings checked, and the figures (``hyplan report``).
 
 Everything is computed from :class:`~hyplan.metrics.report.MetricsReport` objects, i.e.
-from the MCAP files of the runs alone. The figures are drawn with cv2 (no matplotlib):
+from the per-episode rows alone (:mod:`hyplan.metrics.table`: read from the runs' MCAP
+files or from their written table). The figures are drawn with cv2 (no matplotlib):
 
 * ``rates.png``: crash and near-miss % per scenario and method with their 95 % Wilson
   intervals (:meth:`MetricsReport.plot`);
@@ -24,11 +25,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hyplan.metrics.aggregate import MethodMetrics, paired_difference
+from hyplan.metrics.aggregate import EpisodeOutcome, MethodMetrics, paired_difference
 from hyplan.metrics.paper import CLAIMS, PAPER_METHOD_NAMES, PAPER_TABLE_I, PAPER_TABLE_II, Claim
 from hyplan.metrics.report import _PALETTE, MetricsReport
 
-__all__ = ["ClaimCheck", "check_claims", "draw_pt_vs_bnn", "write_benchmark_report"]
+__all__ = ["ClaimCheck", "check_claims", "draw_pt_vs_bnn", "settings_table",
+           "write_benchmark_report"]
 
 ABLATION_VARIANTS: dict[str, str] = {
     "hyplan": "full (Alg. 4)",
@@ -187,6 +189,45 @@ def ablation_table(report: MetricsReport) -> list[str]:
                       "BNN vs full (paired)", "episodes"], rows)
 
 
+def _values(outcomes: Sequence[EpisodeOutcome], name: str) -> str:
+    """The distinct values of setting ``name`` over ``outcomes``, in order ("-": none)."""
+    seen = list(dict.fromkeys(o.settings.get(name, "") for o in outcomes))
+    shown = [v for v in seen if v != ""]
+    if not shown:
+        return "-"
+    return ", ".join(shown) + (", - (not recorded)" if "" in seen else "")
+
+
+def _file_cell(outcomes: Sequence[EpisodeOutcome], role: str) -> str:
+    pairs = list(dict.fromkeys((o.settings.get(role, ""), o.settings.get(f"{role}_sha256", ""))
+                               for o in outcomes))  # fmt: skip
+    cells = [f"{f} ({h})" if h else f for f, h in pairs if f]
+    return ", ".join(cells) if cells else "-"
+
+
+def settings_table(reports: Sequence[MetricsReport]) -> list[str]:
+    """Every method's settings as its episodes recorded them (:data:`~.table.SETTING_NAMES`):
+    K, depth, time budget, trial cap, action rule, the files it loaded with their sha256
+    (first 12 hex digits), code version; several values when its episodes differ."""
+    rows = []
+    done: set[str] = set()
+    for rep in reports:
+        for m in _order(rep):
+            if m.method in done:
+                continue
+            done.add(m.method)
+            eps = rep.outcomes_of(m.method)
+            rows.append([PAPER_METHOD_NAMES.get(m.method, m.method),
+                         *(_values(eps, n) for n in ("K", "depth", "time_budget_s",
+                                                      "max_trials", "action")),
+                         *(_file_cell(eps, r) for r in ("checkpoint", "calibration",
+                                                        "predictor")),
+                         _values(eps, "code_version"), str(len(eps))])  # fmt: skip
+    return _md_table(["method", "K", "depth", "budget s", "trial cap", "action",
+                      "checkpoint (sha256)", "calibration (sha256)", "predictor (sha256)",
+                      "code", "episodes"], rows)
+
+
 def claims_table(checks: Sequence[ClaimCheck]) -> list[str]:
     rows = []
     for c in checks:
@@ -286,19 +327,28 @@ def write_benchmark_report(
             or m.method == "hyplan"]
     lines = ["# Benchmark report", ""]
     lines += [f"> **Warning: {w}**" for w in report.warnings]
-    lines += ["Made from the MCAP files of the runs alone (`hyplan metrics`, `hyplan report`). "
-              "Rates: mean over scenarios (each weighs the same) with 95 % intervals "
-              "(per-scenario Wilson intervals combined); the paper's values in "
+    lines += ["Made from the per-episode table `episodes.csv.gz` alone (one row per episode, "
+              "with the settings that made it), which `hyplan report RUN_DIR` writes from the "
+              "MCAP files of the runs; `hyplan report episodes.csv.gz --out DIR` makes this "
+              "report again. Rates: mean over scenarios (each weighs the same) with 95 % "
+              "intervals (per-scenario Wilson intervals combined); the paper's values in "
               "parentheses. Absolute times are this machine's, not the paper's DGX-2.", ""]
+    abl = ablation if ablation is not None else report
     if settings:
         lines += ["## Settings", ""]
         lines += [f"- {k}: {v}" for k, v in settings.items()]
         lines.append("")
+    lines += ["### Each method's settings, as its episodes recorded them", "",
+              "K: scenarios; depth: the tree's depth cap; budget: the time budget per "
+              "decision (10 s in the trial-capped runs: the cap binds); trial cap: "
+              "trials per decision; action: how the action is chosen; files with the "
+              "first 12 hex digits of their sha256; \"-\": not a setting of the method, "
+              "or not recorded by the run.", "",
+              *settings_table([report, abl]), ""]
     if commands:
         lines += ["## Commands", "", "```", *commands, "```", ""]
     lines += ["## Table I: safety and efficiency", "", *table_i(report, main), "",
               "## Table II: planning effort", "", *table_ii(report), ""]
-    abl = ablation if ablation is not None else report
     if any(m.method in ABLATION_VARIANTS and m.method != "hyplan" for m in abl.methods):
         lines += ["## HyPlan's ablation", "", *[f"> **Warning: {w}**" for w in abl.warnings],
                   *ablation_table(abl), ""]

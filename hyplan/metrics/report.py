@@ -13,7 +13,7 @@ import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -29,6 +29,9 @@ from hyplan.metrics.aggregate import (
     effort_unit,
 )
 from hyplan.recording.reader import Problem
+
+if TYPE_CHECKING:
+    from hyplan.metrics.table import EpisodeTable
 
 
 def _f(v: float | None, digits: int = 2) -> str:
@@ -52,6 +55,7 @@ class MetricsReport:
     run_dir: str | None = None
     warnings: list[str] = field(default_factory=list)  # shown first in every output
     outcomes: list[EpisodeOutcome] = field(default_factory=list)  # the counted episodes
+    table: EpisodeTable | None = field(default=None, repr=False)  # the rows it was made from
 
     def outcomes_of(self, method: str) -> list[EpisodeOutcome]:
         """The counted episodes of ``method`` (for paired comparisons)."""
