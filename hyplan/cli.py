@@ -162,12 +162,63 @@ def cmd_scenes(args: argparse.Namespace) -> int:
 
 # -- simulate / evaluate -----------------------------------------------------------------
 def _select_scenes(args: argparse.Namespace) -> list:
+    """The scenes asked for; ``args.split`` is settled here (``--scene`` ids carry theirs).
+
+    ``--scene`` names scenes itself, so ``--scenario`` and ``--limit`` beside it are
+    refused, and so is a ``--split`` that is not the scenes' own (a train scene in a run
+    labelled test).
+    """
     from envs import BENCHMARK_FAMILIES, parse_scene_id, scenes
 
     if getattr(args, "scene", None):
-        return [parse_scene_id(s) for s in args.scene]
+        if args.scenario or args.limit:
+            raise CliError("--scene names the scenes itself; drop --scenario / --limit")
+        chosen = [parse_scene_id(s) for s in args.scene]
+        splits = sorted({sc.split for sc in chosen})
+        if args.split is None and len(splits) > 1:
+            raise CliError(f"--scene ids from several splits ({', '.join(splits)}): a run "
+                           "holds one split; run each split into its own --out")  # fmt: skip
+        if args.split is not None and splits != [args.split]:
+            other = [sc.scene_id for sc in chosen if sc.split != args.split]
+            raise CliError(f"--scene {other[0]} is not a {args.split} scene (--split "
+                           f"{args.split}); drop --split or name {args.split} scenes")  # fmt: skip
+        args.split = splits[0]
+        return chosen
+    if args.split is None:
+        args.split = "test"
     fams = args.scenario if args.scenario else list(BENCHMARK_FAMILIES)
     return scenes(fams, args.split, args.limit, seed=args.scene_seed)
+
+
+def _check_out_dir(path: Path, what: str = "--out") -> None:
+    """A run folder that can be made and written: not a file, writable (checked before
+    anything runs)."""
+    import os
+
+    if path.exists() and not path.is_dir():
+        raise CliError(f"{what} {path} is a file, not a folder; name a folder")
+    probe = path
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise CliError(f"{what} {path}: cannot write in {probe} (permission denied); "
+                       "name a folder you can write")  # fmt: skip
+
+
+def _check_json_path(args: argparse.Namespace) -> None:
+    """``--json FILE`` must be writable, checked before any episode runs."""
+    import os
+
+    if not getattr(args, "json", None):
+        return
+    path = Path(args.json)
+    if path.is_dir():
+        raise CliError(f"--json {path} is a folder; name a file")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise CliError(f"--json {path}: no folder {parent}; create it or name another file")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise CliError(f"--json {path}: permission denied; name a file you can write")
 
 
 def _print_table(results: list) -> None:
@@ -222,8 +273,10 @@ def _evaluation_methods(args: argparse.Namespace) -> list[str] | None:
     return None
 
 
-def _trial_caps(values: list[str] | None) -> tuple[int | None, dict[str, int]]:
-    """``--max-trials N`` (every planner) and ``--max-trials METHOD=N`` (one method)."""
+def _trial_caps(values: list[str] | None, methods: Sequence[str]
+                ) -> tuple[int | None, dict[str, int]]:
+    """``--max-trials N`` (every planner) and ``--max-trials METHOD=N`` (one method); a
+    METHOD that is not among ``methods`` is refused with the allowed names."""
     cap, per = None, {}
     for v in values or []:
         name, _, num = v.rpartition("=")
@@ -234,70 +287,114 @@ def _trial_caps(values: list[str] | None) -> tuple[int | None, dict[str, int]]:
         if n < 1:
             raise CliError(f"--max-trials {v!r}: expected N or METHOD=N with N >= 1")
         if name:
+            if name not in methods:
+                raise CliError(f"--max-trials {v}: {name!r} is not among the methods run "
+                               f"(allowed: {', '.join(methods)})")  # fmt: skip
             per[name] = n
         else:
             cap = n
     return cap, per
 
 
-def cmd_evaluate_many(args: argparse.Namespace, methods: list[str]) -> int:
-    """``hyplan evaluate --all`` / ``--agents``: :func:`hyplan.evaluation.run_evaluation`."""
-    from hyplan.agents import default_run_dir
+def _set_options(args: argparse.Namespace, methods: Sequence[str]) -> dict[str, dict[str, str]]:
+    """``--set`` options per method: every method that takes options gets them (the
+    IS-DESPOT* planners); none of ``methods`` taking them is an error."""
+    from hyplan.agents import agent_factory
     from hyplan.agents.overrides import OverrideError, parse_overrides
-    from hyplan.evaluation import EvaluationSettings, SettingsMismatchError, run_evaluation
-    from hyplan.metrics import metrics_from_run
 
-    _check_agents(methods)
-    if args.variant:
-        raise CliError("--variant selects one HyPlan variant; with --all / --agents name the "
-                       "variants' agents (hyplan_no_pruning, ...)")  # fmt: skip
     try:
         own = parse_overrides(args.set or [])
     except OverrideError as err:
         raise CliError(str(err)) from None
-    # --set options go to every method that takes them (the IS-DESPOT* planners).
-    from hyplan.agents import agent_factory
+    takes = [m for m in methods if "overrides" in inspect.signature(agent_factory(m)).parameters]
+    if own and not takes:
+        raise CliError(f"--set: {', '.join(methods)} take(s) no settings options (only the "
+                       "IS-DESPOT* planners do)")  # fmt: skip
+    return {m: own for m in takes if own}
 
-    overrides = {m: own for m in methods if own
-                 and "overrides" in inspect.signature(agent_factory(m)).parameters}
-    cap, per_method = _trial_caps(args.max_trials)
-    unknown = sorted(set(per_method) - set(methods))
-    if unknown:
-        raise CliError(f"--max-trials names {', '.join(unknown)}, not among the methods run")
+
+_RUN_DIR: Path | None = None
+"""The run folder the running command writes (for the Ctrl-C message)."""
+
+
+def cmd_evaluate_many(args: argparse.Namespace, methods: list[str], *,
+                      per_scenario: bool = False) -> int:
+    """``hyplan evaluate`` into a run folder: :func:`hyplan.evaluation.run_evaluation`.
+
+    Every setting is checked before the folder is made; a folder that holds a run with
+    other settings (split, seed, trial caps, ``--set``) is refused, the same settings
+    resume it. ``per_scenario``: print the single agent's per-scenario table of the episodes
+    run by this call (``simulate`` / ``evaluate --agent``) instead of Table I.
+    """
+    global _RUN_DIR
+    from hyplan.agents import default_run_dir
+    from hyplan.agents.overrides import OverrideError
+    from hyplan.evaluation import (
+        EvaluationSettings,
+        SettingsMismatchError,
+        check_backend,
+        run_evaluation,
+    )
+    from hyplan.metrics import metrics_from_run
+
+    _check_agents(methods)
+    if args.variant and not per_scenario:
+        raise CliError("--variant selects one HyPlan variant; with --all / --agents name the "
+                       "variants' agents (hyplan_no_pruning, ...)")  # fmt: skip
+    if args.no_record:
+        raise CliError("--no-record runs one --agent without a run folder; an evaluation of "
+                       "several methods (--all / --agents / --workers) is always recorded, "
+                       "so that it can be resumed")  # fmt: skip
+    try:
+        check_backend(args.backend, args.workers)
+    except ValueError as err:
+        raise CliError(str(err)) from None
+    overrides = _set_options(args, methods)
+    cap, per_method = _trial_caps(args.max_trials, methods)
+    if per_scenario and cap is not None:
+        # One agent: the cap is its own, so an agent without trials is told so.
+        per_method, cap = {methods[0]: cap, **per_method}, None
+    chosen = _select_scenes(args)
     settings = EvaluationSettings(tuple(methods), args.split, args.seed, cap, per_method,
                                   overrides, args.threads)  # fmt: skip
-    chosen = _select_scenes(args)
-    run_dir = Path(args.out or default_run_dir("eval"))
-    _warn_if_compiling()
+    run_dir = Path(args.out or default_run_dir("eval" if not per_scenario else methods[0]))
+    _check_out_dir(run_dir)
+    _check_json_path(args)
     bar = None
 
     def planned(todo: int, done: int) -> None:
         nonlocal bar
+        _warn_if_compiling()  # the agents are built and checked by now
         if done:
             print(f"{run_dir}: {done} of {todo + done} episodes already recorded; running "
                   f"the other {todo}", file=sys.stderr)  # fmt: skip
-        bar = _progress(todo, f"{len(methods)} methods x {len(chosen)} scenes")
+        bar = _progress(todo, f"{len(methods)} methods x {len(chosen)} scenes"
+                        if len(methods) > 1 else methods[0])  # fmt: skip
 
     t0 = time.perf_counter()
+    _RUN_DIR = run_dir
     try:
         results = run_evaluation(run_dir, chosen, settings, workers=args.workers,
                                  backend=args.backend, on_plan=planned,
                                  progress=lambda r: bar.update(1))  # fmt: skip
     except (SettingsMismatchError, OverrideError) as err:
         raise CliError(str(err)) from None
-    except ValueError as err:
-        if "workers" in str(err) or "backend" in str(err):
-            raise CliError(str(err)) from None
-        raise
     finally:
         if bar is not None:
             bar.close()
+    _RUN_DIR = None
     wall = time.perf_counter() - t0
-    report = metrics_from_run(run_dir, scenes={sc.scene_id for sc in chosen})
-    print(report.to_terminal())
-    (run_dir / "metrics.md").write_text(report.to_markdown())
-    print(f"\n{len(results)} episodes run in {wall:.1f} s; recorded to {run_dir}\n"
-          f"  metrics: hyplan metrics {run_dir}\n  replay:  hyplan view {run_dir}")
+    if per_scenario:
+        if results:
+            _print_table(results)
+        print(f"\n{len(results)} episodes run in {wall:.1f} s; recorded to {run_dir}\n"
+              f"  metrics: hyplan metrics {run_dir}\n  replay:  hyplan view {run_dir}")
+    else:
+        report = metrics_from_run(run_dir, scenes={sc.scene_id for sc in chosen})
+        print(report.to_terminal())
+        (run_dir / "metrics.md").write_text(report.to_markdown())
+        print(f"\n{len(results)} episodes run in {wall:.1f} s; recorded to {run_dir}\n"
+              f"  metrics: hyplan metrics {run_dir}\n  replay:  hyplan view {run_dir}")
     if args.json:
         Path(args.json).write_text(json.dumps([r.__dict__ for r in results], indent=1))
     return 0
@@ -305,7 +402,7 @@ def cmd_evaluate_many(args: argparse.Namespace, methods: list[str]) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from envs import Simulator
-    from hyplan.agents import default_run_dir, make_agent, run_scenes
+    from hyplan.agents import run_scenes
 
     methods = _evaluation_methods(args)
     if methods is not None or args.workers > 1 or args.backend != "local":
@@ -321,40 +418,36 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                            f"allowed: {', '.join(HYPLAN_VARIANT_AGENTS)}")  # fmt: skip
         args.agent = HYPLAN_VARIANT_AGENTS[args.variant]
     _check_agents([args.agent])
-    chosen = _select_scenes(args)
-    from hyplan.agents.overrides import OverrideError, parse_overrides
+    if not args.no_record:
+        # Recorded: the evaluation's path (settings checked against the folder, locked,
+        # resumable, complete episodes kept).
+        return cmd_evaluate_many(args, [args.agent], per_scenario=True)
+    from hyplan.agents.overrides import OverrideError
+    from hyplan.evaluation import EvaluationSettings, build_agents
 
+    overrides = _set_options(args, [args.agent])
+    cap, per_method = _trial_caps(args.max_trials, [args.agent])
+    if cap is not None:
+        per_method, cap = {args.agent: cap, **per_method}, None
+    chosen = _select_scenes(args)
+    _check_json_path(args)
     sim = Simulator()
     try:
-        own = parse_overrides(args.set or [])
-        agent = make_agent(args.agent, sim, own)
-        if args.max_trials:
-            from hyplan.evaluation import EvaluationSettings, method_overrides
-
-            cap, per_method = _trial_caps(args.max_trials)
-            capped = method_overrides(args.agent, EvaluationSettings(
-                (args.agent,), max_trials=cap, method_trials=per_method,
-                overrides={args.agent: own}), agent)  # fmt: skip
-            if capped != own:
-                agent = make_agent(args.agent, sim, capped)
+        (agent, _), = build_agents(sim, EvaluationSettings(
+            (args.agent,), args.split, args.seed, cap, per_method, overrides)).values()
     except OverrideError as err:
         raise CliError(str(err)) from None
-    run_dir = None if args.no_record else Path(args.out or default_run_dir(args.agent))
     _warn_if_compiling()
     bar = _progress(len(chosen), args.agent)
     t0 = time.perf_counter()
-    results = run_scenes(
-        chosen, agent, sim, run_dir, args.seed, args.split, progress=lambda r: bar.update(1)
-    )
-    bar.close()
+    try:
+        results = run_scenes(chosen, agent, sim, None, args.seed, args.split,
+                             progress=lambda r: bar.update(1))  # fmt: skip
+    finally:
+        bar.close()
     wall = time.perf_counter() - t0
     _print_table(results)
-    print(f"\n{len(results)} episodes in {wall:.1f} s", end="")
-    if run_dir is not None:
-        print(f"; recorded to {run_dir}\n  metrics: hyplan metrics {run_dir}\n"
-              f"  replay:  hyplan view {run_dir}")  # fmt: skip
-    else:
-        print()
+    print(f"\n{len(results)} episodes in {wall:.1f} s (not recorded: --no-record)")
     if args.json:
         Path(args.json).write_text(json.dumps([r.__dict__ for r in results], indent=1))
     return 0
@@ -394,6 +487,8 @@ def cmd_metrics(args: argparse.Namespace) -> int:
         if not p.exists():
             raise CliError(f"no such run folder or episode file: {p}")
     out, stem = _metrics_outputs(args, paths)
+    _check_out_dir(out, "--out" if args.out else "metrics output folder (the run folder; "
+                   "give --out FOLDER to write elsewhere)")  # fmt: skip
     scenes = None
     if args.same_scenes and len(paths) > 1:
         # Compare on the scenes every run has (e.g. a full run against a subsample); the
@@ -654,28 +749,46 @@ def demo_scenes(limit: int, scene_seed: int = 0) -> list:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from envs import Simulator
-    from hyplan.agents import agent_names, default_run_dir, make_agent, run_scenes
+    """The main job: every method on the demo scenes into one run folder (an evaluation:
+    every agent is built before any episode runs, the folder is locked, and the same
+    command resumes a stopped demo), then Table I/II from the files."""
+    global _RUN_DIR
+    from hyplan.agents import agent_names, default_run_dir
+    from hyplan.agents.overrides import OverrideError
     from hyplan.agents.registry import HYPLAN_VARIANT_AGENTS
+    from hyplan.evaluation import EvaluationSettings, SettingsMismatchError, run_evaluation
     from hyplan.metrics import metrics_from_run
 
     # default: every method once (HyPlan's ablation variants only when named)
     ablations = set(HYPLAN_VARIANT_AGENTS.values()) - {"hyplan"}
     methods = ([m for m in agent_names() if m not in ablations] if args.agents is None
-               else _agent_list(args.agents))  # fmt: skip
+               else list(dict.fromkeys(_agent_list(args.agents))))  # fmt: skip
     _check_agents(methods)
-    sim = Simulator()
-    # Every agent first: a missing checkpoint fails now, not after the other methods ran.
-    agents = {m: make_agent(m, sim) for m in methods}
     run_dir = Path(args.out or default_run_dir("demo"))
+    _check_out_dir(run_dir)
     chosen = demo_scenes(args.limit, args.scene_seed)
-    _warn_if_compiling()
-    for m, agent in agents.items():
-        bar = _progress(len(chosen), m)
-        run_scenes(chosen, agent, sim, run_dir, args.seed, "test",
-                   progress=lambda r, b=bar: b.update(1))  # fmt: skip
-        bar.close()
-    report = metrics_from_run(run_dir)
+    settings = EvaluationSettings(tuple(methods), "test", args.seed, threads=args.threads)
+    bar = None
+
+    def planned(todo: int, done: int) -> None:
+        nonlocal bar
+        _warn_if_compiling()  # the agents are built and checked by now
+        if done:
+            print(f"{run_dir}: {done} of {todo + done} episodes already recorded; running "
+                  f"the other {todo}", file=sys.stderr)  # fmt: skip
+        bar = _progress(todo, f"{len(methods)} methods x {len(chosen)} scenes")
+
+    _RUN_DIR = run_dir
+    try:
+        run_evaluation(run_dir, chosen, settings, on_plan=planned,
+                       progress=lambda r: bar.update(1))  # fmt: skip
+    except (SettingsMismatchError, OverrideError) as err:
+        raise CliError(str(err)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    _RUN_DIR = None
+    report = metrics_from_run(run_dir, scenes={sc.scene_id for sc in chosen})
     print(report.to_terminal())
     (run_dir / "metrics.md").write_text(report.to_markdown())
     print(f"\nrecorded {len(chosen) * len(methods)} episodes to {run_dir}")
@@ -692,7 +805,9 @@ def _add_scene_seed(s: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hyplan",
-        description="HyPlan: learning-assisted POMDP planning on the rebuilt CARLA-CTS2 benchmark.",
+        description="HyPlan: learning-assisted POMDP planning on the rebuilt CARLA-CTS2 "
+                    "benchmark.",
+        epilog="--debug (anywhere on the line): show the traceback of an error.",
     )
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -712,7 +827,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "a wrong name lists them)")  # fmt: skip
         s.add_argument("--scenario", action="append", help="family, repeatable (default all 9)")
         s.add_argument("--scene", action="append", help="scene id such as S3/test/0412")
-        s.add_argument("--split", default="test", choices=["train", "calibration", "test"])
+        s.add_argument("--split", choices=["train", "calibration", "test"],
+                       help="the scenes' split (default test; with --scene, the scenes' own)")
         s.add_argument("--limit", type=positive_int,
                        help="at most N scenes per family: a seeded stratified sample of the "
                             "speed x distance grid (see --scene-seed)")
@@ -833,32 +949,61 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "train":
         return _train_main(argv[1:])
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     args = build_parser().parse_args(argv)
     try:
         if getattr(args, "threads", None) is not None:
             _set_threads(args.threads)  # before any agent (and its torch modules) is made
         return int(args.fn(args) or 0)
     except CliError as e:
+        if debug:
+            raise
         print(f"hyplan {args.command}: error: {e}", file=sys.stderr)
         return e.status
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        where = (f"; the finished episodes in {_RUN_DIR} are kept: run the same command "
+                 "again to resume" if _RUN_DIR is not None else "")  # fmt: skip
+        print(f"\nhyplan {args.command}: interrupted{where}", file=sys.stderr)
+        return 130
     except Exception as e:
-        if not _is_input_error(e):
+        if debug or not _is_input_error(e):
             raise
         print(f"hyplan {args.command}: error: {e}", file=sys.stderr)
         return 2
 
 
+_INPUT_ERRORS: dict[str, tuple[str, ...]] = {
+    "envs.scenarios": ("UnknownSceneError",),
+    "envs.sim": ("InvalidActionError",),
+    "hyplan.agents.registry": ("UnknownAgentError",),
+    "hyplan.agents.overrides": ("OverrideError",),
+    "hyplan.evaluation": ("SettingsMismatchError", "BackendError"),
+    "hyplan.recording.run": ("RunLockedError", "ManifestError"),
+    "hyplan.recording.reader": ("RecordingError",),
+    "hyplan.checkpoint": ("CheckpointError",),
+    "calibration.store": ("CalibrationFileError",),
+}
+"""Exceptions whose message names a bad input and what to do (shown as one line; any
+other exception is a bug and keeps its traceback). Only modules already loaded can have
+raised them, so none is imported here (`hyplan view` needs no torch)."""
+
+
 def _is_input_error(e: Exception) -> bool:
     """Errors whose message names a bad input and the allowed values (no traceback)."""
-    if isinstance(e, FileNotFoundError):
+    if isinstance(e, FileNotFoundError | PermissionError | IsADirectoryError
+                  | NotADirectoryError | FileExistsError):  # fmt: skip
         return True
-    if not isinstance(e, ValueError):
-        return False
-    # Imported only now: `hyplan view` and `hyplan metrics` need neither package.
-    from envs import InvalidActionError, UnknownSceneError
-    from hyplan.agents import UnknownAgentError
-
-    return isinstance(e, UnknownSceneError | InvalidActionError | UnknownAgentError)
+    for module, names in _INPUT_ERRORS.items():
+        mod = sys.modules.get(module)
+        if mod is None:
+            continue
+        kinds = tuple(getattr(mod, n) for n in names if hasattr(mod, n))
+        if kinds and isinstance(e, kinds):
+            return True
+    return False
 
 
 if __name__ == "__main__":

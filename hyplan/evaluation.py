@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,8 +44,9 @@ from envs.scenarios import Scene
 from envs.sim import Simulator
 from hyplan.agents.base import Agent, EpisodeOutcome
 from hyplan.agents.loop import RUN_WRITER_OPTIONS, open_run, record_episode, warm_up
+from hyplan.agents.overrides import OverrideError
 from hyplan.agents.registry import make_agent
-from hyplan.recording import RunWriter, episode_filename, load_manifest, read_episode
+from hyplan.recording import RunWriter, episode_filename, load_manifest, read_episode, run_lock
 from hyplan.recording.reader import RecordingError
 
 __all__ = [
@@ -52,7 +54,9 @@ __all__ = [
     "MAX_TRIALS_BUDGET_S",
     "EvalJob",
     "EvaluationSettings",
+    "BackendError",
     "SettingsMismatchError",
+    "check_backend",
     "episode_complete",
     "evaluation_jobs",
     "evaluation_record",
@@ -69,6 +73,10 @@ planner's capped trials take, so the cap, not the clock, ends every search."""
 
 class SettingsMismatchError(ValueError):
     """A run folder holds an evaluation with other settings than the one asked for."""
+
+
+class BackendError(ValueError):
+    """A backend or worker count this machine cannot run."""
 
 
 @dataclass(frozen=True)
@@ -165,17 +173,59 @@ def method_overrides(
     return out
 
 
+TRIAL_FIELDS = ("search.max_trials", "search.time_budget_s")
+"""The fields that the trial-capped mode sets; ``--set`` may not set them as well."""
+
+
 def build_agents(sim: Simulator, settings: EvaluationSettings) -> dict[str, tuple[Agent, dict]]:
-    """Every method's agent as the workers will build it, with its ``--set`` options."""
+    """Every method's agent as the workers will build it, with its ``--set`` options.
+
+    Raises :class:`~hyplan.agents.overrides.OverrideError` naming the method: an option the
+    method refuses, a trial cap for a method that is no IS-DESPOT* planner, or a trial cap
+    given both as ``--max-trials`` and as ``--set search.max_trials``.
+    """
     out: dict[str, tuple[Agent, dict]] = {}
     for m in settings.methods:
         own = dict(settings.overrides.get(m, {}))
-        agent = make_agent(m, sim, own or None)
+        try:
+            agent = make_agent(m, sim, own or None)
+        except OverrideError as err:
+            raise OverrideError(f"{m}: {err}") from None
+        cap = settings.trials(m)
+        if m in settings.method_trials and not _search_agent(agent):
+            raise OverrideError(f"--max-trials {m}={cap}: {m} is not an IS-DESPOT* planner "
+                                "(it has no trials to cap)")  # fmt: skip
+        if cap is not None and _search_agent(agent):
+            both = [f for f in TRIAL_FIELDS if f in own]
+            if both:
+                raise OverrideError(f"{m}: --max-trials and --set {both[0]} both set its trial "
+                                    "cap or budget; give one of them")  # fmt: skip
         opts = method_overrides(m, settings, agent)
         if opts != own:
-            agent = make_agent(m, sim, opts)
+            try:
+                agent = make_agent(m, sim, opts)
+            except OverrideError as err:
+                raise OverrideError(f"{m}: {err}") from None
         out[m] = (agent, opts)
     return out
+
+
+def check_backend(backend: str, workers: int) -> None:
+    """Raise :class:`BackendError` for a backend or worker count that cannot run here."""
+    if backend not in BACKENDS:
+        raise BackendError(f"unknown backend {backend!r}; allowed: {', '.join(BACKENDS)}")
+    if workers < 1:
+        raise BackendError(f"workers must be >= 1, got {workers}")
+    cores = os.cpu_count() or 1
+    if backend == "local" and workers > cores:
+        raise BackendError(f"{workers} workers on {cores} cores: planning budgets are "
+                           "wall-clock, so use at most one process per core")  # fmt: skip
+    if backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise BackendError("--backend ray needs the optional Ray extra: "
+                               "pip install 'hyplan[ray]' (or use --backend local)")
 
 
 def evaluation_record(settings: EvaluationSettings, opts: Mapping[str, Mapping[str, str]]
@@ -190,11 +240,17 @@ def check_settings(run_dir: Path, record: Mapping[str, Any]) -> None:
     """Raise :class:`SettingsMismatchError` if ``run_dir`` holds an evaluation made with
     other settings: another split or seed, or other options for a method both have (new
     methods may join an evaluation)."""
-    old = (load_manifest(run_dir) or {}).get("evaluation")
+    manifest = load_manifest(run_dir) or {}
+    old = manifest.get("evaluation")
     if old is None:
-        return
+        # A folder of a run made without the evaluation's record (the demo, a training
+        # run's episodes, an older single-agent run): its split and seed still bind.
+        old = {k: manifest[k] for k in ("split", "seed") if k in manifest}
+        if not old:
+            return
+        old["methods"] = {}
     diff = [f"{k}: recorded {old.get(k)!r}, asked {record[k]!r}" for k in ("split", "seed")
-            if old.get(k) != record[k]]  # fmt: skip
+            if k in old and old.get(k) != record[k]]  # fmt: skip
     old_methods = old.get("methods") or {}
     for m, o in record["methods"].items():
         if m in old_methods and old_methods[m] != o:
@@ -211,9 +267,13 @@ _WORKER: dict[str, Any] = {}
 """Per worker process: the simulator, the agents built so far and the thread count."""
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, *, ignore_interrupt: bool = False) -> None:
     import torch
 
+    if ignore_interrupt:
+        # A worker process: Ctrl-C reaches the parent, which ends the workers itself (an
+        # episode cut short leaves only its part file); no traceback per worker.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     _WORKER.clear()
     _WORKER["threads"] = threads
@@ -270,40 +330,39 @@ def run_evaluation(
         The outcomes of the episodes run by this call (not the ones found recorded).
 
     Raises:
-        ValueError: an unknown backend, ``workers < 1``, or more local workers than cores.
+        BackendError: an unknown backend, ``workers < 1``, more local workers than cores,
+            Ray without its extra, or ``run_dir`` is a file.
         SettingsMismatchError: ``run_dir`` holds an evaluation with other settings.
+        RunLockedError: another process writes into ``run_dir``.
         UnknownAgentError, CheckpointError, OverrideError: from building the agents.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; allowed: {', '.join(BACKENDS)}")
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    cores = os.cpu_count() or 1
-    if backend == "local" and workers > cores:
-        raise ValueError(f"{workers} workers on {cores} cores: planning budgets are wall-clock, "
-                         "so use at most one process per core")  # fmt: skip
+    check_backend(backend, workers)
     run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise BackendError(f"{run_dir} is a file, not a run folder")
     sim = Simulator()
     built = build_agents(sim, settings)
     opts = {m: o for m, (_, o) in built.items()}
     record = evaluation_record(settings, opts)
-    check_settings(run_dir, record)
-    old = (load_manifest(run_dir) or {}).get("evaluation") or {}
-    record["methods"] = {**(old.get("methods") or {}), **record["methods"]}
-    open_run(run_dir, [a for a, _ in built.values()], sim, settings.split, settings.seed,
-             len(scenes), extra={"evaluation": record})
-    jobs = evaluation_jobs(settings.methods, scenes, settings.seed)
-    todo = pending_jobs(run_dir, jobs)
-    if on_plan is not None:
-        on_plan(len(todo), len(jobs) - len(todo))
-    del built  # the workers build their own
-    if backend == "ray":
-        return _run_ray(run_dir, todo, opts, settings, workers, progress)
-    if workers == 1:
-        _init_worker(settings.threads)
-        return [_done(run_job(str(run_dir), j, opts[j.method], settings.split,
-                              settings.threads), progress) for j in todo]  # fmt: skip
-    return _run_local(run_dir, todo, opts, settings, workers, progress)
+    check_settings(run_dir, record)  # before the folder is made or locked
+    with run_lock(run_dir):
+        check_settings(run_dir, record)  # again: another run may have written it meanwhile
+        old = (load_manifest(run_dir) or {}).get("evaluation") or {}
+        record["methods"] = {**(old.get("methods") or {}), **record["methods"]}
+        open_run(run_dir, [a for a, _ in built.values()], sim, settings.split, settings.seed,
+                 len(scenes), extra={"evaluation": record}).close()
+        jobs = evaluation_jobs(settings.methods, scenes, settings.seed)
+        todo = pending_jobs(run_dir, jobs)
+        if on_plan is not None:
+            on_plan(len(todo), len(jobs) - len(todo))
+        del built  # the workers build their own
+        if backend == "ray":
+            return _run_ray(run_dir, todo, opts, settings, workers, progress)
+        if workers == 1:
+            _init_worker(settings.threads)
+            return [_done(run_job(str(run_dir), j, opts[j.method], settings.split,
+                                  settings.threads), progress) for j in todo]  # fmt: skip
+        return _run_local(run_dir, todo, opts, settings, workers, progress)
 
 
 def _done(result: dict[str, Any], progress: Callable[[EpisodeOutcome], None] | None
@@ -321,27 +380,34 @@ def _run_local(run_dir: Path, todo: list[EvalJob], opts: dict[str, dict[str, str
 
     ctx = multiprocessing.get_context("spawn")
     out: list[EpisodeOutcome] = []
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(settings.threads,)) as pool:  # fmt: skip
-        futures = [pool.submit(run_job, str(run_dir), j, opts[j.method], settings.split,
-                               settings.threads) for j in todo]  # fmt: skip
-        try:
-            for f in as_completed(futures):
-                out.append(_done(f.result(), progress))
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_start,
+                               initargs=(settings.threads,))  # fmt: skip
+    futures = [pool.submit(run_job, str(run_dir), j, opts[j.method], settings.split,
+                           settings.threads) for j in todo]  # fmt: skip
+    try:
+        for f in as_completed(futures):
+            out.append(_done(f.result(), progress))
+    except BaseException:
+        # Stop at once (Ctrl-C, a failing episode): the workers' unfinished episodes are
+        # part files that the next run recovers and runs again.
+        procs = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.join(5)
+        raise
+    pool.shutdown()
     return out
+
+
+def _worker_start(threads: int) -> None:
+    _init_worker(threads, ignore_interrupt=True)
 
 
 def _run_ray(run_dir: Path, todo: list[EvalJob], opts: dict[str, dict[str, str]],
              settings: EvaluationSettings, workers: int,
              progress: Callable[[EpisodeOutcome], None] | None) -> list[EpisodeOutcome]:
-    import importlib.util
-
-    if importlib.util.find_spec("ray") is None:
-        raise RuntimeError("backend='ray' needs the optional Ray extra: pip install 'hyplan[ray]'")
     import ray
 
     if not ray.is_initialized():

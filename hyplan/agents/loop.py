@@ -310,11 +310,15 @@ def run_scenes(
     if run_dir is not None:
         run = open_run(run_dir, [agent], sim, split, seed, len(scenes))
     out = []
-    if scenes:
-        warm_up(agent, scenes[0], sim)
-    for sc in scenes:
-        r = record_episode(run, sc, agent, sim, seed)
-        out.append(r)
-        if progress is not None:
-            progress(r)
+    try:
+        if scenes:
+            warm_up(agent, scenes[0], sim)
+        for sc in scenes:
+            r = record_episode(run, sc, agent, sim, seed)
+            out.append(r)
+            if progress is not None:
+                progress(r)
+    finally:
+        if run is not None:
+            run.close()  # the folder's lock
     return out

@@ -7,11 +7,18 @@ parsed as the type of the field's current value, and lets the dataclasses' own c
 (``__post_init__``) reject a bad value. Ablations and bound variants are runs of the same
 registered method with a few fields changed; the run's manifest stores the whole resulting
 config (:func:`hyplan.agents.loop.run_scenes`).
+
+A value is parsed against the field's declared type (``int | None`` takes ``3`` or
+``none``, never ``3.7``); a field whose annotation cannot be resolved falls back to the
+type of its current value.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
+import types
+import typing
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
@@ -38,26 +45,87 @@ def parse_overrides(items: Iterable[str]) -> dict[str, str]:
     return out
 
 
-def _parse_value(path: str, text: str, current: Any) -> Any:
-    if text.lower() == "none":
-        return None
+def _field_types(config: Any) -> dict[str, Any]:
+    """The declared (resolved) type of each field of the dataclass ``config``."""
     try:
-        if isinstance(current, bool):
-            low = text.lower()
-            if low not in _TRUE | _FALSE:
-                raise ValueError(f"not a boolean: {text!r}")
-            return low in _TRUE
-        if isinstance(current, int):
+        return typing.get_type_hints(type(config))
+    except Exception:  # an annotation that does not resolve: fall back to the value's type
+        return {}
+
+
+def _parse_as(declared: Any, text: str) -> Any:
+    """``text`` as the declared type ``declared``; ValueError when it is not one."""
+    origin = typing.get_origin(declared)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(declared)
+        if text.lower() == "none" and type(None) in args:
+            return None
+        kinds = [a for a in args if a is not type(None)]
+        errors = []
+        for kind in kinds:
+            try:
+                return _parse_as(kind, text)
+            except ValueError as err:
+                errors.append(str(err))
+        raise ValueError("; ".join(errors))
+    if origin is typing.Literal:
+        allowed = typing.get_args(declared)
+        for a in allowed:
+            if str(a) == text:
+                return a
+        raise ValueError(f"not one of {', '.join(map(str, allowed))}")
+    if origin is tuple:
+        args = typing.get_args(declared)
+        kind = args[0] if args else float
+        return tuple(_parse_as(kind, v.strip()) for v in text.split(",") if v.strip())
+    if declared is bool:
+        low = text.lower()
+        if low not in _TRUE | _FALSE:
+            raise ValueError(f"not a boolean: {text!r} (true/false)")
+        return low in _TRUE
+    if declared is int:
+        try:
             return int(text)
-        if isinstance(current, float) or current is None:
+        except ValueError:
+            raise ValueError(f"not an integer: {text!r}") from None
+    if declared is float:
+        try:
             return float(text)
-        if isinstance(current, str):
-            return text
+        except ValueError:
+            raise ValueError(f"not a number: {text!r}") from None
+    if declared is str:
+        return text
+    if isinstance(declared, type) and issubclass(declared, enum.Enum):
+        for member in declared:
+            if text in (member.name, str(member.value)) or text.upper() == member.name:
+                return member
+        allowed = ", ".join(str(m.value) for m in declared)
+        raise ValueError(f"not one of {allowed}")
+    if declared is type(None):
+        if text.lower() == "none":
+            return None
+        raise ValueError(f"only none is allowed, got {text!r}")
+    raise TypeError(f"a field of type {declared} cannot be set")
+
+
+def _parse_value(path: str, text: str, current: Any, declared: Any = None) -> Any:
+    try:
+        if declared is not None and declared is not Any:
+            return _parse_as(declared, text)
+        # No resolved annotation: parse as the current value's type.
+        if text.lower() == "none":
+            return None
+        if isinstance(current, bool | int | float | str):
+            return _parse_as(type(current), text)
+        if current is None:
+            return float(text)
         if isinstance(current, tuple):
             kind = type(current[0]) if current else float
             return tuple(kind(v) for v in text.split(",") if v.strip())
     except ValueError as err:
         raise OverrideError(f"--set {path}={text}: {err}") from None
+    except TypeError as err:
+        raise OverrideError(f"--set {path}: {err}") from None
     raise OverrideError(f"--set {path}: a field of type {type(current).__name__} cannot be set")
 
 
@@ -78,7 +146,7 @@ def _replace(config: Any, parts: list[str], text: str, path: str) -> Any:
         sub = ", ".join(f.name for f in dataclasses.fields(current))
         raise OverrideError(f"--set {path}: {head!r} is a group; set one of its fields: {sub}")
     else:
-        value = _parse_value(path, text, current)
+        value = _parse_value(path, text, current, _field_types(config).get(head))
     try:
         return dataclasses.replace(config, **{head: value})
     except (TypeError, ValueError) as err:

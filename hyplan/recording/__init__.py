@@ -25,7 +25,7 @@ from hyplan.recording.reader import (
     read_episode,
     read_run,
 )
-from hyplan.recording.run import RunWriter
+from hyplan.recording.run import ManifestError, RunLockedError, RunWriter, run_lock
 from hyplan.recording.scene_params import scene_parameters
 from hyplan.recording.schemas import DEFAULT_EGO_SIZE_M, SCHEMA_VERSION, TOPIC_NAMES, TOPICS
 from hyplan.recording.writer import EpisodeWriter, bench_recording
@@ -44,7 +44,10 @@ __all__ = [
     "RecordingError",
     "Recovery",
     "RunContents",
+    "ManifestError",
+    "RunLockedError",
     "RunWriter",
+    "run_lock",
     "Steps",
     "bench_recording",
     "episode_filename",

@@ -570,11 +570,17 @@ def read_episode(path: str | os.PathLike[str]) -> Episode:
 # --- run folders ---
 
 def load_manifest(run_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The run's ``manifest.json``, or None when there is none."""
+    """The run's ``manifest.json``, or None when there is none.
+
+    Raises :class:`~hyplan.recording.run.ManifestError` (naming the file) when it does not
+    read as a JSON object.
+    """
+    from hyplan.recording.run import read_manifest_file
+
     p = Path(run_dir) / "manifest.json"
     if not p.exists():
         return None
-    return json.loads(p.read_text())
+    return read_manifest_file(p)
 
 
 def iter_run(run_dir: str | os.PathLike[str], problems: list[Problem] | None = None, *,

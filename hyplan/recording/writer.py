@@ -28,9 +28,15 @@ Contract with the simulator and the agents (topics and fields: ``schemas.py``):
     no-crash rule for near misses, ttg, return, mean exec ms over steps with a pedestrian
     visible, planner means); the caller's dict only adds ``extra`` fields.
 
-Durability: chunks are small (256 KiB) and the file object is flushed after every write
-that the MCAP writer makes, which it does once per finished chunk, so a process that dies
-mid-episode leaves a file that the reader can read up to its last complete chunk.
+Durability: the episode is written under a temporary name beside its file
+(:func:`part_path`: ``.<name>.<pid>.part``, which no ``*.mcap`` glob sees) and renamed to its
+``.mcap`` name when it is finished, so a reader, a resumed run or a second writer never takes
+a file that is still being written for a finished one. Chunks are small (256 KiB) and the
+file object is flushed after every write that the MCAP writer makes, which it does once per
+finished chunk, so a process that dies mid-episode leaves a part file that the reader can
+read up to its last complete chunk; the next run that locks the folder
+(:class:`~hyplan.recording.run.RunWriter`) moves it to its ``.mcap`` name, where it is
+reported as truncated and run again.
 """
 
 from __future__ import annotations
@@ -57,6 +63,15 @@ from hyplan.recording.names import split_scene_id
 
 DEFAULT_CHUNK_BYTES = 256 * 1024
 """Small enough that a crash loses little, large enough that zstd still compresses well."""
+
+
+PART_SUFFIX = ".part"
+
+
+def part_path(path: str | os.PathLike[str]) -> Path:
+    """Where the episode file ``path`` is written until it is finished (this process's)."""
+    p = Path(path)
+    return p.with_name(f".{p.name}.{os.getpid()}{PART_SUFFIX}")
 
 
 class _FlushingFile:
@@ -201,7 +216,8 @@ class EpisodeWriter:
         self._planner_counts: dict[str, int] = {}
         self._n_planner = 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = _FlushingFile(self.path)
+        self._part = part_path(self.path)
+        self._file = _FlushingFile(self._part)
         self._mcap = Writer(
             self._file,  # type: ignore[arg-type]
             chunk_size=chunk_bytes,
@@ -457,18 +473,26 @@ class EpisodeWriter:
         return summary
 
     def abort(self, reason: str) -> None:
-        """Finish the file without a summary (the episode did not end); the reader reports it."""
+        """Finish the file without a summary (the episode did not end); the reader reports it.
+
+        It takes the episode's name only where no file of that name exists: an earlier file
+        (a finished episode being replaced) is kept, and the aborted one removed.
+        """
         if self._closed:
             return
         self._mcap.add_metadata("hyplan.aborted", {"reason": reason})
-        self._finish()
+        self._finish(replace=False)
 
-    def _finish(self) -> None:
+    def _finish(self, replace: bool = True) -> None:
         self._closed = True
         try:
             self._mcap.finish()
         finally:
             self._file.close()
+            if replace or not self.path.exists():
+                os.replace(self._part, self.path)
+            else:
+                self._part.unlink(missing_ok=True)
 
 
 # --- cost of recording ---

@@ -73,10 +73,15 @@ def test_resume_runs_only_missing_aborted_and_truncated_episodes(tmp_path):
     data = cut.read_bytes()
     cut.write_bytes(data[: len(data) // 20])  # the steps and the summary gone
     run = RunWriter.attach(tmp_path)
-    w = run.episode({"method": jobs[2].method, "scene_id": jobs[2].scene_id,
-                     "scenario": "S4", "split": "test", "seed": 0}, overwrite=True)
-    w.abort("run interrupted")
-    assert not episode_complete(aborted)
+    meta = {"method": jobs[2].method, "scene_id": jobs[2].scene_id, "scenario": "S4",
+            "split": "test", "seed": 0}
+    # an interrupted rerun of a finished episode keeps the finished file ...
+    run.episode(meta, overwrite=True).abort("run interrupted")
+    assert episode_complete(aborted)
+    # ... and an interrupted episode with no earlier file leaves one marked aborted
+    aborted.unlink()
+    run.episode(meta).abort("run interrupted")
+    assert aborted.is_file() and not episode_complete(aborted)
     assert pending_jobs(tmp_path, jobs) == jobs[:3]
 
     again = run_evaluation(tmp_path, _scenes(), settings)
@@ -188,7 +193,8 @@ def test_cli_evaluate_agents_records_resumes_and_reports(tmp_path, capsys):
     assert main([*argv, "--seed", "5"]) == 2
     assert "seed: recorded 0, asked 5" in capsys.readouterr().err
     assert main([*argv, "--max-trials", "navppo=3"]) == 2
-    assert "--max-trials names navppo, not among the methods run" in capsys.readouterr().err
+    assert ("--max-trials navppo=3: 'navppo' is not among the methods run (allowed: "
+            "reactive, oracle)") in capsys.readouterr().err
     assert main([*argv, "--max-trials", "x=0"]) == 2
     assert "expected N or METHOD=N" in capsys.readouterr().err
 

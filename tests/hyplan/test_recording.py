@@ -32,6 +32,7 @@ from hyplan.recording import (
     scene_parameters,
 )
 from hyplan.recording import schemas as sc
+from hyplan.recording.writer import part_path
 
 META = {"method": "HyPlan", "scene_id": "S3/test/0412", "scenario": "S3", "split": "test",
         "seed": 7, "config": {"K": 50, "gamma": 0.98}, "code_version": "abc123"}
@@ -213,11 +214,31 @@ def test_writer_that_never_closes_leaves_a_readable_file(tmp_path: Path) -> None
     w = EpisodeWriter(path, META, chunk_bytes=8 * 1024)
     for i in range(40):
         w.write_step(0.25 * i, _step(i, rng, image=True))
-    ep = read_episode(path)  # the writer is still open
+    # the writer is still open: the episode is in its part file, not under its name
+    assert not path.exists() and list(tmp_path.glob("*.mcap")) == []
+    ep = read_episode(part_path(path))
     assert 0 < len(ep.steps) < 40 and ep.summary is None
     w.abort("test over")
     ep = read_episode(path)
     assert len(ep.steps) == 40 and ep.recovery.aborted == "test over" and not ep.complete
+    assert not part_path(path).exists()
+
+
+def test_an_episode_takes_its_name_only_when_finished(tmp_path: Path) -> None:
+    """Written under a part name, renamed on close; an aborted rewrite keeps the old file."""
+    rng = np.random.default_rng(7)
+    path = tmp_path / "ep.mcap"
+    with EpisodeWriter(path, META) as w:
+        for i in range(5):
+            w.write_step(0.25 * i, _step(i, rng))
+        assert not path.exists() and part_path(path).is_file()
+    assert read_episode(path).complete and not part_path(path).exists()
+    size = path.stat().st_size
+    w = EpisodeWriter(path, META)  # a rerun of the same episode, interrupted
+    w.write_step(0.0, _step(0, rng))
+    w.abort("interrupted")
+    assert read_episode(path).complete and path.stat().st_size == size
+    assert list(tmp_path.iterdir()) == [path]
 
 
 def test_corrupt_foreign_and_version_errors_name_the_file(tmp_path: Path) -> None:
