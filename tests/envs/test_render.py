@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
+import pytest
 
 from envs import IntentionRenderer
 from envs.render import EGO_BOX_VALUE, EGO_PAST_VALUE, EGO_PLAN_VALUE, OUTSIDE_VALUE
@@ -44,15 +43,28 @@ def test_rotated_ego_sees_the_road_ahead() -> None:
     assert img[63, 42 - 14, 0] == 120
 
 
-def test_static_layer_is_cached() -> None:
+def test_static_layer_is_cached(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The layout is rasterised once per family, however many images are drawn (counted,
+    not timed: the benchmark measures the time)."""
+    import envs.render as render_module
+
+    built: list[str] = []
+    raster = render_module._StaticRaster
+
+    def counting(family: str, metres_per_px: float) -> object:
+        built.append(family)
+        return raster(family, metres_per_px)
+
+    monkeypatch.setattr(render_module, "_StaticRaster", counting)
     r = IntentionRenderer()
     r.render("S1", np.array([10.0, 0.0, 0.0]))
     s = r.static("S1")
     r.render("S1", np.array([20.0, 0.0, 0.0]))
+    r.render("S1", np.array([30.0, 0.0, 0.0]))
     assert r.static("S1") is s
-    t0 = time.perf_counter()
-    r.render("S1", np.array([20.0, 0.0, 0.0]))
-    assert time.perf_counter() - t0 < 0.5  # generous; the benchmark measures the real figure
+    assert built == ["S1"]
+    r.render("S3", np.array([20.0, 0.0, 0.0]))
+    assert built == ["S1", "S3"]
 
 
 def test_box_corners_equal_the_geometry_module() -> None:
