@@ -120,6 +120,7 @@ class DespotAgent:
     """
 
     is_planner = True
+    action_rule = "argmax"  # of the root Q lower bounds (the manifest's agent_settings)
 
     def __init__(
         self,
@@ -135,10 +136,13 @@ class DespotAgent:
         # The simulator the planner's model steps: the env's, with the model's own step
         # reward (DrivingModelConfig.reward).
         self.model_sim = Simulator(model_sim_config(sim_config, self.config.model))
+        # The files the agent loaded, by role (recorded with their sha256 by open_run).
+        self.files: dict[str, Any] = {}
         if predictor is None and self.config.pipeline.predictor == "autobots":
-            from hyplan.models.autobots import register_shipped_predictor
+            from hyplan.models.autobots import SHIPPED_CHECKPOINT, register_shipped_predictor
 
             register_shipped_predictor()
+            self.files["predictor"] = SHIPPED_CHECKPOINT
         self.pipeline = PerceptionPipeline(self.config.pipeline, sim_config, predictor)
         self.belief = IntentionBelief(sim_config.max_exo, self.config.belief)
         self.bounds = bounds

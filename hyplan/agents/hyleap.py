@@ -160,4 +160,6 @@ def make_hyleap(
             "and copy (export) its checkpoint there"
         )
     net = load_network(NAME, file)
-    return HyLEAPAgent(net, cfg, sim.config)
+    agent = HyLEAPAgent(net, cfg, sim.config)
+    agent.files["checkpoint"] = file
+    return agent

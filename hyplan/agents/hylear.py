@@ -79,4 +79,6 @@ class HyLEARAgent(LearnerAgent):
 
 def make_hylear(sim: Simulator) -> HyLEARAgent:
     """The registry's factory: :class:`HyLEARAgent` with the shipped weights."""
-    return HyLEARAgent(load_hylear_actor(), sim.config)
+    agent = HyLEARAgent(load_hylear_actor(), sim.config)
+    agent.files["checkpoint"] = checkpoint_path("hylear")
+    return agent

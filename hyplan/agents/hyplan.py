@@ -232,6 +232,11 @@ class HyPlanAgent(DespotAgent):
         h, c = self.net.initial_state(1)
         self.hidden: tuple[torch.Tensor, torch.Tensor] = (h[0], c[0])
 
+    @property
+    def action_rule(self) -> str:  # type: ignore[override]
+        """How the action is chosen (recorded in the manifest's agent_settings)."""
+        return "sampled from pi" if self.hyplan_config.sample_action else "argmax"
+
     def reset(self, scene: Scene | None = None, seed: int | None = None) -> None:
         """Start an episode (belief, kept path, past, LSTM state; the search seed)."""
         super().reset(scene, seed)
@@ -369,8 +374,12 @@ def make_variant(
         cal = load_calibration(calibration_path(cfg.critic, cfg.confidence), critic_path=path,
                                mc_passes=cfg.mc_passes, code_version=code_version(),
                                mapping=cfg.confidence)  # fmt: skip
-    return HyPlanAgent(net, cfg, sim.config, name=HYPLAN_VARIANT_AGENTS[variant],
-                       calibration=cal)
+    agent = HyPlanAgent(net, cfg, sim.config, name=HYPLAN_VARIANT_AGENTS[variant],
+                        calibration=cal)
+    agent.files["checkpoint"] = path
+    if cal is not None:
+        agent.files["calibration"] = calibration_path(cfg.critic, cfg.confidence)
+    return agent
 
 
 def make_hyplan(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:

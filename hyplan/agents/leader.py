@@ -197,6 +197,7 @@ def make_leader(sim: Simulator, overrides: Mapping[str, str] | None = None) -> L
     cfg = apply_overrides(leader_config(), overrides)
     net, counters = load_leader_net(LEADER_CHECKPOINT)
     agent = LeaderAgent(net, cfg, sim.config)
+    agent.files["checkpoint"] = LEADER_CHECKPOINT
     # Table I's training time: the checkpoint's wall time (as the learners').
     agent.training_days = float(counters.get("wall_ms", 0)) / 86_400_000.0
     return agent

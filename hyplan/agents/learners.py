@@ -151,6 +151,8 @@ class LearnerAgent:
         self.sim_config = sim_config
         self.training_days: float | None = getattr(net, "training_days", None)
         self.sample = sample
+        self.action_rule = "sampled from the actor" if sample else "argmax"
+        self.files: dict[str, Path] = {}  # the files it loaded, by role (open_run records)
         self.seed = seed
         self._episode = 0
         self._gen = torch.Generator().manual_seed(seed)
@@ -217,7 +219,9 @@ def make_learner(method: str):
     """The registry's factory of a learner with its shipped weights ("navppo", "nava2c")."""
 
     def factory(sim: Simulator) -> LearnerAgent:
-        return LearnerAgent(load_network(method), method, sim.config)
+        agent = LearnerAgent(load_network(method), method, sim.config)
+        agent.files["checkpoint"] = checkpoint_path(method)
+        return agent
 
     factory.__name__ = f"make_{method}"
     return factory

@@ -229,6 +229,27 @@ RUN_WRITER_OPTIONS: dict[str, Any] = {"pedestrian_kinds": {int(AgentKind.PEDESTR
 """The episode writers' options of every run folder."""
 
 
+def agent_settings(agent: Agent) -> dict[str, Any]:
+    """What a table of the methods states beside an agent's config (the manifest's
+    ``agent_settings``): how it chooses its action (``agent.action_rule``) and the files it
+    loaded (``agent.files``: role -> path, e.g. checkpoint, calibration, predictor), each by
+    name with the first 12 hex digits of its sha256. Empty for an agent without them."""
+    import hashlib
+
+    out: dict[str, Any] = {}
+    rule = getattr(agent, "action_rule", None)
+    if rule is not None:
+        out["action"] = str(rule)
+    files = {}
+    for role, path in (getattr(agent, "files", None) or {}).items():
+        p = Path(path)
+        digest = hashlib.sha256(p.read_bytes()).hexdigest()[:12] if p.is_file() else None
+        files[role] = {"file": p.name, "sha256": digest}
+    if files:
+        out["files"] = files
+    return out
+
+
 def open_run(
     run_dir: Path,
     agents: Iterable[Agent],
@@ -250,7 +271,9 @@ def open_run(
     methods = [m for m in old.get("methods", []) if m not in names] + names
     days = dict(old.get("training_days") or {})
     settings = dict(old.get("agent_configs") or {})
+    recorded = dict(old.get("agent_settings") or {})
     for agent in agents:
+        recorded[agent.name] = agent_settings(agent)  # action rule, files and their sha256
         if getattr(agent, "training_days", None) is not None:
             days[agent.name] = agent.training_days  # type: ignore[attr-defined]
         # Each method's own settings (as built, --set options included), for reproduction.
@@ -266,6 +289,7 @@ def open_run(
             "split": split,
             **({"training_days": days} if days else {}),
             **({"agent_configs": settings} if settings else {}),
+            "agent_settings": recorded,
             "seed": seed,
             "scenes": num_scenes,
             **(extra or {}),

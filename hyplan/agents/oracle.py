@@ -43,6 +43,7 @@ class OracleAgent:
     """
 
     name = "oracle"
+    action_rule = "rule on the true future (no search)"
 
     def __init__(self, sim: Simulator, config: OracleConfig | None = None) -> None:
         self.sim = sim

@@ -103,6 +103,7 @@ class ReactiveAgent:
     """Follows the route; brakes for visible pedestrians in or heading into its corridor."""
 
     name = "reactive"
+    action_rule = "rule (no search)"
 
     def __init__(self, sim: Simulator, config: ReactiveConfig | None = None) -> None:
         self.sim = sim

@@ -324,3 +324,35 @@ def test_a_real_small_run_reports_the_same_from_its_table(tmp_path: Path, capsys
     isd = next(o for o in rows if o.method == "isdespotp")
     assert isd.settings["max_trials"] in ("2", "2.0") and isd.settings["K"] == "500"
     assert math.isfinite(isd.effort["PT"]) and isd.effort["PTN"] <= 2.0
+
+
+def test_open_run_records_the_action_rule_and_the_files_with_their_sha256(
+        tmp_path: Path) -> None:
+    from envs.sim import Simulator
+    from hyplan.agents.loop import open_run
+    from hyplan.recording import load_manifest
+
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(b"abc")  # sha256 ba7816bf8f01cfea... (FIPS 180-2's example)
+
+    class Fake:
+        name = "fake"
+        action_rule = "argmax"
+
+        def __init__(self) -> None:
+            self.files = {"checkpoint": weights, "calibration": tmp_path / "missing.json"}
+
+    class Bare:
+        name = "bare"
+
+    open_run(tmp_path / "run", [Fake(), Bare()], Simulator(), "test", 0, 1)
+    m = load_manifest(tmp_path / "run")
+    assert m is not None
+    assert m["agent_settings"] == {
+        "fake": {"action": "argmax",
+                 "files": {"checkpoint": {"file": "w.pt", "sha256": "ba7816bf8f01"},
+                           "calibration": {"file": "missing.json", "sha256": None}}},
+        "bare": {}}
+    got = method_settings(m, "fake")
+    assert (got["action"], got["checkpoint"], got["checkpoint_sha256"],
+            got["calibration_sha256"]) == ("argmax", "w.pt", "ba7816bf8f01", "")
