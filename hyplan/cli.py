@@ -508,6 +508,10 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     report.to_csv(files[1])
     report.to_json(files[2])
     report.plot(files[3])
+    if report.table is not None:  # the per-episode rows: `hyplan report TABLE` reads them
+        from hyplan.metrics.table import write_table
+
+        files.append(write_table(report.table, out / f"{stem}.episodes.csv.gz"))
     print(f"\nwritten: {', '.join(str(f) for f in files)}")
     for w in report.warnings:
         print(f"hyplan metrics: warning: {w}", file=sys.stderr)
