@@ -621,12 +621,26 @@ def _print_problems(problems: list) -> None:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    import viewer  # lazy: the viewer is only needed here (DESIGN.md, one-way arrows)
-
+    if not 0 <= args.port <= 65535:  # before viser, whose server thread would die on it
+        raise CliError(f"--port {args.port}: a TCP port is 0-65535 (0: any free port)")
     if not Path(args.path).exists():
         raise CliError(f"no such episode file or run folder: {args.path}")
-    app = viewer.serve(args.path, host=args.host, port=args.port)
-    if app.port != args.port:
+    import viewer  # lazy: the viewer is only needed here (DESIGN.md, one-way arrows)
+
+    try:
+        addresses = viewer.check_address(args.host, args.port)
+    except viewer.ViewerError as e:
+        raise CliError(str(e)) from None
+    catalog = viewer.Catalog.scan(args.path)
+    empty = catalog.nothing_to_show()
+    if empty is not None:
+        raise CliError(empty, status=1)
+    if not viewer.is_loopback(addresses):
+        print(f"hyplan view: warning: listening on {args.host} ({', '.join(addresses)}), "
+              "beyond this machine: anyone who can reach it may open the viewer and the "
+              "recorded episodes; --host 127.0.0.1 keeps it local", file=sys.stderr)  # fmt: skip
+    app = viewer.serve(args.path, host=args.host, port=args.port, catalog=catalog)
+    if app.port != args.port and args.port != 0:
         # viser takes the next free port by itself; say so, or the user opens the wrong one.
         print(f"hyplan view: port {args.port} in use; serving on port {app.port} instead",
               file=sys.stderr)
@@ -890,10 +904,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_report)
 
     s = sub.add_parser("view", help="replay a run or an episode file in the browser")
-    s.add_argument("path")
-    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("path", help="a run folder of .mcap episodes, or one .mcap file")
+    s.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1: this machine only; "
+                        "0.0.0.0 opens the viewer to the network, with a warning)")
     s.add_argument("--port", type=int, default=8080,
-                   help="first port to try; a taken one moves to the next free port, loudly")
+                   help="first port to try (0-65535; 0: any free one); a taken one moves to "
+                        "the next free port, loudly")
     s.set_defaults(fn=cmd_view)
 
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")

@@ -26,7 +26,9 @@ The app owns the server, the handles and playback; what it draws comes from
 
 from __future__ import annotations
 
+import ipaddress
 import logging
+import socket
 import threading
 import time
 from pathlib import Path
@@ -53,6 +55,46 @@ _TREE_KEYS = ("tree_nodes", "tree_edges", "tree_chosen", "tree_pruned", "tree_bl
               "tree_confidence", "tree_collapsed", "tree_selected")
 
 
+class ViewerError(ValueError):
+    """A bad host or port for the viewer; the message names it and says what to do."""
+
+
+def check_address(host: str, port: int) -> list[str]:
+    """The addresses ``host`` resolves to, once it is known that this machine can listen
+    on them and ``port`` is a TCP port (0: any free one).
+
+    viser's server thread tries ports one after another and dies on an address it cannot
+    bind (an unknown host, another machine's address, a port past 65535), leaving its
+    constructor waiting forever: these are checked here first.
+
+    Raises:
+        ViewerError: naming the host or port and what to give instead.
+    """
+    if not 0 <= int(port) <= 65535:
+        raise ViewerError(f"--port {port}: a TCP port is 0-65535 (0: any free port)")
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise ViewerError(f"--host {host}: cannot resolve it ({e}); give an address of "
+                          "this machine, e.g. 127.0.0.1 (local only) or 0.0.0.0") from None
+    addresses = sorted({str(info[4][0]) for info in infos})
+    for family, *_rest, sockaddr in infos:
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind((sockaddr[0], 0, *sockaddr[2:]))
+            except OSError as e:
+                raise ViewerError(
+                    f"--host {host}: cannot listen on {sockaddr[0]} ({e.strerror or e}); "
+                    "give an address of this machine, e.g. 127.0.0.1 or 0.0.0.0") from None
+    return addresses
+
+
+def is_loopback(addresses: list[str]) -> bool:
+    """Whether every address is a loopback one (only this machine can connect)."""
+    return all(ipaddress.ip_address(a.split("%")[0]).is_loopback for a in addresses)
+
+
 class ViewerApp:
     """A running replay server; see the module docstring.
 
@@ -61,9 +103,15 @@ class ViewerApp:
         host: interface to bind (127.0.0.1: local only, by default).
         port: first port to try; viser moves on to the next free one (:attr:`port` is
             the one it got, :attr:`requested_port` the one asked for).
+        catalog: the source's episodes, when the caller has scanned it already.
+
+    Raises:
+        ViewerError: a host or port it cannot listen on (:func:`check_address`).
     """
 
-    def __init__(self, source: str | Path, host: str = "127.0.0.1", port: int = 8080) -> None:
+    def __init__(self, source: str | Path, host: str = "127.0.0.1", port: int = 8080,
+                 catalog: Catalog | None = None) -> None:  # fmt: skip
+        check_address(host, port)  # before viser: its thread would die and leave us waiting
         self.source = Path(source)
         self._lock = threading.RLock()  # one load / render at a time, from any thread
         self._playing = threading.Event()
@@ -104,7 +152,7 @@ class ViewerApp:
         # covers the right part of the scene.
         self.server.gui.main_panel.dock_right()
         self.server.gui.main_panel.set_width(PANEL_WIDTH_PX)
-        self.catalog = Catalog.scan(self.source)
+        self.catalog = catalog if catalog is not None else Catalog.scan(self.source)
         self._build_gui()
         self._refresh_episode_list()
         self._player = threading.Thread(target=self._play_loop, name="hyplan-viewer-player",
@@ -371,7 +419,10 @@ class ViewerApp:
         self._playing.set()
 
     def pause(self) -> None:
-        self._playing.clear()
+        """Stop playback; once this returns no further step is taken (a tick checks the
+        flag under the same lock)."""
+        with self._lock:
+            self._playing.clear()
 
     @property
     def playing(self) -> bool:
@@ -677,9 +728,11 @@ class ViewerApp:
         self.server.stop()
 
 
-def serve(path: str | Path, host: str = "127.0.0.1", port: int = 8080) -> ViewerApp:
-    """Start the viewer on a file or run folder without blocking; returns the running app."""
-    return ViewerApp(path, host=host, port=port)
+def serve(path: str | Path, host: str = "127.0.0.1", port: int = 8080,
+          catalog: Catalog | None = None) -> ViewerApp:  # fmt: skip
+    """Start the viewer on a file or run folder without blocking; returns the running app
+    (``catalog``: the scan of ``path``, when the caller has one)."""
+    return ViewerApp(path, host=host, port=port, catalog=catalog)
 
 
 def serve_forever(app: ViewerApp) -> None:

@@ -100,7 +100,8 @@ class Catalog:
             except Exception as err:  # a reader bug on odd bytes must not kill the viewer
                 # The generator is finished after raising; the file it was on is unknown,
                 # so name the folder and keep what was listed so far.
-                log.exception("scanning %s failed", src)
+                log.warning("scanning %s failed: %s", src, err)
+                log.debug("scanning %s failed", src, exc_info=True)
                 self.problems.append(Problem(src.name, "error", f"{type(err).__name__}: {err}"))
                 break
             self.entries.append(entry_of(ep))
@@ -112,7 +113,8 @@ class Catalog:
             self.problems.append(Problem(src.name, err.kind, err.reason))
             return
         except Exception as err:  # same reason as in _scan_dir
-            log.exception("reading %s failed", src)
+            log.warning("reading %s failed: %s", src, err)
+            log.debug("reading %s failed", src, exc_info=True)
             self.problems.append(Problem(src.name, "error", f"{type(err).__name__}: {err}"))
             return
         if not ep.complete:
@@ -140,3 +142,23 @@ class Catalog:
 
     def by_label(self, label: str) -> EpisodeEntry | None:
         return next((e for e in self.entries if e.label == label), None)
+
+    def nothing_to_show(self) -> str | None:
+        """One line saying why there is no episode to replay, or None when there is one."""
+        if self.entries:
+            return None
+        src = self.source
+        if self.problems and not src.is_dir():
+            p = self.problems[0]
+            return f"{src} is not a readable HyPlan episode ({p.kind}: {p.reason})"
+        if self.problems:
+            shown = "; ".join(f"{p.file}: {p.kind}: {p.reason}" for p in self.problems[:3])
+            more = f"; {len(self.problems) - 3} more" if len(self.problems) > 3 else ""
+            return (f"no readable episode in {src}: {len(self.problems)} .mcap file(s) "
+                    f"skipped ({shown}{more})")  # fmt: skip
+        runs = sorted(d for d in src.iterdir() if d.is_dir() and any(d.glob("*.mcap")))
+        if runs:
+            names = ", ".join(str(d) for d in runs[:3]) + (", ..." if len(runs) > 3 else "")
+            return f"no episode files (.mcap) in {src} itself; its run folders: {names}"
+        return (f"no episode files (.mcap) in {src}; give a run folder of `hyplan evaluate` "
+                "or `hyplan demo`, or one .mcap file")
