@@ -15,7 +15,7 @@ Three kinds of figures, all on the same seeded stratified scenes for every metho
   (:func:`dropout_spread_stats` summarises how ``sd`` relates to ``mu`` and to the error
   ``|mu - G|``).
 
-Used by ``docs/results/issue10-training/accept.py``; the pure functions are tested
+Used by ``docs/results/training-acceptance/accept.py``; the pure functions are tested
 against hand-computed cases in ``tests/hyplan/test_acceptance.py``.
 """
 
