@@ -356,3 +356,25 @@ def test_open_run_records_the_action_rule_and_the_files_with_their_sha256(
     got = method_settings(m, "fake")
     assert (got["action"], got["checkpoint"], got["checkpoint_sha256"],
             got["calibration_sha256"]) == ("argmax", "w.pt", "ba7816bf8f01", "")
+
+
+RESULTS = Path(__file__).resolve().parents[2] / "results"
+RELIABILITY = (RESULTS.parent / "docs" / "results" / "hyplan-deployment" / "calibration"
+               / "hyplan" / "reliability.png")
+
+
+@pytest.mark.skipif(not (RESULTS / "episodes.csv.gz").is_file(),
+                    reason="results/episodes.csv.gz is not committed yet: the next full "
+                           "benchmark run (results/commands.txt) writes it")
+def test_the_committed_report_regenerates_from_the_committed_table(tmp_path: Path,
+                                                                  capsys) -> None:
+    """``hyplan report results/episodes.csv.gz`` (the report command of
+    results/commands.txt with the table in place of the run folder) makes results/ again."""
+    out = tmp_path / "results"
+    assert main(["report", str(RESULTS / "episodes.csv.gz"), "--out", str(out),
+                 "--commands", str(RESULTS / "commands.txt"),
+                 "--discussion", str(RESULTS / "discussion.md"),
+                 "--reliability", str(RELIABILITY)]) == 0
+    capsys.readouterr()
+    _same_outputs(RESULTS, out)
+    assert (RESULTS / "reliability.png").read_bytes() == (out / "reliability.png").read_bytes()
