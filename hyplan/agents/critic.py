@@ -31,6 +31,10 @@ MC-dropout ``(mean, var)`` of ``F`` passes -> ``(mu~, sigma~^2, phi)``, from
 Neither (default) gives the training bounds. Every evaluated node's ``L_tr``, ``phi``,
 ``mu~`` and ``sigma~`` are kept by node id for the recorded tree (:meth:`node_arrays`).
 
+The MC-dropout masks come from the critic's own ``generator`` (one ``[m, F, H]`` draw per
+network call while MC dropout is on), which the agent seeds per episode (:meth:`seed`):
+an episode's values do not depend on what ran before it in the process.
+
 With ``visible_only`` a belief node's image shows only the exo agents the ego could observe
 from that node (the simulator's visibility rule applied to the node's first scenario): the
 critic learned from root images of visible agents and is not asked about hypothetical
@@ -95,10 +99,13 @@ class NodeCritic:
             same outputs to float rounding).
         evaluator: the network call to use instead (a
             :class:`~hyplan.agents.lockstep.LockstepEvaluator` shared by several scenes'
-            searches; it switches MC dropout itself, by the number of passes). A
-            decision's ``net_ms`` then includes the wait for the other searches' calls.
+            searches; it switches MC dropout itself, by the number of passes, and draws
+            each search's masks from the generator its call brings). A decision's
+            ``net_ms`` then includes the wait for the other searches' calls.
+        seed: the first seed of :attr:`generator` (:meth:`seed` sets another).
 
     Attributes:
+        generator: the source of the MC-dropout masks.
         calls: network evaluations so far (one per bound query, i.e. per expansion + root).
         nodes: belief nodes evaluated so far.
         net_ms: this decision's time inside the network's forward calls [ms] (Table II's
@@ -121,8 +128,10 @@ class NodeCritic:
         frozen: bool = False,
         evaluator: Callable[..., tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]]
         | None = None,
+        seed: int = 0,
     ) -> None:
         self.net = net
+        self.generator = torch.Generator().manual_seed(int(seed))
         self._evaluator = evaluator
         # the network call: eager, or the frozen fast path for fixed weights (deployment)
         self._frozen = net.frozen_evaluator() if frozen else None
@@ -158,6 +167,10 @@ class NodeCritic:
         self._cache_upper: np.ndarray | None = None
         self._cache_phi: np.ndarray | None = None
         self.root_value: float | None = None
+
+    def seed(self, seed: int) -> None:
+        """Restart the MC-dropout masks' generator (an episode's start)."""
+        self.generator.manual_seed(int(seed))
 
     # -- per decision ------------------------------------------------------------------
     def begin(self, ctx: CriticContext) -> None:
@@ -326,13 +339,16 @@ class NodeCritic:
         hidden: tuple[torch.Tensor, torch.Tensor], passes: int, use_mc: bool,
     ) -> tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
         """This critic's network call (eager or frozen), MC dropout on only for the
-        deployment confidence (``use_mc``) and restored after."""
+        deployment confidence (``use_mc``, the masks from :attr:`generator`) and restored
+        after."""
         before = [d.active for d in self._dropouts]
         for d in self._dropouts:
             d.active = use_mc
         try:
             evaluate = self._frozen or self.net.evaluate_nodes_with_state
-            return evaluate(images, x_in, hidden, passes)
+            if not use_mc:  # no masks to draw
+                return evaluate(images, x_in, hidden, passes)
+            return evaluate(images, x_in, hidden, passes, self.generator)
         finally:
             for d, a in zip(self._dropouts, before):
                 d.active = a
@@ -349,7 +365,7 @@ class NodeCritic:
         t0 = time.perf_counter()
         try:
             if self._evaluator is not None:  # shared by several searches; sets MC dropout
-                ev, (h1, c1) = self._evaluator(images, x_in, hidden, passes)
+                ev, (h1, c1) = self._evaluator(images, x_in, hidden, passes, self.generator)
             else:
                 ev, (h1, c1) = self._evaluate_own(images, x_in, hidden, passes, use_mc)
         finally:

@@ -221,7 +221,8 @@ class HyPlanAgent(DespotAgent):
         self.critic = NodeCritic(net, self.critic_config, confidence, hc.mc_passes,
                                  value_stats=stats, prune=hc.prune,
                                  visible_only=hc.visible_only_nodes,
-                                 frozen=hc.frozen_critic, evaluator=evaluator)  # fmt: skip
+                                 frozen=hc.frozen_critic, evaluator=evaluator,
+                                 seed=hc.seed)  # fmt: skip
         self.action_rng = np.random.default_rng(self.hyplan_config.seed)
         self.training_days: float | None = getattr(net, "training_days", None)
         self._start_episode()
@@ -238,11 +239,21 @@ class HyPlanAgent(DespotAgent):
         return "sampled from pi" if self.hyplan_config.sample_action else "argmax"
 
     def reset(self, scene: Scene | None = None, seed: int | None = None) -> None:
-        """Start an episode (belief, kept path, past, LSTM state; the search seed)."""
+        """Start an episode (belief, kept path, past, LSTM state; the search seed).
+
+        The MC-dropout masks' generator restarts from the episode's seed as the search's
+        does: with a scene, from :func:`scene_seed` (the run's seed and the scene id, as
+        the action's sampling), else from ``seed`` (a collector slot's episode seed) or
+        the config's. An episode is then the same whatever ran before it in the process
+        (a parallel or resumed evaluation equals the sequential one)."""
         super().reset(scene, seed)
+        base = self.hyplan_config.seed if seed is None else seed
         if scene is not None:  # order-free sampling of the action (parallel runs agree)
-            base = self.hyplan_config.seed if seed is None else seed
-            self.action_rng = np.random.default_rng(scene_seed(base, scene))
+            episode = scene_seed(base, scene)
+            self.action_rng = np.random.default_rng(episode)
+            self.critic.seed(episode)
+        else:
+            self.critic.seed(base)
         self._start_episode()
 
     def _critic_bounds(

@@ -13,6 +13,9 @@ cost, not the rest (``docs/training.md``, "HyPlan's collection in lockstep").
 
 Each search's result depends only on its own tree and the values of its own nodes; a
 node's value does not depend on the other nodes of the batch (tested, to float rounding).
+With MC dropout on, each call's masks are drawn from the generator that call brings (its
+agent's), ``[n, F, H]`` for its ``n`` nodes, as that agent's own call would draw them: a
+search in lockstep sees the masks it sees alone.
 The searches' wall-clock budgets count the time they wait for each other, so lockstep
 collection is meant for trial-capped searches (``--max-trials``, a budget that does not
 bind); :class:`~hyplan.learning.config.TrainConfig` refuses it otherwise.
@@ -36,11 +39,12 @@ Hidden = tuple[torch.Tensor, torch.Tensor]
 
 
 class _Request:
-    __slots__ = ("done", "error", "hidden", "images", "passes", "result", "x_in")
+    __slots__ = ("done", "error", "generator", "hidden", "images", "passes", "result", "x_in")
 
     def __init__(self, images: torch.Tensor, x_in: torch.Tensor, hidden: Hidden,
-                 passes: int) -> None:  # fmt: skip
+                 passes: int, generator: torch.Generator | None) -> None:  # fmt: skip
         self.images, self.x_in, self.hidden, self.passes = images, x_in, hidden, passes
+        self.generator = generator
         self.result: tuple[NodeEvaluation, Hidden] | None = None
         self.error: BaseException | None = None
         self.done = False
@@ -60,8 +64,9 @@ class LockstepEvaluator:
     thread joined) are evaluated at once, so a single search works as without it.
 
     MC dropout is on for the calls with ``passes > 1`` and off for the others (the
-    network's flag is restored after each pass). An exception of the forward pass is
-    raised in every thread whose nodes it held.
+    network's flag is restored after each pass); a call's masks come from the generator
+    it passes (torch's global one if None), drawn in the order of the pending calls. An
+    exception of the forward pass is raised in every thread whose nodes it held.
 
     Attributes:
         calls: forward passes so far; ``requests``: the calls they answered; ``nodes``:
@@ -121,10 +126,11 @@ class LockstepEvaluator:
             self._run_if_complete()
 
     def __call__(self, images: torch.Tensor, x_in: torch.Tensor, hidden: Hidden,
-                 passes: int | None = None) -> tuple[NodeEvaluation, Hidden]:  # fmt: skip
+                 passes: int | None = None, generator: torch.Generator | None = None,
+                 ) -> tuple[NodeEvaluation, Hidden]:  # fmt: skip
         """See :meth:`NavPPO.evaluate_nodes_with_state`."""
         f = self.net.config.mc_passes if passes is None else int(passes)
-        req = _Request(images, x_in, hidden, f)
+        req = _Request(images, x_in, hidden, f, generator)
         with self._cond:
             self._pending.append(req)
             self._run_if_complete()
@@ -167,7 +173,11 @@ class LockstepEvaluator:
         net = self.net
         with net.mc_dropout(passes > 1):
             h1, c1 = net.lstm_step(net.encoder.module(images, x_in), (h, c))
-            ev = net.node_heads(h1, passes)
+            masks = None
+            if net.mc_active(passes):  # each call's masks from its own generator
+                masks = torch.cat([net.dropout_masks(n, passes, r.generator)
+                                   for n, r in zip(sizes, reqs)])  # fmt: skip
+            ev = net.node_heads(h1, passes, masks=masks)
         self.calls += 1
         self.requests += len(reqs)
         self.nodes += sum(sizes)

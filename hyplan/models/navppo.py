@@ -11,10 +11,16 @@ LSTM output branches into an actor head (3 logits) and a critic head (1 value).
 An MC-dropout layer sits in front of the heads (paper Sect. III-C). It is controlled by its
 own flag, not by ``module.train()`` / ``module.eval()``: it is off while NavPPO trains and
 is switched on at calibration and deployment, where ``F`` stochastic passes give the mean
-and variance of ``V(b)``. The trunk (CNN + LSTM) is deterministic, so the ``F`` passes run
-the trunk once and only the dropout head ``F`` times, on the replicated LSTM output, in one
-batch (REFERENCE.md section 4). The reference used p = 0.5 in the critic head only; here
-``p`` and the heads it applies to are configuration.
+and variance of ``V(b)``. The trunk (CNN + LSTM) before the first dropout layer is
+deterministic, so the ``F`` passes run the trunk once and repeat only what follows the
+dropout, the critic's one linear layer: ``F`` masks per node, stacked, in one batched
+matmul (exact, not an approximation: :meth:`NavPPO.mc_passes_reference` runs the whole
+network ``F`` times and a test holds the two equal). The reference used p = 0.5 in the
+critic head only; here ``p`` and the heads it applies to are configuration.
+
+The planner's masks come from a ``torch.Generator`` the caller owns (HyPlan's agent seeds
+one per episode, so its episodes do not depend on episode order, worker count or
+resumes); :func:`dropout_masks` draws them. Without one, torch's global generator is used.
 
 Two ways in:
 
@@ -254,6 +260,38 @@ class Head(nn.Module):
         return self.linear(self.dropout(x))
 
 
+_MASK_WORD_BITS = 32
+_MASK_SHIFTS = torch.arange(_MASK_WORD_BITS, dtype=torch.int64)
+
+
+def dropout_masks(
+    n: int, passes: int, features: int, p: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``[n, passes, features]`` inverted-dropout masks drawn from ``generator``.
+
+    Each entry is independently 0 with probability ``p`` and ``1 / (1 - p)`` otherwise, so
+    ``mask * x`` is what ``F.dropout(x, p, training=True)`` returns (the same layers, rate
+    and scaling, the expectation of the output is ``x``). For ``p = 1/2`` (the paper's rate)
+    each entry is one bit of uniform 32-bit words, an exact Bernoulli(1/2) at a fraction of
+    the cost of a uniform float per entry; other rates compare a uniform float with ``p``.
+    ``generator=None`` draws from torch's global generator.
+
+    The draws depend only on ``(n, passes, features)`` and the generator's state: masks
+    drawn for several callers one after the other and concatenated are the masks each
+    would draw alone (the lockstep evaluator relies on it).
+    """
+    if p == 0.0:
+        return torch.ones(n, passes, features)
+    if p == 0.5:
+        words = -(-features // _MASK_WORD_BITS)
+        raw = torch.randint(0, 2**_MASK_WORD_BITS, (n, passes, words, 1), generator=generator,
+                            dtype=torch.int64)  # fmt: skip
+        bits = ((raw >> _MASK_SHIFTS) & 1).reshape(n, passes, words * _MASK_WORD_BITS)
+        return bits[..., :features].to(torch.float32).mul_(2.0)
+    keep = torch.rand(n, passes, features, generator=generator) >= p
+    return keep.to(torch.float32).mul_(1.0 / (1.0 - p))
+
+
 class NodeEvaluation(NamedTuple):
     """NavPPO's evaluation of ``n`` belief nodes (one forward pass)."""
 
@@ -327,8 +365,12 @@ class NavPPO(nn.Module):
             for m, a in zip(self.mc_dropout_layers(), before):
                 m.active = a
 
-    def mc_dropout_values(self, td: TensorDictBase, passes: int | None = None) -> torch.Tensor:
-        """``F`` values of the critic, the trunk run once and the head once on ``F`` copies.
+    def mc_dropout_values(
+        self, td: TensorDictBase, passes: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:  # fmt: skip
+        """``F`` values of the critic, the trunk run once and the head's ``F`` passes batched
+        (:meth:`critic_passes`; the masks from ``generator``).
 
         Args:
             td: a single-step tensordict of batch ``[B]`` (or ``[]``) with the trunk's
@@ -342,9 +384,8 @@ class NavPPO(nn.Module):
         f = self.config.mc_passes if passes is None else int(passes)
         out = self.trunk(td.select(*self.trunk.in_keys, strict=False).copy())
         feats = out.get(LSTM_OUT_KEY)  # [*B, H]
-        rep = feats.unsqueeze(-2).expand(*feats.shape[:-1], f, feats.shape[-1])
-        # Dropout draws a fresh mask per element, so the F expanded copies get F masks.
-        return self.critic_head.module(rep).squeeze(-1)
+        flat = feats.reshape(-1, feats.shape[-1])
+        return self.critic_passes(flat, f, generator).reshape(*feats.shape[:-1], f)
 
     # -- planner entry point ----------------------------------------------------------
 
@@ -355,6 +396,7 @@ class NavPPO(nn.Module):
         x_in: torch.Tensor,
         hidden: tuple[torch.Tensor, torch.Tensor],
         passes: int | None = None,
+        generator: torch.Generator | None = None,
     ) -> tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]:
         """Evaluate ``n`` belief nodes in one forward pass; also return their new LSTM state.
 
@@ -365,6 +407,8 @@ class NavPPO(nn.Module):
             hidden: ``(h [n, H], c [n, H])``, each node's LSTM state ``s_{t-1}`` (its
                 parent's state; zeros at the start of an episode).
             passes: ``F`` dropout passes; ``config.mc_passes`` by default.
+            generator: the source of the MC-dropout masks (:func:`dropout_masks`; one
+                draw of ``[n, F, H]`` per call while MC dropout is on, none otherwise).
 
         Returns:
             ``(NodeEvaluation(value_mean [n], value_var [n], logits [n, 3]), (h' [n, H],
@@ -374,7 +418,25 @@ class NavPPO(nn.Module):
         h, c = hidden
         emb = self.encoder.module(images, x_in)  # [n, E]
         out, (h1, c1) = self.lstm.lstm(emb.unsqueeze(1), (h.unsqueeze(0), c.unsqueeze(0)))
-        return self.node_heads(out[:, 0], f), (h1[0], c1[0])
+        return self.node_heads(out[:, 0], f, generator), (h1[0], c1[0])
+
+    @torch.no_grad()
+    def mc_passes_reference(
+        self, images: torch.Tensor, x_in: torch.Tensor,
+        hidden: tuple[torch.Tensor, torch.Tensor], masks: torch.Tensor,
+    ) -> torch.Tensor:  # fmt: skip
+        """``[n, F]`` critic values of ``F`` whole forward passes, pass ``f`` with the
+        critic's dropout replaced by ``masks[:, f]`` (``[n, F, H]``, as
+        :func:`dropout_masks` draws them): the slow reference of :meth:`node_heads`'
+        batched passes (a test holds them equal)."""
+        h, c = hidden
+        lin = self.critic_head.module.linear
+        out = []
+        for f in range(masks.shape[1]):
+            emb = self.encoder.module(images, x_in)
+            feats, _ = self.lstm.lstm(emb.unsqueeze(1), (h.unsqueeze(0), c.unsqueeze(0)))
+            out.append(lin(feats[:, 0] * masks[:, f]).squeeze(-1))
+        return torch.stack(out, -1)
 
     def lstm_step(
         self, emb: torch.Tensor, hidden: tuple[torch.Tensor, torch.Tensor]
@@ -392,21 +454,54 @@ class NavPPO(nn.Module):
         h1 = torch.sigmoid(o) * torch.tanh(c1)
         return h1, c1
 
-    def node_heads(self, feats: torch.Tensor, passes: int) -> NodeEvaluation:
+    def mc_active(self, passes: int) -> bool:
+        """Whether ``passes`` critic passes draw dropout masks (MC dropout on, p > 0, F > 1)."""
+        drop = self.critic_head.module.dropout
+        return drop.active and drop.p > 0.0 and passes > 1
+
+    def dropout_masks(self, n: int, passes: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
+        """``[n, passes, H]`` masks of the critic's dropout (:func:`dropout_masks`)."""
+        drop = self.critic_head.module.dropout
+        return dropout_masks(n, passes, self.config.lstm_hidden, drop.p, generator)
+
+    def critic_passes(
+        self, feats: torch.Tensor, passes: int, generator: torch.Generator | None = None,
+        masks: torch.Tensor | None = None,
+    ) -> torch.Tensor:  # fmt: skip
+        """``[n, F]`` critic values on the LSTM output ``feats [n, H]``: with MC dropout on,
+        ``F`` passes of the head's linear layer on ``feats * mask`` as one batched matmul
+        (``masks [n, F, H]``, drawn from ``generator`` unless given); otherwise the one
+        dropout-free value repeated."""
+        lin = self.critic_head.module.linear
+        if not self.mc_active(passes):
+            return lin(feats).expand(-1, passes)
+        if masks is None:
+            masks = self.dropout_masks(feats.shape[0], passes, generator)
+        # sum_h mask[n, f, h] * w[h] * feats[n, h] + b: the linear layer on the F masked copies
+        return torch.bmm(masks, (feats * lin.weight[0]).unsqueeze(-1)).squeeze(-1) + lin.bias
+
+    def node_heads(
+        self, feats: torch.Tensor, passes: int, generator: torch.Generator | None = None,
+        masks: torch.Tensor | None = None,
+    ) -> NodeEvaluation:  # fmt: skip
         """The heads on the LSTM output ``feats [n, H]``: the dropout-free actor logits and
-        the mean / variance of ``passes`` critic passes (one when dropout is off)."""
+        the mean / variance of ``passes`` critic passes (:meth:`critic_passes`; one pass
+        and zero variance when dropout is off)."""
         actor: Head = self.actor_head.module
         # Inverted dropout keeps the expectation, so the dropout-free pass is the mean logit.
         logits = actor.linear(feats)
-        critic: Head = self.critic_head.module
-        if critic.dropout.active and critic.dropout.p > 0.0 and passes > 1:
-            values = critic(feats.unsqueeze(1).expand(-1, passes, -1)).squeeze(-1)  # [n, F]
-            mean, var = values.mean(-1), values.var(-1, correction=1)
-        else:
-            # Without dropout the F passes are equal: one pass, zero variance.
-            mean = critic(feats).squeeze(-1)
-            var = torch.zeros_like(mean)
-        return NodeEvaluation(mean, var, logits)
+        return NodeEvaluation(*self._value_stats(feats, passes, generator, masks), logits)
+
+    def _value_stats(
+        self, feats: torch.Tensor, passes: int, generator: torch.Generator | None,
+        masks: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        if not self.mc_active(passes):  # the F passes are equal: one pass, zero variance
+            mean = self.critic_head.module.linear(feats).squeeze(-1)
+            return mean, torch.zeros_like(mean)
+        values = self.critic_passes(feats, passes, generator, masks)
+        return values.mean(-1), values.var(-1, correction=1)
 
     def frozen_evaluator(self) -> FrozenNodeEvaluator:
         """:meth:`evaluate_nodes_with_state` for fixed weights, with less overhead
@@ -469,57 +564,112 @@ def make_navppo(config: NavPPOConfig | None = None) -> NavPPOModules:
     return NavPPOModules(net, actor, critic, net.make_tensordict_primer())
 
 
+class _FrozenTrunk(nn.Module):
+    """Everything before the first dropout layer, for fixed weights: the image encoder, the
+    LSTM step, the (dropout-free) actor logits and the dropout-free value, as one graph to
+    trace. The same arithmetic as the eager modules with the work per node cut: the image's
+    1/255 is folded into the first convolution's weights, the convolutions run channels-last
+    on the uint8 HWC image as it comes (no layout copy), and the fully connected layer's
+    columns are reordered to read the last feature map in that layout."""
+
+    def __init__(self, net: NavPPO) -> None:
+        super().__init__()
+        enc = net.encoder.module
+        convs = [m for m in enc.cnn if isinstance(m, nn.Conv2d)]
+        norms = [m for m in enc.cnn if isinstance(m, nn.GroupNorm)]
+        self.conv_w = [c.weight.detach().clone() for c in convs]
+        self.conv_w[0] = self.conv_w[0] / 255.0
+        self.conv_b = [c.bias.detach().clone() for c in convs]
+        self.strides = [c.stride for c in convs]
+        self.norms = [(g.num_groups, g.weight.detach().clone(), g.bias.detach().clone(), g.eps)
+                      for g in norms]  # fmt: skip
+        fc: nn.Linear = enc.fc[1]
+        ln: nn.LayerNorm = enc.fc[2]
+        ch, hw = convs[-1].out_channels, net.config.conv_out_hw
+        w = fc.weight.detach().reshape(-1, ch, hw, hw).permute(0, 2, 3, 1)  # columns (h, w, c)
+        self.fc_w, self.fc_b = w.reshape(fc.out_features, -1).contiguous(), fc.bias.detach().clone()
+        self.ln = (ln.normalized_shape, ln.weight.detach().clone(), ln.bias.detach().clone(),
+                   ln.eps)  # fmt: skip
+        self.x_scale = enc.x_scale.detach().clone()
+        lstm = net.lstm.lstm
+        self.w_ih, self.b_ih = lstm.weight_ih_l0.detach().clone(), lstm.bias_ih_l0.detach().clone()
+        self.w_hh, self.b_hh = lstm.weight_hh_l0.detach().clone(), lstm.bias_hh_l0.detach().clone()
+        actor, critic = net.actor_head.module.linear, net.critic_head.module.linear
+        self.actor = (actor.weight.detach().clone(), actor.bias.detach().clone())
+        self.critic = (critic.weight.detach().clone(), critic.bias.detach().clone())
+
+    def forward(
+        self, images: torch.Tensor, x_in: torch.Tensor, h: torch.Tensor, c: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = images.permute(0, 3, 1, 2).float()  # a channels-last view of the HWC image
+        for w, b, s, (groups, gw, gb, eps) in zip(self.conv_w, self.conv_b, self.strides,
+                                                  self.norms):  # fmt: skip
+            x = F.relu(F.group_norm(F.conv2d(x, w, b, s), groups, gw, gb, eps))
+        flat = x.permute(0, 2, 3, 1).reshape(x.shape[0], -1)
+        shape, lw, lb, eps = self.ln
+        feats = F.relu(F.layer_norm(F.linear(flat, self.fc_w, self.fc_b), shape, lw, lb, eps))
+        emb = torch.cat([feats, x_in * self.x_scale], dim=-1)
+        gates = F.linear(emb, self.w_ih, self.b_ih) + F.linear(h, self.w_hh, self.b_hh)
+        i, fg, g, o = gates.chunk(4, dim=-1)
+        c1 = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
+        h1 = torch.sigmoid(o) * torch.tanh(c1)
+        return h1, c1, F.linear(h1, *self.actor), F.linear(h1, *self.critic).squeeze(-1)
+
+
 class FrozenNodeEvaluator:
     """:meth:`NavPPO.evaluate_nodes_with_state` with the per-call overhead cut (deployment).
 
     The search calls the critic once per expansion with a handful of nodes, so the Python
-    and dispatch overhead of the eager modules outweighs the arithmetic (4.7 ms per call of
-    3 nodes on the loaded 2-core machine, the encoder alone 3.6 ms). Here the image encoder
-    runs as a frozen ``torch.jit`` trace (one per batch size, made on first use), the one
-    LSTM step as its four gate equations (PyTorch's i, f, g, o order) and the heads by
-    :meth:`NavPPO.node_heads`, as the eager call (the same dropout draws). Outputs equal the
-    eager ones to float rounding (tested).
+    and dispatch overhead of the eager modules outweighs the arithmetic. Here everything
+    before the first dropout layer (:class:`_FrozenTrunk`: encoder, LSTM step, logits and
+    the dropout-free value) runs as one frozen ``torch.jit`` trace per batch size (made on
+    first use), and only the critic's ``F`` dropout passes follow, as one batched matmul
+    (:meth:`NavPPO.critic_passes`; the masks from the caller's generator, the same draws as
+    the eager call's). Outputs equal the eager ones to float rounding (tested).
 
-    The traces hold a copy of the weights: if any encoder weight changes in place (an
-    optimiser step) the traces are dropped and remade, so a training net stays correct.
+    The traces hold a copy of the weights: if any weight changes in place (an optimiser
+    step) the traces are dropped and remade, so a training net stays correct.
     """
 
     def __init__(self, net: NavPPO) -> None:
         self.net = net
         self._traces: dict[int, torch.jit.ScriptModule] = {}
-        self._params = list(net.encoder.module.parameters())
+        self._params = [*net.parameters(), *net.buffers()]
         self._stamp = self._versions()
 
     def _versions(self) -> tuple[int, ...]:
         return tuple(p._version for p in self._params)
 
-    def _encoder(self, images: torch.Tensor, x_in: torch.Tensor) -> torch.Tensor:
+    def _trunk(self, n: int, example: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
         stamp = self._versions()
         if stamp != self._stamp:
             self._traces.clear()
             self._stamp = stamp
-        n = int(images.shape[0])
         fn = self._traces.get(n)
         if fn is None:
             import warnings
 
-            enc = self.net.encoder.module
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # tracer and deprecation notices
-                fn = torch.jit.freeze(torch.jit.trace(enc.eval(), (images, x_in),
-                                                      check_trace=False))  # fmt: skip
-            enc.train(self.net.training)
+                trunk = _FrozenTrunk(self.net).eval()
+                fn = torch.jit.freeze(torch.jit.trace(trunk, example, check_trace=False))
             self._traces[n] = fn
-        return fn(images, x_in)
+        return fn
 
     @torch.no_grad()
     def __call__(
         self, images: torch.Tensor, x_in: torch.Tensor,
         hidden: tuple[torch.Tensor, torch.Tensor], passes: int | None = None,
+        generator: torch.Generator | None = None,
     ) -> tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
         """See :meth:`NavPPO.evaluate_nodes_with_state`."""
         net = self.net
         f = net.config.mc_passes if passes is None else int(passes)
-        h, c = hidden
-        h1, c1 = net.lstm_step(self._encoder(images, x_in), (h, c))
-        return net.node_heads(h1, f), (h1, c1)
+        args = (images, x_in, *hidden)
+        h1, c1, logits, value = self._trunk(int(images.shape[0]), args)(*args)
+        if net.mc_active(f):
+            values = net.critic_passes(h1, f, generator)
+            mean, var = values.mean(-1), values.var(-1, correction=1)
+        else:
+            mean, var = value, torch.zeros_like(value)
+        return NodeEvaluation(mean, var, logits), (h1, c1)

@@ -11,9 +11,11 @@ from __future__ import annotations
 import pickle
 import threading
 
+import numpy as np
 import pytest
 import torch
 
+from hyplan.agents.hyplan import HyPlanTrainingPolicy
 from hyplan.agents.lockstep import LockstepEvaluator, LockstepRunner
 from hyplan.learning import TrainConfig, make_policy, scene_order
 from hyplan.learning.factories import make_env
@@ -28,16 +30,19 @@ def _inputs(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.
     return images, x_in, (h, c)
 
 
-def _run_threads(ev: LockstepEvaluator, plans: list[list[int]]) -> list[list]:
-    """Thread t makes calls of plans[t] nodes, one after the other; returns each thread's
-    (inputs, outputs) per call."""
+def _run_threads(ev: LockstepEvaluator, plans: list[list[int]], passes: int = 1,
+                 seeds: list[int] | None = None) -> list[list]:  # fmt: skip
+    """Thread t makes calls of plans[t] nodes, one after the other (with ``seeds``: its
+    masks from its own generator seeded ``seeds[t]``); returns each thread's (inputs,
+    outputs) per call."""
     out: list[list] = [[] for _ in plans]
 
     def work(t: int) -> None:
+        gen = None if seeds is None else torch.Generator().manual_seed(seeds[t])
         try:
             for k, n in enumerate(plans[t]):
                 args = _inputs(n, 100 * t + k)
-                out[t].append((args, ev(*args, passes=1)))
+                out[t].append((args, ev(*args, passes=passes, generator=gen)))
         finally:
             ev.leave()
 
@@ -70,6 +75,25 @@ def test_each_thread_gets_its_own_nodes_values_from_shared_passes() -> None:
                 torch.testing.assert_close(h1, h2, atol=1e-5, rtol=0)
                 torch.testing.assert_close(c1, c2, atol=1e-5, rtol=0)
                 assert torch.equal(got.value_var, torch.zeros_like(got.value_var))
+
+
+def test_each_call_draws_its_masks_from_its_own_generator() -> None:
+    """With MC dropout, the shared passes give each thread the values its own calls would
+    give with its generator (the same masks), whatever the others' nodes in the batch."""
+    torch.manual_seed(0)
+    net = NavPPO().eval()
+    ev = LockstepEvaluator(net)
+    plans, seeds = [[3, 1], [2, 4], [5]], [11, 12, 13]
+    out = _run_threads(ev, plans, passes=10, seeds=seeds)
+    assert ev.calls == 2
+    with torch.no_grad(), net.mc_dropout(True):
+        for calls, seed in zip(out, seeds, strict=True):
+            gen = torch.Generator().manual_seed(seed)
+            for (images, x_in, hidden), (got, _) in calls:
+                want, _ = net.evaluate_nodes_with_state(images, x_in, hidden, 10, gen)
+                assert bool((want.value_var > 0).all())
+                torch.testing.assert_close(got.value_mean, want.value_mean, atol=1e-5, rtol=0)
+                torch.testing.assert_close(got.value_var, want.value_var, atol=1e-5, rtol=0)
 
 
 def test_mc_dropout_passes_are_switched_by_the_evaluator_and_restored() -> None:
@@ -128,24 +152,35 @@ def test_lockstep_needs_a_trial_cap() -> None:
         TrainConfig(method="hyplan", planner_envs=0)
 
 
-def _rollout(cfg: TrainConfig, steps: int) -> tuple[list, object]:
+def _rollout(cfg: TrainConfig, steps: int, mc: bool = False) -> tuple[list, object]:
+    """``steps`` steps of 3 scenes; with ``mc`` the critic's F = 10 MC-dropout passes give
+    phi = 1 - 20 var (clipped), which prunes: the masks then shape every tree."""
     torch.manual_seed(0)
     modules = make_navppo(cfg.net)
     policy = make_policy(cfg, modules)
+    if mc:
+        def phi(mean: np.ndarray, var: np.ndarray) -> np.ndarray:
+            return np.clip(1.0 - 20.0 * var, 0.0, 1.0)
+
+        policy = HyPlanTrainingPolicy(modules.net, modules.actor, policy.config,
+                                      confidence=phi, lockstep=cfg.planner_envs > 1)  # fmt: skip
+        torch.manual_seed(123 if cfg.planner_envs > 1 else 0)  # the global RNG plays no part
     env = make_env(modules, scene_order(cfg), cfg.seed, 3, sim_config=cfg.sim_config())
     with torch.no_grad():
         td = env.rollout(steps, policy, break_when_any_done=False)
     return td, policy
 
 
-def test_the_training_policy_in_lockstep_plans_as_one_slot_after_the_other() -> None:
+@pytest.mark.parametrize("mc", [False, True], ids=["training-bounds", "mc-dropout"])
+def test_the_training_policy_in_lockstep_plans_as_one_slot_after_the_other(mc: bool) -> None:
     """Three scenes, trial-capped searches: the lockstep policy takes the same actions with
     the same trees (node counts) and root values as the sequential one, while its critic
-    evaluates the three searches' nodes in shared passes."""
+    evaluates the three searches' nodes in shared passes; with MC dropout each search's
+    masks come from its own agent's generator in both."""
     base = dict(method="hyplan", seed=1, num_scenarios=20, max_trials=2, time_budget_s=5.0,
                 families=("S1", "S6"), out_dir="")  # fmt: skip
-    seq, _ = _rollout(TrainConfig(**base), 6)
-    lock, policy = _rollout(TrainConfig(**base, planner_envs=3), 6)
+    seq, _ = _rollout(TrainConfig(**base), 6, mc)
+    lock, policy = _rollout(TrainConfig(**base, planner_envs=3), 6, mc)
     assert torch.equal(seq["acc"], lock["acc"])
     assert torch.equal(seq["planner_bnn"], lock["planner_bnn"])
     torch.testing.assert_close(seq["planner_value"], lock["planner_value"], atol=1e-5, rtol=0)

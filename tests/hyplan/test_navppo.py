@@ -17,6 +17,7 @@ from hyplan.models.navppo import (
     NavPPOConfig,
     NavPPOModules,
     build_x_in,
+    dropout_masks,
     make_navppo,
 )
 
@@ -161,6 +162,7 @@ def test_mc_dropout_on_gives_distinct_passes_with_unbiased_mean(modules: NavPPOM
 
 
 def test_mc_dropout_values_runs_trunk_once(modules: NavPPOModules) -> None:
+    """The trunk once; the head's F passes are one batched matmul, not F module calls."""
     net = modules.net
     calls = {"encoder": 0, "lstm": 0, "head": 0}
 
@@ -183,7 +185,7 @@ def test_mc_dropout_values_runs_trunk_once(modules: NavPPOModules) -> None:
         for h in handles:
             h.remove()
     assert values.shape == (3, 10)
-    assert calls == {"encoder": 1, "lstm": 1, "head": 1}
+    assert calls == {"encoder": 1, "lstm": 1, "head": 0}
 
 
 def test_evaluate_nodes_batch_equals_single_nodes(modules: NavPPOModules) -> None:
@@ -257,3 +259,88 @@ def test_frozen_evaluator_equals_the_eager_one_and_follows_weight_changes() -> N
     eager = net.evaluate_nodes_with_state(imgs, x, (h, h), 1)[0].value_mean
     torch.testing.assert_close(after, eager, rtol=1e-5, atol=1e-5)
     assert not torch.equal(before, after)
+
+
+def _node_inputs(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, tuple]:
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (n, 84, 84, 3), dtype=torch.uint8, generator=g)
+    x_in = torch.randn(n, 5, generator=g)
+    h, c = torch.randn(n, H, generator=g), torch.randn(n, H, generator=g)
+    return images, x_in, (0.3 * h, 0.3 * c)
+
+
+@pytest.mark.parametrize("p", [0.5, 0.2])
+def test_dropout_masks_are_inverted_dropout_from_the_given_generator(p: float) -> None:
+    """Entries 0 or 1 / (1 - p), kept with probability 1 - p, independent of their
+    neighbours; the same seed gives the same masks, another seed others; drawing for two
+    callers one after the other gives their masks concatenated; the global RNG is untouched."""
+    n, f, h = 200, 10, 40  # 40: not a multiple of the 32 bits of a word
+    state = torch.get_rng_state()
+    m = dropout_masks(n, f, h, p, torch.Generator().manual_seed(1))
+    assert torch.equal(torch.get_rng_state(), state)
+    assert m.shape == (n, f, h) and m.dtype == torch.float32
+    assert set(torch.unique(m).tolist()) == {0.0, 1.0 / (1.0 - p)}
+    keep = (m > 0).double()
+    se = (p * (1 - p) / keep.numel()) ** 0.5
+    assert abs(float(keep.mean()) - (1 - p)) < 4 * se
+    # neighbours along the features, the passes and the nodes: P(both kept) = (1 - p)^2
+    for a, b in ((keep[..., 1:], keep[..., :-1]), (keep[:, 1:], keep[:, :-1]),
+                 (keep[1:], keep[:-1])):  # fmt: skip
+        assert abs(float((a * b).mean()) - (1 - p) ** 2) < 6 * se
+    assert torch.equal(m, dropout_masks(n, f, h, p, torch.Generator().manual_seed(1)))
+    assert not torch.equal(m, dropout_masks(n, f, h, p, torch.Generator().manual_seed(2)))
+    g = torch.Generator().manual_seed(1)
+    parts = torch.cat([dropout_masks(k, f, h, p, g) for k in (120, 80)])
+    assert torch.equal(parts, m)
+    assert torch.equal(dropout_masks(3, f, h, 0.0), torch.ones(3, f, h))
+
+
+def test_batched_dropout_passes_equal_whole_network_passes() -> None:
+    """The trunk once and the head's F passes as one matmul (eager and frozen paths) give
+    the values of F whole forward passes with the same masks (mc_passes_reference), to
+    float rounding: running from the dropout layer on is exact."""
+    torch.manual_seed(0)
+    net = make_navppo().net.eval()
+    n, f = 6, 10
+    images, x_in, hidden = _node_inputs(n, 3)
+    masks = net.dropout_masks(n, f, torch.Generator().manual_seed(11))
+    slow = net.mc_passes_reference(images, x_in, hidden, masks)  # [n, F]
+    assert slow.shape == (n, f) and float(slow.std(-1).min()) > 0
+    with net.mc_dropout(True):
+        feats = net.evaluate_nodes_with_state(images, x_in, hidden, 1)[1][0]
+        torch.testing.assert_close(net.critic_passes(feats, f, masks=masks), slow,
+                                   atol=1e-5, rtol=0)  # fmt: skip
+        for evaluate in (net.evaluate_nodes_with_state, net.frozen_evaluator()):
+            ev, _ = evaluate(images, x_in, hidden, f, torch.Generator().manual_seed(11))
+            torch.testing.assert_close(ev.value_mean, slow.mean(-1), atol=1e-5, rtol=0)
+            torch.testing.assert_close(ev.value_var, slow.var(-1), atol=1e-5, rtol=0)
+    # by hand for one node and pass: w . (mask * h) + b on the LSTM output
+    lin = net.critic_head.module.linear
+    with torch.no_grad():
+        want = float(lin.weight[0] @ (masks[2, 4] * feats[2]) + lin.bias[0])
+    assert float(slow[2, 4]) == pytest.approx(want, abs=1e-5)
+
+
+def test_mc_dropout_values_follow_the_generator_seed_only() -> None:
+    """Two evaluations with the same seed give identical MC-dropout values whatever the
+    global RNG did in between; another seed gives other values; no global draw."""
+    torch.manual_seed(0)
+    net = make_navppo().net.eval()
+    images, x_in, hidden = _node_inputs(4, 5)
+    fast = net.frozen_evaluator()
+    with net.mc_dropout(True):
+        out = {}
+        for name, evaluate in (("eager", net.evaluate_nodes_with_state), ("frozen", fast)):
+            for seed in (7, 7, 8):
+                torch.manual_seed(100 + len(out))  # the global RNG differs every time
+                state = torch.get_rng_state()
+                ev, _ = evaluate(images, x_in, hidden, 10, torch.Generator().manual_seed(seed))
+                assert torch.equal(torch.get_rng_state(), state)
+                out.setdefault((name, seed), []).append(ev)
+    for name in ("eager", "frozen"):
+        a, b = out[(name, 7)]
+        assert torch.equal(a.value_mean, b.value_mean) and torch.equal(a.value_var, b.value_var)
+        (c,) = out[(name, 8)]
+        assert (c.value_mean != a.value_mean).all() and (c.value_var != a.value_var).all()
+    torch.testing.assert_close(out[("eager", 8)][0].value_var,
+                               out[("frozen", 8)][0].value_var, atol=1e-5, rtol=0)  # fmt: skip
