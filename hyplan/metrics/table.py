@@ -325,7 +325,10 @@ def read_table(path: str | os.PathLike[str]) -> EpisodeTable:
     try:
         raw = p.read_bytes()
         text = (gzip.decompress(raw) if raw[:2] == b"\x1f\x8b" else raw).decode()
-    except (OSError, EOFError, UnicodeDecodeError) as err:
+    except UnicodeDecodeError:
+        raise EpisodeTableError(f"{p} is not an episode table (binary, not CSV); give run "
+                                "folders or an episodes.csv.gz") from None
+    except (OSError, EOFError) as err:
         raise EpisodeTableError(f"{p} is not an episode table ({err})") from None
     lines = text.splitlines()
     if not lines or not lines[0].startswith(_MAGIC):
