@@ -30,7 +30,7 @@ import numpy as np
 from envs.scenarios import parse_scene_id
 from envs.sim import Simulator
 from hyplan.agents.despot import DespotAgent, DespotAgentConfig
-from hyplan.agents.loop import run_episode
+from hyplan.agents.loop import run_episode, warm_up
 from planners.search import DespotConfig
 
 __all__ = [
@@ -110,6 +110,9 @@ def bench_planner(
         seed=seed,
     )
     agent = DespotAgent("isdespotp", cfg)
+    # Kernels compiled / loaded before the first timed search (measured without it: the
+    # first search took 932 ms against the 0.1 s budget, the overrun figure's maximum).
+    warm_up(agent, parse_scene_id(scenes[0]), Simulator(agent.sim.config))
     pt, dec, bnn, ptn, ptd, obf, astar, bel = [], [], [], [], [], [], [], []
     pt_all: list[float] = []  # every search, for the overrun of the budget
     t_search = t_bounds = t_belief = t_path = t_total = 0.0
