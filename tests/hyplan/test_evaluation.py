@@ -161,6 +161,63 @@ def test_two_local_processes_give_the_sequential_results(tmp_path):
     assert len(list((tmp_path / "par").glob("*.mcap"))) == 4
 
 
+def _recorded(run_dir: Path) -> dict:
+    """Per (method, scene): every step's action, ego pose, pi and planner tree."""
+    out = {}
+    for path in sorted(run_dir.glob("*.mcap")):
+        ep = read_episode(path)
+        st = ep.steps
+        out[(ep.method, ep.scene_id)] = (
+            st.acc, st.ego["x"], st.ego["y"], st.pi, [ep.tree(i) for i in ep.tree_indices])
+    return out
+
+
+def _assert_same_episodes(a: dict, b: dict) -> None:
+    import numpy as np
+
+    assert a.keys() == b.keys()
+    for key in a:
+        *cols_a, trees_a = a[key]
+        *cols_b, trees_b = b[key]
+        for x, y in zip(cols_a, cols_b, strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=str(key))
+        assert len(trees_a) == len(trees_b) == len(cols_a[0]) > 0
+        for ta, tb in zip(trees_a, trees_b, strict=True):
+            assert ta.keys() == tb.keys()
+            for f in ta:
+                np.testing.assert_array_equal(ta[f], tb[f], err_msg=f"{key} {f}")
+
+
+@pytest.mark.slow
+def test_hyplan_with_a_trial_cap_is_the_same_sequential_parallel_and_resumed(tmp_path):
+    """HyPlan (full, MC dropout, pruning) with --max-trials 2: one worker, two workers and a
+    resumed run (the second scene's episode lost, so it runs first in a fresh agent) record
+    identical episodes and trees (every node's bounds, phi, mu~, sd~), whatever ran before
+    an episode in the process: its masks come from its own generator, seeded per episode."""
+    import shutil
+
+    import numpy as np
+    import torch
+
+    s = EvaluationSettings(("hyplan",), seed=0, max_trials=2)
+    torch.manual_seed(1)  # the global RNG differs between the runs: it plays no part
+    seq = run_evaluation(tmp_path / "seq", _scenes(), s)
+    torch.manual_seed(2)
+    par = run_evaluation(tmp_path / "par", _scenes(), s, workers=2)
+    shutil.copytree(tmp_path / "seq", tmp_path / "resumed")
+    second = evaluation_jobs(s.methods, _scenes(), s.seed)[-1]
+    (tmp_path / "resumed" / second.filename).unlink()
+    torch.manual_seed(3)
+    again = run_evaluation(tmp_path / "resumed", _scenes(), s)
+    assert [r.scene_id for r in again] == [second.scene_id]
+    assert _outcomes(par) == _outcomes(seq)
+    want = _recorded(tmp_path / "seq")
+    _assert_same_episodes(_recorded(tmp_path / "par"), want)
+    _assert_same_episodes(_recorded(tmp_path / "resumed"), want)
+    phi = np.concatenate([t["phi"] for *_, trees in want.values() for t in trees])
+    assert np.nanmax(phi) > 0  # the confidence was in play
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs hyplan[ray]")
 def test_ray_backend_on_a_local_instance_gives_the_same_results(tmp_path):
     import ray
