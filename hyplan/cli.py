@@ -79,7 +79,9 @@ def cold_kernel_modules(modules: Iterable[ModuleType] | None = None) -> list[str
         return []
     cold = []
     for mod in list(modules if modules is not None else sys.modules.values()):
-        kernels = [obj for obj in vars(mod).values() if isinstance(obj, CPUDispatcher)
+        # issubclass(type(obj), ...), not isinstance: isinstance reads obj.__class__, and
+        # some module attributes warn when read (torch.distributed.reduce_op, a FutureWarning).
+        kernels = [obj for obj in vars(mod).values() if issubclass(type(obj), CPUDispatcher)
                    and getattr(obj, "__module__", None) == mod.__name__
                    and hasattr(getattr(obj, "_cache", None), "_cache_file")
                    and obj.targetoptions.get("inline") != "always"]
@@ -230,21 +232,25 @@ def _print_table(results: list) -> None:
         by.setdefault(r.family, []).append(r)
     head = ["scenario", "episodes", "crash %", "near-miss %", "goal %", "TTG s", "exec ms"]
     rows = []
+    def mean(vals: list[float]) -> str:
+        # over the episodes that have a value (per-episode means: hyplan.recording.outcome)
+        vals = [v for v in vals if np.isfinite(v)]
+        return f"{np.mean(vals):.2f}" if vals else "-"
+
     for fam, eps in by.items():
-        ttg = [e.ttg_s for e in eps if e.ttg_s is not None]
         rows.append([
             fam, str(len(eps)), f"{100 * np.mean([e.crash for e in eps]):.1f}",
             f"{100 * np.mean([e.near_miss for e in eps]):.1f}",
             f"{100 * np.mean([e.goal for e in eps]):.1f}",
-            f"{np.mean(ttg):.2f}" if ttg else "-", f"{np.mean([e.exec_ms for e in eps]):.2f}",
+            mean([e.ttg_s for e in eps if e.ttg_s is not None]),
+            mean([e.exec_ms for e in eps]),
         ])  # fmt: skip
     effort_names = [n for n in EFFORT_NAMES if any(n in e.effort for e in results)]
     if effort_names:  # planning effort (Table II): mean over episodes of per-episode means
         head += [f"{n}{effort_unit(n)}" for n in effort_names]
         for row, eps in zip(rows, by.values(), strict=True):
             for n in effort_names:
-                vals = [e.effort[n] for e in eps if n in e.effort]
-                row.append(f"{np.mean(vals):.2f}" if vals else "-")
+                row.append(mean([e.effort[n] for e in eps if n in e.effort]))
     if len(rows) > 1:  # mean over scenarios, each weighing the same (REFERENCE.md 1)
         cols = np.array([[float(c) if c != "-" else np.nan for c in r[2:]] for r in rows])
         rows.append(["mean", str(len(results)), *(f"{v:.2f}" for v in np.nanmean(cols, 0))])

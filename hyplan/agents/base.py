@@ -260,10 +260,10 @@ class EpisodeOutcome:
     ttg_s: float | None
     steps: int
     ret: float
-    exec_ms: float  # mean per decision over decisions with a pedestrian visible (else all)
+    exec_ms: float  # mean per decision with a pedestrian visible; NaN if none (outcome.py)
     fallbacks: int = 0
     method: str = ""
     path: str | None = None
-    # Planning effort (paper Table II), mean over the decisions a planner made: PT, PTN, PTD,
-    # BNN, OBF, NNET; empty for agents without a planner.
+    # Planning effort (paper Table II), mean over the decisions with a pedestrian visible
+    # (NaN if none): PT, PTN, PTD, BNN, OBF, NNET; empty for agents without a planner.
     effort: dict[str, float] = field(default_factory=dict)

@@ -21,8 +21,8 @@ import numpy as np
 
 from envs.actions import NUM_ACTIONS, Action
 from envs.control import safe_steer
-from envs.scenarios import Scene, layout
-from envs.sim import EVENT_NAMES, Simulator, counted_near_miss
+from envs.scenarios import CAR_LENGTH_M, CAR_WIDTH_M, PEDESTRIAN_SIZE_M, Scene, layout
+from envs.sim import EVENT_NAMES, Simulator
 from envs.state import AgentKind, Exo, WorldState
 from hyplan.agents.base import (
     Agent,
@@ -34,6 +34,7 @@ from hyplan.agents.base import (
 )
 from hyplan.keys import PLANNER_STATS
 from hyplan.recording import EpisodeWriter, RunWriter, load_manifest, scene_parameters
+from hyplan.recording.outcome import roll_up_events, visible_mean
 from hyplan.version import code_version
 
 __all__ = [
@@ -55,9 +56,17 @@ def safe_action(state: WorldState, sim: Simulator) -> tuple[int, float]:
     return int(Action.DECELERATE), safe_steer(state.ego[0], state.route[0], sim.config.ego)
 
 
+_EXO_SIZE_M: dict[AgentKind, tuple[float, float]] = {
+    AgentKind.PEDESTRIAN: (PEDESTRIAN_SIZE_M, PEDESTRIAN_SIZE_M),
+    AgentKind.CAR: (CAR_LENGTH_M, CAR_WIDTH_M),
+}
+"""(length, width) [m] of the simulator's agents of each kind (``Simulator.reset``'s rows)."""
+
+
 def layout_record(scene: Scene, sim: Simulator) -> dict[str, Any]:
     """The static scene as the recorder's ``write_scene`` takes it, with the scene's
-    parameters (what the file holds) and the ego's size."""
+    parameters (what the file holds), the ego's size and the exo kinds (the name of each
+    ``exo.kind`` int and its agents' size), so a replay needs nothing of ``envs``."""
     lay = layout(scene.family)
     return {
         "rects": lay.rects,
@@ -65,6 +74,7 @@ def layout_record(scene: Scene, sim: Simulator) -> dict[str, Any]:
         "route": lay.route,
         "goal": lay.goal,
         "ego_size": (sim.config.ego.length_m, sim.config.ego.width_m),
+        "exo_kinds": [(k.name, *_EXO_SIZE_M[k]) for k in AgentKind],
         "family": scene.family,
         "scene": scene_parameters(scene),
     }
@@ -115,12 +125,11 @@ def run_episode(
         writer.write_scene(layout_record(scene, sim))
     flags = dict.fromkeys(EVENT_NAMES, False)
     # Table II's per-episode means, like exec ms: over the decisions with a pedestrian
-    # visible (the reference plans only then), or over all decisions if none had one.
+    # visible (hyplan.recording.outcome.visible_mean).
     effort: dict[str, list[float]] = {name: [] for name in PLANNER_STATS}
-    effort_seen: dict[str, list[float]] = {name: [] for name in PLANNER_STATS}
     ret, steps, fallbacks = 0.0, 0, 0
-    exec_all: list[float] = []
-    exec_seen: list[float] = []
+    exec_ms_all: list[float] = []
+    seen_all: list[bool] = []
     limit = cfg.timing.max_decisions if max_steps is None else max_steps
     while not state.done[0] and steps < limit:
         t0 = time.perf_counter()
@@ -129,15 +138,11 @@ def run_episode(
         exec_ms = 1e3 * (time.perf_counter() - t0)
         fallbacks += bool(dec.fallback)
         seen = bool((obs.visible[0] & (state.exo[0, :, Exo.KIND] == AgentKind.PEDESTRIAN)).any())
-        if dec.planner is not None:
-            for name in effort:
-                if name in dec.planner.stats:
-                    effort[name].append(float(dec.planner.stats[name]))
-                    if seen:
-                        effort_seen[name].append(float(dec.planner.stats[name]))
-        exec_all.append(exec_ms)
-        if seen:
-            exec_seen.append(exec_ms)
+        stats = dec.planner.stats if dec.planner is not None else {}
+        for name in effort:
+            effort[name].append(float(stats.get(name, np.nan)))
+        exec_ms_all.append(exec_ms)
+        seen_all.append(seen)
         res = sim.step(state, np.array([dec.acc], np.int64), np.array([dec.steer]))
         if writer is not None or on_step is not None:
             rec = StepRecord.from_step(
@@ -155,18 +160,19 @@ def run_episode(
         state = res.state
         obs = sim.observe(state)
         hist.push(obs)
-    flags["near_miss"] = counted_near_miss(flags["crash"], flags["near_miss"])
+    outcome = roll_up_events(flags)
+    planned = {k: v for k, v in effort.items() if np.isfinite(v).any()}
     out = EpisodeOutcome(
         scene_id=scene.scene_id,
         family=scene.family,
-        ttg_s=float(state.time_s[0]) if flags["goal"] else None,
+        ttg_s=float(state.time_s[0]) if outcome.goal else None,
         steps=steps,
         ret=ret,
-        exec_ms=float(np.mean(exec_seen or exec_all or [0.0])),
+        exec_ms=visible_mean(exec_ms_all, seen_all),
         fallbacks=fallbacks,
         method=agent.name,
-        effort={k: float(np.mean(effort_seen[k] or v)) for k, v in effort.items() if v},
-        **flags,
+        effort={k: visible_mean(v, seen_all) for k, v in planned.items()},
+        **outcome.as_dict(),
     )
     if writer is not None:
         out.path = str(writer.path)

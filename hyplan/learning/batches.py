@@ -25,11 +25,11 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from envs.sim import counted_near_miss
 from hyplan.learning.config import TrainConfig
 from hyplan.learning.factories import TRAIN_SCENE_KEY
 from hyplan.loss import ADVANTAGE_KEY, compute_advantage, total_loss
 from hyplan.models.navppo import NavPPO
+from hyplan.recording.outcome import roll_up
 
 __all__ = ["EpisodeTracker", "FinishedEpisode", "slot_minibatches", "update_batch"]
 
@@ -42,8 +42,8 @@ class FinishedEpisode:
         scene: its index into the run's scene order (``"train_scene"``).
         ret: undiscounted return (sum of the step rewards).
         length: decisions.
-        crash, near_miss, goal: the episode's events (a near miss counts only without a
-            crash, :func:`envs.sim.counted_near_miss`).
+        crash, near_miss, goal: the episode's outcome (:func:`hyplan.recording.outcome.roll_up`:
+            a near miss and a goal count only without a crash).
         steps: the episode's steps ``[length]`` when the tracker keeps them (recording).
     """
 
@@ -140,9 +140,10 @@ class EpisodeTracker:
 
     def _finish(self, ep: _Open) -> FinishedEpisode:
         steps = torch.cat(ep.pieces, 0) if ep.pieces else None
+        out = roll_up(crash=ep.crash, near_miss=ep.near_miss, goal=ep.goal)
         return FinishedEpisode(
-            scene=ep.scene, ret=ep.ret, length=ep.length, crash=ep.crash,
-            near_miss=counted_near_miss(ep.crash, ep.near_miss), goal=ep.goal, steps=steps,
+            scene=ep.scene, ret=ep.ret, length=ep.length, crash=out.crash,
+            near_miss=out.near_miss, goal=out.goal, steps=steps,
         )  # fmt: skip
 
 

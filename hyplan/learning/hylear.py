@@ -87,8 +87,9 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import DiscreteSACLoss, SoftUpdate
 
 from envs.actions import NUM_ACTIONS, Action
+from envs.config import DISCOUNT
 from envs.scenarios import Scene
-from envs.sim import Simulator, counted_near_miss
+from envs.sim import Simulator
 from hyplan.agents.base import AgentObservation, ObservationHistory
 from hyplan.agents.despot import DespotAgent, hand_made_bounds
 from hyplan.agents.isdespotp import isdespotp_config
@@ -128,6 +129,7 @@ from hyplan.models.hylear import (
     make_qvalue,
 )
 from hyplan.models.navppo import ACTION_KEY, IMAGE_KEY, X_IN_KEY, build_x_in
+from hyplan.recording.outcome import roll_up
 
 __all__ = [
     "ACTOR_KIND",
@@ -364,7 +366,7 @@ def collect_episode(
     store: Callable[[TensorDict], None],
     after_step: Callable[[int], dict[str, float] | None] | None = None,
     seed: int | None = None,
-    gamma: float = 0.98,
+    gamma: float = DISCOUNT,
 ) -> _Episode:
     """Drive one training episode of ``scene``; store each transition.
 
@@ -450,7 +452,8 @@ def collect_episode(
     while len(window) > 1:  # the timeout: the last decision has no next input
         last_image, last_x_in = window[-1][:2]
         close(len(window) - 1, last_image, last_x_in, False)
-    ep.near_miss = counted_near_miss(ep.crash, ep.near_miss)
+    out = roll_up(crash=ep.crash, near_miss=ep.near_miss, goal=ep.goal)
+    ep.near_miss, ep.goal = out.near_miss, out.goal
     return ep
 
 
@@ -699,7 +702,7 @@ def export_checkpoint(
     """
     ckpt = load_checkpoint(run_checkpoint, kind=RUN_KIND, allow_version_mismatch=True)
     settings = config_from_dict(HyLEARSettings, ckpt.extra.get("hylear", {}))
-    loss = make_loss(settings, float(ckpt.extra.get("train_config", {}).get("gamma", 0.98)))
+    loss = make_loss(settings, float(ckpt.extra.get("train_config", {}).get("gamma", DISCOUNT)))
     loss.load_state_dict(ckpt.model, strict=True)
     net = actor_net(loss.actor_network)
     extra = {k: v for k, v in ckpt.extra.items() if k != "rng"}

@@ -9,9 +9,10 @@
   (:class:`hyplan.loss.PlannerRatioPPOLoss`) for ``ppo_epochs``.
 * ``"navppo"`` / ``"nava2c"`` (REFERENCE.md section 7): the NavPPO actor drives (speed
   only, steering from the pipeline) ``num_envs`` scenes at once; each
-  ``[num_envs, rollout_len]`` batch is one update (:func:`hyplan.learning.batches.
-  update_batch`: recurrent GAE over the batch, epochs over minibatches of whole slots)
-  with TorchRL's ``ClipPPOLoss`` (GAE) or ``A2CLoss`` (Monte-Carlo returns).
+  ``[num_envs, rollout_len]`` batch is one update
+  (:func:`hyplan.learning.batches.update_batch`: recurrent GAE over the batch, epochs over
+  minibatches of whole slots) with TorchRL's ``ClipPPOLoss`` (GAE) or ``A2CLoss``
+  (Monte-Carlo returns).
 
 A run folder holds ``checkpoint.pt`` (weights, optimizer, counters, RNG states, the
 learners' scene cursor; see :mod:`hyplan.checkpoint`), ``log.jsonl`` (one
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -40,7 +42,6 @@ import torch
 from tensordict import TensorDictBase
 
 from envs.scenarios import Scene
-from envs.sim import counted_near_miss
 from hyplan.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
@@ -63,16 +64,19 @@ from hyplan.learning.plots import plot_curves
 from hyplan.learning.recording import _episode_recorder, _record_episode
 from hyplan.loss import compute_advantage, total_loss
 from hyplan.models.navppo import NavPPO, NavPPOConfig, NavPPOModules, make_navppo
+from hyplan.recording.outcome import roll_up_events
 
 __all__ = [
     "CHECKPOINT_NAME",
     "LOG_NAME",
     "PLOT_NAME",
     "EpisodeLog",
+    "RunDirError",
     "RunExistsError",
     "TRAIN_ERRORS",
     "TrainResult",
     "TrainingRun",
+    "check_out_dir",
     "check_run_dir",
     "checkpoint_kind",
     "export_checkpoint",
@@ -81,6 +85,7 @@ __all__ = [
     "prepare_run_dir",
     "report_train_error",
     "train",
+    "trim_log",
     "update",
 ]
 
@@ -128,6 +133,10 @@ class TrainResult:
     episodes: list[EpisodeLog]
 
 
+class RunDirError(ValueError):
+    """The run folder cannot be made or written (a file, under a file, not writable)."""
+
+
 class RunExistsError(FileExistsError):
     """The run folder already holds a run, and the call neither resumes nor overwrites it.
 
@@ -156,13 +165,13 @@ def checkpoint_kind(method: str) -> str:
 def _episode_stats(ep: TensorDictBase) -> dict[str, Any]:
     nxt = ep.get("next")
     ev = nxt.get("events")
-    crash = bool(ev.get("crash").any())
+    out = roll_up_events({k: bool(ev.get(k).any()) for k in ("crash", "near_miss", "goal")})
     return {
         "ret": float(nxt.get("reward").sum()),
         "length": int(ep.batch_size[0]),
-        "crash": crash,
-        "near_miss": counted_near_miss(crash, bool(ev.get("near_miss").any())),
-        "goal": bool(ev.get("goal").any()),
+        "crash": out.crash,
+        "near_miss": out.near_miss,
+        "goal": out.goal,
     }
 
 
@@ -246,6 +255,7 @@ def check_run_dir(run_dir: Path, resume: bool = False, overwrite: bool = False) 
     """Raise if a run in ``run_dir`` cannot start as asked; changes nothing.
 
     Raises:
+        RunDirError: ``run_dir`` is a file, lies under a file, or cannot be written.
         RunExistsError: ``run_dir`` holds a checkpoint or a log, and neither ``resume``
             nor ``overwrite`` is set.
         FileNotFoundError: ``resume`` without a checkpoint.
@@ -253,13 +263,34 @@ def check_run_dir(run_dir: Path, resume: bool = False, overwrite: bool = False) 
     """
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
+    check_out_dir(run_dir)
     if resume:
         if not (run_dir / CHECKPOINT_NAME).exists():
-            raise FileNotFoundError(f"no checkpoint {run_dir / CHECKPOINT_NAME} to resume")
+            raise FileNotFoundError(
+                f"no checkpoint {run_dir / CHECKPOINT_NAME} to resume; start the run "
+                "without --resume (or give --out the folder of the run)"
+            )
         return
     found = [n for n in (CHECKPOINT_NAME, LOG_NAME) if (run_dir / n).exists()]
     if found and not overwrite:
         raise RunExistsError(run_dir, found)
+
+
+def check_out_dir(run_dir: Path) -> None:
+    """Raise :class:`RunDirError` unless ``run_dir`` is a folder this process can write, or
+    can be made in the nearest folder above it that exists; changes nothing."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"the run folder {run_dir} is a file; give --out a folder (new, "
+                          "or holding a run)")  # fmt: skip
+    above = run_dir
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if not above.is_dir():
+        raise RunDirError(f"cannot make the run folder {run_dir}: {above} is a file; give "
+                          "--out another folder")  # fmt: skip
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise RunDirError(f"cannot write the run folder {run_dir}: {above} is not writable; "
+                          "give --out another folder")  # fmt: skip
 
 
 def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool,
@@ -267,11 +298,39 @@ def prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool,
     """Check ``run_dir`` (:func:`check_run_dir`); with ``overwrite`` remove its run (the
     checkpoint, log, curves, recorded episodes and a method's ``extra_files``)."""
     check_run_dir(run_dir, resume, overwrite)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # e.g. a read-only file system that access() did not see
+        raise RunDirError(f"cannot make the run folder {run_dir}: {e.strerror}; give --out "
+                          "another folder") from e  # fmt: skip
     if overwrite:
         for name in (CHECKPOINT_NAME, LOG_NAME, PLOT_NAME, *extra_files):
             (run_dir / name).unlink(missing_ok=True)
         shutil.rmtree(run_dir / EPISODES_DIR, ignore_errors=True)
+
+
+def trim_log(run_dir: Path, episodes: int) -> int:
+    """Keep the log lines of the first ``episodes`` episodes of ``run_dir``'s log (the
+    checkpoint's count), dropping the ones after it and a torn last line: an interrupted
+    run logged episodes that its checkpoint does not hold, and a resumed run logs them
+    again. Returns the number of lines dropped."""
+    path = run_dir / LOG_NAME
+    if not path.exists():
+        return 0
+    keep: list[str] = []
+    lines = path.read_text().splitlines()
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and int(row.get("episode", 0)) <= episodes:
+            keep.append(line)
+    if len(keep) < len(lines):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(f"{line}\n" for line in keep))
+        os.replace(tmp, path)
+    return len(lines) - len(keep)
 
 
 def load_run(

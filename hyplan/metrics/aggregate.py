@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from envs.sim import counted_near_miss
 from hyplan.keys import PLANNER_STATS
+from hyplan.recording.outcome import FLAG_NAMES, roll_up, visible_mean
 from hyplan.recording.reader import Episode
 
 Z95 = 1.959963984540054
@@ -98,31 +98,23 @@ def episode_outcome(ep: Episode) -> EpisodeOutcome:
         raise ValueError(f"{ep.path.name}: no summary (incomplete episode)")
     s = ep.summary
     st = ep.steps
-    crash = bool(s.get("crash", False))
-    goal = bool(s.get("goal", False)) and not crash
-    near_miss = counted_near_miss(crash, bool(s.get("near_miss", False)))
-    timeout = bool(s.get("timeout", False)) and not crash and not goal
+    out = roll_up(**{k: s.get(k, False) for k in FLAG_NAMES})
+    crash, near_miss, goal, timeout = out.crash, out.near_miss, out.goal, out.timeout
     end_s = s.get("end_s")
     if end_s is None:
         end_s = float(st.t_end_s[-1]) if len(st) else 0.0
     ttg = s.get("ttg_s")
     if goal and ttg is None and len(st) and st.events["goal"].any():
         ttg = float(st.t_end_s[int(np.argmax(st.events["goal"]))])
-    visible = st.exec_ms[st.ped_visible & np.isfinite(st.exec_ms)]
-    effort = {}
-    for name in EFFORT_NAMES:  # like exec ms: over the decisions with a pedestrian visible,
-        col = st.planner.get(name)  # or over all decisions if none had one
-        vals = np.empty(0)
-        if col is not None:
-            ok = np.isfinite(col)
-            vals = col[ok & st.ped_visible] if (ok & st.ped_visible).any() else col[ok]
-        effort[name] = float(vals.mean()) if vals.size else math.nan
+    # exec ms and Table II: over the decisions with a pedestrian visible (outcome.py)
+    effort = {name: (visible_mean(st.planner[name], st.ped_visible)
+                     if name in st.planner else math.nan) for name in EFFORT_NAMES}
     return EpisodeOutcome(
         file=ep.path.name, method=ep.method, scenario=ep.scenario, scene_id=ep.scene_id,
         seed=ep.seed, crash=crash, near_miss=near_miss, goal=goal, timeout=timeout,
         ttg_s=float(ttg) if goal and ttg is not None else math.nan, end_s=float(end_s),
-        exec_ms=float(visible.mean()) if visible.size else math.nan, effort=effort,
-        split=ep.split, off_road=bool(s.get("off_road", False)),
+        exec_ms=visible_mean(st.exec_ms, st.ped_visible), effort=effort,
+        split=ep.split, off_road=out.off_road,
         ret=float(s["return"]) if s.get("return") is not None else math.nan,
         steps=int(s.get("steps", len(st))), notes=tuple(ep.warnings))
 

@@ -9,7 +9,9 @@ Contract with the simulator and the agents (topics and fields: ``schemas.py``):
     ``{"rects": [M,5] (cx, cy [m], yaw [rad], length, width [m]), "kinds": [M] int or str,
     "kind_names": [str] (optional, name of each int kind), "route": [P,2] m, "goal": (x, y) m,
     "ego_size": (length, width) m (optional, default ``DEFAULT_EGO_SIZE_M``), "scene": the
-    scene's parameters (optional, :func:`scene_parameters`: flat, one JSON value each)}``;
+    scene's parameters (optional, :func:`~hyplan.recording.scene_parameters`: flat, one
+    JSON value each), "exo_kinds": [(name, length, width [m])] (optional, the kind of each
+    exo ``kind`` int and its agents' box size)}``;
     any other key is kept under ``extra``.
 ``write_step(t_s, step)`` once per decision
     ``t_s``: simulation time of the decision [s]. ``step``:
@@ -60,6 +62,7 @@ from hyplan.recording import foxglove as fg
 from hyplan.recording import schemas as sc
 from hyplan.recording.foxglove import JSON_ENCODER
 from hyplan.recording.names import split_scene_id
+from hyplan.recording.outcome import roll_up_events
 
 DEFAULT_CHUNK_BYTES = 256 * 1024
 """Small enough that a crash loses little, large enough that zstd still compresses well."""
@@ -133,6 +136,20 @@ def _flat_params(params: Mapping[str, Any]) -> dict[str, Any]:
             raise ValueError(f"scene parameter {key!r} must be a scalar or a flat list of "
                              f"scalars, got {value!r}")
         out[key] = value
+    return out
+
+
+def _exo_kinds(kinds: Any) -> list[dict[str, Any]]:
+    """The layout's ``exo_kinds``: one (name, length, width [m]) per exo ``kind`` int."""
+    out = []
+    for entry in kinds:
+        name, length, width = entry
+        if not (math.isfinite(float(length)) and math.isfinite(float(width))
+                and float(length) > 0 and float(width) > 0):
+            raise ValueError(f"exo kind {name!r} needs length, width > 0 m, got "
+                             f"{length!r}, {width!r}")
+        out.append(dict(zip(sc.EXO_KIND_FIELDS, (str(name), float(length), float(width)),
+                            strict=True)))
     return out
 
 
@@ -278,7 +295,8 @@ class EpisodeWriter:
             if size.shape != (2,) or not (np.isfinite(size).all() and (size > 0).all()):
                 raise ValueError(f"ego_size must be (length, width) > 0 m, got {size.tolist()}")
             self._ego_size = (float(size[0]), float(size[1]))
-        known = {"rects", "kinds", "kind_names", "route", "goal", "ego_size", "scene"}
+        known = {"rects", "kinds", "kind_names", "route", "goal", "ego_size", "scene",
+                 "exo_kinds"}
         msg: dict[str, Any] = {
             "rects": [dict(zip(sc.RECT_FIELDS, r, strict=True)) for r in rects.tolist()],
             "kinds": kinds,
@@ -288,6 +306,8 @@ class EpisodeWriter:
         }
         if layout.get("scene") is not None:
             msg["scene"] = _flat_params(layout["scene"])
+        if layout.get("exo_kinds") is not None:
+            msg["exo_kinds"] = _exo_kinds(layout["exo_kinds"])
         msg["extra"] = _jsonable({k: v for k, v in layout.items() if k not in known})
         self._emit(sc.TOPIC_LAYOUT, 0, msg)
         self._emit_raw(sc.TOPIC_STATIC, 0, fg.layout_scene(rects, kinds, route, goal))
@@ -412,21 +432,11 @@ class EpisodeWriter:
         Values that do not exist (ttg without a goal, exec ms without a timed step, planner
         means without a planner) are left out, not null (schemas.py: Foxglove's rules).
         """
-        from envs.sim import counted_near_miss  # lazy: the viewer reads files without envs
-
-        crash = self._any["crash"]
-        # CTS02 log processing: a near miss only counts in an episode without a crash,
-        # and a crash is never a success even if the goal was touched in the same step.
-        near_miss = counted_near_miss(crash, self._any["near_miss"])
-        goal = self._any["goal"] and not crash
-        timeout = self._any["timeout"] and not crash and not goal
-        off_road = self._any["off_road"]
-        outcome = ("crash" if crash else "goal" if goal else "timeout" if timeout
-                   else "off_road" if off_road else "other")
+        outcome = roll_up_events(self._any)  # the benchmark's roll-up (outcome.py)
+        goal = outcome.goal
         out: dict[str, Any] = {
             "schema_version": sc.SCHEMA_VERSION,
-            "outcome": outcome, "crash": crash, "near_miss": near_miss, "goal": goal,
-            "timeout": timeout, "off_road": off_road,
+            "outcome": outcome.label, **outcome.as_dict(),
             "steps": self._n_steps,
             "end_s": self._last_t_end,
             "return": self._return,

@@ -448,7 +448,7 @@ def test_cli_set_gives_hylear_its_settings_and_refuses_bad_ones(tmp_path: Path, 
     assert cmd_train(_train_args(*base, "--set", "bogus=1")) == 2
     assert "HyLEARSettings has no field 'bogus'" in capsys.readouterr().err
     assert cmd_train(_train_args(*base, "--set", "unobserved=brake")) == 2
-    assert "unobserved must be 'planner' or 'accelerate'" in capsys.readouterr().err
+    assert "--set unobserved=brake: not one of planner, accelerate" in capsys.readouterr().err
     nav = ["--method", "navppo", "--out", str(run), "--set", "n_step=2"]
     assert cmd_train(_train_args(*nav)) == 2
     assert "method 'navppo' has no settings" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -135,10 +136,13 @@ def test_episode_effort_is_over_the_decisions_with_a_pedestrian_visible() -> Non
     assert out.effort["BNN"] == 3.0 and "NNET" not in out.effort
 
 
-def test_episode_effort_falls_back_to_all_decisions_without_a_pedestrian() -> None:
+def test_an_episode_without_a_pedestrian_seen_has_no_effort_or_exec_value() -> None:
+    """Table II and exec ms are over decisions with a pedestrian visible; none: NaN, the
+    episode drops out of the means (hyplan.recording.outcome), as in the metrics."""
     sim = Simulator()
     out = run_episode(sim, parse_scene_id("S1/test/0010"), _Effort(False), max_steps=4)
-    assert out.effort["PT"] == 1000.0 and out.steps == 4
+    assert out.steps == 4 and set(out.effort) == {"PT", "BNN"}
+    assert math.isnan(out.effort["PT"]) and math.isnan(out.exec_ms)
 
 
 def test_run_seed_reaches_the_agent_and_set_options_its_config(tmp_path: Path) -> None:

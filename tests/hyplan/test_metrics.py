@@ -21,7 +21,9 @@ Two-level answers (scenes, then scenarios) and the pooled ones they must differ 
                                           B checks it: mean(5, 6, 7) = 6 vs pooled 33/6)
   A TTG(all) = mean((5+10+12+25)/4, 8.5, 3) = mean(13, 8.5, 3) = 8.1667
   A exec   = mean(mean(10, 20, 30), mean(50, 70), 100) = mean(20, 60, 100) = 60
-  A PT     = mean(250, 600) = 425; BNN = 850 (S3 has no planner and drops out)
+  A PT     = over the visible steps that planned (even steps): S1 mean(100, 300) = 200 (its
+             second and fourth scenes have none: no value, left out), S2 700 (its first scene
+             has none) -> mean(200, 700) = 450; BNN = 900 (S3 has no planner and drops out)
   SI90: A = 1 (S2 only); B = 2 (S1 and S3; S2 fails 50 %)
 """
 
@@ -193,10 +195,10 @@ def test_exec_ms_only_over_visible_steps(report: Any) -> None:
 
 def test_table2_effort(report: Any) -> None:
     a = report.method("A")
-    assert a.effort["PT"] == pytest.approx(425.0)
-    assert a.effort["BNN"] == pytest.approx(850.0)
+    assert a.effort["PT"] == pytest.approx(450.0)
+    assert a.effort["BNN"] == pytest.approx(900.0)
     assert a.effort["OBF"] == pytest.approx(1.0)
-    assert report.scenario("A", "S1").effort["PT"] == pytest.approx(250.0)
+    assert report.scenario("A", "S1").effort["PT"] == pytest.approx(200.0)
     assert all(math.isnan(v) for v in report.method("B").effort.values())
 
 
@@ -332,8 +334,9 @@ def test_effort_names_are_the_planner_stats() -> None:
 
 def test_table2_effort_over_decisions_with_a_pedestrian_visible(tmp_path: Path) -> None:
     # The reference plans only while a pedestrian is observable: Table II averages over those
-    # decisions (as exec ms does), over all decisions only where none had one. Method C has
-    # no network: no NNET in its records, so Table II shows "-" for it.
+    # decisions (as exec ms does); an episode where none had one has no value and drops out
+    # (hyplan.recording.outcome). Method C has no network: no NNET in its records, so
+    # Table II shows "-" for it.
     run = RunWriter(tmp_path / "run", {"methods": ["C"], "split": "test"})
 
     def episode(index: int, pts: list[float], vis: list[bool]) -> None:
@@ -354,11 +357,12 @@ def test_table2_effort_over_decisions_with_a_pedestrian_visible(tmp_path: Path) 
 
     # 1000 ms on the steps without a pedestrian would show; visible ones give mean(10, 30).
     episode(0, [1000.0, 10.0, 1000.0, 30.0], [False, True, False, True])
-    episode(1, [40.0, 40.0, 80.0], [False, False, False])  # none visible: all, mean 160/3
+    episode(1, [40.0, 40.0, 80.0], [False, False, False])  # none visible: no value
     report = metrics_from_run(run.run_dir)
     s1 = report.scenario("C", "S1")
-    assert s1.effort["PT"] == pytest.approx((20.0 + 160 / 3) / 2)
-    assert s1.effort["BNN"] == pytest.approx(20.0 + 160 / 3)
+    assert s1.effort["PT"] == pytest.approx(20.0)
+    assert s1.effort["BNN"] == pytest.approx(40.0)
+    assert s1.exec_ms == pytest.approx(5.0)  # episode 1 has no value, not 5.0 either
     assert math.isnan(report.method("C").effort["NNET"])
     table2 = report.to_markdown().split("Table II")[1].splitlines()
     row = next(r for r in table2 if r.strip("| ").startswith("C"))
