@@ -63,7 +63,10 @@ class CheckpointMismatchError(CheckpointError):
         self.path = str(path)
         self.differences = differences
         lines = "; ".join(f"{f}: checkpoint has {a!r}, expected {b!r}" for f, a, b in differences)
-        super().__init__(f"checkpoint {self.path} does not match: {lines}")
+        hint = ""
+        if any(f.startswith(("schema_version", "code_version")) for f, _, _ in differences):
+            hint = "; it was written by another version of hyplan: train it again with this one"
+        super().__init__(f"checkpoint {self.path} does not match: {lines}{hint}")
 
 
 class NonFiniteWeightsError(CheckpointError):
@@ -77,7 +80,8 @@ class NonFiniteWeightsError(CheckpointError):
         self.path = str(path)
         self.names = names
         shown = ", ".join(names[:10]) + (f" (+{len(names) - 10} more)" if len(names) > 10 else "")
-        super().__init__(f"checkpoint {self.path} has NaN/inf weights in: {shown}")
+        super().__init__(f"checkpoint {self.path} has NaN/inf weights in: {shown}; the "
+                         "training diverged: use an earlier checkpoint or train again")
 
 
 @dataclass(frozen=True)
@@ -192,6 +196,8 @@ def save_checkpoint(
     return path
 
 
+_WANTED = "give a .pt file written by `hyplan train` (or a shipped one)"
+
 _KEYS = ("schema_version", "code_version", "kind", "config_type", "config", "model",
          "optimizer", "counters", "extra")  # fmt: skip
 
@@ -209,15 +215,17 @@ def _read(path: Path, map_location: str | torch.device) -> dict[str, Any]:
             raw = torch.load(fh, map_location=map_location, weights_only=True)
         except Exception as e:  # UnpicklingError, RuntimeError, OSError, EOFError, ...
             raise CheckpointError(
-                f"{path} is not a readable HyPlan checkpoint ({type(e).__name__}); "
-                "the file is damaged or of another kind"
+                f"{path} is not a readable HyPlan checkpoint ({type(e).__name__}); the file "
+                f"is damaged or of another kind: {_WANTED}"
             ) from e
     if not isinstance(raw, dict) or "schema_version" not in raw:
-        raise CheckpointError(f"{path} is not a HyPlan checkpoint")
+        raise CheckpointError(f"{path} is not a HyPlan checkpoint (no schema_version): {_WANTED}")
     if raw["schema_version"] == SCHEMA_VERSION:
         missing = [k for k in _KEYS if k not in raw]
         if missing:
-            raise CheckpointError(f"{path} is not a HyPlan checkpoint (no {', '.join(missing)})")
+            raise CheckpointError(
+                f"{path} is not a HyPlan checkpoint (no {', '.join(missing)}): {_WANTED}"
+            )
     return raw
 
 

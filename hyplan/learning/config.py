@@ -152,25 +152,28 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.episodes < 0 or self.ppo_epochs < 1 or self.update_every < 1:
-            raise ValueError("episodes >= 0, ppo_epochs >= 1 and update_every >= 1 required")
-        if self.num_collectors < 1 or self.threads < 1:
-            raise ValueError("num_collectors >= 1 and threads >= 1 required")
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        _at_least(1, episodes=self.episodes, ppo_epochs=self.ppo_epochs,
+                  update_every=self.update_every, num_collectors=self.num_collectors,
+                  threads=self.threads, checkpoint_every=self.checkpoint_every,
+                  num_envs=self.num_envs, rollout_len=self.rollout_len,
+                  minibatches=self.minibatches, planner_envs=self.planner_envs,
+                  num_scenarios=self.num_scenarios, max_depth=self.max_depth,
+                  max_trials=self.max_trials)  # fmt: skip
+        _at_least(0, seed=self.seed, entropy_coef=self.entropy_coef,
+                  entropy_coef_final=self.entropy_coef_final)  # fmt: skip
+        for name in ("lr", "max_grad_norm", "time_budget_s", "max_wall_s"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:  # NaN fails too
+                raise ValueError(f"{name} must be > 0, got {value}")
         if self.backend == "direct" and self.num_collectors > 1:
             raise ValueError("backend='direct' runs one collector; use 'process' or 'ray'")
-        if not (0.0 < self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
-            raise ValueError("gamma in (0, 1] and gae_lambda in [0, 1] required")
-        if self.lr <= 0.0 or self.checkpoint_every < 1:
-            raise ValueError("lr > 0 and checkpoint_every >= 1 required")
-        if min(self.num_envs, self.rollout_len, self.minibatches) < 1:
-            raise ValueError("num_envs, rollout_len and minibatches must be >= 1")
-        if min(self.entropy_coef, self.entropy_coef_final or 0.0) < 0.0:
-            raise ValueError("entropy coefficients must be >= 0")
-        if self.planner_envs < 1:
-            raise ValueError(f"planner_envs must be >= 1, got {self.planner_envs}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
         if self.method == "hyplan" and self.planner_envs > 1 and self.max_trials is None:
             raise ValueError(
                 f"planner_envs={self.planner_envs} plans the scenes' searches in lockstep, so "
@@ -218,3 +221,10 @@ class TrainConfig:
         for k in RESUMABLE_FIELDS:
             d.pop(k)
         return d
+
+
+def _at_least(low: float, **values: float | None) -> None:
+    """Raise ``ValueError`` naming the first of ``values`` below ``low`` (None passes)."""
+    for name, value in values.items():
+        if value is not None and not value >= low:
+            raise ValueError(f"{name} must be >= {low}, got {value}")
