@@ -32,7 +32,7 @@ from calibration.confidence import VarianceConfidence
 from calibration.crude import Crude
 
 __all__ = ["SCHEMA", "Calibration", "CalibrationFileError", "file_sha256", "load_calibration",
-           "save_calibration"]  # fmt: skip
+           "major_minor", "save_calibration"]  # fmt: skip
 
 SCHEMA = "hyplan.crude/1"
 
@@ -106,8 +106,12 @@ def save_calibration(path: str | os.PathLike[str], cal: Calibration, code_versio
     return path
 
 
-def _major_minor(v: str) -> tuple[str, ...]:
-    return tuple(v.split("+")[0].split(".")[:2])
+def major_minor(version: str) -> tuple[str, ...]:
+    """``("1", "2")`` of ``"1.2.5+g12"``: the part of a code version that a stored file
+    (a calibration file, a shipped checkpoint) must share with the running code. The one
+    definition: it lives here, in the lowest package that checks a version, and hyplan's
+    checkpoint loaders import it (calibration does not import hyplan)."""
+    return tuple(version.split("+")[0].split(".")[:2])
 
 
 def load_calibration(
@@ -140,7 +144,7 @@ def load_calibration(
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
         raise CalibrationFileError(f"{path}: schema {got!r}, expected {SCHEMA!r}")
     running = code_version
-    if running is not None and _major_minor(str(doc.get("code_version", ""))) != _major_minor(
+    if running is not None and major_minor(str(doc.get("code_version", ""))) != major_minor(
         running
     ):
         raise CalibrationFileError(

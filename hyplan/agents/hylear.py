@@ -15,9 +15,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from calibration.store import major_minor
 from envs.config import DEFAULT_CONFIG, SimConfig
 from envs.sim import Simulator
-from hyplan.agents.learners import LearnerAgent, _major_minor, checkpoint_path
+from hyplan.agents.learners import LearnerAgent, checkpoint_path
 from hyplan.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
@@ -52,7 +53,7 @@ def load_hylear_actor(
     cfg = config or HyLEARNetConfig()
     ckpt = load_checkpoint(path, config=cfg, kind=ACTOR_KIND, allow_version_mismatch=True)
     running = code_version()
-    if _major_minor(ckpt.code_version) != _major_minor(running):
+    if major_minor(ckpt.code_version) != major_minor(running):
         raise CheckpointMismatchError(
             path, [("code_version (major.minor)", ckpt.code_version, running)]
         )

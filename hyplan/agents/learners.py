@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from calibration.store import major_minor
 from envs.actions import Action
 from envs.config import DEFAULT_CONFIG, RewardConfig, SimConfig
 from envs.scenarios import Scene
@@ -60,10 +61,6 @@ def calibration_path(critic: str, mapping: str = "relative") -> Path:
                              else f"{critic}.{mapping}.crude.json")  # fmt: skip
 
 
-def _major_minor(version: str) -> tuple[str, ...]:
-    return tuple(version.split("+")[0].split(".")[:2])
-
-
 def load_network(
     method: str, path: str | Path | None = None, config: NavPPOConfig | None = None
 ) -> NavPPO:
@@ -90,7 +87,7 @@ def load_network(
         path, config=cfg, kind=f"navppo/{method}", allow_version_mismatch=True
     )
     running = code_version()
-    if _major_minor(ckpt.code_version) != _major_minor(running):
+    if major_minor(ckpt.code_version) != major_minor(running):
         raise CheckpointMismatchError(
             path, [("code_version (major.minor)", ckpt.code_version, running)]
         )

@@ -12,6 +12,7 @@ from __future__ import annotations
 from functools import cache
 from pathlib import Path
 
+from calibration.store import major_minor
 from hyplan.checkpoint import CheckpointMismatchError, code_version, load_checkpoint
 from planners.autobots import AUTOBOTS_KIND, AutobotsConfig, AutobotsModel, AutobotsPredictor
 from planners.prediction import register_predictor
@@ -46,15 +47,11 @@ def load_autobots(
     ckpt = load_checkpoint(path, config=cfg, kind=AUTOBOTS_KIND, model=model,
                            allow_version_mismatch=True)  # fmt: skip
     running = code_version()
-    if _major_minor(ckpt.code_version) != _major_minor(running):  # as the shipped NavPPOs
+    if major_minor(ckpt.code_version) != major_minor(running):  # as the shipped NavPPOs
         raise CheckpointMismatchError(
             path, [("code_version (major.minor)", ckpt.code_version, running)]
         )
     return model.eval()
-
-
-def _major_minor(version: str) -> tuple[str, ...]:
-    return tuple(version.split("+")[0].split(".")[:2])
 
 
 @cache
