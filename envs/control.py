@@ -109,6 +109,17 @@ def path_curvature(path: np.ndarray) -> np.ndarray:
     return kappa[0] if single else kappa
 
 
+def grip_speed_sq(path: np.ndarray, max_lateral_accel_mps2: float) -> np.ndarray:
+    """``[B, P]`` (or ``[P]``) (m/s)^2: the squared grip speed ``a_lat_max / |kappa|`` at the
+    points of ``path [B, P, 2]`` (or ``[P, 2]``), the fastest the car takes each point's
+    curvature (:func:`path_curvature`) with lateral acceleration ``max_lateral_accel_mps2``
+    (REFERENCE.md 1, "Grip"); inf where the path is straight (``|kappa| <= 1e-9``). The one
+    formula of the env's curve speed limit and the planner's grip profile."""
+    kappa = np.abs(path_curvature(path))
+    with np.errstate(divide="ignore"):
+        return np.where(kappa > 1e-9, max_lateral_accel_mps2 / np.maximum(kappa, 1e-12), np.inf)
+
+
 def curve_speed_limit(
     ego: np.ndarray,
     path: np.ndarray,
@@ -120,7 +131,7 @@ def curve_speed_limit(
     """``[B]`` m/s: the highest speed from which the car, braking at ``brake_mps2`` after
     covering ``lead_m`` more metres, is at every point of ``path`` ahead no faster than
     that point's grip speed ``sqrt(grip_fraction * a_lat_max / |kappa|)``
-    (:func:`path_curvature`, ``EgoConfig.max_lateral_accel_mps2``): REFERENCE.md 1,
+    (:func:`grip_speed_sq`, ``EgoConfig.max_lateral_accel_mps2``): REFERENCE.md 1,
     "Grip". ``inf`` where nothing ahead binds (a straight path, or no grip limit).
 
     Args:
@@ -138,9 +149,7 @@ def curve_speed_limit(
     s = np.concatenate([np.zeros((seg.shape[0], 1)), np.cumsum(seg, axis=1)], axis=1)
     s = np.broadcast_to(s, (ego.shape[0], s.shape[1]))
     ahead = s - np.take_along_axis(s, nearest[:, None], axis=1)  # [B, P] m along the path
-    kappa = np.abs(path_curvature(path))
-    with np.errstate(divide="ignore"):
-        v_grip_sq = np.where(kappa > 1e-9, a_max / np.maximum(kappa, 1e-12), np.inf)
+    v_grip_sq = grip_speed_sq(path, a_max)
     gap = np.maximum(ahead - np.asarray(lead_m, dtype=np.float64).reshape(-1, 1), 0.0)
     limit_sq = np.where(ahead >= 0.0, v_grip_sq + 2.0 * brake_mps2 * gap, np.inf)
     return np.sqrt(limit_sq.min(axis=1))

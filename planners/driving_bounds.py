@@ -164,10 +164,10 @@ def grip_speed_profile(
 
     ``v_i**2 = min_{j >= i} (a_lat_max / |kappa_j| + 2 b (s_j - s_i))``: braking at the
     DECELERATE rate b from point i, the car is no faster than the grip speed at every
-    point ahead (:func:`envs.control.path_curvature`, ``EgoConfig.max_lateral_accel_mps2``;
+    point ahead (:func:`envs.control.grip_speed_sq`, ``EgoConfig.max_lateral_accel_mps2``;
     inf on a straight path). A suffix minimum, computed in one pass.
     """
-    from envs.control import path_curvature
+    from envs.control import grip_speed_sq
 
     path = np.asarray(path_xy, dtype=np.float64)
     ec = sim_config.ego
@@ -176,11 +176,8 @@ def grip_speed_profile(
     first = int(np.argmin(np.hypot(path[:, 0] - root_xy[0], path[:, 1] - root_xy[1])))
     seg = np.hypot(*np.diff(path, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    kappa = np.abs(path_curvature(path))
     brake = abs(float(ec.accel_mps2[int(Action.DECELERATE)]))
-    with np.errstate(divide="ignore"):
-        grip_sq = np.where(kappa > 1e-9, ec.max_lateral_accel_mps2 / np.maximum(kappa, 1e-12),
-                           np.inf)  # fmt: skip
+    grip_sq = grip_speed_sq(path, ec.max_lateral_accel_mps2)
     reach = grip_sq + 2.0 * brake * s  # v_i^2 = min_{j >= i} reach_j - 2 b s_i
     suffix = np.minimum.accumulate(reach[::-1])[::-1]
     v = np.sqrt(np.maximum(suffix - 2.0 * brake * s, 0.0))
