@@ -25,6 +25,7 @@ import numpy as np
 
 from envs import _render_kernels as rk
 from envs.backend import resolve_backend
+from envs.config import EgoConfig
 from envs.geometry import box_corners
 from envs.scenarios import FAMILIES, SurfaceKind, layout
 
@@ -32,6 +33,8 @@ STATIC_VALUES = {SurfaceKind.ROAD: 0, SurfaceKind.SIDEWALK: 120, SurfaceKind.OBS
 OUTSIDE_VALUE = 255
 EGO_PAST_VALUE, EGO_PLAN_VALUE, EGO_BOX_VALUE = 100, 200, 255
 EXO_BOX_VALUE = 255
+_DEFAULT_EGO_SIZE_M = (EgoConfig().length_m, EgoConfig().width_m)
+"""(length, width) m of the ego drawn when a caller gives no ``ego_size``: the simulator's."""
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,7 @@ class IntentionRenderer:
         self,
         family: str,
         ego_pose: np.ndarray,
-        ego_size: tuple[float, float] = (4.5, 1.8),
+        ego_size: tuple[float, float] = _DEFAULT_EGO_SIZE_M,
         exo_boxes: np.ndarray | None = None,
         exo_paths: np.ndarray | None = None,
         ego_past: np.ndarray | None = None,
@@ -162,7 +165,7 @@ class IntentionRenderer:
         self,
         family: str,
         ego_poses: np.ndarray,
-        ego_size: tuple[float, float] = (4.5, 1.8),
+        ego_size: tuple[float, float] = _DEFAULT_EGO_SIZE_M,
         exo_boxes: np.ndarray | None = None,
         exo_mask: np.ndarray | None = None,
         exo_paths: np.ndarray | None = None,

@@ -399,7 +399,6 @@ def _render_nodes(m: int, num_exo: int, rng: np.random.Generator) -> dict[str, A
     past = np.stack([np.linspace(40.0, 49.0, 8), np.zeros(8)], axis=1)
     return {
         "ego_poses": poses,
-        "ego_size": (4.5, 1.8),
         "exo_boxes": boxes,
         "exo_mask": rng.random((m, num_exo)) < 0.9,
         "exo_paths": ex[..., None, :2] + steps * vel[..., None, :],
@@ -436,7 +435,7 @@ def bench_render(
 
         def per_node(nodes=single, plan=kw["ego_plan"]) -> list[np.ndarray]:
             return [
-                r.render("S3", pose, (4.5, 1.8), exo_boxes=b, exo_paths=p, ego_past=past,
+                r.render("S3", pose, exo_boxes=b, exo_paths=p, ego_past=past,
                          ego_plan=plan)
                 for pose, b, p, past in nodes
             ]  # fmt: skip

@@ -312,6 +312,7 @@ def _writable_folder(path: Path, what: str) -> None:
 def _check(args: argparse.Namespace, ccfg: CollectConfig) -> _Plan:
     """Every setting and input file, before anything is written; raises CliError."""
     from calibration.store import file_sha256
+    from envs.config import DISCOUNT
     from hyplan.agents.learners import CHECKPOINT_DIR, calibration_path, checkpoint_path
     from hyplan.checkpoint import CheckpointError, load_checkpoint
 
@@ -324,7 +325,7 @@ def _check(args: argparse.Namespace, ccfg: CollectConfig) -> _Plan:
     except CheckpointError as e:
         raise _error(str(e)) from None
     tc = ck.extra.get("train_config", {})
-    gamma, lam = float(tc.get("gamma", 0.98)), float(tc.get("gae_lambda", 0.9))
+    gamma, lam = float(tc.get("gamma", DISCOUNT)), float(tc.get("gae_lambda", 0.9))
 
     dest = Path(args.save) if args.save else calibration_path(args.critic, args.mapping)
     if dest.is_dir():
