@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import inspect
 import json
 import sys
 import time
@@ -305,14 +304,14 @@ def _trial_caps(values: list[str] | None, methods: Sequence[str]
 def _set_options(args: argparse.Namespace, methods: Sequence[str]) -> dict[str, dict[str, str]]:
     """``--set`` options per method: every method that takes options gets them (the
     IS-DESPOT* planners); none of ``methods`` taking them is an error."""
-    from hyplan.agents import agent_factory
     from hyplan.agents.overrides import OverrideError, parse_overrides
+    from hyplan.agents.registry import takes_settings
 
     try:
         own = parse_overrides(args.set or [])
     except OverrideError as err:
         raise CliError(str(err)) from None
-    takes = [m for m in methods if "overrides" in inspect.signature(agent_factory(m)).parameters]
+    takes = [m for m in methods if takes_settings(m)]
     if own and not takes:
         raise CliError(f"--set: {', '.join(methods)} take(s) no settings options (only the "
                        "IS-DESPOT* planners do)")  # fmt: skip

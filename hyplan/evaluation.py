@@ -25,7 +25,8 @@ scenes and records one MCAP file per (method, scene, seed) into one run folder, 
   machine.
 
 The parent process builds every agent once (a missing checkpoint fails before any episode
-runs) and writes the manifest; the workers only write episode files.
+runs) and writes the manifest; run in this process (one worker), the episodes use those
+agents; worker processes build their own, once each, and only write episode files.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from envs.sim import Simulator
 from hyplan.agents.base import Agent, EpisodeOutcome
 from hyplan.agents.loop import RUN_WRITER_OPTIONS, open_run, record_episode, warm_up
 from hyplan.agents.overrides import OverrideError
-from hyplan.agents.registry import make_agent
+from hyplan.agents.registry import make_agent, takes_settings
 from hyplan.recording import RunWriter, episode_filename, load_manifest, read_episode, run_lock
 from hyplan.recording.reader import RecordingError
 
@@ -154,20 +155,13 @@ def pending_jobs(run_dir: Path, jobs: Sequence[EvalJob]) -> list[EvalJob]:
     return [j for j in jobs if not episode_complete(run_dir / j.filename)]
 
 
-def _search_agent(agent: Agent) -> bool:
-    cfg = getattr(agent, "config", None)
-    return dataclasses.is_dataclass(cfg) and hasattr(cfg, "search")
-
-
-def method_overrides(
-    method: str, settings: EvaluationSettings, agent: Agent | None = None
-) -> dict[str, str]:
+def method_overrides(method: str, settings: EvaluationSettings, planner: bool) -> dict[str, str]:
     """The ``--set`` options of ``method`` in this evaluation: its own plus, for an
-    IS-DESPOT* planner (``agent`` has a ``search`` config) in the trial-capped mode, the
-    cap and the budget that never binds."""
+    IS-DESPOT* planner (``planner``: :func:`~hyplan.agents.registry.takes_settings`) in the
+    trial-capped mode, the cap and the budget that never binds."""
     out = dict(settings.overrides.get(method, {}))
     cap = settings.trials(method)
-    if cap is not None and agent is not None and _search_agent(agent):
+    if cap is not None and planner:
         out.setdefault("search.max_trials", str(cap))
         out.setdefault("search.time_budget_s", str(MAX_TRIALS_BUDGET_S))
     return out
@@ -178,7 +172,7 @@ TRIAL_FIELDS = ("search.max_trials", "search.time_budget_s")
 
 
 def build_agents(sim: Simulator, settings: EvaluationSettings) -> dict[str, tuple[Agent, dict]]:
-    """Every method's agent as the workers will build it, with its ``--set`` options.
+    """Every method's agent, built once, as the workers will build it, with its options.
 
     Raises :class:`~hyplan.agents.overrides.OverrideError` naming the method: an option the
     method refuses, a trial cap for a method that is no IS-DESPOT* planner, or a trial cap
@@ -187,25 +181,21 @@ def build_agents(sim: Simulator, settings: EvaluationSettings) -> dict[str, tupl
     out: dict[str, tuple[Agent, dict]] = {}
     for m in settings.methods:
         own = dict(settings.overrides.get(m, {}))
-        try:
-            agent = make_agent(m, sim, own or None)
-        except OverrideError as err:
-            raise OverrideError(f"{m}: {err}") from None
+        planner = takes_settings(m)
         cap = settings.trials(m)
-        if m in settings.method_trials and not _search_agent(agent):
+        if m in settings.method_trials and not planner:
             raise OverrideError(f"--max-trials {m}={cap}: {m} is not an IS-DESPOT* planner "
                                 "(it has no trials to cap)")  # fmt: skip
-        if cap is not None and _search_agent(agent):
+        if cap is not None and planner:
             both = [f for f in TRIAL_FIELDS if f in own]
             if both:
                 raise OverrideError(f"{m}: --max-trials and --set {both[0]} both set its trial "
                                     "cap or budget; give one of them")  # fmt: skip
-        opts = method_overrides(m, settings, agent)
-        if opts != own:
-            try:
-                agent = make_agent(m, sim, opts)
-            except OverrideError as err:
-                raise OverrideError(f"{m}: {err}") from None
+        opts = method_overrides(m, settings, planner)
+        try:
+            agent = make_agent(m, sim, opts or None)
+        except OverrideError as err:
+            raise OverrideError(f"{m}: {err}") from None
         out[m] = (agent, opts)
     return out
 
@@ -279,16 +269,33 @@ def _init_worker(threads: int, *, ignore_interrupt: bool = False) -> None:
     _WORKER["threads"] = threads
 
 
+def _agent_key(method: str, overrides: Mapping[str, str]) -> tuple[Any, ...]:
+    return (method, tuple(sorted(overrides.items())))
+
+
+def _adopt_agents(sim: Simulator, built: Mapping[str, tuple[Agent, Mapping[str, str]]]) -> None:
+    """This process runs the episodes itself: its workers' cache takes the agents the
+    evaluation built (each agent is built once per process)."""
+    _WORKER["sim"] = sim
+    agents = _WORKER.setdefault("agents", {})
+    for m, (agent, opts) in built.items():
+        agents[_agent_key(m, opts)] = agent
+
+
 def _worker_agent(method: str, overrides: Mapping[str, str], scene: Scene) -> tuple[Agent, Any]:
+    """The worker's agent of ``method`` with ``overrides`` (built on first use) and its
+    simulator; warmed up once, on the first scene it plays."""
     if "sim" not in _WORKER:
         _WORKER["sim"] = Simulator()
     sim = _WORKER["sim"]
-    key = (method, tuple(sorted(overrides.items())))
+    key = _agent_key(method, overrides)
     agents = _WORKER.setdefault("agents", {})
     if key not in agents:
-        agent = make_agent(method, sim, dict(overrides) or None)
-        warm_up(agent, scene, sim)
-        agents[key] = agent
+        agents[key] = make_agent(method, sim, dict(overrides) or None)
+    warmed = _WORKER.setdefault("warmed", set())
+    if key not in warmed:
+        warm_up(agents[key], scene, sim)
+        warmed.add(key)
     return agents[key], sim
 
 
@@ -355,11 +362,11 @@ def run_evaluation(
         todo = pending_jobs(run_dir, jobs)
         if on_plan is not None:
             on_plan(len(todo), len(jobs) - len(todo))
-        del built  # the workers build their own
         if backend == "ray":
             return _run_ray(run_dir, todo, opts, settings, workers, progress)
         if workers == 1:
             _init_worker(settings.threads)
+            _adopt_agents(sim, built)
             return [_done(run_job(str(run_dir), j, opts[j.method], settings.split,
                                   settings.threads), progress) for j in todo]  # fmt: skip
         return _run_local(run_dir, todo, opts, settings, workers, progress)

@@ -17,7 +17,7 @@ from envs.sim import Simulator
 from hyplan.agents.base import Agent
 
 __all__ = ["AGENTS", "HYPLAN_VARIANT_AGENTS", "UnknownAgentError", "agent_factory", "agent_names",
-           "make_agent"]
+           "make_agent", "takes_settings"]
 
 AGENTS: dict[str, str] = {
     "hyplan": "hyplan.agents.hyplan:make_hyplan",
@@ -72,6 +72,13 @@ def agent_factory(name: str) -> Callable[[Simulator], Agent]:
     return getattr(importlib.import_module(module), attr)
 
 
+def takes_settings(name: str) -> bool:
+    """Whether agent ``name`` takes ``--set`` options: the IS-DESPOT* planners' factories
+    (the ones with a search config, and so a trial cap), told by the factory's signature
+    without building the agent."""
+    return "overrides" in inspect.signature(agent_factory(name)).parameters
+
+
 def make_agent(name: str, sim: Simulator, overrides: Mapping[str, str] | None = None) -> Agent:
     """A fresh agent ``name`` for ``sim`` (learned ones load their shipped weights).
 
@@ -82,7 +89,7 @@ def make_agent(name: str, sim: Simulator, overrides: Mapping[str, str] | None = 
     factory = agent_factory(name)
     if not overrides:
         return factory(sim)
-    if "overrides" not in inspect.signature(factory).parameters:
+    if not takes_settings(name):
         from hyplan.agents.overrides import OverrideError
 
         raise OverrideError(f"agent {name!r} takes no --set options")

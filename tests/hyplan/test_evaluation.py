@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from envs import Simulator, parse_scene_id, scenes
-from hyplan.agents import make_agent
+from envs import parse_scene_id, scenes
 from hyplan.agents.base import scene_seed
+from hyplan.agents.registry import takes_settings
 from hyplan.cli import main
 from hyplan.evaluation import (
     MAX_TRIALS_BUDGET_S,
@@ -130,14 +130,14 @@ def test_more_local_workers_than_cores_or_an_unknown_backend_is_refused(tmp_path
 
 
 def test_trial_cap_goes_to_the_planners_only_and_bounds_their_trials(tmp_path):
-    sim = Simulator()
     s = EvaluationSettings(("isdespotp", "reactive"), max_trials=2)
-    planner = make_agent("isdespotp", sim)
+    planner = takes_settings("isdespotp")
+    assert planner and not takes_settings("reactive")
     assert method_overrides("isdespotp", s, planner) == {
         "search.max_trials": "2", "search.time_budget_s": str(MAX_TRIALS_BUDGET_S)}
     per = EvaluationSettings(("isdespotp",), max_trials=2, method_trials={"isdespotp": 50})
     assert method_overrides("isdespotp", per, planner)["search.max_trials"] == "50"
-    assert method_overrides("reactive", s, make_agent("reactive", sim)) == {}
+    assert method_overrides("reactive", s, False) == {}
     sc = parse_scene_id("S4/test/0100")
     (r,) = run_evaluation(tmp_path, [sc], EvaluationSettings(("isdespotp",), max_trials=2))
     manifest = json.loads((tmp_path / "manifest.json").read_text())
@@ -269,3 +269,28 @@ def test_cli_evaluate_all_names_every_registered_agent(monkeypatch):
     monkeypatch.setattr(cli, "cmd_evaluate_many", fake)
     assert main(["evaluate", "--all", "--limit", "1"]) == 0
     assert seen["methods"] == agent_names()
+
+
+BUILDS: list[str] = []
+
+
+def _counted_reactive(sim):
+    """The reactive agent under another name, counting how often it is built."""
+    from hyplan.agents.reactive import ReactiveAgent
+
+    BUILDS.append("counted")
+    agent = ReactiveAgent(sim)
+    agent.name = "counted"
+    return agent
+
+
+def test_an_evaluation_in_this_process_builds_each_agent_once(tmp_path, monkeypatch):
+    from hyplan.agents import registry
+
+    monkeypatch.setitem(registry.AGENTS, "counted", f"{__name__}:_counted_reactive")
+    BUILDS.clear()
+    out = run_evaluation(tmp_path, _scenes(), EvaluationSettings(("counted", "oracle")))
+    assert len(out) == 4 and BUILDS == ["counted"]
+    BUILDS.clear()
+    assert main(["evaluate", "--agent", "counted", "--scene", SCENES[0], "--no-record"]) == 0
+    assert BUILDS == ["counted"]
