@@ -176,7 +176,7 @@ def _shown(value: Any) -> str:
     """A default as it would be typed on the command line."""
     if value is None:
         return "none"
-    if isinstance(value, tuple):
+    if isinstance(value, tuple | list):
         return " ".join(map(str, value))
     return str(value)
 
@@ -439,7 +439,7 @@ def _check_init_from(config: TrainConfig) -> None:
         try:
             load_checkpoint(path, config=config.net, allow_version_mismatch=True)
         except CheckpointMismatchError as e:
-            shown = "; ".join(f"{_flag(f.replace('config.', 'net.', 1))} {_shown(a)}"
+            shown = " ".join(f"{_flag(f.replace('config.', 'net.', 1))} {_shown(a)}"
                               for f, a, _ in e.differences if f.startswith("config."))  # fmt: skip
             raise ValueError(f"--init-from {path} holds a network of other sizes ({shown}): "
                              "pass these options to start from it") from e  # fmt: skip
