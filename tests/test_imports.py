@@ -5,12 +5,23 @@ function, since a lazy import that closes a circle is a circle all the same). Im
 ``a.b.c`` from outside package ``a`` also runs ``a/__init__`` and ``a/b/__init__``; inside
 its own package a module does not re-run its package's ``__init__``, so those edges are
 left out (Python handles a submodule importing its own package's siblings).
+
+The viewer is held tighter than its package arrow: of the project it imports
+``hyplan.recording`` alone, read from the source, and a fresh interpreter that imports it and
+replays a small run holds no module of envs, planners, calibration, torch, numba or any
+``hyplan`` module beyond the recording package (and the leaf ``hyplan.keys`` it uses).
 """
 
 from __future__ import annotations
 
 import ast
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("envs", "planners", "calibration", "hyplan", "viewer")
@@ -23,6 +34,8 @@ ALLOWED = {
     "hyplan": {"envs", "planners", "calibration", "viewer"},
     "viewer": {"hyplan"},
 }
+VIEWER_MAY_IMPORT = "hyplan.recording"
+"""The one project package the viewer reads (DESIGN.md "Recording"), with its submodules."""
 
 
 def _modules() -> dict[str, Path]:
@@ -139,3 +152,110 @@ def test_packages_import_only_to_their_left() -> None:
             if other != pkg and other not in ALLOWED[pkg]:
                 bad.append(f"{mod} -> {d}")
     assert bad == []
+
+
+def _viewer_reaches_beyond_recording(graph: dict[str, set[str]]) -> list[str]:
+    """Edges from a viewer module to a project module other than ``hyplan.recording``'s.
+
+    ``hyplan`` itself counts as allowed only while its ``__init__`` imports nothing: it runs
+    as ``hyplan.recording``'s parent package.
+    """
+    bad = []
+    for mod, deps in graph.items():
+        if mod.split(".")[0] != "viewer":
+            continue
+        for d in deps:
+            inside = d.split(".")[0] == "viewer" or d == VIEWER_MAY_IMPORT or d.startswith(
+                VIEWER_MAY_IMPORT + ".")
+            if not inside and not (d == "hyplan" and not graph.get("hyplan")):
+                bad.append(f"{mod} -> {d}")
+    return sorted(bad)
+
+
+def test_the_viewer_rule_catches_a_planted_import() -> None:
+    g = {"viewer.a": {"hyplan", "hyplan.recording", "hyplan.recording.reader", "viewer.b"},
+         "viewer.b": {"hyplan", "hyplan.agents.registry", "hyplan.agents"},
+         "hyplan": set(), "hyplan.recording": set()}
+    assert _viewer_reaches_beyond_recording(g) == [
+        "viewer.b -> hyplan.agents", "viewer.b -> hyplan.agents.registry"]
+    assert _viewer_reaches_beyond_recording({**g, "hyplan": {"envs"}}) == [
+        "viewer.a -> hyplan", "viewer.b -> hyplan", "viewer.b -> hyplan.agents",
+        "viewer.b -> hyplan.agents.registry"]
+
+
+def test_the_viewer_imports_only_hyplan_recording() -> None:
+    graph = _graph()
+    assert any(m.startswith("viewer.") for m in graph)
+    assert _viewer_reaches_beyond_recording(graph) == []
+
+
+_FORBIDDEN_ROOTS = ("envs", "planners", "calibration", "torch", "torchrl", "tensordict",
+                    "numba")
+_REPLAY = """
+import json, sys
+import viewer
+after_import = sorted(sys.modules)
+from viewer.catalog import Catalog
+run = sys.argv[1]
+cat = Catalog.scan(run)
+app = viewer.serve(run, port=int(sys.argv[2]))
+try:
+    shown = {"methods": cat.methods, "episodes": []}
+    for entry in cat.entries:
+        app.load(entry)
+        app.set_step(app.n_steps - 1)
+        shown["episodes"].append([entry.method, [list(b.dimensions) for b in app.exo_handles]])
+finally:
+    app.stop()
+print(json.dumps({"after_import": after_import, "after_replay": sorted(sys.modules),
+                  "shown": shown}))
+"""
+
+
+def _outside_recording(modules: list[str]) -> list[str]:
+    out = []
+    for m in modules:
+        root = m.split(".")[0]
+        if root in _FORBIDDEN_ROOTS or (root == "hyplan" and m not in ("hyplan", "hyplan.keys")
+                                        and not m.startswith(VIEWER_MAY_IMPORT)):
+            out.append(m)
+    return out
+
+
+@pytest.mark.slow
+def test_importing_and_running_the_viewer_loads_no_simulator(tmp_path: Path) -> None:
+    """A fresh interpreter imports ``viewer``, scans a two-method run folder (with its
+    manifest) and draws every episode: no envs, planners, torch or hyplan.agents module is
+    loaded at any point (~10 s: the viewer's server starts in the child)."""
+    from hyplan.recording import RunWriter
+    from tests.viewer.conftest import LAYOUT, _meta, write_episode
+
+    run = RunWriter(tmp_path / "run", {"methods": ["zeta", "alpha"], "split": "test"})
+    cars = {**LAYOUT, "exo_kinds": [("PEDESTRIAN", 0.5, 0.7), ("CAR", 4.0, 1.6)]}
+    for method, seed in (("alpha", 0), ("zeta", 1)):
+        write_episode(run.path_for(method, "S1/test/0000", seed),
+                      _meta(method, "S1/test/0000", seed), 6, "goal",
+                      layout=cars if method == "zeta" else None, planner=False)
+    run.close()
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    port = 19000 + os.getpid() % 1000
+    proc = subprocess.run([sys.executable, "-c", _REPLAY, str(run.run_dir), str(port)],
+                          capture_output=True, text=True, cwd=root, env=env, check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert "viewer.app" in got["after_import"] and "hyplan.recording.reader" in got["after_import"]
+    assert _outside_recording(got["after_import"]) == []
+    assert _outside_recording(got["after_replay"]) == []
+    # The replay ran: the manifest's order, and each file's recorded (or default) sizes.
+    assert got["shown"]["methods"] == ["zeta", "alpha"]
+    assert got["shown"]["episodes"] == [["alpha", [[0.6, 0.6, 1.8]]],
+                                        ["zeta", [[0.5, 0.7, 1.8]]]]
+
+
+def test_the_module_check_sees_a_simulator_module() -> None:
+    assert _outside_recording(["viewer", "hyplan", "hyplan.keys", "hyplan.recording.reader",
+                               "numpy"]) == []
+    assert _outside_recording(["envs.sim", "torch", "hyplan.agents.registry", "hyplan.cli",
+                               "calibration"]) == ["envs.sim", "torch", "hyplan.agents.registry",
+                                                   "hyplan.cli", "calibration"]

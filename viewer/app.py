@@ -336,7 +336,7 @@ class ViewerApp:
         (xmin, ymin), (xmax, ymax) = sv.scene_bounds(ep.steps, layout)
         # The ego's size: recorded, or the reader's default for files without it.
         sv.add_ego(scene, ep.ego_size, ep.meta, self._scene_handles)
-        sv.add_exo_boxes(scene, ep.steps, self._exo_handles)
+        sv.add_exo_boxes(scene, ep, self._exo_handles)  # recorded kinds and sizes
 
         # Panels for what the episode has: reactive agents record neither trees nor
         # images, learners no trees.

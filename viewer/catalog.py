@@ -5,6 +5,11 @@ the files that the metrics skip and lists each with its reason; truncated episod
 summary) are still replayable and are listed both as episodes (outcome ``incomplete``) and
 as problems. Only the small facts needed for the list are kept; an episode is read again
 in full when it is selected, so a long run does not hold every image in memory.
+
+The method filter lists the methods in the run's order, which its ``manifest.json`` records
+(``"methods"``, as ``hyplan metrics`` orders its tables); methods the manifest does not name,
+or every method of a folder without a readable manifest or of a single file, come after (or
+alone) in name order.
 """
 
 from __future__ import annotations
@@ -13,7 +18,15 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hyplan.recording import Episode, Problem, RecordingError, iter_run, read_episode
+from hyplan.recording import (
+    Episode,
+    ManifestError,
+    Problem,
+    RecordingError,
+    iter_run,
+    load_manifest,
+    read_episode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -70,11 +83,15 @@ def entry_of(ep: Episode) -> EpisodeEntry:
 
 @dataclass
 class Catalog:
-    """Episodes and problem files found under ``source`` (a ``.mcap`` file or a folder)."""
+    """Episodes and problem files found under ``source`` (a ``.mcap`` file or a folder).
+
+    ``method_order``: the methods of the folder's manifest, in run order (empty without one).
+    """
 
     source: Path
     entries: list[EpisodeEntry] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)
+    method_order: list[str] = field(default_factory=list)
 
     @classmethod
     def scan(cls, source: str | Path) -> Catalog:
@@ -91,6 +108,14 @@ class Catalog:
         return cat
 
     def _scan_dir(self, src: Path) -> None:
+        try:
+            manifest = load_manifest(src) or {}
+        except (ManifestError, OSError) as err:  # the episodes still replay, by name
+            log.warning("%s; methods listed by name", err)
+            manifest = {}
+        methods = manifest.get("methods")
+        if isinstance(methods, list):
+            self.method_order = [str(m) for m in methods]
         episodes = iter_run(src, self.problems, include_incomplete=True)
         while True:
             try:
@@ -125,10 +150,8 @@ class Catalog:
 
     @property
     def methods(self) -> list[str]:
-        """The recorded methods in the registry's (the tables') order, others after."""
-        from hyplan.agents.registry import agent_names  # light: names only, no method
-
-        order = {name: i for i, name in enumerate(agent_names())}
+        """The recorded methods in the manifest's (run) order, the others after by name."""
+        order = {name: i for i, name in enumerate(dict.fromkeys(self.method_order))}
         return sorted({e.method for e in self.entries}, key=lambda m: (order.get(m, len(order)), m))
 
     @property

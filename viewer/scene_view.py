@@ -3,8 +3,10 @@ the agents' boxes, predicted and planned paths, and the camera over it all.
 
 The static parts are added to viser's scene once per episode, into the app's handle dict
 under the keys the app and its tests read ("layout/ROAD", "route", "goal", "ego", "fan");
-the per-step parts are segment arrays the app hands to its line nodes. Sizes and colours
-are display only: the ego's size comes from the recording.
+the per-step parts are segment arrays the app hands to its line nodes. Colours and box heights
+are display only; the footprints of the ego and of the exo agents, and the agents' kinds,
+come from the recording (:attr:`~hyplan.recording.Episode.ego_size`,
+:meth:`~hyplan.recording.Episode.exo_kind`, with the reader's fallbacks for older files).
 """
 
 from __future__ import annotations
@@ -16,11 +18,13 @@ from typing import Any
 import numpy as np
 import viser
 
-from hyplan.recording import Steps
+from hyplan.recording import Episode, Steps
 from viewer import geometry as geo
 
-PED_SIZE_M = (0.6, 0.6, 1.8)
-CAR_SIZE_M = (4.5, 1.8, 1.5)
+EGO_HEIGHT_M = 1.5  # display only: the simulator is 2D
+EXO_HEIGHT_M: dict[str, float] = {"PEDESTRIAN": 1.8, "CAR": 1.5}
+"""Display height [m] of an exo agent's box by its recorded kind name (2D simulator)."""
+EXO_DEFAULT_HEIGHT_M = 1.8  # a kind without a height above: drawn as tall as a pedestrian
 EGO_RGB = (230, 50, 50)
 EXO_RGB = (255, 150, 0)
 EXO_HIDDEN_RGB = (150, 120, 90)
@@ -88,8 +92,8 @@ def add_ego(scene: viser.SceneApi, ego_size: tuple[float, float], meta: dict[str
             handles: dict[str, Any]) -> None:
     """Add the ego's box ("ego") and, under it, its sensor fan ("fan"), into ``handles``."""
     handles["ego"] = scene.add_box("/ego", color=EGO_RGB,
-                                   dimensions=(ego_size[0], ego_size[1], 1.5),
-                                   position=(0.0, 0.0, 0.75))
+                                   dimensions=(ego_size[0], ego_size[1], EGO_HEIGHT_M),
+                                   position=(0.0, 0.0, EGO_HEIGHT_M / 2))
     rng = perception_range(meta)
     fv, ff = geo.sector_mesh(rng, FAN_HALF_ANGLE_RAD, -0.7)
     handles["fan"] = scene.add_mesh_simple("/ego/fan", fv, ff, color=FAN_RGB, opacity=0.12,
@@ -97,13 +101,18 @@ def add_ego(scene: viser.SceneApi, ego_size: tuple[float, float], meta: dict[str
                                            receive_shadow=False)
 
 
-def add_exo_boxes(scene: viser.SceneApi, steps: Steps, boxes: list[viser.BoxHandle]) -> None:
+def exo_box_size(ep: Episode, slot: int) -> tuple[float, float, float]:
+    """(length, width, height) [m] of exo slot ``slot``'s box: the recorded size of the
+    slot's first recorded kind, and that kind's display height."""
+    kinds = [k for k in ep.steps.exo_kind[:, slot] if k is not None]
+    kind = ep.exo_kind(kinds[0] if kinds else None)
+    return (kind.length_m, kind.width_m, EXO_HEIGHT_M.get(kind.name, EXO_DEFAULT_HEIGHT_M))
+
+
+def add_exo_boxes(scene: viser.SceneApi, ep: Episode, boxes: list[viser.BoxHandle]) -> None:
     """Append one hidden box per exo agent slot to ``boxes``, sized by the slot's kind."""
-    n_exo = steps.exo["x"].shape[1]
-    for j in range(n_exo):
-        kinds = [k for k in steps.exo_kind[:, j] if k is not None]
-        is_car = bool(kinds) and str(kinds[0]).upper() in ("1", "CAR")
-        size = CAR_SIZE_M if is_car else PED_SIZE_M
+    for j in range(ep.steps.exo["x"].shape[1]):
+        size = exo_box_size(ep, j)
         boxes.append(scene.add_box(
             f"/exo/{j}", color=EXO_RGB, dimensions=size, visible=False,
             position=(0.0, 0.0, size[2] / 2)))
@@ -142,17 +151,18 @@ def camera_position(view: View, aspect: float = DEFAULT_ASPECT,
 
 
 __all__ = [
-    "CAR_SIZE_M",
     "DEFAULT_ASPECT",
     "DEFAULT_FOV_RAD",
     "DEFAULT_RANGE_M",
+    "EGO_HEIGHT_M",
     "EGO_RGB",
+    "EXO_DEFAULT_HEIGHT_M",
+    "EXO_HEIGHT_M",
     "EXO_HIDDEN_RGB",
     "EXO_RGB",
     "FAN_HALF_ANGLE_RAD",
     "FAN_RGB",
     "GOAL_RGB",
-    "PED_SIZE_M",
     "PLAN_RGB",
     "PRED_RGB",
     "ROUTE_RGB",
@@ -162,6 +172,7 @@ __all__ = [
     "add_exo_boxes",
     "add_layout",
     "camera_position",
+    "exo_box_size",
     "perception_range",
     "planned_segments",
     "predicted_segments",

@@ -147,7 +147,9 @@ class Episode:
     ``layout`` (None when the file has none): ``rects [M, 5]`` (cx, cy [m], yaw [rad],
     length, width [m]), ``kinds [M]`` kind names, ``route [P, 2]`` m, ``goal [2]`` m,
     ``ego_size`` (length, width) m (the default ego's when the file does not say),
-    ``scene`` (the scene's parameters, or None), ``extra``.
+    ``scene`` (the scene's parameters, or None), ``exo_kinds`` (tuple of
+    :class:`~hyplan.recording.schemas.ExoKind`, indexed by a step's ``exo.kind``:
+    recorded, or ``schemas.DEFAULT_EXO_KINDS`` when the file does not say), ``extra``.
     """
 
     path: Path
@@ -196,6 +198,31 @@ class Episode:
         if self.layout is None:
             return sc.DEFAULT_EGO_SIZE_M
         return self.layout["ego_size"]
+
+    @property
+    def exo_kinds(self) -> tuple[sc.ExoKind, ...]:
+        """The exo agent kinds, indexed by ``steps.exo_kind``'s ints: recorded in the layout,
+        or ``schemas.DEFAULT_EXO_KINDS`` for a file that does not record them."""
+        if self.layout is None:
+            return sc.DEFAULT_EXO_KINDS
+        return self.layout["exo_kinds"]
+
+    def exo_kind(self, kind: object) -> sc.ExoKind:
+        """The kind (name, box size) of a ``steps.exo_kind`` value: an int indexes
+        :attr:`exo_kinds`; a name (format 1 files) matches one of them, in any case.
+
+        A kind that matches none (or None, a padded slot) keeps its own name and gets the
+        first kind's size (the pedestrian's), as the viewer drew unknown kinds before the
+        layout recorded ``exo_kinds``.
+        """
+        kinds = self.exo_kinds
+        key = str(kind)
+        if key.lstrip("-").isdigit() and 0 <= int(key) < len(kinds):
+            return kinds[int(key)]
+        named = next((k for k in kinds if k.name.upper() == key.upper()), None)
+        if named is not None:
+            return named
+        return sc.ExoKind(key.upper(), kinds[0].length_m, kinds[0].width_m)
 
     @property
     def image_indices(self) -> list[int]:
@@ -444,6 +471,10 @@ def _layout(lay: dict[str, Any]) -> dict[str, Any]:
     if isinstance(size, list | tuple) and len(size) == 2:
         ego_size = (float(size[0]), float(size[1]))
     scene = lay.get("scene")
+    exo_kinds = sc.DEFAULT_EXO_KINDS  # files written before the layout recorded them
+    if isinstance(lay.get("exo_kinds"), list) and lay["exo_kinds"]:
+        exo_kinds = tuple(sc.ExoKind(str(k["name"]), float(k["length"]), float(k["width"]))
+                          for k in lay["exo_kinds"])
     return {**lay,
             "rects": np.asarray(rects_in, dtype=float).reshape(-1, 5),
             "kinds": np.asarray(kinds, dtype=str),
@@ -452,6 +483,7 @@ def _layout(lay: dict[str, Any]) -> dict[str, Any]:
             "goal": np.asarray(lay["goal"], dtype=float),
             "ego_size": ego_size,
             "scene": scene if isinstance(scene, dict) else None,
+            "exo_kinds": exo_kinds,
             "extra": extra}
 
 

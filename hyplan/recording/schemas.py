@@ -25,7 +25,9 @@ Fields and units (m, rad, m/s, s; times of day never appear):
   config (dict), code_version, dt_s [s] (decision period).
 - SceneLayout: rects [M] {cx, cy [m], yaw [rad], length, width [m]}, kinds [M] (kind name
   of each rect), route [P] {x, y} m, goal [2] m, ego_size [2] (length, width) m,
-  scene (optional: the scene's parameters, :data:`SCENE_PARAMS`), extra (dict).
+  scene (optional: the scene's parameters, :data:`SCENE_PARAMS`), exo_kinds (optional:
+  [K] {name, length, width [m]}: the kind that each ``exo.kind`` int stands for, in
+  ``envs.AgentKind`` order, and its agents' box size), extra (dict).
 - Step: index, t_s (decision time) [s], t_end_s (time the step ended) [s],
   ego {x, y [m], yaw [rad], speed [m/s], steer [rad]},
   exo {x, y [m], yaw [rad], speed [m/s], kind (int), present, visible: [N] lists},
@@ -70,7 +72,10 @@ embedded schema to these rules.
 
 Format versions: 2 (this one) changed the layout (objects instead of nested lists, kinds
 as names, ``ego_size`` and ``scene`` as fields), made ``exo.kind`` integers only and left
-absent summary values out. The reader reads versions 1 and 2.
+absent summary values out. The reader reads versions 1 and 2. An optional field added
+within a version keeps the version (a reader that predates it passes it through): the
+layout's ``exo_kinds`` came later in version 2, and for a file without it the reader
+supplies :data:`DEFAULT_EXO_KINDS`.
 
 Large arrays (trees, predicted paths) use the ``ndarray`` encoding: ``{"dtype": "<f4",
 "shape": [..], "b64": "..."}`` (little-endian raw bytes, base64), which is ~100x cheaper to
@@ -98,6 +103,25 @@ READABLE_MAJORS: tuple[int, ...] = (1, 2)
 DEFAULT_EGO_SIZE_M: tuple[float, float] = (4.5, 1.8)
 """(length, width) [m] of the ego when a file's layout does not say; equal to
 ``envs.config.EgoConfig()``'s (a test holds them equal; recording does not import envs)."""
+
+
+@dataclass(frozen=True)
+class ExoKind:
+    """One exo agent kind as the layout's ``exo_kinds`` records it: name and box size [m]."""
+
+    name: str
+    length_m: float
+    width_m: float
+
+
+DEFAULT_EXO_KINDS: tuple[ExoKind, ...] = (
+    ExoKind("PEDESTRIAN", 0.6, 0.6), ExoKind("CAR", 4.5, 1.8))
+"""The exo kinds (indexed by a step's ``exo.kind``) for an older file whose layout does not
+record ``exo_kinds``: the reader's fallback only, as ``DEFAULT_EGO_SIZE_M``. The names and
+sizes the simulator gave its agents when such files were written (``envs.AgentKind``,
+``envs.scenarios``); held equal to what the episode loop records by
+``tests/hyplan/test_recorded_exo_kinds.py``."""
+EXO_KIND_FIELDS: tuple[str, ...] = ("name", "length", "width")
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 METADATA_EPISODE = "hyplan.episode"
@@ -315,6 +339,9 @@ SCENE_LAYOUT: dict[str, Any] = _obj(
         "goal": _arr(_num(), "[2] goal x, y [m]"),
         "ego_size": _arr(_num(), "[2] ego length, width [m]"),
         "scene": _obj(SCENE_PARAMS, title="hyplan.SceneParameters", extra=True),
+        "exo_kinds": _arr(_obj({"name": _str("envs.AgentKind name"), "length": _num("[m]"),
+                                "width": _num("[m]")}, EXO_KIND_FIELDS),
+                          "[K] exo agent kinds, indexed by a step's exo.kind (optional)"),
         "extra": _obj({}, extra=True),
     },
     ("rects", "kinds", "route", "goal", "ego_size"),

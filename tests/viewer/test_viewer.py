@@ -414,7 +414,7 @@ def test_colormap_and_normalise() -> None:
     assert geo.kind_name("parked_car", ()) == "PARKED_CAR"
 
 
-def test_method_filter_lists_methods_in_the_registry_order(tmp_path: Path) -> None:
+def test_method_filter_lists_methods_in_the_manifests_order(tmp_path: Path) -> None:
     from viewer.catalog import EpisodeEntry
 
     def entry(method: str) -> EpisodeEntry:
@@ -422,8 +422,54 @@ def test_method_filter_lists_methods_in_the_registry_order(tmp_path: Path) -> No
                             "goal", False, 10)  # fmt: skip
 
     names = ["reactive", "zzz-custom", "hyplan", "navppo-train", "isdespotp"]
-    cat = Catalog(tmp_path, [entry(m) for m in names])
-    assert cat.methods == ["hyplan", "isdespotp", "reactive", "navppo-train", "zzz-custom"]
+    # The run order of the manifest (a method listed but not recorded is left out), then
+    # the others by name; without a manifest, all by name.
+    cat = Catalog(tmp_path, [entry(m) for m in names],
+                  method_order=["zzz-custom", "oracle", "isdespotp", "zzz-custom"])
+    assert cat.methods == ["zzz-custom", "isdespotp", "hyplan", "navppo-train", "reactive"]
+    assert Catalog(tmp_path, [entry(m) for m in names]).methods == sorted(names)
+
+
+def test_catalog_reads_the_method_order_from_the_run_manifest(tmp_path: Path) -> None:
+    from hyplan.recording import RunWriter, episode_filename
+    from tests.viewer.conftest import _meta, write_episode
+
+    run = RunWriter(tmp_path / "run", {"methods": ["zeta", "alpha"], "split": "test"})
+    for method in ("alpha", "mu", "zeta"):
+        write_episode(run.run_dir / episode_filename(method, "S1/test/0000", 0),
+                      _meta(method, "S1/test/0000", 0), 3, "goal", planner=False)
+    run.close()
+    cat = Catalog.scan(run.run_dir)
+    assert cat.method_order == ["zeta", "alpha"]
+    assert cat.methods == ["zeta", "alpha", "mu"]
+    # A manifest that does not read costs the order only: the episodes are all listed.
+    (run.run_dir / "manifest.json").write_text("{not json")
+    cat = Catalog.scan(run.run_dir)
+    assert cat.methods == ["alpha", "mu", "zeta"] and len(cat.entries) == 3
+
+
+def test_exo_boxes_take_the_recorded_kinds_and_sizes(tmp_path: Path,
+                                                     run_app: ViewerApp) -> None:
+    """Sizes come from the layout's ``exo_kinds`` (heights by kind name are display only);
+    a file that does not record them (the conftest run's) gets the reader's default."""
+    from hyplan.recording import read_episode
+    from hyplan.recording.schemas import DEFAULT_EXO_KINDS
+    from tests.viewer.conftest import LAYOUT, _meta, write_episode
+
+    ped = DEFAULT_EXO_KINDS[0]
+    assert len(run_app.exo_handles) == 1
+    np.testing.assert_allclose(run_app.exo_handles[0].dimensions,
+                               (ped.length_m, ped.width_m, sv.EXO_HEIGHT_M["PEDESTRIAN"]))
+    kinds = [("CAR", 3.9, 1.7), ("PEDESTRIAN", 0.5, 0.7)]  # kind 0 is a car in this file
+    path = write_episode(tmp_path / "cars.mcap", _meta("m", "S1/test/0000", 0), 4, "goal",
+                         layout={**LAYOUT, "exo_kinds": kinds}, planner=False)
+    ep = read_episode(path)
+    assert sv.exo_box_size(ep, 0) == (3.9, 1.7, sv.EXO_HEIGHT_M["CAR"])
+    app = viewer.serve(path, port=run_app.port + 1)
+    try:
+        np.testing.assert_allclose(app.exo_handles[0].dimensions, (3.9, 1.7, 1.5))
+    finally:
+        app.stop()
 
 
 # --------------------------------------------------------------------------- hyplan view
