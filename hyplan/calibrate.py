@@ -222,26 +222,16 @@ def collect_settings(config: CollectConfig) -> dict[str, Any]:
     return {"max_trials": config.max_trials, "num_scenarios": config.num_scenarios}
 
 
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
-
-
 def add_parser(sub: Any) -> None:
     """Register ``calibrate`` on the CLI's subparsers."""
-    from hyplan.cli import positive_int
+    from hyplan.cli_args import non_negative_int, positive_int
 
     s = sub.add_parser("calibrate", help="fit CRUDE and the confidence of a shipped critic")
     s.add_argument("--critic", default="hyplan",
                    help="shipped critic: hyplan/checkpoints/<critic>.pt")  # fmt: skip
     s.add_argument(
         "--per-family",
-        type=_non_negative_int,
+        type=non_negative_int,
         default=10,
         help="calibration scenes per family (stratified sample; 0: collect none)",
     )
@@ -291,7 +281,7 @@ class _Plan:
 
 
 def _error(message: str) -> Exception:
-    from hyplan.cli import CliError
+    from hyplan.cli_args import CliError
 
     return CliError(message)
 

@@ -19,29 +19,14 @@ from types import ModuleType
 
 import numpy as np
 
+from hyplan.cli_args import CliError, positive_int
+
+__all__ = ["CliError", "build_parser", "main", "positive_int"]
+
 DEFAULT_THREADS = 1
 """Torch threads per process for simulate / evaluate / demo. One decision is a few small
 tensor operations: on a busy 2-core machine NavA2C's decision took 73 ms with torch's
 default thread count and 2.4 ms with one thread."""
-
-
-class CliError(Exception):
-    """A bad input, reported as one line with exit status ``status``."""
-
-    def __init__(self, message: str, status: int = 2) -> None:
-        super().__init__(message)
-        self.status = status
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
 
 
 def _set_threads(n: int) -> None:
