@@ -21,8 +21,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("envs", "planners", "calibration", "hyplan", "viewer")
 # Which package may import which (DESIGN.md "Packages and the one-way arrows"); the viewer
@@ -222,11 +220,10 @@ def _outside_recording(modules: list[str]) -> list[str]:
     return out
 
 
-@pytest.mark.slow
 def test_importing_and_running_the_viewer_loads_no_simulator(tmp_path: Path) -> None:
     """A fresh interpreter imports ``viewer``, scans a two-method run folder (with its
     manifest) and draws every episode: no envs, planners, torch or hyplan.agents module is
-    loaded at any point (~10 s: the viewer's server starts in the child)."""
+    loaded at any point."""
     from hyplan.recording import RunWriter
     from tests.viewer.conftest import LAYOUT, _meta, write_episode
 
