@@ -40,6 +40,9 @@ Stats = tuple[np.ndarray, np.ndarray, np.ndarray]
 """``(mean, variance, phi)`` per node."""
 
 
+_REFIT = "fit it again with `hyplan calibrate`"
+
+
 class CalibrationFileError(RuntimeError):
     """A calibration file that cannot be used (corrupt, foreign, or for other weights)."""
 
@@ -139,16 +142,17 @@ def load_calibration(
     try:
         doc = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CalibrationFileError(f"{path} is not a readable calibration file: {e}") from e
+        raise CalibrationFileError(f"{path} is not a readable calibration file ({e}): "
+                                   f"{_REFIT}") from e  # fmt: skip
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise CalibrationFileError(f"{path}: schema {got!r}, expected {SCHEMA!r}")
+        raise CalibrationFileError(f"{path}: schema {got!r}, expected {SCHEMA!r}: {_REFIT}")
     running = code_version
     if running is not None and major_minor(str(doc.get("code_version", ""))) != major_minor(
         running
     ):
         raise CalibrationFileError(
-            f"{path}: fitted by hyplan {doc.get('code_version')}, running {running}"
+            f"{path}: fitted by hyplan {doc.get('code_version')}, running {running}: {_REFIT}"
         )
     try:
         crude = Crude(np.asarray(doc["crude"]["z"], np.float64), float(doc["crude"]["min_sd"]))
@@ -159,7 +163,7 @@ def load_calibration(
                           int(doc["mc_passes"]), dict(doc.get("config", {})),
                           dict(doc.get("report", {})), str(doc["code_version"]))  # fmt: skip
     except (KeyError, TypeError, ValueError) as e:
-        raise CalibrationFileError(f"{path}: malformed calibration file ({e})") from e
+        raise CalibrationFileError(f"{path}: malformed calibration file ({e}): {_REFIT}") from e
     if critic_path is not None:
         sha = file_sha256(critic_path)
         if sha != cal.critic_sha256:

@@ -389,6 +389,7 @@ def train(
     Raises:
         RunExistsError: ``config.out_dir`` holds a checkpoint or a log and neither
             ``resume`` nor ``overwrite`` is set (nothing is changed).
+        RunDirError: ``config.out_dir`` is a file, lies under one or cannot be written.
         FileNotFoundError: ``resume`` without a checkpoint.
         CheckpointMismatchError: resuming a run of another config, kind or code version.
         ValueError: both ``resume`` and ``overwrite``; ``method="autobots"`` (the predictor

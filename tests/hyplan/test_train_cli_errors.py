@@ -334,16 +334,21 @@ def _critic_files(tmp: Path) -> dict[str, tuple[str, str]]:
 def test_a_corrupt_critic_or_calibration_file_is_one_line_naming_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    expected = {"junk": "not a readable HyPlan checkpoint", "truncated": "not a readable",
-                "future": "schema_version: checkpoint has 99", "old": "'0.0.1'",
-                "plain": "not a HyPlan checkpoint", "nan": "NaN/inf",
-                "caljunk": "not a readable calibration file",
-                "caltrunc": "not a readable calibration file",
-                "calempty": "not a readable calibration file"}  # fmt: skip
+    expected = {  # what is wrong, and what to do
+        "junk": ("not a readable HyPlan checkpoint", "written by `hyplan train`"),
+        "truncated": ("not a readable HyPlan checkpoint", "written by `hyplan train`"),
+        "future": ("schema_version: checkpoint has 99", "train it again"),
+        "old": ("checkpoint has '0.0.1'", "train it again"),
+        "plain": ("not a HyPlan checkpoint", "written by `hyplan train`"),
+        "nan": ("NaN/inf weights", "use an earlier checkpoint or train again"),
+        "caljunk": ("not a readable calibration file", "fit it again with `hyplan calibrate`"),
+        "caltrunc": ("not a readable calibration file", "fit it again with `hyplan calibrate`"),
+        "calempty": ("not a readable calibration file", "fit it again with `hyplan calibrate`"),
+    }
     for name, (critic, file) in _critic_files(tmp_path).items():
         out = tmp_path / f"eval_{name}"
         argv = ["evaluate", "--agent", "hyplan", "--set", f"critic={critic}", "--scenario",
                 "S1", "--limit", "1", "--split", "test", "--max-trials", "3", "--out", str(out)]
         assert main(argv) == 2, name
-        _one_line(capsys, "hyplan evaluate: error:", file, expected[name])
+        _one_line(capsys, "hyplan evaluate: error:", file, *expected[name])
         assert not out.exists(), name
