@@ -349,6 +349,10 @@ def check_train_start(args: argparse.Namespace) -> TrainStart:
         check_run_dir(run_dir, resume, overwrite)
         if resume:  # the run's own settings, the method included
             config, done = _resumed_config(args, run_dir)
+            if done >= config.episodes:
+                raise ValueError(f"--resume: the run in {run_dir} has {done} episodes of "
+                                 f"--episodes {config.episodes}: pass a larger --episodes "
+                                 "to train it on")  # fmt: skip
         elif config.init_from is not None:
             _check_init_from(config)
         _check_backend(config)

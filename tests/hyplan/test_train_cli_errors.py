@@ -174,6 +174,8 @@ def test_resume_refuses_an_empty_folder_junk_and_another_runs_settings(
     assert "--episodes" not in err  # may change on resume
     _refused(capsys, ["--resume", "--out", str(run), "--families", "S1", "S2"],
              "--families S1, not S1 S2")  # fmt: skip
+    _refused(capsys, ["--resume", "--out", str(run), "--episodes", "2"],
+             f"the run in {run} has 2 episodes of --episodes 2: pass a larger --episodes")
     assert _snapshot(run) == before
     (run / CHECKPOINT_NAME).write_bytes(b"\x80\x02junk")
     _refused(capsys, ["--resume", "--out", str(run)], str(run / CHECKPOINT_NAME),
