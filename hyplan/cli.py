@@ -16,6 +16,7 @@ import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -307,6 +308,38 @@ _RUN_DIR: Path | None = None
 """The run folder the running command writes (for the Ctrl-C message)."""
 
 
+def _evaluate_with_progress(run_dir: Path, chosen: list, settings: Any, **kw: Any) -> list:
+    """:func:`hyplan.evaluation.run_evaluation` with a progress bar, the "already recorded"
+    line of a resumed run, and its refusals as one-line errors."""
+    global _RUN_DIR
+    from hyplan.agents.overrides import OverrideError
+    from hyplan.evaluation import SettingsMismatchError, run_evaluation
+
+    methods = settings.methods
+    bar = None
+
+    def planned(todo: int, done: int) -> None:
+        nonlocal bar
+        _warn_if_compiling()  # the agents are built and checked by now
+        if done:
+            print(f"{run_dir}: {done} of {todo + done} episodes already recorded; running "
+                  f"the other {todo}", file=sys.stderr)  # fmt: skip
+        bar = _progress(todo, f"{len(methods)} methods x {len(chosen)} scenes"
+                        if len(methods) > 1 else methods[0])  # fmt: skip
+
+    _RUN_DIR = run_dir
+    try:
+        out = run_evaluation(run_dir, chosen, settings, on_plan=planned,
+                             progress=lambda r: bar.update(1), **kw)  # fmt: skip
+    except (SettingsMismatchError, OverrideError) as err:
+        raise CliError(str(err)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    _RUN_DIR = None
+    return out
+
+
 def cmd_evaluate_many(args: argparse.Namespace, methods: list[str], *,
                       per_scenario: bool = False) -> int:
     """``hyplan evaluate`` into a run folder: :func:`hyplan.evaluation.run_evaluation`.
@@ -316,15 +349,8 @@ def cmd_evaluate_many(args: argparse.Namespace, methods: list[str], *,
     resume it. ``per_scenario``: print the single agent's per-scenario table of the episodes
     run by this call (``simulate`` / ``evaluate --agent``) instead of Table I.
     """
-    global _RUN_DIR
     from hyplan.agents import default_run_dir
-    from hyplan.agents.overrides import OverrideError
-    from hyplan.evaluation import (
-        EvaluationSettings,
-        SettingsMismatchError,
-        check_backend,
-        run_evaluation,
-    )
+    from hyplan.evaluation import EvaluationSettings, check_backend
     from hyplan.metrics import metrics_from_run
 
     _check_agents(methods)
@@ -350,29 +376,9 @@ def cmd_evaluate_many(args: argparse.Namespace, methods: list[str], *,
     run_dir = Path(args.out or default_run_dir("eval" if not per_scenario else methods[0]))
     _check_out_dir(run_dir)
     _check_json_path(args)
-    bar = None
-
-    def planned(todo: int, done: int) -> None:
-        nonlocal bar
-        _warn_if_compiling()  # the agents are built and checked by now
-        if done:
-            print(f"{run_dir}: {done} of {todo + done} episodes already recorded; running "
-                  f"the other {todo}", file=sys.stderr)  # fmt: skip
-        bar = _progress(todo, f"{len(methods)} methods x {len(chosen)} scenes"
-                        if len(methods) > 1 else methods[0])  # fmt: skip
-
     t0 = time.perf_counter()
-    _RUN_DIR = run_dir
-    try:
-        results = run_evaluation(run_dir, chosen, settings, workers=args.workers,
-                                 backend=args.backend, on_plan=planned,
-                                 progress=lambda r: bar.update(1))  # fmt: skip
-    except (SettingsMismatchError, OverrideError) as err:
-        raise CliError(str(err)) from None
-    finally:
-        if bar is not None:
-            bar.close()
-    _RUN_DIR = None
+    results = _evaluate_with_progress(run_dir, chosen, settings, workers=args.workers,
+                                      backend=args.backend)
     wall = time.perf_counter() - t0
     if per_scenario:
         if results:
@@ -651,6 +657,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         "belief_ms_p50": ("<=", 1.0),
         "isdespotp_recording_overhead_pct": ("<=", 5.0),
         "median_ms": ("<=", 5.0),  # NN evaluation of 16 belief nodes x 10 dropout passes
+        "nn_ms_per_node": ("<=", 0.1),  # issue 24: the critic call's cost per node, 1 thread
+        "nn_fixed_ms_per_call": ("<=", 0.3),  # and per call
         "perceive_total_ms_mean": ("<=", 1.0),  # training's 2,000 decisions/s on 2 cores
         "hyplan_decision_ms_p50": ("<=", 30.0),  # issue 11: HyPlan's decision time
         "ratio_p50": ("<=", 0.5),  # HyPlan / IS-DESPOTp (the paper's ratio is 0.64)
@@ -760,11 +768,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """The main job: every method on the demo scenes into one run folder (an evaluation:
     every agent is built before any episode runs, the folder is locked, and the same
     command resumes a stopped demo), then Table I/II from the files."""
-    global _RUN_DIR
     from hyplan.agents import agent_names, default_run_dir
-    from hyplan.agents.overrides import OverrideError
     from hyplan.agents.registry import HYPLAN_VARIANT_AGENTS
-    from hyplan.evaluation import EvaluationSettings, SettingsMismatchError, run_evaluation
+    from hyplan.evaluation import EvaluationSettings
     from hyplan.metrics import metrics_from_run
 
     # default: every method once (HyPlan's ablation variants only when named)
@@ -776,26 +782,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _check_out_dir(run_dir)
     chosen = demo_scenes(args.limit, args.scene_seed)
     settings = EvaluationSettings(tuple(methods), "test", args.seed, threads=args.threads)
-    bar = None
-
-    def planned(todo: int, done: int) -> None:
-        nonlocal bar
-        _warn_if_compiling()  # the agents are built and checked by now
-        if done:
-            print(f"{run_dir}: {done} of {todo + done} episodes already recorded; running "
-                  f"the other {todo}", file=sys.stderr)  # fmt: skip
-        bar = _progress(todo, f"{len(methods)} methods x {len(chosen)} scenes")
-
-    _RUN_DIR = run_dir
-    try:
-        run_evaluation(run_dir, chosen, settings, on_plan=planned,
-                       progress=lambda r: bar.update(1))  # fmt: skip
-    except (SettingsMismatchError, OverrideError) as err:
-        raise CliError(str(err)) from None
-    finally:
-        if bar is not None:
-            bar.close()
-    _RUN_DIR = None
+    _evaluate_with_progress(run_dir, chosen, settings)
     report = metrics_from_run(run_dir, scenes={sc.scene_id for sc in chosen})
     print(report.to_terminal())
     (run_dir / "metrics.md").write_text(report.to_markdown())
@@ -822,7 +809,28 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scenes", help="list scenario families and scene counts per split")
     s.add_argument("--scenario", help="describe one family (e.g. S3)")
     s.set_defaults(fn=cmd_scenes)
+    _add_evaluate_parsers(sub)
 
+    from hyplan.calibrate import add_parser as add_calibrate
+
+    add_calibrate(sub)
+    _add_report_parsers(sub)
+    _add_view_parser(sub)
+    _add_bench_parser(sub)
+
+    # `hyplan train` parses its own arguments (hyplan.learning.cli) so that the other commands do
+    # not import torch; this entry only lists it in the help.
+    s = sub.add_parser("train",
+                       help="train HyPlan, NavPPO, NavA2C or AutoBots (hyplan train --help)",
+                       add_help=False)  # fmt: skip
+    s.add_argument("rest", nargs=argparse.REMAINDER)
+    s.set_defaults(fn=None)
+    _add_demo_parser(sub)
+    return p
+
+
+def _add_evaluate_parsers(sub: Any) -> None:
+    """``simulate`` and ``evaluate`` (the same command under two names)."""
     for name, helptext in (
         ("simulate", "run a reference agent (reactive, oracle) on benchmark scenes"),
         ("evaluate", "run any registered agent on benchmark scenes and record them"),
@@ -866,10 +874,9 @@ def build_parser() -> argparse.ArgumentParser:
         _add_threads(s)
         s.set_defaults(fn=cmd_simulate)
 
-    from hyplan.calibrate import add_parser as add_calibrate
 
-    add_calibrate(sub)
-
+def _add_report_parsers(sub: Any) -> None:
+    """``metrics`` and ``report``."""
     s = sub.add_parser("metrics", help="Tables I and II from the MCAP files of runs")
     s.add_argument("run_dir", nargs="+",
                    help="run folders or episode .mcap files (one report)")
@@ -893,6 +900,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--reliability", help="the calibration's reliability diagram (PNG)")
     s.set_defaults(fn=cmd_report)
 
+
+def _add_view_parser(sub: Any) -> None:
     s = sub.add_parser("view", help="replay a run or an episode file in the browser")
     s.add_argument("path", help="a run folder of .mcap episodes, or one .mcap file")
     s.add_argument("--host", default="127.0.0.1",
@@ -903,6 +912,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the next free port, loudly")
     s.set_defaults(fn=cmd_view)
 
+
+def _add_bench_parser(sub: Any) -> None:
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")
     s.add_argument(
         "what", choices=["env", "recording", "perception", "planner", "nn", "train", "hyplan",
@@ -917,14 +928,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "hyplan_settled, hyplan_minmax)")  # fmt: skip
     s.set_defaults(fn=cmd_bench)
 
-    # `hyplan train` parses its own arguments (hyplan.learning.cli) so that the other commands do
-    # not import torch; this entry only lists it in the help.
-    s = sub.add_parser("train",
-                       help="train HyPlan, NavPPO, NavA2C or AutoBots (hyplan train --help)",
-                       add_help=False)  # fmt: skip
-    s.add_argument("rest", nargs=argparse.REMAINDER)
-    s.set_defaults(fn=None)
 
+def _add_demo_parser(sub: Any) -> None:
     s = sub.add_parser("demo", help="the main job: run agents on test scenes, record, report")
     s.add_argument(
         "--agents", default=None,
@@ -939,7 +944,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="run folder (default: a new folder under runs/)")
     _add_threads(s)
     s.set_defaults(fn=cmd_demo)
-    return p
 
 
 def _add_threads(s: argparse.ArgumentParser) -> None:
