@@ -28,34 +28,80 @@ from hyplan.models.navppo import make_navppo
 __all__ = ["bench_episode_pool", "bench_nn", "bench_train"]
 
 
-def bench_nn(nodes: int = 16, passes: int = 10, repeats: int = 50) -> dict[str, float]:
-    """Time :meth:`NavPPO.evaluate_nodes` for ``nodes`` belief nodes, ``passes`` MC-dropout
-    passes (DESIGN.md "Networks": one forward pass per expansion; target <= 5 ms).
+NN_BATCH_SIZES = (1, 2, 4, 8, 16, 32)
+"""Belief nodes per critic call that :func:`bench_nn` times (a search expansion's new nodes:
+the three actions times their observation branches; the root alone)."""
 
-    Five untimed calls come first; the figures are over the next ``repeats`` calls [ms].
+NN_PATHS = ("frozen", "eager")
+"""The network calls :func:`bench_nn` can time: ``frozen`` (the deployment critic,
+:class:`~hyplan.models.navppo.FrozenNodeEvaluator`) and ``eager``
+(:meth:`~hyplan.models.navppo.NavPPO.evaluate_nodes_with_state`: the training critic's
+call, and the one this benchmark used to time alone)."""
+
+
+def bench_nn(
+    passes: int = 10, sizes: tuple[int, ...] = NN_BATCH_SIZES, rounds: int = 7,
+    repeats: int = 15, paths: tuple[str, ...] = NN_PATHS,
+) -> dict[str, float]:  # fmt: skip
+    """Cost of the critic's network call per belief node and per call, one torch thread.
+
+    Each path evaluates ``n`` nodes (random images and states) with ``passes`` MC-dropout
+    passes on (masks from a seeded generator) for each ``n`` in ``sizes``. The calls are
+    timed in ``rounds`` rounds that go over every (path, size) in turn, ``repeats`` calls
+    each after untimed ones, by the thread's CPU time (``time.thread_time``: with one torch
+    thread all of a call's work runs in it, and the time other processes hold the core is
+    not counted) and by the wall clock. A size's time is the smallest of its rounds'
+    medians (load from other processes only ever adds), and a least-squares line through
+    (n, time) gives the cost per node (slope) and the fixed cost per call (intercept).
+    The batch of 16 nodes is reported too (DESIGN.md "Networks": one forward pass per
+    expansion; target <= 5 ms).
+
+    Returns:
+        per path, ``{prefix}ms_per_node`` and ``{prefix}fixed_ms_per_call`` (CPU time),
+        ``{prefix}wall_ms_per_node`` and ``{prefix}wall_fixed_ms_per_call`` [ms], the
+        prefix ``nn_`` for ``frozen`` (the deployment path, the one the targets are for)
+        and ``nn_eager_`` for ``eager``; ``median_ms`` and ``eager_median_ms``, the CPU
+        time of a call of 16 nodes [ms]; and ``passes``.
     """
+    unknown = set(paths) - set(NN_PATHS)
+    if unknown:
+        raise ValueError(f"unknown network paths {sorted(unknown)}; allowed: {', '.join(NN_PATHS)}")
     with torch_threads(1):
         torch.manual_seed(0)
         net = make_navppo().net.eval()
-        images = torch.randint(0, 256, (nodes, 84, 84, 3), dtype=torch.uint8)
-        x_in = torch.randn(nodes, net.config.x_in_size)
-        hidden = net.initial_state(nodes)
-        times = []
+        calls = {"frozen": net.frozen_evaluator(), "eager": net.evaluate_nodes_with_state}
+        inputs = {}
+        for n in sorted(set(sizes) | {16}):
+            images = torch.randint(0, 256, (n, 84, 84, 3), dtype=torch.uint8)
+            inputs[n] = (images, torch.randn(n, net.config.x_in_size), net.initial_state(n))
+        gen = torch.Generator().manual_seed(0)
+        best: dict[tuple[str, str, int], float] = {}
         with net.mc_dropout(True):
-            for i in range(repeats + 5):
-                t0 = time.perf_counter()
-                net.evaluate_nodes(images, x_in, hidden, passes)
-                if i >= 5:
-                    times.append(1e3 * (time.perf_counter() - t0))
-    arr = np.array(times)
-    return {
-        "nodes": float(nodes),
-        "passes": float(passes),
-        "mean_ms": float(arr.mean()),
-        "median_ms": float(np.median(arr)),
-        "p90_ms": float(np.percentile(arr, 90)),
-        "target_ms": 5.0,
-    }
+            for _ in range(rounds):
+                for path in paths:
+                    fn = calls[path]
+                    for n, (images, x_in, hidden) in inputs.items():
+                        for _ in range(3):
+                            fn(images, x_in, hidden, passes, gen)
+                        cpu, wall = [], []
+                        for _ in range(repeats):
+                            c0, w0 = time.thread_time(), time.perf_counter()
+                            fn(images, x_in, hidden, passes, gen)
+                            wall.append(1e3 * (time.perf_counter() - w0))
+                            cpu.append(1e3 * (time.thread_time() - c0))
+                        for clock, times in (("cpu", cpu), ("wall", wall)):
+                            key = (path, clock, n)
+                            best[key] = min(best.get(key, np.inf), float(np.median(times)))
+    out: dict[str, float] = {"passes": float(passes)}
+    ns = np.array(sizes, float)
+    for path in paths:
+        prefix = "nn_" if path == "frozen" else f"nn_{path}_"
+        for clock, name in (("cpu", prefix), ("wall", f"{prefix}wall_")):
+            per_node, fixed = np.polyfit(ns, [best[(path, clock, n)] for n in sizes], 1)
+            out[f"{name}ms_per_node"] = float(per_node)
+            out[f"{name}fixed_ms_per_call"] = float(fixed)
+        out["median_ms" if path == "frozen" else f"{path}_median_ms"] = best[(path, "cpu", 16)]
+    return out
 
 
 def _collector_rate(config: TrainConfig, decisions: int, warmup_batches: int) -> tuple[float, list]:

@@ -231,7 +231,7 @@ class MCDropout(nn.Module):
 
     NavPPO trains with MC dropout off (paper Sect. III-B) yet must keep it on in
     evaluation mode at deployment, so ``nn.Dropout``'s coupling to ``module.training``
-    is the wrong control; ``active`` is set by :func:`set_mc_dropout`.
+    is the wrong control; ``active`` is set by :meth:`NavPPO.set_mc_dropout`.
     """
 
     def __init__(self, p: float) -> None:
@@ -243,6 +243,10 @@ class MCDropout(nn.Module):
         if not self.active or self.p == 0.0:
             return x
         return F.dropout(x, self.p, training=True)
+
+    def draws(self, passes: int) -> bool:
+        """Whether ``passes`` passes through this layer differ (on, ``p > 0``, ``F > 1``)."""
+        return self.active and self.p > 0.0 and passes > 1
 
     def extra_repr(self) -> str:
         return f"p={self.p}, active={self.active}"
@@ -290,6 +294,15 @@ def dropout_masks(
         return bits[..., :features].to(torch.float32).mul_(2.0)
     keep = torch.rand(n, passes, features, generator=generator) >= p
     return keep.to(torch.float32).mul_(1.0 / (1.0 - p))
+
+
+def masked_linear_passes(
+    feats: torch.Tensor, masks: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+) -> torch.Tensor:
+    """``[n, F]`` values of a one-output linear layer (``weight [H]``, ``bias [1]``) on the
+    ``F`` dropout copies ``feats [n, H] * masks [n, F, H]``, as one batched matmul:
+    ``sum_h mask[n, f, h] * w[h] * feats[n, h] + b``."""
+    return torch.bmm(masks, (feats * weight).unsqueeze(-1)).squeeze(-1) + bias
 
 
 class NodeEvaluation(NamedTuple):
@@ -456,8 +469,7 @@ class NavPPO(nn.Module):
 
     def mc_active(self, passes: int) -> bool:
         """Whether ``passes`` critic passes draw dropout masks (MC dropout on, p > 0, F > 1)."""
-        drop = self.critic_head.module.dropout
-        return drop.active and drop.p > 0.0 and passes > 1
+        return self.critic_head.module.dropout.draws(passes)
 
     def dropout_masks(self, n: int, passes: int,
                       generator: torch.Generator | None = None) -> torch.Tensor:  # fmt: skip
@@ -478,8 +490,7 @@ class NavPPO(nn.Module):
             return lin(feats).expand(-1, passes)
         if masks is None:
             masks = self.dropout_masks(feats.shape[0], passes, generator)
-        # sum_h mask[n, f, h] * w[h] * feats[n, h] + b: the linear layer on the F masked copies
-        return torch.bmm(masks, (feats * lin.weight[0]).unsqueeze(-1)).squeeze(-1) + lin.bias
+        return masked_linear_passes(feats, masks, lin.weight[0], lin.bias)
 
     def node_heads(
         self, feats: torch.Tensor, passes: int, generator: torch.Generator | None = None,
@@ -567,18 +578,22 @@ def make_navppo(config: NavPPOConfig | None = None) -> NavPPOModules:
 class _FrozenTrunk(nn.Module):
     """Everything before the first dropout layer, for fixed weights: the image encoder, the
     LSTM step, the (dropout-free) actor logits and the dropout-free value, as one graph to
-    trace. The same arithmetic as the eager modules with the work per node cut: the image's
-    1/255 is folded into the first convolution's weights, the convolutions run channels-last
-    on the uint8 HWC image as it comes (no layout copy), and the fully connected layer's
-    columns are reordered to read the last feature map in that layout."""
+    trace. The same arithmetic as the eager modules with fewer operations: the image's 1/255
+    is folded into the first convolution's weights and ``x_in``'s scale into the LSTM's
+    input weights, the convolutions run channels-last on the uint8 HWC image as it comes
+    (no layout copy), the fully connected layer's columns are reordered to read the last
+    feature map in that layout, the LSTM's two products are one (``[emb, h]`` times
+    ``[W_ih, W_hh]``) and the actor and critic layers one."""
 
     def __init__(self, net: NavPPO) -> None:
         super().__init__()
         enc = net.encoder.module
         convs = [m for m in enc.cnn if isinstance(m, nn.Conv2d)]
         norms = [m for m in enc.cnn if isinstance(m, nn.GroupNorm)]
-        self.conv_w = [c.weight.detach().clone() for c in convs]
-        self.conv_w[0] = self.conv_w[0] / 255.0
+        # channels-last weights, as the convolutions want them for channels-last inputs
+        # (else each call copies them)
+        self.conv_w = [(c.weight.detach() / (255.0 if i == 0 else 1.0)).contiguous(
+            memory_format=torch.channels_last) for i, c in enumerate(convs)]  # fmt: skip
         self.conv_b = [c.bias.detach().clone() for c in convs]
         self.strides = [c.stride for c in convs]
         self.norms = [(g.num_groups, g.weight.detach().clone(), g.bias.detach().clone(), g.eps)
@@ -590,17 +605,22 @@ class _FrozenTrunk(nn.Module):
         self.fc_w, self.fc_b = w.reshape(fc.out_features, -1).contiguous(), fc.bias.detach().clone()
         self.ln = (ln.normalized_shape, ln.weight.detach().clone(), ln.bias.detach().clone(),
                    ln.eps)  # fmt: skip
-        self.x_scale = enc.x_scale.detach().clone()
         lstm = net.lstm.lstm
-        self.w_ih, self.b_ih = lstm.weight_ih_l0.detach().clone(), lstm.bias_ih_l0.detach().clone()
-        self.w_hh, self.b_hh = lstm.weight_hh_l0.detach().clone(), lstm.bias_hh_l0.detach().clone()
+        w_ih = lstm.weight_ih_l0.detach().clone()
+        w_ih[:, net.config.fc_size:] *= enc.x_scale.detach()  # x_in's scale folded in
+        self.w_gates = torch.cat([w_ih, lstm.weight_hh_l0.detach()], dim=1).contiguous()
+        self.b_gates = (lstm.bias_ih_l0 + lstm.bias_hh_l0).detach().clone()
         actor, critic = net.actor_head.module.linear, net.critic_head.module.linear
-        self.actor = (actor.weight.detach().clone(), actor.bias.detach().clone())
-        self.critic = (critic.weight.detach().clone(), critic.bias.detach().clone())
+        self.num_actions = actor.out_features
+        self.w_heads = torch.cat([actor.weight, critic.weight]).detach().clone()
+        self.b_heads = torch.cat([actor.bias, critic.bias]).detach().clone()
+        self.critic_w = critic.weight[0].detach().clone()
+        self.critic_b = critic.bias.detach().clone()
 
-    def forward(
+    def body(
         self, images: torch.Tensor, x_in: torch.Tensor, h: torch.Tensor, c: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(h' [n, H], c' [n, H], [logits | value] [n, 4])``."""
         x = images.permute(0, 3, 1, 2).float()  # a channels-last view of the HWC image
         for w, b, s, (groups, gw, gb, eps) in zip(self.conv_w, self.conv_b, self.strides,
                                                   self.norms):  # fmt: skip
@@ -608,24 +628,45 @@ class _FrozenTrunk(nn.Module):
         flat = x.permute(0, 2, 3, 1).reshape(x.shape[0], -1)
         shape, lw, lb, eps = self.ln
         feats = F.relu(F.layer_norm(F.linear(flat, self.fc_w, self.fc_b), shape, lw, lb, eps))
-        emb = torch.cat([feats, x_in * self.x_scale], dim=-1)
-        gates = F.linear(emb, self.w_ih, self.b_ih) + F.linear(h, self.w_hh, self.b_hh)
+        gates = F.linear(torch.cat([feats, x_in, h], dim=-1), self.w_gates, self.b_gates)
         i, fg, g, o = gates.chunk(4, dim=-1)
         c1 = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
         h1 = torch.sigmoid(o) * torch.tanh(c1)
-        return h1, c1, F.linear(h1, *self.actor), F.linear(h1, *self.critic).squeeze(-1)
+        return h1, c1, F.linear(h1, self.w_heads, self.b_heads)
+
+    def forward(
+        self, images: torch.Tensor, x_in: torch.Tensor, h: torch.Tensor, c: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(h', c', logits [n, 3], value [n])``, no dropout."""
+        h1, c1, heads = self.body(images, x_in, h, c)
+        return h1, c1, heads[:, : self.num_actions], heads[:, self.num_actions]
+
+
+class _FrozenPasses(_FrozenTrunk):
+    """:class:`_FrozenTrunk`, then the critic's ``F`` dropout passes on the masks given
+    (:func:`masked_linear_passes`) and their mean and unbiased variance, in the same graph."""
+
+    def forward(  # type: ignore[override]
+        self, images: torch.Tensor, x_in: torch.Tensor, h: torch.Tensor, c: torch.Tensor,
+        masks: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+        """``(h', c', logits [n, 3], value mean [n], value var [n])``."""
+        h1, c1, heads = self.body(images, x_in, h, c)
+        values = masked_linear_passes(h1, masks, self.critic_w, self.critic_b)
+        return (h1, c1, heads[:, : self.num_actions], values.mean(-1),
+                values.var(-1, correction=1))  # fmt: skip
 
 
 class FrozenNodeEvaluator:
     """:meth:`NavPPO.evaluate_nodes_with_state` with the per-call overhead cut (deployment).
 
     The search calls the critic once per expansion with a handful of nodes, so the Python
-    and dispatch overhead of the eager modules outweighs the arithmetic. Here everything
-    before the first dropout layer (:class:`_FrozenTrunk`: encoder, LSTM step, logits and
-    the dropout-free value) runs as one frozen ``torch.jit`` trace per batch size (made on
-    first use), and only the critic's ``F`` dropout passes follow, as one batched matmul
-    (:meth:`NavPPO.critic_passes`; the masks from the caller's generator, the same draws as
-    the eager call's). Outputs equal the eager ones to float rounding (tested).
+    and dispatch overhead of the eager modules weighs as much as the arithmetic. Here
+    everything before the first dropout layer (:class:`_FrozenTrunk`: encoder, LSTM step,
+    logits, the dropout-free value) and, with MC dropout on, the critic's ``F`` passes as
+    one batched matmul on masks drawn from the caller's generator (the eager call's masks,
+    :meth:`NavPPO.dropout_masks`) run as one frozen ``torch.jit`` trace per batch size and
+    mode (made on first use). Outputs equal the eager ones to float rounding (tested).
 
     The traces hold a copy of the weights: if any weight changes in place (an optimiser
     step) the traces are dropped and remade, so a training net stays correct.
@@ -633,27 +674,30 @@ class FrozenNodeEvaluator:
 
     def __init__(self, net: NavPPO) -> None:
         self.net = net
-        self._traces: dict[int, torch.jit.ScriptModule] = {}
+        self._traces: dict[tuple[int, bool], torch.jit.ScriptModule] = {}
         self._params = [*net.parameters(), *net.buffers()]
         self._stamp = self._versions()
+        self._dropout: MCDropout = net.critic_head.module.dropout  # read once: the
+        self._hidden = net.config.lstm_hidden  # TensorDictModule lookups cost per call
 
     def _versions(self) -> tuple[int, ...]:
         return tuple(p._version for p in self._params)
 
-    def _trunk(self, n: int, example: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
+    def _trace(self, mc: bool, example: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
         stamp = self._versions()
         if stamp != self._stamp:
             self._traces.clear()
             self._stamp = stamp
-        fn = self._traces.get(n)
+        key = (int(example[0].shape[0]), mc)
+        fn = self._traces.get(key)
         if fn is None:
             import warnings
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # tracer and deprecation notices
-                trunk = _FrozenTrunk(self.net).eval()
-                fn = torch.jit.freeze(torch.jit.trace(trunk, example, check_trace=False))
-            self._traces[n] = fn
+                module = (_FrozenPasses if mc else _FrozenTrunk)(self.net).eval()
+                fn = torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
+            self._traces[key] = fn
         return fn
 
     @torch.no_grad()
@@ -663,13 +707,15 @@ class FrozenNodeEvaluator:
         generator: torch.Generator | None = None,
     ) -> tuple[NodeEvaluation, tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
         """See :meth:`NavPPO.evaluate_nodes_with_state`."""
-        net = self.net
-        f = net.config.mc_passes if passes is None else int(passes)
-        args = (images, x_in, *hidden)
-        h1, c1, logits, value = self._trunk(int(images.shape[0]), args)(*args)
-        if net.mc_active(f):
-            values = net.critic_passes(h1, f, generator)
-            mean, var = values.mean(-1), values.var(-1, correction=1)
+        f = self.net.config.mc_passes if passes is None else int(passes)
+        h, c = hidden
+        drop = self._dropout
+        if drop.draws(f):
+            masks = dropout_masks(int(images.shape[0]), f, self._hidden, drop.p, generator)
+            args = (images, x_in, h, c, masks)
+            h1, c1, logits, mean, var = self._trace(True, args)(*args)
         else:
-            mean, var = value, torch.zeros_like(value)
+            args = (images, x_in, h, c)
+            h1, c1, logits, mean = self._trace(False, args)(*args)
+            var = torch.zeros_like(mean)
         return NodeEvaluation(mean, var, logits), (h1, c1)
