@@ -40,7 +40,7 @@ call, and the one this benchmark used to time alone)."""
 
 
 def bench_nn(
-    passes: int = 10, sizes: tuple[int, ...] = NN_BATCH_SIZES, rounds: int = 7,
+    passes: int = 10, sizes: tuple[int, ...] = NN_BATCH_SIZES, rounds: int = 15,
     repeats: int = 15, paths: tuple[str, ...] = NN_PATHS,
 ) -> dict[str, float]:  # fmt: skip
     """Cost of the critic's network call per belief node and per call, one torch thread.
