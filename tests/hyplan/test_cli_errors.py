@@ -277,7 +277,9 @@ def test_ctrl_c_says_how_to_resume_and_the_rerun_goes_on(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "hyplan.cli", "evaluate", "--agent", "isdespotp",
            "--scenario", "S1", "--limit", "6", "--max-trials", "3", "--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT's default action in the child even if this test runs in a background job
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 240
     while not list(out.glob("*.mcap")) and time.monotonic() < deadline:
         time.sleep(0.2)

@@ -60,8 +60,10 @@ def _run(case: Case, work: Path) -> tuple[subprocess.CompletedProcess, bool]:
         proc = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True,
                               timeout=TIMEOUT_S)
         return proc, False
+    # Ctrl-C's default action in the child, even where this script runs in the background
+    # (a shell starts background jobs with SIGINT ignored, and Python keeps that).
     p = subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     deadline = time.monotonic() + TIMEOUT_S
     while p.poll() is None and time.monotonic() < deadline:
         if case.interrupt_after and list(work.glob(case.interrupt_after)):
@@ -78,6 +80,10 @@ def _run(case: Case, work: Path) -> tuple[subprocess.CompletedProcess, bool]:
         p.kill()
         out, err = p.communicate()
     return subprocess.CompletedProcess(cmd, p.returncode, out, err), stopped
+
+
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _hyplan(work: Path, *args: str) -> None:
@@ -164,13 +170,16 @@ def _shipped_unchanged(work: Path, _: subprocess.CompletedProcess) -> str | None
     return None if SHIPPED.read_bytes() == SHIPPED_BYTES else f"{SHIPPED} was replaced"
 
 
+_BACKGROUND: dict[Path, subprocess.Popen] = {}
+
+
 def _both_at_once(work: Path) -> None:
     """Starts a first evaluation in the background; the case's command is the second."""
     log = open(work / "first.log", "w")  # noqa: SIM115 - the child keeps it
     p = subprocess.Popen([*HYPLAN, "evaluate", "--agent", "isdespotp", "--scenario", "S1",
                           "--limit", "3", "--max-trials", "3", "--out", "run"],
                          cwd=work, stdout=log, stderr=subprocess.STDOUT)
-    (work / "first.pid").write_text(str(p.pid))
+    _BACKGROUND[work] = p
     deadline = time.monotonic() + 120
     while not (work / "run" / ".lock").exists() and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -178,13 +187,10 @@ def _both_at_once(work: Path) -> None:
 
 
 def _first_finishes(work: Path, proc: subprocess.CompletedProcess) -> str | None:
-    pid = int((work / "first.pid").read_text())
-    for _ in range(600):
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.5)
+    first = _BACKGROUND.pop(work)
+    first.wait(timeout=TIMEOUT_S)
+    if first.returncode != 0:
+        return f"the first run failed: {(work / 'first.log').read_text()[-300:]}"
     sys.path.insert(0, str(ROOT))
     from hyplan.evaluation import episode_complete
 
@@ -414,7 +420,7 @@ def main(argv: list[str]) -> int:
         print(f"```\n$ hyplan {' '.join(case.cmd)}\n{shown}\n[exit {proc.returncode}]\n```")
         if problem:
             print(f"\n{problem}")
-        print()
+        print(flush=True)
     total = sum(counts.values())
     print(f"**{total} cases: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
           + "**")
