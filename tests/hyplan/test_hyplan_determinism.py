@@ -56,7 +56,12 @@ def test_an_episode_does_not_depend_on_what_ran_before_it() -> None:
     sim = Simulator()
     agent = _agent()
     torch.manual_seed(5)
+    np.random.seed(5)  # noqa: NPY002  (numpy's global generator is what is checked)
+    torch_state, np_state = torch.get_rng_state(), np.random.get_state()[1].copy()  # noqa: NPY002
     first = _trees(agent, sim, SCENE, seed=0)
+    # no draw from torch's or numpy's global generators anywhere in the agent's path
+    assert torch.equal(torch.get_rng_state(), torch_state)
+    assert np.array_equal(np.random.get_state()[1], np_state)  # noqa: NPY002
     assert len(first) == 3 and len(first[0]["parent"]) > 4
     phi = np.concatenate([t["phi"] for t in first])
     assert np.nanmax(phi) > 0.0 and np.nanstd(phi) > 0.0  # the masks shape the bounds
