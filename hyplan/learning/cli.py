@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hyplan.agents.overrides import OverrideError, parse_overrides
+from hyplan.agents.overrides import OverrideError, apply_overrides, parse_overrides
 from hyplan.checkpoint import (
     CheckpointError,
     CheckpointMismatchError,
@@ -46,6 +46,7 @@ from hyplan.learning.loop import (
     PLOT_NAME,
     TRAIN_ERRORS,
     EpisodeLog,
+    RunDirError,
     TrainResult,
     check_out_dir,
     check_run_dir,
@@ -362,6 +363,9 @@ def check_train_start(args: argparse.Namespace) -> TrainStart:
             f"--set applies to {', '.join(SETTINGS_CLASSES)}"
         )
     overrides = parse_overrides(args.set) if getattr(args, "set", None) else {}
+    if overrides:  # each names a field of the method's settings and a value it takes
+        module = importlib.import_module(f"hyplan.learning.{config.method}")
+        apply_overrides(getattr(module, SETTINGS_CLASSES[config.method])(), overrides)
     return TrainStart(config, resume, overwrite, overrides, done)
 
 
@@ -473,6 +477,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     debug = bool(getattr(args, "debug", False))
     try:
         start = check_train_start(args)
+        _make_run_dir(Path(start.config.out_dir))
     except (*TRAIN_ERRORS, OSError) as e:
         if debug:
             raise
@@ -486,6 +491,17 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise
         print(f"\nhyplan train: interrupted; {_resume_hint(start.config)}", file=sys.stderr)
         return 130
+
+
+def _make_run_dir(run_dir: Path) -> None:
+    """Make the run folder once every setting is checked, before any progress is shown:
+    :func:`check_out_dir` cannot see every folder that cannot be made (a virtual file
+    system, a permission that ``access`` grants to root)."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RunDirError(f"cannot make the run folder {run_dir}: {e.strerror}; give --out "
+                          "another folder") from e  # fmt: skip
 
 
 def _interrupted(e: BaseException) -> bool:
@@ -537,7 +553,9 @@ def _run(start: TrainStart, args: argparse.Namespace) -> int:
 
     try:
         result = train(config, progress=progress, resume=start.resume, overwrite=start.overwrite)
-    except CheckpointError as e:  # a resumed run of another config or code version
+    # A resumed run of another config or code version; a folder that access() allowed but
+    # that cannot be made (a read-only or virtual file system).
+    except (CheckpointError, RunDirError) as e:
         bar.close()  # first, so that the message gets a line of its own
         return report_train_error(e)
     finally:

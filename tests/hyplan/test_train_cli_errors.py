@@ -112,8 +112,11 @@ def test_out_on_a_file_under_a_file_or_unwritable_is_refused(
 
 
 def test_a_folder_that_cannot_be_made_is_a_run_dir_error(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """As on /proc, where access() lets root write but mkdir fails: one line, made before
+    the progress bar is shown."""
+
     def refuse(self: Path, *a: object, **k: object) -> None:
         raise PermissionError(13, "Permission denied", str(self))
 
@@ -121,6 +124,8 @@ def test_a_folder_that_cannot_be_made_is_a_run_dir_error(
     with pytest.raises(RunDirError, match=f"cannot make the run folder {tmp_path / 'run'}: "
                                           "Permission denied; give --out"):  # fmt: skip
         prepare_run_dir(tmp_path / "run", resume=False, overwrite=False)
+    _refused(capsys, [*TINY, "--out", str(tmp_path / "run")],
+             f"cannot make the run folder {tmp_path / 'run'}: Permission denied")  # fmt: skip
 
 
 def test_init_from_a_missing_or_unusable_checkpoint_is_refused_by_name(
