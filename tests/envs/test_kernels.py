@@ -201,10 +201,11 @@ def _kernel_step(ego, exo, st, done, accel, steer, time_s, acc, sim):
     outs += [np.zeros(b, bool) for _ in range(4)] + [np.zeros(b)]
     rest = [np.zeros_like(ego), np.zeros_like(exo), np.zeros(b)]
     rest += [np.zeros(b, bool) for _ in range(3)] + [np.zeros((b, len(REWARD_NAMES)))]
-    step_kernel(
+    world = (
         ego, exo, st.obstacles, st.obstacle_present, st.roads, st.road_present, st.goal, done,
-        accel, steer, sim.step_params, *outs, time_s, acc, sim.reward_params, *rest,
+        time_s,
     )  # fmt: skip
+    step_kernel(world, (accel, steer, acc), sim.step_params, sim.reward_params, (*outs, *rest))
     return outs + rest
 
 
