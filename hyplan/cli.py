@@ -647,87 +647,19 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 # -- bench -------------------------------------------------------------------------------
 def cmd_bench(args: argparse.Namespace) -> int:
-    targets = {
-        "sim_1_scene_numba_steps_per_s": (">=", 5000.0),
-        "sim_64_scenes_numba_scene_steps_per_s": (">=", 20000.0),
-        "intention_image_ms": ("<=", 0.3),
-        "pt_ms_p50": ("<=", 50.0),
-        "paper_tree_pt_ms_p50": ("<=", 50.0),  # searches stopped at the paper's 543 nodes
-        "astar_replan_ms_p50": ("<=", 30.0),
-        "belief_ms_p50": ("<=", 1.0),
-        "isdespotp_recording_overhead_pct": ("<=", 5.0),
-        "median_ms": ("<=", 5.0),  # NN evaluation of 16 belief nodes x 10 dropout passes
-        "nn_ms_per_node": ("<=", 0.1),  # issue 24: the critic call's cost per node, 1 thread
-        "nn_fixed_ms_per_call": ("<=", 0.3),  # and per call
-        "perceive_total_ms_mean": ("<=", 1.0),  # training's 2,000 decisions/s on 2 cores
-        "hyplan_decision_ms_p50": ("<=", 30.0),  # issue 11: HyPlan's decision time
-        "ratio_p50": ("<=", 0.5),  # HyPlan / IS-DESPOTp (the paper's ratio is 0.64)
-        "hyplan_settled_decision_ms_p50": ("<=", 30.0),  # the settled-stop option
-        "hyplan_settled_ratio_p50": ("<=", 0.5),
-        "hyplan_minmax_decision_ms_p50": ("<=", 30.0),  # the reference's confidence mapping
-        "hyplan_minmax_ratio_p50": ("<=", 0.5),
-        "hyplan_render_ms_per_node": ("<=", 0.05),
-        # issue 10: training throughput (both cores)
-        "navppo_2proc_b16_decisions_per_s": (">=", 2000.0),
-        "navppo_2proc_b32_decisions_per_s": (">=", 2000.0),
-        "navppo_update_decisions_per_s": (">=", 20000.0),
-        "hyplan_2proc_decisions_per_s": (">=", 100.0),
-        "hyplan_2proc_trials2_b32_decisions_per_s": (">=", 100.0),  # lockstep, 2 trials
-    }
-    from hyplan.bench import bench_env, bench_recording_overhead
+    """``hyplan bench GROUP``: :func:`hyplan.bench.run`, each figure beside its target."""
+    from hyplan.bench import TARGETS, run
 
-    results: dict[str, dict[str, float]] = {}
-    if args.what in ("env", "all"):
-        results["env"] = bench_env(args.seconds)
-    if args.what in ("recording", "all"):
-        from hyplan.recording import bench_recording
-
-        results["recording"] = {
-            "step_with_image_and_tree_us": bench_recording(200),
-            "step_plain_us": bench_recording(200, image=False, planner=False),
-            **bench_recording_overhead(
-                "isdespotp", ["S1/test/0400", "S3/test/0400", "S9/test/0300"]
-            ),
-            **bench_recording_overhead(
-                "reactive", [f"S3/test/{i:04d}" for i in range(0, 1288, 64)]
-            ),
-        }
-    if args.what in ("perception", "all"):
-        from hyplan.bench import bench_perception
-
-        results["perception"] = bench_perception()
-    if args.what in ("nn", "all"):
-        from hyplan.learning.bench import bench_nn
-
-        results["nn"] = bench_nn()
-    if args.what in ("train", "all"):
-        from hyplan.learning.bench import bench_train
-
-        results["train"] = bench_train()
-    if args.what in ("hyplan", "all"):
-        from hyplan.bench_hyplan import bench_hyplan
-
-        if args.agents:
-            names = _agent_list(args.agents)
-            _check_agents(names)
-            results["hyplan"] = bench_hyplan(agents=tuple(names))
-        else:
-            results["hyplan"] = bench_hyplan()
-    if args.what in ("render", "all"):
-        from hyplan.bench import bench_render
-
-        results["render"] = bench_render(args.seconds)
-    if args.what in ("planner", "all"):
-        try:
-            from hyplan.bench import bench_paper_trees, bench_planner
-        except ImportError as e:
-            print(f"planner benchmark unavailable: {e}", file=sys.stderr)
-        else:
-            results["planner"] = {**bench_planner(), **bench_paper_trees()}
+    _check_json_path(args)
+    agents = None
+    if args.agents:
+        agents = _agent_list(args.agents)
+        _check_agents(agents)
+    results = run(args.what, args.seconds, agents)
     for group, vals in results.items():
         print(f"[{group}]")
         for k, v in vals.items():
-            tgt = targets.get(k)
+            tgt = TARGETS.get(k)
             mark = ""
             if tgt is not None:
                 ok = v >= tgt[1] if tgt[0] == ">=" else v <= tgt[1]
@@ -915,12 +847,9 @@ def _add_view_parser(sub: Any) -> None:
 
 def _add_bench_parser(sub: Any) -> None:
     s = sub.add_parser("bench", help="speed benchmarks (ratios measured in one run)")
-    s.add_argument(
-        "what", choices=["env", "recording", "perception", "planner", "nn", "train", "hyplan",
-                         "render", "all"],
-        nargs="?",
-        default="env",
-    )
+    from hyplan.bench import GROUPS
+
+    s.add_argument("what", choices=[*GROUPS, "all"], nargs="?", default="env")
     s.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
     s.add_argument("--json", help="also write the figures to this JSON file")
     s.add_argument("--agents", help="`bench hyplan`: comma-separated agents to time, the "

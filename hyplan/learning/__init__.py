@@ -7,7 +7,7 @@
 * :mod:`~hyplan.learning.loop`: :func:`train`, resume, checkpoints, the per-episode log;
 * :mod:`~hyplan.learning.recording`: training episodes to MCAP;
 * :mod:`~hyplan.learning.plots`: :func:`read_log`, :func:`plot_curves`;
-* :mod:`~hyplan.learning.bench`: ``hyplan bench nn`` / ``train``;
+* :mod:`~hyplan.bench.learning`: ``hyplan bench nn`` / ``train``;
 * :mod:`~hyplan.learning.cli`: ``hyplan train`` (``add_train_arguments``, ``cmd_train``).
 """
 

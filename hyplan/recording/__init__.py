@@ -5,8 +5,9 @@ once; import ``schemas.TOPIC_*``). Writing: :class:`EpisodeWriter` (one file per
 ``writer.py``; its Foxglove views: ``foxglove.py``) and :class:`RunWriter` (a run folder with
 ``manifest.json``, ``run.py``; file names: ``names.py``); :func:`scene_parameters` gives the
 layout's ``scene`` record. Reading: :func:`read_episode` and :func:`iter_run`,
-robust to truncated, corrupt and foreign files. Depends on numpy, cv2 and mcap only (envs
-only inside the writer's summary and ``scene_parameters``), so the viewer needs no torch.
+robust to truncated, corrupt and foreign files. Episode outcomes: :mod:`.outcome`. Depends
+on numpy, cv2 and mcap only (envs only inside ``scene_parameters``, which the viewer never
+calls), so the viewer needs no torch.
 """
 
 from hyplan.recording.names import episode_filename, parse_episode_filename, split_scene_id
@@ -28,7 +29,7 @@ from hyplan.recording.reader import (
 from hyplan.recording.run import ManifestError, RunLockedError, RunWriter, run_lock
 from hyplan.recording.scene_params import scene_parameters
 from hyplan.recording.schemas import DEFAULT_EGO_SIZE_M, SCHEMA_VERSION, TOPIC_NAMES, TOPICS
-from hyplan.recording.writer import EpisodeWriter, bench_recording
+from hyplan.recording.writer import EpisodeWriter
 
 __all__ = [
     "DEFAULT_EGO_SIZE_M",
@@ -49,7 +50,6 @@ __all__ = [
     "RunWriter",
     "run_lock",
     "Steps",
-    "bench_recording",
     "episode_filename",
     "iter_run",
     "load_manifest",

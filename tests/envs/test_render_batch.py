@@ -280,7 +280,7 @@ def test_line_and_polygon_kernels_equal_cv2() -> None:
 
 
 def test_bench_render_reports_both_ways_and_the_ratio() -> None:
-    from hyplan.bench import bench_render
+    from hyplan.bench.simulation import bench_render
 
     r = bench_render(min_s=0.01, sizes=(2, 4))
     for m in (2, 4):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from hyplan.bench import bench_env
+from hyplan.bench.simulation import bench_env
 
 
 def test_bench_env_reports_every_figure_and_its_ratio() -> None:
@@ -18,7 +18,7 @@ def test_bench_env_reports_every_figure_and_its_ratio() -> None:
 
 
 def test_bench_perception_reports_every_stage() -> None:
-    from hyplan.bench import PERCEPTION_STAGES, bench_perception
+    from hyplan.bench.simulation import PERCEPTION_STAGES, bench_perception
 
     r = bench_perception(num_scenes=2, steps=3, warmup_steps=1, pool_size=20)
     assert r["perceive_decisions"] == 6.0  # 2 slots x 3 timed steps

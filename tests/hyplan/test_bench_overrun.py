@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-import hyplan.bench as bench
+import hyplan.bench.simulation as bench
 
 
 def _record(pt_ms: float, pedestrian: bool) -> dict[str, Any]:

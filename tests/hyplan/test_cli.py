@@ -359,7 +359,7 @@ def test_bench_hyplan_refuses_an_unknown_agent_by_name(capsys) -> None:
 
 
 def test_bench_hyplan_times_the_named_agents_with_ratios_to_the_first() -> None:
-    from hyplan.bench_hyplan import bench_hyplan
+    from hyplan.bench.decisions import bench_hyplan
 
     out = bench_hyplan(scenes=("S6/test/0100",), agents=("isdespotp", "hyplan_minmax"),
                        max_decisions=3)  # fmt: skip

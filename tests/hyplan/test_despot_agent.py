@@ -161,7 +161,7 @@ def test_episode_on_easy_scene_reaches_goal() -> None:
 
 
 def test_bench_planner_reports_every_figure() -> None:
-    from hyplan.bench import bench_planner
+    from hyplan.bench.simulation import bench_planner
 
     r = bench_planner(n_decisions=3, scenes=("S1/test/0400",), num_scenarios=16, max_trials=3)
     assert r["decisions"] == 3

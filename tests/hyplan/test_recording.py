@@ -24,7 +24,6 @@ from hyplan.recording import (
     ForeignFileError,
     IncompatibleVersionError,
     RunWriter,
-    bench_recording,
     episode_filename,
     iter_run,
     parse_episode_filename,
@@ -324,6 +323,8 @@ def test_a_name_that_is_not_utf8_text_is_refused_by_name() -> None:
 
 
 def test_bench_recording_runs() -> None:
+    from hyplan.bench.recording import bench_recording
+
     us = bench_recording(10, image=True, planner=True)
     assert 0 < us < 1e5
 

@@ -20,7 +20,7 @@ import torch
 from envs import Simulator, parse_scene_id
 from hyplan.agents import make_agent
 from hyplan.agents.loop import run_episode
-from hyplan.bench_hyplan import DEFAULT_HYPLAN_BENCH_SCENES
+from hyplan.bench.decisions import DEFAULT_HYPLAN_BENCH_SCENES
 
 
 def main() -> None:

@@ -1,6 +1,7 @@
 """Before/after timing of the perception pipeline with one benchmark function.
 
-Loads ``bench_perception`` from this tree's ``hyplan/bench.py`` by file path and runs it on
+Loads ``bench_perception`` from this tree's ``hyplan/bench/simulation.py`` (``hyplan/bench.py``
+when this was measured) by file path and runs it on
 whatever ``envs`` / ``planners`` / ``hyplan`` the interpreter imports, so the old code is
 measured by the same function from a worktree of the old commit. It also records the CPU
 time of every perceive (``time.thread_time``), which the load of other processes on the

@@ -2,8 +2,7 @@
 
 :func:`bench_env` times the simulator (both backends, 1 and 64 scenes, 1,500 particles),
 the TorchRL env and the intention image; :func:`bench_perception` the perception pipeline
-as training runs it (one pipeline per env slot); :func:`bench_recording_overhead` the same
-episodes with and without MCAP recording; the planning-effort benchmark of IS-DESPOTp
+as training runs it (one pipeline per env slot); the planning-effort benchmark of IS-DESPOTp
 (paper Table II; REFERENCE.md section 1) follows. :func:`bench_render` times the search
 nodes' intention images, one ``render`` per node against one ``render_batch`` call.
 
@@ -22,7 +21,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,7 +37,6 @@ __all__ = [
     "bench_paper_trees",
     "bench_perception",
     "bench_planner",
-    "bench_recording_overhead",
     "bench_render",
 ]
 
@@ -284,30 +281,6 @@ def bench_env(min_s: float = 1.0) -> dict[str, float]:
         out["sim_1_scene_numba_steps_per_s"] / out["sim_1_scene_numpy_steps_per_s"]
     )
     return out
-
-
-def bench_recording_overhead(agent: str, scene_ids: list[str]) -> dict[str, float]:
-    """Wall time of the same episodes with and without MCAP recording, in one run."""
-    import tempfile
-
-    from envs import Simulator, parse_scene_id
-    from hyplan.agents import make_agent, run_scenes
-
-    sim = Simulator()
-    chosen = [parse_scene_id(s) for s in scene_ids]
-    run_scenes(chosen[:1], make_agent(agent, sim), sim)  # warm up (compilation, caches)
-    t0 = time.perf_counter()
-    run_scenes(chosen, make_agent(agent, sim), sim)
-    plain = time.perf_counter() - t0
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        run_scenes(chosen, make_agent(agent, sim), sim, Path(tmp) / "run")
-        recorded = time.perf_counter() - t0
-    return {
-        f"{agent}_eval_s_without_recording": plain,
-        f"{agent}_eval_s_with_recording": recorded,
-        f"{agent}_recording_overhead_pct": 100.0 * (recorded - plain) / plain,
-    }
 
 
 PERCEPTION_STAGES: tuple[str, ...] = ("predict", "costmap", "path", "steer", "image", "total")
