@@ -415,6 +415,9 @@ def _resumed_config(args: argparse.Namespace, run_dir: Path) -> tuple[TrainConfi
             f"--resume: the run in {run_dir} was trained with {'; '.join(conflicts)}: drop "
             "these options to continue it as it was, or start a new run in another --out"
         )
+    # The folder it is in now (it may have moved since, or been named relative to another
+    # working folder).
+    run_config = dataclasses.replace(run_config, out_dir=str(run_dir))
     return config_from_args(args, base=run_config), done
 
 

@@ -195,7 +195,10 @@ def test_resume_continues_with_the_runs_own_settings(tmp_path: Path) -> None:
     p = argparse.ArgumentParser()
     add_train_arguments(p)
     run = tmp_path / "run"
-    cfg = _fake_run(run, 3, method="hyplan", lr=1e-3, max_trials=2, families=("S1",))
+    cfg = _fake_run(tmp_path / "before", 3, method="hyplan", lr=1e-3, max_trials=2,
+                    families=("S1",))  # fmt: skip
+    (tmp_path / "before").rename(run)  # the folder moved since
+    cfg = dataclasses.replace(cfg, out_dir=str(run))
     start = check_train_start(p.parse_args(["--resume", "--out", str(run), "--episodes", "7",
                                             "--lr", "0.001"]))  # fmt: skip
     assert start.done == 3 and start.resume
