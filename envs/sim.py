@@ -360,16 +360,12 @@ class Simulator:
         impact, time_s, reward = np.empty(b), np.empty(b), np.empty(b)
         ego, exo = np.empty_like(state.ego), np.empty_like(state.exo)
         comps = np.empty((b, len(REWARD_NAMES)))
-        # The kernel's StepWorld, StepCommand and StepOutputs, as plain tuples.
-        world = (
+        step_kernel(
             state.ego, state.exo, state.obstacles, state.obstacle_present, state.roads,
-            state.road_present, state.goal, state.done, state.time_s,
+            state.road_present, state.goal, state.done, accel, steer, self._kernel_params[0],
+            ego_k, exo_k, last, crash, near, goal, off, impact,
+            state.time_s, acc, self._kernel_params[1], ego, exo, time_s, done, term, trunc, comps,
         )  # fmt: skip
-        out = (
-            ego_k, exo_k, last, crash, near, goal, off, impact, ego, exo, time_s, done, term,
-            trunc, comps,
-        )  # fmt: skip
-        step_kernel(world, (accel, steer, acc), *self._kernel_params, out)
         new = replace(state, ego=ego, exo=exo, time_s=time_s, done=done)
         np.sum(comps, axis=1, out=reward)
         components = {name: comps[:, i] for i, name in enumerate(REWARD_NAMES)}

@@ -360,14 +360,11 @@ def _make_model_step_kernel(envs_stamp: str) -> Any:
         new_ego = np.empty((n, _NE))
         new_exo = np.empty((n, n_exo, _NX))
         comps = np.empty((n, 6))
-        world = (
-            ego, exo, obstacles, obstacle_present, roads, road_present, goal, done, time_s
+        step_kernel(
+            ego, exo, obstacles, obstacle_present, roads, road_present, goal, done, accel, steer,
+            step_params, ego_k, exo_k, last, crash, near, goal_hit, off_road, impact, time_s,
+            executed, reward_params, new_ego, new_exo, new_time, new_done, term, trunc, comps,
         )  # fmt: skip
-        out = (
-            ego_k, exo_k, last, crash, near, goal_hit, off_road, impact, new_ego, new_exo,
-            new_time, new_done, term, trunc, comps,
-        )  # fmt: skip
-        step_kernel(world, (accel, steer, executed), step_params, reward_params, out)
         nxt = states.copy()
         rewards = np.empty(n)
         terminal = np.empty(n, np.bool_)

@@ -201,11 +201,10 @@ def _kernel_step(ego, exo, st, done, accel, steer, time_s, acc, sim):
     outs += [np.zeros(b, bool) for _ in range(4)] + [np.zeros(b)]
     rest = [np.zeros_like(ego), np.zeros_like(exo), np.zeros(b)]
     rest += [np.zeros(b, bool) for _ in range(3)] + [np.zeros((b, len(REWARD_NAMES)))]
-    world = (
+    step_kernel(
         ego, exo, st.obstacles, st.obstacle_present, st.roads, st.road_present, st.goal, done,
-        time_s,
+        accel, steer, sim.step_params, *outs, time_s, acc, sim.reward_params, *rest,
     )  # fmt: skip
-    step_kernel(world, (accel, steer, acc), sim.step_params, sim.reward_params, (*outs, *rest))
     return outs + rest
 
 
