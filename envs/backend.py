@@ -4,7 +4,7 @@ Every hot function of the project has two twins that compute the same thing: a r
 numpy reference and a compiled numba kernel (STYLE.md: "a fast kernel lives next to a slow
 reference version, and a test holds them equal"). This switch picks one for all of them:
 the simulator's step (:meth:`envs.sim.Simulator.step`), the driving model's step, bounds
-and observation keys (:mod:`planners.driving_model`) and the search's bookkeeping
+and observation keys (:mod:`planners.driving.model`) and the search's bookkeeping
 (:mod:`planners.search`). ``envs`` is the lowest package, so the switch lives here and
 the planners import it.
 

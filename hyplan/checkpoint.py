@@ -113,6 +113,18 @@ def _type_name(obj: object) -> str:
     return f"{t.__module__}.{t.__qualname__}"
 
 
+MOVED_CONFIG_TYPES: dict[str, str] = {
+    "planners.autobots.AutobotsConfig": "planners.path.autobots.AutobotsConfig",
+}
+"""Config classes that moved to another module, by the name a checkpoint saved before the
+move records (the planners/ layout put the predictor under ``planners/path/``): the same
+class, so such a checkpoint still loads; any other name must match exactly."""
+
+
+def _same_type(saved: str, config: object) -> bool:
+    return MOVED_CONFIG_TYPES.get(saved, saved) == _type_name(config)
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
     """A (nested, frozen) dataclass config as plain data."""
     if not dataclasses.is_dataclass(config) or isinstance(config, type):
@@ -271,7 +283,7 @@ def load_checkpoint(
     if kind is not None and raw["kind"] != kind:
         diffs.append(("kind", raw["kind"], kind))
     if config is not None:
-        if raw["config_type"] != _type_name(config):
+        if not _same_type(raw["config_type"], config):
             diffs.append(("config_type", raw["config_type"], _type_name(config)))
         diffs += _dict_differences(raw["config"], config_to_dict(config), "config")
     if diffs:

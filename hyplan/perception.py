@@ -14,8 +14,8 @@ visible exo positions and their history, the layout) and writes
 The pipeline is stateful per episode (the kept hybrid A* path and the ego's past path),
 so the transform keeps one pipeline per batch slot and resets a slot's pipeline when the
 env resets that slot (``"_reset"`` mask; all slots when there is none). The latest
-:class:`~planners.pipeline.Perception` of each slot is kept in :attr:`last` for callers
-in the same process (recording, tests).
+:class:`~planners.pipeline.Perception` of each slot is kept in
+:attr:`PerceptionTransform.last` for callers in the same process (recording, tests).
 """
 
 from __future__ import annotations

@@ -3,12 +3,12 @@
 Each decision, from an observation (ego state, visible exo positions and their history,
 the scene's layout):
 
-1. **predict** the exo agents' paths (:class:`planners.prediction.TrajectoryPredictor`;
+1. **predict** the exo agents' paths (:class:`planners.path.prediction.TrajectoryPredictor`;
    constant velocity now, AutoBots later);
 2. **costmap**: the layout's static layer (built once per layout, shared by all pipelines)
-   plus the predicted paths (:meth:`planners.costmap.Costmap.with_predictions`), drawn only
+   plus the predicted paths (:meth:`planners.path.costmap.Costmap.with_predictions`), drawn only
    when hybrid A* replans: whether the kept path is still valid reads the static layer only;
-3. **path**: weighted hybrid A* (:class:`planners.path_planner.PathPlanner`, which keeps its
+3. **path**: weighted hybrid A* (:class:`planners.path.planner.PathPlanner`, which keeps its
    path while valid) to a goal on the route 40-60 m ahead (or the route's end); when the
    search fails or raises, the route itself is followed and the reason recorded;
 4. **steer**: pure pursuit on the path (``envs.control.pure_pursuit``);
@@ -36,9 +36,9 @@ from envs.geometry import box_corners
 from envs.render import IntentionRenderer
 from envs.scenarios import PEDESTRIAN_SIZE_M, layout
 from envs.state import Ego
-from planners.costmap import Costmap, PredictionTimeWindow, build_static_costmap
-from planners.path_planner import PathPlanner, PathPlannerConfig
-from planners.prediction import (
+from planners.path.costmap import Costmap, PredictionTimeWindow, build_static_costmap
+from planners.path.planner import PathPlanner, PathPlannerConfig
+from planners.path.prediction import (
     PredictionContext,
     TrajectoryPredictor,
     named_predictor,
@@ -69,11 +69,11 @@ class PipelineConfig:
         render_image: draw the intention image (policies without a network may skip it).
         prediction_time_window_s: draw into the costmap only the predicted points the ego
             reaches within this many seconds of the agent's time there
-            (:class:`planners.costmap.PredictionTimeWindow`); None (default) draws all,
+            (:class:`planners.path.costmap.PredictionTimeWindow`); None (default) draws all,
             as every recorded result so far did.
         predictor: the exo-path predictor when none is passed to the pipeline: ``"cv"``
             (constant velocity, the default: the shipped networks were trained with it) or
-            ``"autobots"`` (:mod:`planners.autobots`, the shipped checkpoint, loaded once
+            ``"autobots"`` (:mod:`planners.path.autobots`, the shipped checkpoint, loaded once
             per process when the first such pipeline is made).
         path: hybrid A* and path-reuse parameters.
     """

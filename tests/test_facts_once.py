@@ -143,7 +143,7 @@ def test_the_env_limit_and_the_planner_profile_read_the_one_grip_speed() -> None
     braking b over the one segment before the first curved point, is its square plus 2 b ds."""
     from envs.control import curve_speed_limit
     from envs.state import Ego
-    from planners.driving_bounds import grip_speed_profile
+    from planners.driving.bounds import grip_speed_profile
 
     r, dth = 6.0, 0.05
     path = _arc(r, dth, 40)

@@ -1,4 +1,4 @@
-"""Training data and training of the AutoBots predictor (:mod:`planners.autobots`; paper
+"""Training data and training of the AutoBots predictor (:mod:`planners.path.autobots`; paper
 Sec. III-A, REFERENCE.md 5).
 
 * :func:`record_windows` drives the simulator over a split's scenes with a mix of ego
@@ -30,7 +30,7 @@ from envs.sim import Simulator
 from envs.state import AgentKind, Ego, Exo
 from hyplan.agents.reactive import ReactiveConfig, curve_action, reactive_action
 from hyplan.checkpoint import config_to_dict, save_checkpoint
-from planners.autobots import (
+from planners.path.autobots import (
     AUTOBOTS_KIND,
     AutobotsConfig,
     AutobotsModel,
@@ -40,7 +40,7 @@ from planners.autobots import (
     autobots_loss,
     to_ego_frame,
 )
-from planners.prediction import velocity_from_history
+from planners.path.prediction import velocity_from_history
 
 __all__ = [
     "AutobotsTrainConfig",
@@ -364,9 +364,9 @@ def window_errors(
     """Per-agent errors of AutoBots and constant velocity on ``windows``, as deployed.
 
     Constant velocity extrapolates the finite-difference velocity of the two latest valid
-    history samples (:func:`planners.prediction.velocity_from_history`, the pipeline's);
+    history samples (:func:`planners.path.prediction.velocity_from_history`, the pipeline's);
     AutoBots predicts its most probable mode's mean, and constant velocity for agents with
-    fewer than two valid samples (:class:`planners.autobots.AutobotsPredictor`'s rule).
+    fewer than two valid samples (:class:`planners.path.autobots.AutobotsPredictor`'s rule).
 
     Returns:
         ``{"ade_ab", "fde_ab", "ade_cv", "fde_cv"}`` m, ``[M, A]`` (NaN where no target).

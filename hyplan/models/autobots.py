@@ -1,8 +1,9 @@
-"""The shipped AutoBots predictor: loading its checkpoint (the model is :mod:`planners.autobots`).
+"""The shipped AutoBots predictor: loading its checkpoint (the model:
+:mod:`planners.path.autobots`).
 
 ``planners`` does not import ``hyplan`` (DESIGN.md's one-way arrows), so the checkpoint
 format and the shipped file live here. :func:`register_shipped_predictor` registers the
-name ``"autobots"`` with :func:`planners.prediction.register_predictor`, which is how
+name ``"autobots"`` with :func:`planners.path.prediction.register_predictor`, which is how
 ``PipelineConfig(predictor="autobots")`` finds it; the agents and the perception transform
 call it where their config names that predictor.
 """
@@ -14,8 +15,8 @@ from pathlib import Path
 
 from calibration.store import major_minor
 from hyplan.checkpoint import CheckpointMismatchError, code_version, load_checkpoint
-from planners.autobots import AUTOBOTS_KIND, AutobotsConfig, AutobotsModel, AutobotsPredictor
-from planners.prediction import register_predictor
+from planners.path.autobots import AUTOBOTS_KIND, AutobotsConfig, AutobotsModel, AutobotsPredictor
+from planners.path.prediction import register_predictor
 
 __all__ = ["SHIPPED_CHECKPOINT", "load_autobots", "register_shipped_predictor",
            "shipped_predictor"]  # fmt: skip

@@ -2,10 +2,10 @@
 REFERENCE.md section 7).
 
 The generator reads, per pedestrian slot, the belief over the 182 intentions (180 goal
-headings, "stop", "trigger"; :class:`planners.belief.IntentionBelief`) and the slot's
+headings, "stop", "trigger"; :class:`planners.driving.belief.IntentionBelief`) and the slot's
 observed geometry relative to the ego (:class:`SlotFeature`), and outputs the attention
 ``w [N, 182]``, the distribution the planner's root scenarios are drawn from (weighted
-``b / w``, :class:`planners.driving_model.DrivingModel`). The critic reads the same inputs
+``b / w``, :class:`planners.driving.model.DrivingModel`). The critic reads the same inputs
 and an attention ``w`` and predicts the planner's root value of the decision searched with
 it; the generator is trained to make that value low (min-max, :mod:`hyplan.learning.leader`).
 
@@ -41,7 +41,7 @@ from torch import nn
 
 from envs.config import DEFAULT_CONFIG
 from envs.state import Ego
-from planners.belief import IntentionBelief, intention_headings
+from planners.driving.belief import IntentionBelief, intention_headings
 
 __all__ = [
     "EgoFeature",

@@ -101,8 +101,11 @@ SCHEMA_MAJOR = 2
 READABLE_MAJORS: tuple[int, ...] = (1, 2)
 """Format versions the reader understands (1: nested-list layout, mixed-type kinds)."""
 DEFAULT_EGO_SIZE_M: tuple[float, float] = (4.5, 1.8)
-"""(length, width) [m] of the ego when a file's layout does not say; equal to
-``envs.config.EgoConfig()``'s (a test holds them equal; recording does not import envs)."""
+"""(length, width) [m] of the ego for an older file whose layout does not say: the reader's
+fallback only. The size a file records comes from the simulator that ran it (the episode
+loop's layout record, ``sim.config.ego``). Retyped here, not imported, because recording
+does not import envs; equal to ``envs.config.EgoConfig()``'s default (held equal by
+``tests/test_facts_once.py``)."""
 
 
 @dataclass(frozen=True)

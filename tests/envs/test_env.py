@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -98,7 +100,7 @@ def test_batched_env_resets_done_slots_only() -> None:
 
 @pytest.mark.slow
 def test_parallel_env_and_collector() -> None:
-    penv = ParallelEnv(2, lambda: CTS2Env(split="test", families="S1"))
+    penv = ParallelEnv(2, functools.partial(CTS2Env, split="test", families="S1"))
     try:
         check_env_specs(penv)
     finally:
@@ -108,6 +110,7 @@ def test_parallel_env_and_collector() -> None:
         reactive_policy(),
         frames_per_batch=64,
         total_frames=128,
+        auto_register_policy_transforms=False,  # the agents keep their own state
     )
     batches = list(coll)
     coll.shutdown()
@@ -116,7 +119,7 @@ def test_parallel_env_and_collector() -> None:
 
 
 def test_parallel_env_steps() -> None:
-    penv = ParallelEnv(2, lambda: CTS2Env(split="test", families="S1"))
+    penv = ParallelEnv(2, functools.partial(CTS2Env, split="test", families="S1"))
     try:
         td = penv.rollout(10, reactive_policy())
         assert td.batch_size == torch.Size([2, 10])

@@ -117,6 +117,10 @@ def _constant_nets(logits: list[float]) -> tuple[ProbabilisticActor, TensorDictM
     return actor, TensorDictModule(nn.Linear(2, 3), in_keys=["obs"], out_keys=["action_value"])
 
 
+# The training loop attaches TorchRL's SoftUpdate to the loss (train_hylear); this test
+# checks the loss alone against the hand computation, so TorchRL's notice that no target
+# updater is attached does not apply.
+@pytest.mark.filterwarnings("ignore:No target network updater:UserWarning")
 def test_sac_loss_equals_the_hand_computation() -> None:
     pi = [0.5, 0.25, 0.25]
     actor, qvalue = _constant_nets([math.log(p) for p in pi])
@@ -149,9 +153,9 @@ def test_sac_loss_equals_the_hand_computation() -> None:
     neg_entropy = sum(p * math.log(p) for p in pi)
     target_entropy = 0.98 * math.log(3)
     loss_alpha = -math.log(alpha) * (neg_entropy + target_entropy)  # 0 at alpha = 1
-    assert float(out["loss_qvalue"]) == pytest.approx(loss_q, rel=1e-5)
-    assert float(out["loss_actor"]) == pytest.approx(loss_actor, rel=1e-5)
-    assert float(out["loss_alpha"]) == pytest.approx(loss_alpha, abs=1e-7)
+    assert float(out["loss_qvalue"].detach()) == pytest.approx(loss_q, rel=1e-5)
+    assert float(out["loss_actor"].detach()) == pytest.approx(loss_actor, rel=1e-5)
+    assert float(out["loss_alpha"].detach()) == pytest.approx(loss_alpha, abs=1e-7)
     assert float(out["entropy"]) == pytest.approx(-neg_entropy, rel=1e-5)
     # the temperature's gradient has the sign that moves entropy towards the target
     (out["loss_alpha"]).backward()
@@ -162,7 +166,7 @@ def test_sac_loss_equals_the_hand_computation() -> None:
     y3 = [0.5 + gamma**3 * v_next, -1.0]
     loss_q3 = np.mean([sum((qs[j][a] - y3[i]) ** 2 for j in range(2))
                        for i, a in enumerate([1, 2])])  # fmt: skip
-    assert float(loss(batch)["loss_qvalue"]) == pytest.approx(loss_q3, rel=1e-5)
+    assert float(loss(batch)["loss_qvalue"].detach()) == pytest.approx(loss_q3, rel=1e-5)
 
 
 def test_a_fixed_temperature_does_not_learn() -> None:

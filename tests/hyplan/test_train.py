@@ -207,7 +207,7 @@ def test_upper_bound_is_never_below_ltr() -> None:
 
     def spy(query):
         u = upper(query)
-        seen.append((u, critic._cache_ltr.copy()))
+        seen.append((u, np.array(query.lower)))  # L_tr: the search's lower bound
         return u
 
     critic.upper = spy  # type: ignore[method-assign]
@@ -219,28 +219,34 @@ def test_upper_bound_is_never_below_ltr() -> None:
     assert dec.value < -900
 
 
-def test_confidence_hook_blends_the_lower_bound() -> None:
+def test_a_confidence_blends_the_lower_bound() -> None:
+    """With ``prune`` the critic hands phi to the search with U, and the search stores
+    ``L = (1 - phi) L_tr + phi U`` for every new node."""
     from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
+    from planners.model import UpperBound
 
     torch.manual_seed(0)
     net = make_navppo().net
     cfg = HyPlanConfig.for_training(num_scenarios=16, max_trials=3, time_budget_s=30.0)
-    lowers: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    planner = HyPlanAgent(net, cfg, confidence=lambda mean, var: np.full(mean.shape, 0.5))
-    lower = planner.critic.lower
+    uppers: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    planner = HyPlanAgent(net, dataclasses.replace(cfg, prune=True))
+    planner.critic.value_stats = lambda mean, var: (mean, var, np.full(mean.shape, 0.5))
+    upper = planner.critic.upper
 
     def spy(query):
-        out = lower(query)
-        lowers.append((out, planner.critic._cache_ltr.copy(), planner.critic._cache_upper))
+        out = upper(query)
+        assert isinstance(out, UpperBound)
+        np.testing.assert_array_equal(out.confidence, 0.5)
+        uppers.append((np.array(query.node_ids), np.array(query.lower), out.values))
         return out
 
-    planner.critic.lower = spy  # type: ignore[method-assign]
+    planner.critic.upper = spy  # type: ignore[method-assign]
     planner.reset(None, 0)
     obs, _ = _first_observation()
-    _decide(planner, obs, net)
-    assert lowers
-    for out, ltr, up in lowers:
-        np.testing.assert_allclose(out, 0.5 * ltr + 0.5 * up)
+    lower = _decide(planner, obs, net).info["tree"]["default_lower"]
+    assert uppers
+    for ids, ltr, up in uppers:
+        np.testing.assert_allclose(lower[ids], 0.5 * ltr + 0.5 * up)
 
 
 def test_training_episodes_are_recorded_to_mcap(tmp_path) -> None:
@@ -639,7 +645,7 @@ def test_mc_dropout_in_training_is_on_for_the_gradient_steps_only() -> None:
 def test_training_reward_presets() -> None:
     from envs.actions import Action
     from envs.config import DEFAULT_CONFIG, RewardConfig
-    from planners.driving_model import planner_reward
+    from planners.driving.model import planner_reward
 
     ref = RewardConfig.reference()
     assert ref.speed == 0.005 and ref.near_miss == 0.0

@@ -53,7 +53,7 @@ def test_no_kernel_compiles_inside_the_first_decision_of_a_fresh_process() -> No
     decision are compiled (or loaded from the cache) before it is timed (counted, not
     timed: a PT comparison with the median failed under load). Without the warm-up the
     first decision loads 16 kernels (checked by hand with ``--no-warm-up``). Measured:
-    the second decision still loads ``planners.costmap.distance_kernel`` (the warm-up's
+    the second decision still loads ``planners.path.costmap.distance_kernel`` (the warm-up's
     pedestrian decision does not reach it), so only the first is asserted."""
     import json
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from envs import Simulator, layout, parse_scene_id
-from planners.hybrid_astar import PlanResult, PlanStatus
+from planners.path.hybrid_astar import PlanResult, PlanStatus
 from planners.pipeline import PerceptionPipeline, PipelineConfig, route_goal_index
 
 
@@ -117,8 +117,8 @@ def test_pipeline_equals_the_numpy_reference_over_an_episode(
     from envs.backend import use_backend
     from envs.control import pure_pursuit
     from hyplan.agents.base import ObservationHistory
-    from planners import hybrid_astar
     from planners import pipeline as pipeline_module
+    from planners.path import hybrid_astar
 
     base = PipelineConfig()
     config = replace(base, path=replace(base.path, search=replace(

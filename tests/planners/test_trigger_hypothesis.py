@@ -13,8 +13,8 @@ from envs.scenarios import GRIDS
 from hyplan.agents import AgentObservation, Decision, run_episode
 from hyplan.agents.despot import DespotAgent, hand_made_bounds
 from hyplan.agents.isdespotp import isdespotp_config
-from planners.belief import BENCHMARK_TRIGGER_DISTANCES_M, BeliefConfig, IntentionBelief
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.driving.belief import BENCHMARK_TRIGGER_DISTANCES_M, BeliefConfig, IntentionBelief
+from planners.driving.model import DrivingModel, DrivingModelConfig, DrivingWorld
 from planners.search import DespotConfig
 
 GAMMA = 0.98

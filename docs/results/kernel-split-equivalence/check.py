@@ -18,7 +18,7 @@ What it steps (seeded, numba backend):
 - the same with the scenes' particles (static arrays of batch dimension 1, as the planner
   steps them): 4 scenes x 32 particles for 60 decisions;
 - the planner's driving model (``DrivingModel.step``, the compiled transition that calls
-  the simulator's kernel) on 3000 varied S3 rows (those of tests/planners/test_kernels.py)
+  the simulator's kernel) on 3000 varied S3 rows (those of tests/planners/driving/test_kernels.py)
   for each of five model configs, chained for 20 decisions: next states, rewards,
   terminal flags, observation keys and importance ratios.
 

@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 
-import planners.driving_model as dm
+import planners.driving.model as dm
 from envs import Action, Ego, Exo, Simulator, parse_scene_id
 from hyplan.agents import make_agent, run_episode
 

@@ -24,8 +24,8 @@ import torch
 from envs.state import AgentKind
 from hyplan.learning.autobots import Windows, record_windows, window_errors
 from hyplan.models.autobots import SHIPPED_CHECKPOINT, load_autobots
-from planners.autobots import AutobotsPredictor
-from planners.prediction import (
+from planners.path.autobots import AutobotsPredictor
+from planners.path.prediction import (
     ConstantVelocityPredictor,
     PredictionContext,
     velocity_from_history,

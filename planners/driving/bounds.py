@@ -1,8 +1,8 @@
 """The hand-made bounds of the driving POMDP in numpy (IS-DESPOTp; REFERENCE.md 2, 3 and 8).
 
-The readable references of the compiled bound kernels in :mod:`planners._driving_kernels`
-(``tests/planners/test_kernels.py`` holds them equal); :class:`DrivingModel
-<planners.driving_model.DrivingModel>` picks one by the backend switch of
+The readable references of the compiled bound kernels in :mod:`planners.driving._kernels`
+(``tests/planners/driving/test_kernels.py`` holds them equal); :class:`DrivingModel
+<planners.driving.model.DrivingModel>` picks one by the backend switch of
 :mod:`envs.backend`. Both read one typed record, :class:`BoundParams`.
 
 * :func:`lower_paper_numpy`, the paper's L_tr (Sec. III-C, "the collision penalty
@@ -66,7 +66,7 @@ cosine is +-6e-17) counts as approaching, whatever the rounding."""
 
 FORBID_EPS_MPS = 1e-6
 """[m/s] "at top speed" / "at standstill" of the model's forbidden commands (within this of
-v_max / 0; :attr:`planners.driving_model.DrivingModelConfig.forbid_idle_changes`)."""
+v_max / 0; :attr:`planners.driving.model.DrivingModelConfig.forbid_idle_changes`)."""
 
 
 class BoundParams(NamedTuple):

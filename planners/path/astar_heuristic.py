@@ -4,7 +4,7 @@ Dolgov et al. (IJRR 2010) take the larger of the Euclidean distance and the shor
 obstacle-avoiding path of a point that ignores the car's kinematics. Here that path is an
 8-connected Dijkstra from the goal on a coarse grid of the cells the rear axle can occupy,
 scaled so that it never exceeds the Euclidean length of a path in open space (see
-:func:`build_heuristic`). :class:`planners.hybrid_astar.HybridAStarPlanner` caches one grid
+:func:`build_heuristic`). :class:`planners.path.hybrid_astar.HybridAStarPlanner` caches one grid
 per (static costmap layer, goal cell) in a cache that all its instances share.
 """
 
@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from envs.backend import get_backend
-from planners.costmap import Costmap
+from planners.path.costmap import Costmap
 
 __all__ = ["Heuristic", "build_heuristic", "heuristic_goal_cell"]
 
@@ -222,7 +222,7 @@ def heuristic_goal_cell(
     """``(cell edge m, (row, col) of the goal)`` on the grid of :func:`build_heuristic`.
 
     With the costmap's static layer and the car width, these are all that the heuristic
-    grid depends on, so they key its cache (:class:`planners.hybrid_astar.HybridAStarPlanner`).
+    grid depends on, so they key its cache (:class:`planners.path.hybrid_astar.HybridAStarPlanner`).
     """
     factor = _coarse_factor(costmap, resolution_m)
     cell_m = factor * costmap.resolution_m

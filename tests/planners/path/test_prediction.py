@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planners.prediction import (
+from planners.path.prediction import (
     ConstantVelocityPredictor,
     TrajectoryPredictor,
     velocity_from_history,

@@ -19,7 +19,7 @@ Modes are per agent (marginal predictions, as AutoBot-Ego for each agent). The l
 :func:`autobots_loss`: mode-posterior-weighted Gaussian NLL, the KL of the posterior to the
 mode probabilities (what trains them), an entropy term on the mode probabilities and
 ``ade_weight`` x min-over-modes (ADE + FDE). :class:`AutobotsPredictor` fills
-:class:`planners.prediction.TrajectoryPredictor` with the most probable mode's mean.
+:class:`planners.path.prediction.TrajectoryPredictor` with the most probable mode's mean.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from planners.prediction import ConstantVelocityPredictor, PredictionContext
+from planners.path.prediction import ConstantVelocityPredictor, PredictionContext
 
 __all__ = [
     "AUTOBOTS_KIND",
@@ -307,7 +307,7 @@ def agent_inputs(
         position, velocity (finite difference of consecutive valid samples, else 0), the
         valid and is-ego flags; ``anchor`` is each agent's constant-velocity path from its
         last valid sample (velocity of its two latest valid samples, as
-        :func:`planners.prediction.velocity_from_history`; zero with fewer), which the
+        :func:`planners.path.prediction.velocity_from_history`; zero with fewer), which the
         model's means are offsets from.
     """
     rel_t = torch.as_tensor(rel, dtype=torch.float32)
@@ -481,7 +481,7 @@ def scene_inputs(
 
 
 class AutobotsPredictor:
-    """:class:`planners.prediction.TrajectoryPredictor` by AutoBots: each visible agent's most
+    """:class:`planners.path.prediction.TrajectoryPredictor` by AutoBots: each visible agent's most
     probable mode's mean path, in world metres.
 
     Without a :class:`PredictionContext`, and for agents with fewer than two valid history
@@ -515,7 +515,7 @@ class AutobotsPredictor:
         *,
         context: PredictionContext | None = None,
     ) -> np.ndarray:
-        """See :meth:`planners.prediction.TrajectoryPredictor.predict`: ``[N, T, 2]`` m.
+        """See :meth:`planners.path.prediction.TrajectoryPredictor.predict`: ``[N, T, 2]`` m.
 
         Raises:
             ValueError: ``dt_s`` is not the model's step or ``horizon_steps`` exceeds its
@@ -581,6 +581,11 @@ class AutobotsPredictor:
         if found is None:
             with warnings.catch_warnings():  # shapes are constant per trace: keyed above
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                # torch 2.13 deprecates torch.jit (trace, trace_method, freeze) in favour of
+                # torch.compile / torch.export; the frozen trace is the predictor's measured
+                # fast path on the CPU (docs/deployment.md), kept until a replacement is timed.
+                warnings.filterwarnings("ignore", r"`torch\.jit\.\w+` is deprecated",
+                                        DeprecationWarning)
                 found = torch.jit.freeze(
                     torch.jit.trace(_MeanAndModes(self.model).eval(), inputs, check_trace=False)
                 )

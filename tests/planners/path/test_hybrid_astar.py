@@ -8,17 +8,22 @@ import numpy as np
 import pytest
 
 from envs.backend import use_backend
-from planners import hybrid_astar
-from planners.astar_heuristic import (
+from planners.path import hybrid_astar
+from planners.path.astar_heuristic import (
     _holonomic_distance,
     _holonomic_distance_reference,
     build_heuristic,
 )
-from planners.costmap import Costmap, LayoutKind, build_static_costmap
-from planners.dubins import dubins_shortest, sample_dubins, sample_dubins_fast
-from planners.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanStatus, VehicleGeometry
-from planners.motion_primitives import _arc_poses
-from planners.path_planner import PathPlanner
+from planners.path.costmap import Costmap, LayoutKind, build_static_costmap
+from planners.path.dubins import dubins_shortest, sample_dubins, sample_dubins_fast
+from planners.path.hybrid_astar import (
+    HybridAStarConfig,
+    HybridAStarPlanner,
+    PlanStatus,
+    VehicleGeometry,
+)
+from planners.path.motion_primitives import _arc_poses
+from planners.path.planner import PathPlanner
 from planners.search._numpy_order import pairwise_sum
 
 ROAD, SIDEWALK, OBSTACLE = LayoutKind.ROAD, LayoutKind.SIDEWALK, LayoutKind.OBSTACLE

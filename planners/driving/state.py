@@ -21,7 +21,7 @@ import numpy as np
 from envs.backend import resolve_backend
 from envs.scenarios import FAR_SIDEWALK_LATERAL_M, LAYOUT_IDS, PEDESTRIAN_SIZE_M, layout
 from envs.state import AgentKind, Ego, Exo, Phase
-from planners import _driving_kernels as _k
+from planners.driving import _kernels as _k
 
 __all__ = [
     "DrivingWorld",
@@ -234,7 +234,7 @@ def obs_keys(
         ego_speed: ``[n]`` m/s.
         exo_xy: ``[n, N, 2]`` m.
         exo_present: ``[n, N]`` bool; absent slots hash to a fixed value.
-        backend: "numba" (``planners._driving_kernels.obs_keys_kernel``) or "numpy"
+        backend: "numba" (``planners.driving._kernels.obs_keys_kernel``) or "numpy"
             (:func:`obs_keys_numpy`, the reference); default: the switch.
     """
     if resolve_backend(backend) == "numpy":

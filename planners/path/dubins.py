@@ -3,7 +3,7 @@
 A Dubins path (Dubins 1957) is the shortest forward path of bounded curvature between two
 poses: three segments, each a left arc (L), a straight (S) or a right arc (R), of one turning
 radius. The six candidate words follow Shkel and Lumelsky (2001). Hybrid A*
-(:mod:`planners.hybrid_astar`) tries a Dubins "shot" to the goal during its search and takes
+(:mod:`planners.path.hybrid_astar`) tries a Dubins "shot" to the goal during its search and takes
 it when collision-free. Poses here are rear-axle poses ``(x m, y m, yaw rad)``.
 """
 

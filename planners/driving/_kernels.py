@@ -1,13 +1,13 @@
 """Compiled (numba) twins of the driving model's hot numpy functions.
 
-Each kernel computes what its numpy reference computes (``tests/planners/test_kernels.py``
+Each kernel computes what its numpy reference computes (``tests/planners/driving/test_kernels.py``
 holds them equal); the reference stays as the readable definition, and
-:class:`planners.driving_model.DrivingModel` picks one by the backend switch of
+:class:`planners.driving.model.DrivingModel` picks one by the backend switch of
 :mod:`envs.backend`. The transition kernel calls the simulator's own kernels
 (``envs._kernels.step_kernel``, ``pure_pursuit_kernel``), so kinematics, collisions and
 rewards keep one source of truth. Constants are typed records: :class:`TransitionParams`
 (here, as only the compiled transition reads it; the numpy one reads the config),
-:class:`planners.driving_bounds.BoundParams` and the simulator's
+:class:`planners.driving.bounds.BoundParams` and the simulator's
 :class:`envs.params.StepParams` / :class:`envs.params.RewardParams`. A kernel takes each as a
 plain tuple (``tuple(record)``) and rebuilds the record in its first lines: numba
 dispatches a plain tuple through its C fast path, a namedtuple argument through a Python
@@ -30,10 +30,10 @@ from envs.config import SimConfig
 from envs.control import PurePursuitConfig
 from envs.params import RewardParams, StepParams
 from envs.state import Ego, Exo, Phase
-from planners.driving_bounds import AWAY_TOLERANCE, FORBID_EPS_MPS, BoundParams
+from planners.driving.bounds import AWAY_TOLERANCE, FORBID_EPS_MPS, BoundParams
 
 if TYPE_CHECKING:
-    from planners.driving_model import DrivingModelConfig
+    from planners.driving.model import DrivingModelConfig
 
 __all__ = [
     "TransitionParams",

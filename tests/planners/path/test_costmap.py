@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from envs.backend import use_backend
-from planners.costmap import (
+from planners.path.costmap import (
     CellClass,
     Costmap,
     CostmapConfig,
@@ -239,7 +239,7 @@ def test_point_queries_equal_the_numpy_references() -> None:
 
 
 def test_predictions_drawn_on_their_box_equal_the_whole_map_reference() -> None:
-    from planners import costmap as costmap_module
+    from planners.path import costmap as costmap_module
 
     cm = _layout_costmap()
     rng = np.random.default_rng(1)

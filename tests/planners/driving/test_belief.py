@@ -10,7 +10,7 @@ import pytest
 
 from envs import Ego, Exo, Simulator, hidden_pedestrian_zone, layout, parse_scene_id
 from envs.config import PerceptionConfig, SimConfig
-from planners.belief import (
+from planners.driving.belief import (
     BeliefConfig,
     IntentionBelief,
     OccludedSpots,
@@ -18,7 +18,7 @@ from planners.belief import (
     intention_headings,
     occluded_spots,
 )
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.driving.model import DrivingModel, DrivingModelConfig, DrivingWorld
 
 
 def _walk(belief: IntentionBelief, heading: float, speed: float, steps: int) -> None:

@@ -4,7 +4,7 @@ HyPlan predicts the observed exo agents' paths with AutoBots (Girgis et al. 2021
 them into the costmap. This module fixes the interface every predictor fills,
 :class:`TrajectoryPredictor` (with the optional :class:`PredictionContext` of histories a
 learned predictor reads), and gives the constant-velocity baseline: the pipeline's default
-and the fallback of :class:`planners.autobots.AutobotsPredictor`.
+and the fallback of :class:`planners.path.autobots.AutobotsPredictor`.
 
 Shapes: ``N`` agents, ``T`` predicted steps, ``H`` history steps (oldest first). Agents the
 ego does not see get NaN paths, so a costmap draws nothing for them.

@@ -10,20 +10,20 @@ unknown semi-structured environments" (IJRR 2010), the planner the paper cites:
   so that an expansion is one rotate-and-translate of all primitives at once;
 * cost = length x (1 + costmap cost) + steering penalty + steering-change penalty;
 * heuristic = max(Euclidean distance, "holonomic with obstacles" distance)
-  (:mod:`planners.astar_heuristic`); the weight ``w >= 1`` of ``f = g + w h`` is the only
+  (:mod:`planners.path.astar_heuristic`); the weight ``w >= 1`` of ``f = g + w h`` is the only
   inflation (weighted A*);
 * collision checks of the footprint as a few circles against the costmap's distance
   transform;
-* an analytic expansion: a forward Dubins shot to the goal (:mod:`planners.dubins`), tried
+* an analytic expansion: a forward Dubins shot to the goal (:mod:`planners.path.dubins`), tried
   every few expansions and at every expansion near the goal, accepted when collision-free.
 
 Poses in and out of the public API are the *footprint centre* ``(x, y, yaw)`` (the
 simulator's ego state, ``envs.state.Ego``); the search converts them to the rear axle, where
-the bicycle model moves on exact circles. :class:`planners.path_planner.PathPlanner` wraps
+the bicycle model moves on exact circles. :class:`planners.path.planner.PathPlanner` wraps
 the search for the driving loop.
 
 The hot parts are compiled (numba) twins of their numpy definitions, equal bit for bit
-(``tests/planners/test_hybrid_astar.py``; the references run under
+(``tests/planners/path/test_hybrid_astar.py``; the references run under
 ``envs.use_backend("numpy")``): an expansion (:func:`_expand_kernel` of
 :meth:`HybridAStarPlanner._expand_numpy`), the shot's sampling and footprint check, and
 the costmap's point queries. The heuristic grids are cached for all planners.
@@ -46,15 +46,15 @@ from numba import njit
 from envs.backend import get_backend
 from envs.config import DEFAULT_CONFIG, EgoConfig
 from envs.geometry import wrap_angle
-from planners.astar_heuristic import (
+from planners.path.astar_heuristic import (
     OCTILE_RATIO,
     Heuristic,
     build_heuristic,
     heuristic_goal_cell,
 )
-from planners.costmap import Costmap, cost_kernel, distance_kernel
-from planners.dubins import dubins_shortest, sample_dubins_fast
-from planners.motion_primitives import make_primitives
+from planners.path.costmap import Costmap, cost_kernel, distance_kernel
+from planners.path.dubins import dubins_shortest, sample_dubins_fast
+from planners.path.motion_primitives import make_primitives
 from planners.search._numpy_order import pairwise_sum
 
 __all__ = [
@@ -236,7 +236,7 @@ class PlanResult:
 
 
 class HybridAStarPlanner:
-    """Weighted hybrid A* on a :class:`~planners.costmap.Costmap` (Dolgov et al. 2010).
+    """Weighted hybrid A* on a :class:`~planners.path.costmap.Costmap` (Dolgov et al. 2010).
 
     Stateless between calls except for precomputed primitives; the heuristic grids live in
     a cache shared by all planners, keyed by (static costmap layer, goal cell).
@@ -749,7 +749,7 @@ class _SearchGrid(NamedTuple):
         h_x, h_y, h_cell, h_slack: the heuristic grid's origin, cell edge and slack, m.
         goal_x, goal_y, goal_yaw: the goal's rear-axle pose.
         goal_tol, goal_yaw_tol: the goal's tolerances, m and rad.
-        h_ratio: the heuristic's octile ratio (:class:`planners.astar_heuristic.Heuristic`).
+        h_ratio: the heuristic's octile ratio (:class:`planners.path.astar_heuristic.Heuristic`).
     """
 
     map_x: float

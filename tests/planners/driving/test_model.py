@@ -12,9 +12,9 @@ from envs.config import DISCOUNT
 from envs.control import pure_pursuit
 from envs.state import WorldState
 from hyplan.agents.reactive import ReactiveConfig, reactive_action
-from planners.belief import IntentionBelief
-from planners.driving_bounds import grip_speed_profile, head_on_steps_numpy, profile_speed
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld, obs_keys
+from planners.driving.belief import IntentionBelief
+from planners.driving.bounds import grip_speed_profile, head_on_steps_numpy, profile_speed
+from planners.driving.model import DrivingModel, DrivingModelConfig, DrivingWorld, obs_keys
 from planners.model import DespotModel
 from tests.envs.helpers import open_road_state, place_pedestrian
 
@@ -406,7 +406,7 @@ def test_model_steps_the_reference_planner_reward() -> None:
     """``reward="reference"``: the env's goal and crash weights, -0.01 for both speed
     changes, the 0.5 / 100 speed weight, no near-miss term; ``"env"`` keeps the env's."""
     from envs.config import DEFAULT_CONFIG
-    from planners.driving_model import model_sim_config
+    from planners.driving.model import model_sim_config
 
     env = DEFAULT_CONFIG
     ref = model_sim_config(env, DrivingModelConfig()).reward

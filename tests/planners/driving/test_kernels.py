@@ -1,5 +1,5 @@
-"""The driving model's compiled kernels equal their numpy references (planners._driving_kernels
-against planners.driving_bounds and the model's numpy step), and the backend switch picks
+"""The driving model's compiled kernels equal their numpy references (planners.driving._kernels
+against planners.driving.bounds and the model's numpy step), and the backend switch picks
 the reference."""
 
 from __future__ import annotations
@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 
 from envs import Ego, Exo, Simulator, scene, use_backend
-from planners import _driving_kernels as kern
-from planners.driving_bounds import (
+from planners.driving import _kernels as kern
+from planners.driving.bounds import (
     BoundParams,
     collision_step_numpy,
     head_on_steps_numpy,
     remaining_m,
     steps_left,
 )
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
-from planners.driving_state import obs_keys, obs_keys_numpy
+from planners.driving.model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.driving.state import obs_keys, obs_keys_numpy
 
 
 def test_collision_step_kernel_matches_numpy() -> None:

@@ -1,4 +1,4 @@
-"""AutoBots (planners.autobots, hyplan.learning.autobots): the loss against hand math, the
+"""AutoBots (planners.path.autobots, hyplan.learning.autobots): the loss against hand math, the
 model's masking and set properties, a tiny overfit, checkpoints and the pipeline wiring."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import torch
 from envs import Simulator, parse_scene_id
 from hyplan.checkpoint import CheckpointMismatchError, save_checkpoint
 from hyplan.models.autobots import SHIPPED_CHECKPOINT, load_autobots, register_shipped_predictor
-from planners.autobots import (
+from planners.path.autobots import (
     AUTOBOTS_KIND,
     AutobotsConfig,
     AutobotsModel,
@@ -26,8 +26,8 @@ from planners.autobots import (
     to_ego_frame,
     to_world,
 )
+from planners.path.prediction import ConstantVelocityPredictor, PredictionContext
 from planners.pipeline import PerceptionPipeline, PipelineConfig
-from planners.prediction import ConstantVelocityPredictor, PredictionContext
 
 torch.set_num_threads(1)
 
@@ -71,7 +71,7 @@ def test_loss_of_one_mode_one_step_is_the_nll_plus_100_ade_fde() -> None:
     mu = torch.tensor([1.0, 2.0]).reshape(1, 1, 1, 1, 2)
     out_sigma = torch.tensor([0.5, 2.0]).reshape(1, 1, 1, 1, 2)
     rho = torch.full((1, 1, 1, 1), 0.3)
-    from planners.autobots import AutobotsOutput
+    from planners.path.autobots import AutobotsOutput
 
     out = AutobotsOutput(mu, out_sigma, rho, torch.zeros(1, 1, 1))
     target = torch.tensor([1.5, 1.0]).reshape(1, 1, 1, 2)
@@ -106,7 +106,7 @@ def test_mode_posterior_weights_the_nll() -> None:
     mu[0, 0, 1] = 10.0
     sigma = torch.ones(1, 1, 2, t, 2)
     out_rho = torch.zeros(1, 1, 2, t)
-    from planners.autobots import AutobotsOutput
+    from planners.path.autobots import AutobotsOutput
 
     out = AutobotsOutput(mu, sigma, out_rho, torch.log(torch.full((1, 1, 2), 0.5)))
     parts = autobots_loss(out, torch.zeros(1, 1, t, 2), torch.ones(1, 1, dtype=torch.bool))

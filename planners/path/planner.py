@@ -1,7 +1,7 @@
 """The paper's ``PathPlanner`` module (Alg. 1): hybrid A* with path reuse between decisions.
 
 The driving loop asks for a path every decision (0.25 s); :class:`PathPlanner` keeps the
-current path of :class:`planners.hybrid_astar.HybridAStarPlanner` while it stays valid and
+current path of :class:`planners.path.hybrid_astar.HybridAStarPlanner` while it stays valid and
 replans only when it does not, so that the path and the steering do not jitter.
 """
 
@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs.geometry import wrap_angle
-from planners.costmap import Costmap
-from planners.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanResult
+from planners.path.costmap import Costmap
+from planners.path.hybrid_astar import HybridAStarConfig, HybridAStarPlanner, PlanResult
 
 __all__ = ["PathPlanner", "PathPlannerConfig"]
 

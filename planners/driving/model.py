@@ -9,14 +9,14 @@ shared by all scenarios and kept in the model.
 Transition: the numpy reference unpacks the n rows into an ``envs.WorldState`` and calls
 ``envs.Simulator.step`` with ``B = n`` (one source of truth for kinematics, collisions and
 rewards, DESIGN.md), the ego steering by pure pursuit along the current planned path; the
-compiled twin (``planners._driving_kernels.model_step_kernel``) does the same in one kernel
+compiled twin (``planners.driving._kernels.model_step_kernel``) does the same in one kernel
 that calls the simulator's own. :meth:`DrivingModel.step`, the bounds and the observation
 keys run the backend of the model's simulator (:attr:`envs.sim.Simulator.active_backend`:
 the switch of :mod:`envs.backend` unless the simulator pins one). A
 pedestrian's intention is expressed with the simulator's exo phases
-(:mod:`planners.driving_state`): a walking hypothesis is phase CROSS along its heading,
+(:mod:`planners.driving.state`): a walking hypothesis is phase CROSS along its heading,
 "stop" is phase DONE; "trigger" (the benchmark's own pedestrian) and a hidden pedestrian
-where the visibility rule in force can hide one (:func:`planners.belief.hidden_spots`)
+where the visibility rule in force can hide one (:func:`planners.driving.belief.hidden_spots`)
 wait in phase PRE until the ego's route gap falls below their sampled crossing distance,
 then cross the road. Each model folds the ego's current gap to the pedestrians seen
 waiting into the belief's trigger hypothesis (:meth:`IntentionBelief.observe_gaps`).
@@ -35,7 +35,7 @@ IS-DESPOT proposals (Luo et al. 2018; REFERENCE.md section 3), returned as
 Observation keys: ego speed in 1.389 m/s bins and pedestrian x/y in 1 m bins, hashed to
 int64 (REFERENCE.md section 2).
 
-Bounds (hand-made, IS-DESPOTp; :mod:`planners.driving_bounds`): :meth:`DrivingModel.lower_tr`
+Bounds (hand-made, IS-DESPOTp; :mod:`planners.driving.bounds`): :meth:`DrivingModel.lower_tr`
 is L_tr: ``DrivingModelConfig.lower_bound = "paper"`` (the default) is the paper's, the
 crash penalty discounted by the steps to a head-on collision with the nearest agent moving
 towards the ego, never a goal reward; ``"crossing"`` is the former, optimistic variant.
@@ -68,10 +68,10 @@ from envs.control import pure_pursuit
 from envs.scenarios import FAMILIES
 from envs.sim import Simulator, hidden_pedestrian_zone
 from envs.state import Ego, Exo, Phase, WorldState
-from planners import _driving_kernels as _k
-from planners._driving_kernels import TransitionParams
-from planners.belief import IntentionBelief, OccludedSpots, hidden_spots
-from planners.driving_bounds import (
+from planners.driving import _kernels as _k
+from planners.driving._kernels import TransitionParams
+from planners.driving.belief import IntentionBelief, OccludedSpots, hidden_spots
+from planners.driving.bounds import (
     FORBID_EPS_MPS,
     HEAD_ON_CONTACT_M,
     HEAD_ON_MARGIN_MPS,
@@ -81,7 +81,7 @@ from planners.driving_bounds import (
     profile_speed,
     upper_heuristic_numpy,
 )
-from planners.driving_state import (
+from planners.driving.state import (
     DrivingWorld,
     StateLayout,
     crossing_of,
@@ -153,9 +153,9 @@ class DrivingModelConfig:
         position_bin_m: observation bin of the pedestrian positions.
         walk_distance_m: how far a walking hypothesis walks (longer than any scene).
         lower_bound: L_tr: "paper" (default), the paper's pessimistic head-on bound
-            (:func:`planners.driving_bounds.lower_paper_numpy`), or "crossing", a crash
+            (:func:`planners.driving.bounds.lower_paper_numpy`), or "crossing", a crash
             only where the constant-velocity paths meet, else keep speed to the goal
-            (:func:`planners.driving_bounds.lower_crossing_numpy`).
+            (:func:`planners.driving.bounds.lower_crossing_numpy`).
         head_on_contact_m, head_on_margin_mps: the "paper" bound's contact distance and
             closing-speed margin (the reference's 3.25 m and 0.3 m/s).
         head_on_in_path: the "paper" bound also counts agents standing (or walking away
@@ -167,7 +167,7 @@ class DrivingModelConfig:
             bound's goal term) use the same goal. None: only the route's goal.
         local_goal_grip: the local goal pays the goal reward only if the ego can still slow
             down for the curves of its path ahead (its speed within
-            :func:`planners.driving_bounds.grip_speed_profile`), else the scenario ends with
+            :func:`planners.driving.bounds.grip_speed_profile`), else the scenario ends with
             the off-road penalty: a 25 m goal would otherwise reward arriving at S9's
             corner too fast to take it (the reference's CARLA car has no such end); L_tr
             is capped likewise (:meth:`DrivingModel.off_road_cap`).
@@ -328,7 +328,7 @@ class DrivingModel:
 
     def grip_profile(self) -> tuple[np.ndarray, np.ndarray]:
         """The grip speed profile along the world's path (``(s, v)``, see
-        :func:`planners.driving_bounds.grip_speed_profile`), empty without the local goal's
+        :func:`planners.driving.bounds.grip_speed_profile`), empty without the local goal's
         grip check; computed once per world."""
         w = self.world
         if self._grip_for is not w:
@@ -564,7 +564,7 @@ class DrivingModel:
             states: ``[n, C]`` packed rows; actions: ``[n]`` int; uniforms: ``[n, R]``.
             depth: the node's depth (unused: the model is stationary).
 
-        The compiled twin (``planners._driving_kernels.model_step_kernel``, which calls the
+        The compiled twin (``planners.driving._kernels.model_step_kernel``, which calls the
         simulator's own kernel) or, on the numpy backend (:attr:`backend`), the reference
         that unpacks the rows and calls ``Simulator.step``.
         """
@@ -714,7 +714,7 @@ class DrivingModel:
     # ------------------------------------------------------------------ bounds
     def lower_tr_states(self, states: np.ndarray) -> np.ndarray:
         """L_tr of each scenario ``[n]`` of packed rows ``[n, C]`` (local value):
-        :func:`planners.driving_bounds.lower_tr_numpy` or its compiled twin, capped by
+        :func:`planners.driving.bounds.lower_tr_numpy` or its compiled twin, capped by
         :meth:`off_road_cap` where the ego is too fast for a curve ahead."""
         lay = self.layout
         if self.sim.active_backend == "numpy":
@@ -748,7 +748,7 @@ class DrivingModel:
 
     def upper_heuristic_states(self, states: np.ndarray) -> np.ndarray:
         """Upper bound ``[n]`` of packed rows ``[n, C]``: gamma**(k_min - 1) R_goal
-        (:func:`planners.driving_bounds.upper_heuristic_numpy` or its compiled twin)."""
+        (:func:`planners.driving.bounds.upper_heuristic_numpy` or its compiled twin)."""
         if self.sim.active_backend == "numpy":
             lay = self.layout
             return upper_heuristic_numpy(

@@ -3,7 +3,7 @@
 Each primitive drives one step length forward at a fixed steering angle, which on the
 bicycle model is a circular arc of the rear axle. All are precomputed once in the parent's
 rear-axle frame (end poses, footprint circles to check, fine poses for the returned path,
-costs) so that :class:`planners.hybrid_astar.HybridAStarPlanner` expands a node with one
+costs) so that :class:`planners.path.hybrid_astar.HybridAStarPlanner` expands a node with one
 rotate-and-translate of all primitives at once.
 """
 
