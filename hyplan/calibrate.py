@@ -8,7 +8,7 @@ The calibration part of Alg. 3 (paper Sec. III-B, end)::
    confidence yet; the argmax action; a trial cap so that the load of the machine does not
    change the episodes) over stratified calibration scenes and records per decision the
    critic's value and the mean / deviation of ``F`` MC-dropout passes at the root
-   (:func:`hyplan.agents.acceptance.root_mc_probe`) and the realised discounted returns
+   (:func:`hyplan.analysis.acceptance.root_mc_probe`) and the realised discounted returns
    under the critic's training reward, one JSONL row per episode as it ends (resumable:
    scenes already in the file are skipped).
 2. :func:`calibration.fit.fit_and_report` on those rows (and those of ``--rows`` files of
@@ -180,9 +180,9 @@ def collect(
     from envs.config import RewardConfig
     from envs.scenarios import scenes
     from envs.sim import Simulator
-    from hyplan.agents.acceptance import measure_episodes, root_mc_probe
     from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
     from hyplan.agents.learners import checkpoint_path, load_network
+    from hyplan.analysis.acceptance import measure_episodes, root_mc_probe
 
     torch.set_num_threads(1)
     out = Path(out_jsonl)

@@ -8,7 +8,7 @@ import pytest
 from envs.actions import Action
 from envs.scenarios import scenes
 from envs.sim import Simulator
-from hyplan.agents.acceptance import (
+from hyplan.analysis.acceptance import (
     ConstantActionAgent,
     discounted_returns,
     dropout_spread_stats,
@@ -102,7 +102,7 @@ def test_rescore_reward_equals_the_simulator_under_the_other_reward():
     from dataclasses import replace
 
     from envs.config import DEFAULT_CONFIG, RewardConfig
-    from hyplan.agents.acceptance import rescore_reward
+    from hyplan.analysis.acceptance import rescore_reward
 
     src, dst = RewardConfig(), RewardConfig.reference()
     a = Simulator(DEFAULT_CONFIG)
@@ -127,8 +127,8 @@ def test_rescore_reward_equals_the_simulator_under_the_other_reward():
 def test_root_mc_probe_spreads_and_restores_the_dropout():
     import torch
 
-    from hyplan.agents.acceptance import root_mc_probe
     from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
+    from hyplan.analysis.acceptance import root_mc_probe
     from hyplan.models.navppo import NavPPO
 
     torch.manual_seed(0)

@@ -264,7 +264,7 @@ def test_collect_stamps_every_row_and_refuses_another_critics_file(
     """collect() with the episodes faked: each row it appends carries the critic's name,
     checkpoint SHA-256 and F, and the trial cap and K; a file of another critic is
     refused before any episode is driven."""
-    import hyplan.agents.acceptance as acceptance
+    import hyplan.analysis.acceptance as acceptance
     from hyplan.calibrate import CollectConfig, collect
 
     driven: list[str] = []

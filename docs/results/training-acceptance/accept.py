@@ -13,11 +13,11 @@ seeded stratified calibration scenes (``envs.scenarios.scenes(split="calibration
 limit=per_family)``, the nine benchmark families). ``hyplan``: HyPlan's training planner
 driving (K = 100, 0.1 s or ``--max-trials`` trials, argmax action) with the critic's
 ``F = 10`` MC-dropout passes taken at every decision's root
-(``hyplan.agents.acceptance.root_mc_probe``).
+(``hyplan.analysis.acceptance.root_mc_probe``).
 
 The returns are the simulator's (the evaluation's hybrid reward); the critic's targets
 ``G_t`` (for r(V, G) and the MC-dropout errors) are in the reward the network was trained
-on (``ret_g``; ``hyplan.agents.acceptance.rescore_reward``).
+on (``ret_g``; ``hyplan.analysis.acceptance.rescore_reward``).
 
 ``references``: the untrained (greedy) and always-accelerate rows of ``learners`` alone;
 ``untrained-sampled``: the five initialisations with sampled actions. ``summary``:
@@ -41,7 +41,9 @@ import torch
 from envs.config import RewardConfig
 from envs.scenarios import scenes
 from envs.sim import Simulator
-from hyplan.agents.acceptance import (
+from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
+from hyplan.agents.learners import LearnerAgent, load_network
+from hyplan.analysis.acceptance import (
     ConstantActionAgent,
     EpisodeMeasure,
     dropout_spread_stats,
@@ -49,8 +51,6 @@ from hyplan.agents.acceptance import (
     root_mc_probe,
     value_return_by_outcome,
 )
-from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
-from hyplan.agents.learners import LearnerAgent, load_network
 from hyplan.metrics.aggregate import mean_interval, wilson_interval
 from hyplan.models.navppo import NavPPO
 

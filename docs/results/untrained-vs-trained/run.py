@@ -4,7 +4,7 @@
 
 Untrained: NavPPO at its initialisation for torch seeds 0-4 (seed 0 is where the shipped
 trainings started), evaluation mode like the shipped weights; greedy and sampled actions.
-Trained: the shipped NavPPO and NavA2C checkpoints. ``hyplan.agents.validate.validate_network``
+Trained: the shipped NavPPO and NavA2C checkpoints. ``hyplan.analysis.validate.validate_network``
 drives the same 8 random calibration scenes per family (seed 0) for every network.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from hyplan.agents.learners import load_network
-from hyplan.agents.validate import validate_network
+from hyplan.analysis.validate import validate_network
 from hyplan.models.navppo import NavPPO
 
 

@@ -21,9 +21,9 @@ import torch
 from envs.config import RewardConfig
 from envs.scenarios import scenes
 from envs.sim import Simulator
-from hyplan.agents.acceptance import ConstantActionAgent, measure_episodes
 from hyplan.agents.hylear import HyLEARAgent, load_hylear_actor
 from hyplan.agents.learners import LearnerAgent, load_network
+from hyplan.analysis.acceptance import ConstantActionAgent, measure_episodes
 
 HERE = Path(__file__).resolve().parent
 

@@ -17,8 +17,8 @@ import torch
 from envs.config import RewardConfig
 from envs.scenarios import scenes
 from envs.sim import Simulator
-from hyplan.agents.acceptance import measure_episodes
 from hyplan.agents.hylear import HyLEARAgent
+from hyplan.analysis.acceptance import measure_episodes
 from hyplan.checkpoint import config_from_dict, load_checkpoint
 from hyplan.learning.hylear import HyLEARSettings, make_loss
 from hyplan.models.hylear import RUN_KIND, HyLEARActor

@@ -12,11 +12,11 @@ import numpy as np
 from envs.config import DISCOUNT
 from envs.scenarios import FAMILIES, Scene, scenes
 from envs.sim import Simulator
-from hyplan.agents.acceptance import discounted_returns
 from hyplan.agents.base import Agent, Decision, StepRecord
 from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
 from hyplan.agents.learners import LearnerAgent
 from hyplan.agents.loop import run_episode
+from hyplan.analysis.acceptance import discounted_returns
 from hyplan.models.navppo import NavPPO
 
 __all__ = ["validate_network"]
