@@ -10,12 +10,16 @@ IS-DESPOT* (``planners.search``) knows nothing of driving: it plans over any POM
 * hand over a pessimistic scalar that replaces a failed lower bound
   (:attr:`DespotModel.fallback_lower`).
 
-The heuristic bounds are separate callables (:class:`BoundFn`) rather than model methods,
-so that the planner variants of the paper (IS-DESPOTp with hand-made bounds, HyLEAP with a
-network upper bound, HyPlan with the NavPPO critic and confidence-based vertical pruning)
-are the same model with different bound functions. A bound function receives *all* belief
-nodes created by one expansion at once, as one :class:`BoundQuery`, so a network can
-evaluate them in a single batch (DESIGN.md, "Networks").
+The heuristic bounds are separate callables (:class:`BoundFn`, :class:`UpperBoundFn`)
+rather than model methods, so that the planner variants of the paper (IS-DESPOTp with
+hand-made bounds, HyLEAP with a network upper bound, HyPlan with the NavPPO critic and
+confidence-based vertical pruning) are the same model with different bound functions. A
+bound function receives *all* belief nodes created by one expansion at once, as one
+:class:`BoundQuery`, so a network can evaluate them in a single batch (DESIGN.md,
+"Networks"). The search calls the lower bound first and hands its values to the upper
+bound (:attr:`BoundQuery.lower`); an upper bound may return its learner's confidence phi
+with its values (:class:`UpperBound`), and the search then blends the lower bound itself,
+``L = (1 - phi) L + phi U`` (vertical pruning, paper Sec. III-C).
 
 Scenario states are any numpy array whose leading dimension indexes scenarios: the driving
 model uses ``[K, C]`` float arrays with named columns, the Tiger test model ``[K]`` ints.
@@ -24,11 +28,19 @@ model uses ``[K, C]`` float arrays with named columns, the Tiger test model ``[K
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["BoundFn", "BoundQuery", "DespotModel", "ScenarioBatch", "StepBatch"]
+__all__ = [
+    "BoundFn",
+    "BoundQuery",
+    "DespotModel",
+    "ScenarioBatch",
+    "StepBatch",
+    "UpperBound",
+    "UpperBoundFn",
+]
 
 
 @dataclass(frozen=True)
@@ -95,9 +107,9 @@ class BoundQuery:
             gamma**depth, not multiplied by the node's weight); a finite-horizon model
             uses ``depth`` to know the horizon left.
         node_weights: ``[m]`` float total scenario weight of each node.
-        upper: ``[m]`` raw output of the upper-bound callback for these nodes; set only
-            when the *lower* bound is queried (the search calls the upper bound first), so
-            that a vertically pruning lower bound L = (1 - phi) L_tr + phi U can reuse it.
+        lower: ``[m]`` the lower-bound callback's values for these nodes (read-only); set
+            only when the *upper* bound is queried (the search calls the lower bound
+            first), so that an upper bound can keep ``U >= L`` (a learned ``U = max(V, L)``).
             May contain non-finite values (the search repairs them afterwards).
     """
 
@@ -112,7 +124,7 @@ class BoundQuery:
     obs_keys: np.ndarray
     depth: np.ndarray
     node_weights: np.ndarray
-    upper: np.ndarray | None = None
+    lower: np.ndarray | None = None
 
     @property
     def num_nodes(self) -> int:
@@ -129,6 +141,35 @@ class BoundFn(Protocol):
     """
 
     def __call__(self, query: BoundQuery) -> np.ndarray: ...
+
+
+class UpperBound(NamedTuple):
+    """An upper bound's values with the learner's confidence in them (vertical pruning).
+
+    Returned by an :class:`UpperBoundFn` instead of a plain array, it makes the search
+    blend the node's lower bound towards the upper one (paper Sec. III-C, Alg. 4):
+    ``L = (1 - phi) L + phi U`` (:func:`planners.search.rules.vertical_pruning_lower`),
+    with ``L`` the lower callback's value; the search stores ``phi`` per node
+    (``TreeArrays.confidence``) and marks the nodes the blend closed
+    (``TreeArrays.closed_by_confidence``).
+
+    Attributes:
+        values: ``[m]`` local upper bounds U (non-finite entries are repaired as a plain
+            upper bound's are).
+        confidence: ``[m]`` phi in ``[0, 1]`` per node (clipped; a non-finite phi counts
+            as 0, no confidence).
+    """
+
+    values: np.ndarray
+    confidence: np.ndarray
+
+
+class UpperBoundFn(Protocol):
+    """An upper bound, batched over one expansion: ``bound(query) -> values`` as a
+    :class:`BoundFn`, or an :class:`UpperBound` (values and confidence) for vertical
+    pruning. ``query.lower`` holds the lower callback's values for the same nodes."""
+
+    def __call__(self, query: BoundQuery) -> np.ndarray | UpperBound: ...
 
 
 @runtime_checkable

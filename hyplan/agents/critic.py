@@ -2,8 +2,9 @@
 
 How the critic bounds the nodes (HyLEAP's recipe, REFERENCE.md section 7): the search
 hands *all* new belief nodes of one expansion to the bound callbacks at once
-(:class:`planners.model.BoundQuery`), and :class:`NodeCritic` evaluates them in one
-:meth:`hyplan.models.navppo.NavPPO.evaluate_nodes_with_state` call. Each node gets
+(:class:`planners.model.BoundQuery`), and :meth:`NodeCritic.upper` evaluates them in one
+:meth:`hyplan.models.navppo.NavPPO.evaluate_nodes_with_state` call (the lower bound is
+the model's ``L_tr``, which the search hands to the upper bound). Each node gets
 
 * its parent's LSTM state ``s`` (the root: the agent's state ``s_{t-1}`` carried between
   decisions; a child: the state its parent's evaluation produced), so the critic reads
@@ -25,14 +26,15 @@ values needed, would discount deep nodes twice. ``U >= L`` is enforced per node
 Deployment (paper Alg. 4): with ``value_stats`` (``calNavPPO`` + ``getConfidence``: raw
 MC-dropout ``(mean, var)`` of ``F`` passes -> ``(mu~, sigma~^2, phi)``, from
 :class:`calibration.Calibration`) the upper bound is ``U = max(mu~, L_tr)`` and, with
-``prune``, the lower bound ``L(b) = (1 - phi_b) L_tr(b) + phi_b U(b)``
-(:func:`planners.search.vertical_pruning_lower`); without ``prune`` it stays ``L_tr``.
-``confidence`` (``phi(mean, var)`` on the raw statistics) is the older, simpler hook.
-Neither (default) gives the training bounds. Every evaluated node's ``L_tr``, ``phi``,
-``mu~`` and ``sigma~`` are kept by node id for the recorded tree (:meth:`node_arrays`).
+``prune``, it comes with its confidence phi (:class:`planners.model.UpperBound`): the
+search then blends the lower bound, ``L(b) = (1 - phi_b) L_tr(b) + phi_b U(b)``
+(vertical pruning, :mod:`planners.search.loop`); without ``prune`` it stays ``L_tr``.
+Without ``value_stats`` (default) the bounds are the training ones. Every evaluated
+node's ``L_tr``, ``phi``, ``mu~`` and ``sigma~`` are kept by node id for the recorded tree
+(:meth:`NodeCritic.node_arrays`).
 
 The MC-dropout masks come from the critic's own ``generator`` (one ``[m, F, H]`` draw per
-network call while MC dropout is on), which the agent seeds per episode (:meth:`seed`):
+network call while MC dropout is on), which the agent seeds per episode (:meth:`NodeCritic.seed`):
 an episode's values do not depend on what ran before it in the process.
 
 With ``visible_only`` a belief node's image shows only the exo agents the ego could observe
@@ -56,14 +58,11 @@ from envs.render import IntentionRenderer
 from envs.scenarios import PEDESTRIAN_SIZE_M
 from envs.state import Ego, Exo
 from hyplan.models.navppo import NavPPO, NodeEvaluation, build_x_in
-from planners.driving_model import DrivingModel
-from planners.model import BoundQuery
-from planners.search import vertical_pruning_lower
+from planners.driving.model import DrivingModel
+from planners.model import BoundQuery, UpperBound
+from planners.pipeline import PipelineConfig
 
-__all__ = ["ConfidenceFn", "CriticContext", "NodeCritic", "ValueStats"]
-
-ConfidenceFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""``phi(value_mean [m], value_var [m]) -> [m]`` confidence in ``[0, 1]`` per node."""
+__all__ = ["CriticContext", "NodeCritic", "ValueStats"]
 
 ValueStats = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 """``(raw mean [m], raw var [m]) -> (mu [m], var [m], phi [m])``: the values the bounds use
@@ -88,12 +87,11 @@ class NodeCritic:
     Args:
         net: the NavPPO network.
         sim_config: ego geometry and reward weights (for the node images and ``x_in``).
-        confidence: a raw ``phi(mean, var)`` that blends the lower bound (the simple hook;
-            implies ``prune``); None and no ``value_stats`` give ``L = L_tr``.
-        mc_passes: ``F`` passes when ``confidence`` or ``value_stats`` is given (MC dropout
-            switched on).
-        value_stats: deployment statistics (module docstring); overrides ``confidence``.
-        prune: with ``value_stats``, blend the lower bound (vertical pruning); else L_tr.
+        mc_passes: ``F`` passes when ``value_stats`` is given (MC dropout switched on).
+        value_stats: deployment statistics (module docstring); None gives the training
+            bounds (one deterministic pass, ``L = L_tr``).
+        prune: with ``value_stats``, the upper bound brings its confidence, so that the
+            search blends the lower bound (vertical pruning); else ``L = L_tr``.
         visible_only: node images show only the agents observable from the node.
         frozen: evaluate with :meth:`NavPPO.frozen_evaluator` (less overhead per call; the
             same outputs to float rounding).
@@ -120,7 +118,6 @@ class NodeCritic:
         self,
         net: NavPPO,
         sim_config: SimConfig = DEFAULT_CONFIG,
-        confidence: ConfidenceFn | None = None,
         mc_passes: int = 10,
         value_stats: ValueStats | None = None,
         prune: bool = True,
@@ -137,14 +134,8 @@ class NodeCritic:
         self._frozen = net.frozen_evaluator() if frozen else None
         self.sim_config = sim_config
         self.mc_passes = int(mc_passes)
-        if value_stats is None and confidence is not None:  # the raw hook: phi blends L
-
-            def value_stats(mean: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, ...]:
-                return mean, var, np.asarray(confidence(mean, var), np.float64)
-
-            prune = True
         self.value_stats = value_stats
-        self.prune = bool(prune) if value_stats is not None else False
+        self.prune = bool(prune)
         self.visible_only = bool(visible_only)
         self.renderer = IntentionRenderer()
         self._dropouts = net.mc_dropout_layers()
@@ -162,10 +153,6 @@ class NodeCritic:
         self._evaluated = np.zeros(256, bool)
         # per node id, for the recorded tree: L_tr, phi, calibrated mean and deviation
         self._node_vals = np.full((256, 4), np.nan)
-        self._cache_ids: np.ndarray | None = None
-        self._cache_ltr: np.ndarray | None = None
-        self._cache_upper: np.ndarray | None = None
-        self._cache_phi: np.ndarray | None = None
         self.root_value: float | None = None
 
     def seed(self, seed: int) -> None:
@@ -179,7 +166,6 @@ class NodeCritic:
         self._zero_times()
         self._evaluated[:] = False
         self._node_vals[:] = np.nan
-        self._cache_ids = None
         self.root_value = None
 
     def forget(self) -> None:
@@ -193,7 +179,8 @@ class NodeCritic:
         self.rendered = 0
 
     def bind(self, model: DrivingModel) -> None:
-        """Use ``model`` (this decision's driving POMDP) for ``L_tr``."""
+        """Use ``model`` (this decision's driving POMDP): its ``L_tr`` is the lower bound,
+        and the node images and inputs read its layout."""
         self._model = model
 
     def root_state(self) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -242,7 +229,8 @@ class NodeCritic:
         boxes[:, 1] = ex[:, Exo.Y]
         boxes[:, 2] = ex[:, Exo.YAW]
         boxes[:, 3] = boxes[:, 4] = PEDESTRIAN_SIZE_M
-        steps = np.arange(1, 13)[None, :, None] * self.sim_config.timing.decision_dt_s
+        horizon = PipelineConfig.horizon_steps  # the exo paths the pipeline predicts
+        steps = np.arange(1, horizon + 1)[None, :, None] * self.sim_config.timing.decision_dt_s
         vel = np.stack([np.cos(ex[:, Exo.YAW]), np.sin(ex[:, Exo.YAW])], -1) * ex[:, [Exo.SPEED]]
         paths = ex[:, None, [Exo.X, Exo.Y]] + steps * vel[:, None, :]
         past = np.concatenate([ctx.ego_past, ego[None, [Ego.X, Ego.Y]]])
@@ -274,7 +262,8 @@ class NodeCritic:
         boxes = np.zeros((k, lay.num_exo, 5))
         boxes[..., :3] = exo[..., [Exo.X, Exo.Y, Exo.YAW]]
         boxes[..., 3:] = PEDESTRIAN_SIZE_M
-        steps = np.arange(1, 13)[:, None] * self.sim_config.timing.decision_dt_s
+        horizon = PipelineConfig.horizon_steps  # the exo paths the pipeline predicts
+        steps = np.arange(1, horizon + 1)[:, None] * self.sim_config.timing.decision_dt_s
         yaw = exo[..., Exo.YAW]
         vel = np.stack([np.cos(yaw), np.sin(yaw)], -1) * exo[..., [Exo.SPEED]]
         paths = exo[..., None, [Exo.X, Exo.Y]] + steps * vel[..., None, :]
@@ -353,10 +342,13 @@ class NodeCritic:
             for d, a in zip(self._dropouts, before):
                 d.active = a
 
-    # -- the bound callbacks -------------------------------------------------------------
-    def upper(self, query: BoundQuery) -> np.ndarray:
+    # -- the bound callback -------------------------------------------------------------
+    def upper(self, query: BoundQuery) -> np.ndarray | UpperBound:
         """``U(b) = max(V_theta(b), L_tr(b))`` for all new nodes, one network call
-        (``V`` = the calibrated mean ``mu~`` at deployment)."""
+        (``V`` = the calibrated mean ``mu~`` at deployment; ``L_tr`` = ``query.lower``, the
+        search's lower bound, or the model's when the query has none). With ``prune`` and
+        ``value_stats``, an :class:`~planners.model.UpperBound` of U and phi: the search
+        blends the lower bound (vertical pruning)."""
         model = self._model
         assert model is not None, "bind(model) first"
         images, x_in, hidden = self.node_inputs(query, model)
@@ -379,7 +371,8 @@ class NodeCritic:
         self._evaluated[ids] = True
         mean = ev.value_mean.double().numpy()
         var = ev.value_var.double().numpy()
-        ltr = np.asarray(model.lower_tr(query), np.float64)
+        ltr = np.asarray(model.lower_tr(query) if query.lower is None else query.lower,
+                         np.float64)  # fmt: skip
         phi = None
         if self.value_stats is not None:
             mean, var, phi = (np.asarray(a, np.float64) for a in self.value_stats(mean, var))
@@ -388,30 +381,10 @@ class NodeCritic:
         upper = np.maximum(np.where(np.isfinite(mean), mean, ltr), ltr)
         if int(ids.min()) == 0:
             self.root_value = float(mean[int(np.argmin(ids))])
-        self._cache_ids, self._cache_ltr, self._cache_upper = ids.copy(), ltr, upper
-        self._cache_phi = phi
         self._node_vals[ids, 0] = ltr
-        if phi is not None:
-            self._node_vals[ids, 1] = phi
-            self._node_vals[ids, 2] = mean
-            self._node_vals[ids, 3] = np.sqrt(np.maximum(var, 0.0))
-        return upper
-
-    def lower(self, query: BoundQuery) -> np.ndarray:
-        """``L_tr(b)`` (training, or deployment without pruning), or ``(1 - phi) L_tr + phi U``
-        (deployment with pruning)."""
-        ids = np.asarray(query.node_ids, np.int64)
-        if self._cache_ids is not None and np.array_equal(ids, self._cache_ids):
-            ltr = self._cache_ltr
-        else:  # the upper bound was not this critic's: compute L_tr afresh
-            assert self._model is not None, "bind(model) first"
-            ltr = np.asarray(self._model.lower_tr(query), np.float64)
-            self._cache_ids = None
-        assert ltr is not None
-        if not self.prune or self._cache_ids is None or self._cache_phi is None:
-            return ltr
-        phi = self._cache_phi
-        upper = self._cache_upper if query.upper is None else np.asarray(query.upper)
-        return vertical_pruning_lower(ltr, upper, phi)
-
-
+        if phi is None:
+            return upper
+        self._node_vals[ids, 1] = phi
+        self._node_vals[ids, 2] = mean
+        self._node_vals[ids, 3] = np.sqrt(np.maximum(var, 0.0))
+        return UpperBound(upper, phi) if self.prune else upper

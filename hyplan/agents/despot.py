@@ -4,8 +4,8 @@ Per decision:
 
 1. the shared perception pipeline (:mod:`planners.pipeline`) predicts the exo paths, plans
    the ego path with hybrid A* and gives the steering angle;
-2. the intention belief (:mod:`planners.belief`) folds in the observed positions;
-3. a :class:`planners.driving_model.DrivingModel` over K scenarios sampled from the belief
+2. the intention belief (:mod:`planners.driving.belief`) folds in the observed positions;
+3. a :class:`planners.driving.model.DrivingModel` over K scenarios sampled from the belief
    is searched by :func:`planners.search.search` with the bounds that the agent's
    :data:`BoundFactory` builds for this decision;
 4. the chosen acceleration and the pipeline's steering are returned with the search's
@@ -36,16 +36,16 @@ from envs.sim import Simulator
 from envs.state import Ego
 from hyplan.agents.base import AgentObservation, Decision, PlannerRecord
 from hyplan.keys import PI_ENTROPY_KEY, PLANNER_STATS
-from planners.belief import BeliefConfig, IntentionBelief
-from planners.driving_model import (
+from planners.driving.belief import BeliefConfig, IntentionBelief
+from planners.driving.model import (
     DrivingModel,
     DrivingModelConfig,
     DrivingWorld,
     model_sim_config,
 )
-from planners.model import BoundFn
+from planners.model import BoundFn, UpperBoundFn
+from planners.path.prediction import TrajectoryPredictor
 from planners.pipeline import Perception, PerceptionPipeline, PipelineConfig
-from planners.prediction import TrajectoryPredictor
 from planners.search import DespotConfig, SearchResult, TreeStorage, search
 
 __all__ = [
@@ -61,8 +61,6 @@ __all__ = [
 
 SAFE_PI = np.array([0.98, 0.01, 0.01])
 """pi of a decision without a search: almost surely DECELERATE, every entry > 0."""
-
-PRUNE_GAP = 1e-9  # a leaf whose bound gap is this small was closed by vertical pruning
 
 
 @dataclass(frozen=True)
@@ -80,8 +78,9 @@ class DecisionContext:
     ego_past: np.ndarray
 
 
-BoundFactory = Callable[[DrivingModel, DecisionContext], tuple[BoundFn, BoundFn]]
-"""Builds ``(lower, upper)`` bound callbacks for one decision's model."""
+BoundFactory = Callable[[DrivingModel, DecisionContext], tuple[BoundFn, UpperBoundFn]]
+"""Builds ``(lower, upper)`` bound callbacks for one decision's model (an upper bound that
+returns a confidence switches the search's vertical pruning on)."""
 
 
 def hand_made_bounds(model: DrivingModel, ctx: DecisionContext) -> tuple[BoundFn, BoundFn]:
@@ -289,7 +288,6 @@ def _record_search(
         root_upper=result.root_upper,
         path_actions=result.path_actions,
         path_nodes=result.path_nodes,
-        prune_gap=PRUNE_GAP,
         stats=stats,
         tree=tree,
         hidden_spots=None if model is None else model.hidden.positions,
@@ -320,12 +318,12 @@ def _record_perception(record: dict[str, Any], p: Perception | None) -> None:
 def planner_record(rec: dict[str, Any]) -> Decision:
     """A planned step's record (:meth:`DespotAgent.plan`) as a :class:`Decision`.
 
-    The belief tree becomes the recorder's fields (``TREE_FIELDS``): ``pruned`` marks the
-    unexpanded nodes below the root and above the depth cap whose bound gap had closed
-    (vertical pruning; at the cap the search closes every gap), and ``on_chosen_path`` the
-    nodes of the search's greedy path. ``stats`` holds the Table II statistics
-    (``PLANNER_STATS``) and pi's entropy under :data:`PI_ENTROPY_KEY`. ``info`` keeps the
-    record.
+    The belief tree becomes the recorder's fields (``TREE_FIELDS``): ``pruned`` is the
+    search's (:attr:`planners.search.TreeArrays.pruned`: the unexpanded nodes below the
+    root and above the depth cap whose bound gap closed, by ``DespotConfig.prune_gap``),
+    and ``on_chosen_path`` marks the nodes of the search's greedy path. ``stats`` holds
+    the Table II statistics (``PLANNER_STATS``) and pi's entropy under
+    :data:`PI_ENTROPY_KEY`. ``info`` keeps the record.
     """
     paths: dict[str, np.ndarray] = {}
     if rec.get("exo_paths") is not None:
@@ -342,10 +340,7 @@ def planner_record(rec: dict[str, Any]) -> Decision:
             chosen = np.zeros(n, bool)
             path_nodes = np.asarray(rec.get("path_nodes", []), dtype=np.int64)
             chosen[path_nodes[(path_nodes >= 0) & (path_nodes < n)]] = True
-            gap = np.asarray(tree["upper"]) - np.asarray(tree["lower"])
-            pruned = (~np.asarray(tree["expanded"], bool)) & (gap <= rec.get("prune_gap", 1e-9))
-            depth = np.asarray(tree["depth"])
-            pruned &= (depth > 0) & (depth < rec.get("depth_cap", np.iinfo(np.int64).max))
+            pruned = np.asarray(tree["pruned"], bool)
             tree_rec = {
                 "parent": tree["parent"], "action": tree["action"], "obs": tree["obs_key"],
                 "depth": tree["depth"], "L": tree["lower"], "U": tree["upper"],

@@ -30,13 +30,12 @@ from envs.config import DEFAULT_CONFIG, DISCOUNT, SimConfig
 from envs.sim import Simulator
 from hyplan.agents.base import AgentObservation, Decision
 from hyplan.agents.despot import DecisionContext
-from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig
+from hyplan.agents.hyplan import HyPlanAgent, HyPlanConfig, apply_hyplan_overrides
 from hyplan.agents.learners import checkpoint_path, load_network
-from hyplan.agents.overrides import apply_overrides
 from hyplan.checkpoint import CheckpointError
 from hyplan.models.navppo import NavPPO
-from planners.driving_model import DrivingModel
-from planners.model import BoundFn
+from planners.driving.model import DrivingModel
+from planners.model import BoundFn, UpperBoundFn
 
 __all__ = ["NAME", "ROOT_TRIALS", "ROOT_X_IN_KEY", "HyLEAPAgent", "hyleap_config", "make_hyleap"]
 
@@ -115,7 +114,7 @@ class HyLEAPAgent(HyPlanAgent):
     def _critic_bounds(
         self, x_in: np.ndarray, hidden: tuple[torch.Tensor, torch.Tensor],
         model: DrivingModel, ctx: DecisionContext,
-    ) -> tuple[BoundFn, BoundFn]:  # fmt: skip
+    ) -> tuple[BoundFn, UpperBoundFn]:  # fmt: skip
         self._root_x_in = np.array(x_in, np.float32)
         return super()._critic_bounds(x_in, hidden, model, ctx)
 
@@ -149,10 +148,7 @@ def make_hyleap(
         CheckpointError: the checkpoint is missing (naming the file) or unusable.
         OverrideError: an override that names no field or a bad value.
     """
-    own = {f.name for f in dataclasses.fields(HyPlanConfig)}
-    paths = {(k if k.split(".")[0] in own else f"agent.{k}"): v
-             for k, v in (overrides or {}).items()}  # fmt: skip
-    cfg = apply_overrides(hyleap_config(), paths)
+    cfg = apply_hyplan_overrides(hyleap_config(), overrides)
     file = Path(path) if path is not None else checkpoint_path(cfg.critic)
     if not file.exists():
         raise CheckpointError(

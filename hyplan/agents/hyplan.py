@@ -9,9 +9,11 @@ the root Q lower bounds (``sample_action=False``).
 Training (Alg. 2): ``L = L_tr``, ``U = max(V_theta, L_tr)``, one deterministic pass.
 Deployment (Alg. 4, ``calibration="crude"``): ``F`` MC-dropout passes per node, CRUDE's
 calibrated mean ``mu~`` as ``U`` and, with ``prune``, ``L = (1 - phi) L_tr + phi U`` with
-``phi = getConfidence(sigma~^2)`` (:mod:`calibration`); the predictor and the node images'
-visibility come from the config too. :data:`VARIANTS` names the paper's ablations, each a
-registered agent (``hyplan`` = the full deployment planner).
+``phi = getConfidence(sigma~^2)`` (:mod:`calibration`): the critic's upper bound brings
+phi with U and the search blends the lower bound (:class:`planners.model.UpperBound`). The
+predictor and the node images' visibility come from the config too. :data:`VARIANTS` names
+the paper's ablations, each a :class:`HyPlanConfig` and a registered agent built by
+:func:`make_variant` (``hyplan`` = the full deployment planner).
 
 The critic's root input is ``x_in = (r_{t-1}, acc_{t-1}, v_t)`` and the LSTM state
 ``s_{t-1}``. In the TorchRL collector (:class:`HyPlanTrainingPolicy`) they come from the
@@ -27,6 +29,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -41,7 +44,7 @@ from envs.config import DEFAULT_CONFIG, DISCOUNT, SimConfig
 from envs.scenarios import Scene
 from envs.sim import Simulator
 from hyplan.agents.base import AgentObservation, Decision, scene_seed
-from hyplan.agents.critic import ConfidenceFn, CriticContext, NodeCritic
+from hyplan.agents.critic import CriticContext, NodeCritic
 from hyplan.agents.despot import DecisionContext, DespotAgent, DespotAgentConfig
 from hyplan.agents.learners import (
     calibration_path,
@@ -58,47 +61,15 @@ from hyplan.checkpoint import code_version
 from hyplan.keys import PLANNER_VALUE_KEY
 from hyplan.models.navppo import CELL_KEY, HIDDEN_KEY, LOG_PROB_KEY, LOGITS_KEY, NavPPO, build_x_in
 from hyplan.perception import PLANNED_STEER_KEY
-from planners.driving_model import DrivingModel
-from planners.model import BoundFn
+from planners.driving.model import DrivingModel
+from planners.model import BoundFn, UpperBoundFn
 from planners.pipeline import PipelineConfig
 from planners.search import DespotConfig
 
-__all__ = ["VARIANTS", "HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy", "make_hyplan",
-           "make_variant"]  # fmt: skip
+__all__ = ["VARIANTS", "HyPlanAgent", "HyPlanConfig", "HyPlanTrainingPolicy",
+           "apply_hyplan_overrides", "make_variant"]  # fmt: skip
 
 CALIBRATIONS = ("none", "crude", "raw")
-
-_DEPLOYED = {"visible_only_nodes": "true", "sample_action": "true", "frozen_critic": "true"}
-
-VARIANTS: dict[str, dict[str, str]] = {
-    "full": {**_DEPLOYED, "calibration": "crude", "prune": "true",
-             "agent.pipeline.predictor": "autobots"},
-    "no-pruning": {**_DEPLOYED, "calibration": "crude", "prune": "false",
-                   "agent.pipeline.predictor": "autobots"},
-    "no-calibration": {**_DEPLOYED, "calibration": "raw", "prune": "true",
-                       "agent.pipeline.predictor": "autobots"},
-    "no-prediction": {**_DEPLOYED, "calibration": "crude", "prune": "true",
-                      "agent.pipeline.predictor": "cv"},
-    "training-planner": {"frozen_critic": "true"},
-    "settled": {**_DEPLOYED, "calibration": "crude", "prune": "true",
-                "agent.pipeline.predictor": "autobots", "agent.search.stop_when_settled": "true"},
-    "minmax-confidence": {**_DEPLOYED, "calibration": "crude", "prune": "true",
-                          "agent.pipeline.predictor": "autobots", "confidence": "minmax"},
-}  # fmt: skip
-"""The paper's ablations as settings of :class:`HyPlanConfig` (``--variant``; their agents:
-:data:`hyplan.agents.registry.HYPLAN_VARIANT_AGENTS`): ``full`` (Alg. 4: CRUDE-calibrated
-U, pruning, AutoBots, the sampled action); ``no-pruning`` (calibrated U, L = L_tr);
-``no-calibration`` (the raw MC-dropout mean and variance drive U and phi);
-``no-prediction`` (constant-velocity prediction); ``training-planner`` (Alg. 2's planner
-as trained: L = L_tr, one deterministic pass, all node agents drawn, argmax); and ours,
-``settled`` (``full`` whose search stops once the root's choice cannot change,
-:attr:`planners.search.DespotConfig.stop_when_settled`: the paper's description of how
-pruning ends the planning, kept as an option measured against ``full``); and
-``minmax-confidence``, ``full`` with the reference code's getConfidence (the calibrated
-variance min-max scaled over the calibration data, REFERENCE.md 3) instead of our
-``relative`` mapping: a far higher phi (median 0.88 against 0.54 on held-out calibration
-decisions), so more pruning. Every one uses the frozen critic (the evaluated weights are
-fixed)."""
 
 
 @dataclass(frozen=True)
@@ -174,6 +145,45 @@ class HyPlanConfig:
         return HyPlanConfig(agent=agent, sample_action=sample_action, seed=seed)
 
 
+def _variant_configs() -> dict[str, HyPlanConfig]:
+    """The configs of :data:`VARIANTS`, each a ``dataclasses.replace`` of ``full`` or of
+    the registry's base (K = 100, 0.1 s, the training bounds, argmax)."""
+    base = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
+    deployed = replace(base, visible_only_nodes=True, sample_action=True, frozen_critic=True,
+                       calibration="crude", prune=True)  # fmt: skip
+    full = _with_agent(deployed, pipeline=replace(deployed.agent.pipeline, predictor="autobots"))
+    return {
+        "full": full,
+        "no-pruning": replace(full, prune=False),
+        "no-calibration": replace(full, calibration="raw"),
+        "no-prediction": _with_agent(full, pipeline=replace(full.agent.pipeline, predictor="cv")),
+        "training-planner": replace(base, frozen_critic=True),
+        "settled": _with_agent(full, search=replace(full.agent.search, stop_when_settled=True)),
+        "minmax-confidence": replace(full, confidence="minmax"),
+    }
+
+
+def _with_agent(cfg: HyPlanConfig, **fields: Any) -> HyPlanConfig:
+    return replace(cfg, agent=replace(cfg.agent, **fields))
+
+
+VARIANTS: Mapping[str, HyPlanConfig] = MappingProxyType(_variant_configs())
+"""The paper's ablations as named :class:`HyPlanConfig` s (``--variant``; their agents:
+:data:`hyplan.agents.registry.HYPLAN_VARIANT_AGENTS`, built by :func:`make_variant`):
+``full`` (Alg. 4: CRUDE-calibrated U, pruning, AutoBots, the sampled action, node images of
+observable agents); ``no-pruning`` (calibrated U, L = L_tr); ``no-calibration`` (the raw
+MC-dropout mean and variance drive U and phi); ``no-prediction`` (constant-velocity
+prediction); ``training-planner`` (Alg. 2's planner as trained: L = L_tr, one deterministic
+pass, all node agents drawn, argmax); and ours, ``settled`` (``full`` whose search stops
+once the root's choice cannot change, :attr:`planners.search.DespotConfig.stop_when_settled`:
+the paper's description of how pruning ends the planning, kept as an option measured
+against ``full``); and ``minmax-confidence``, ``full`` with the reference code's
+getConfidence (the calibrated variance min-max scaled over the calibration data,
+REFERENCE.md 3) instead of our ``relative`` mapping: a far higher phi (median 0.88 against
+0.54 on held-out calibration decisions), so more pruning. Every one uses the frozen critic
+(the evaluated weights are fixed); K = 100 and a 0.1 s budget."""
+
+
 class HyPlanAgent(DespotAgent):
     """IS-DESPOT* with the NavPPO critic's bounds and HyPlan's action choice.
 
@@ -181,10 +191,10 @@ class HyPlanAgent(DespotAgent):
         net: the NavPPO network (its weights may change between decisions).
         config: agent settings.
         sim_config: the simulator's configuration.
-        confidence: a raw ``phi(mean, var)`` hook (tests; ``calibration`` is the real one).
         name: the method's name in the results.
         calibration: CRUDE and getConfidence (:func:`calibration.load_calibration`); needed
-            when ``config.calibration`` is not ``"none"``.
+            when ``config.calibration`` is not ``"none"``: the critic's statistics and phi
+            (the one pruning hook, with ``config.prune``).
         evaluator: a :class:`~hyplan.agents.lockstep.LockstepEvaluator` shared with other
             agents planning at the same time in other threads (their critic calls batched).
 
@@ -199,7 +209,6 @@ class HyPlanAgent(DespotAgent):
         net: NavPPO,
         config: HyPlanConfig | None = None,
         sim_config: SimConfig = DEFAULT_CONFIG,
-        confidence: ConfidenceFn | None = None,
         name: str = "hyplan",
         calibration: Calibration | None = None,
         evaluator: LockstepEvaluator | None = None,
@@ -218,7 +227,7 @@ class HyPlanAgent(DespotAgent):
                                  "(calibration.load_calibration)")  # fmt: skip
             crude = hc.calibration == "crude"
             stats = calibration.calibrated if crude else calibration.uncalibrated
-        self.critic = NodeCritic(net, self.critic_config, confidence, hc.mc_passes,
+        self.critic = NodeCritic(net, self.critic_config, hc.mc_passes,
                                  value_stats=stats, prune=hc.prune,
                                  visible_only=hc.visible_only_nodes,
                                  frozen=hc.frozen_critic, evaluator=evaluator,
@@ -259,7 +268,9 @@ class HyPlanAgent(DespotAgent):
     def _critic_bounds(
         self, x_in: np.ndarray, hidden: tuple[torch.Tensor, torch.Tensor],
         model: DrivingModel, ctx: DecisionContext,
-    ) -> tuple[BoundFn, BoundFn]:  # fmt: skip
+    ) -> tuple[BoundFn, UpperBoundFn]:  # fmt: skip
+        """This decision's bounds: the model's ``L_tr`` and the critic's upper bound (with
+        its confidence at deployment, so that the search blends L)."""
         p = ctx.perception
         if p.image is None:
             raise RuntimeError("no intention image for this decision")
@@ -274,7 +285,7 @@ class HyPlanAgent(DespotAgent):
                 plan=p.planned_path[:, :2],
             )
         )
-        return self.critic.lower, self.critic.upper
+        return model.lower_tr, self.critic.upper
 
     def network_ms(self) -> float | None:
         """NNET: the critic's network forward time in this decision [ms]."""
@@ -328,23 +339,10 @@ class HyPlanAgent(DespotAgent):
         return dec
 
     def _node_values(self, tree: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The critic's per-node values for the recorded tree, and ``closed_by_confidence``:
-        an unexpanded node below the root and above the depth cap whose confidence-blended
-        gap is within the search's stopping threshold (``gamma^d gap <= xi root_gap``, the
-        final root gap) while its gap with ``L = L_tr`` is not."""
-        n = len(tree["parent"])
-        vals = self.critic.node_arrays(n)
-        cfg = self.hyplan_config.agent.search
-        depth = np.asarray(tree["depth"])
-        upper, lower = np.asarray(tree["upper"], float), np.asarray(tree["lower"], float)
-        root_gap = float(upper[0] - lower[0])
-        scale = np.power(cfg.discount, depth.astype(float))
-        thresh = cfg.xi * max(root_gap, 0.0)
-        with np.errstate(invalid="ignore"):
-            closed = (scale * (upper - lower) <= thresh) & (scale * (upper - vals["L_tr"]) > thresh)
-        closed &= ~np.asarray(tree["expanded"], bool) & (depth > 0) & (depth < cfg.max_depth)
-        closed &= np.isfinite(vals["phi"]) & (vals["phi"] > 0)
-        vals["closed_by_confidence"] = closed
+        """The critic's per-node values for the recorded tree, and the search's
+        ``closed_by_confidence`` (:attr:`planners.search.TreeArrays.closed_by_confidence`)."""
+        vals = self.critic.node_arrays(len(tree["parent"]))
+        vals["closed_by_confidence"] = np.asarray(tree["closed_by_confidence"], bool)
         return vals
 
     def _root_state_directly(
@@ -361,23 +359,27 @@ class HyPlanAgent(DespotAgent):
         return h1[0], c1[0]
 
 
+def apply_hyplan_overrides(cfg: HyPlanConfig, overrides: Mapping[str, str] | None) -> HyPlanConfig:
+    """``cfg`` with ``--set`` overrides: fields of :class:`HyPlanConfig` (``sample_action=false``)
+    or of its agent settings, with or without the ``agent.`` prefix (``model.lower_bound=
+    crossing``), each parsed against its field's declared type
+    (:func:`hyplan.agents.overrides.apply_overrides`)."""
+    own = {f.name for f in dataclasses.fields(HyPlanConfig)}
+    paths = {(k if k.split(".")[0] in own else f"agent.{k}"): v
+             for k, v in (overrides or {}).items()}  # fmt: skip
+    return apply_overrides(cfg, paths)
+
+
 def make_variant(
     variant: str, sim: Simulator, overrides: Mapping[str, str] | None = None
 ) -> HyPlanAgent:
-    """HyPlan's ablation ``variant`` (:data:`VARIANTS`): the shipped critic and its
-    calibration (``critic=...`` picks another shipped one), K = 100, 0.1 s.
-
-    ``overrides``: fields of :class:`HyPlanConfig` (``sample_action=false``) or of its
-    agent settings, with or without the ``agent.`` prefix (``model.lower_bound=crossing``);
-    they apply on top of the variant's settings.
-    """
+    """The registry's factory of every HyPlan agent: the ablation ``variant``
+    (:data:`VARIANTS`, its agent's name :data:`~hyplan.agents.registry.HYPLAN_VARIANT_AGENTS`)
+    with the shipped critic and its calibration (``critic=...`` picks another shipped one)
+    and ``overrides`` applied on top (:func:`apply_hyplan_overrides`)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown HyPlan variant {variant!r}; allowed: {', '.join(VARIANTS)}")
-    cfg = HyPlanConfig.for_training(num_scenarios=100, time_budget_s=0.1, sample_action=False)
-    own = {f.name for f in dataclasses.fields(HyPlanConfig)}
-    given = {**VARIANTS[variant], **(overrides or {})}
-    paths = {(k if k.split(".")[0] in own else f"agent.{k}"): v for k, v in given.items()}
-    cfg = apply_overrides(cfg, paths)
+    cfg = apply_hyplan_overrides(VARIANTS[variant], overrides)
     path = checkpoint_path(cfg.critic)
     net = load_network("hyplan", path)
     cal = None
@@ -385,72 +387,29 @@ def make_variant(
         cal = load_calibration(calibration_path(cfg.critic, cfg.confidence), critic_path=path,
                                mc_passes=cfg.mc_passes, code_version=code_version(),
                                mapping=cfg.confidence)  # fmt: skip
-    agent = HyPlanAgent(net, cfg, sim.config, name=HYPLAN_VARIANT_AGENTS[variant],
-                        calibration=cal)
+    agent = HyPlanAgent(net, cfg, sim.config, name=HYPLAN_VARIANT_AGENTS[variant], calibration=cal)
     agent.files["checkpoint"] = path
     if cal is not None:
         agent.files["calibration"] = calibration_path(cfg.critic, cfg.confidence)
     return agent
 
 
-def make_hyplan(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
-    """The registry's ``hyplan``: the full deployment planner (Alg. 4)."""
-    return make_variant("full", sim, overrides)
-
-
-def make_no_pruning(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
-    """The ``no-pruning`` ablation (calibrated U, L = L_tr)."""
-    return make_variant("no-pruning", sim, overrides)
-
-
-def make_no_calibration(
-    sim: Simulator, overrides: Mapping[str, str] | None = None
-) -> HyPlanAgent:
-    """The ``no-calibration`` ablation (raw MC-dropout statistics drive U and phi)."""
-    return make_variant("no-calibration", sim, overrides)
-
-
-def make_no_prediction(
-    sim: Simulator, overrides: Mapping[str, str] | None = None
-) -> HyPlanAgent:
-    """The ``no-prediction`` ablation (constant-velocity prediction)."""
-    return make_variant("no-prediction", sim, overrides)
-
-
-def make_training_planner(
-    sim: Simulator, overrides: Mapping[str, str] | None = None
-) -> HyPlanAgent:
-    """HyPlan's training planner (Alg. 2: L = L_tr, one pass, argmax here)."""
-    return make_variant("training-planner", sim, overrides)
-
-
-def make_settled(sim: Simulator, overrides: Mapping[str, str] | None = None) -> HyPlanAgent:
-    """``full`` with the settled-root stopping rule (ours, measured against ``full``)."""
-    return make_variant("settled", sim, overrides)
-
-
-def make_minmax_confidence(
-    sim: Simulator, overrides: Mapping[str, str] | None = None
-) -> HyPlanAgent:
-    """``full`` with the reference code's min-max confidence mapping (measured against it)."""
-    return make_variant("minmax-confidence", sim, overrides)
-
-
 class _SlotAgents:
     """Slot ``i``'s :class:`HyPlanAgent` (seed ``config.seed + 7919 (i + 1)``), sharing
-    ``net`` (and ``evaluator``, when the slots plan in lockstep). A class rather than a
-    closure, so that the policy pickles into a collector's worker process."""
+    ``net`` and ``calibration`` (and ``evaluator``, when the slots plan in lockstep). A
+    class rather than a closure, so that the policy pickles into a collector's worker
+    process."""
 
     def __init__(self, net: NavPPO, config: HyPlanConfig, sim_config: SimConfig,
-                 confidence: ConfidenceFn | None,
+                 calibration: Calibration | None,
                  evaluator: LockstepEvaluator | None = None) -> None:  # fmt: skip
         self.net, self.config = net, config
-        self.sim_config, self.confidence = sim_config, confidence
+        self.sim_config, self.calibration = sim_config, calibration
         self.evaluator = evaluator
 
     def __call__(self, i: int) -> HyPlanAgent:
         cfg = replace(self.config, seed=self.config.seed + 7919 * (i + 1))
-        return HyPlanAgent(self.net, cfg, self.sim_config, self.confidence,
+        return HyPlanAgent(self.net, cfg, self.sim_config, calibration=self.calibration,
                            evaluator=self.evaluator)  # fmt: skip
 
 
@@ -472,7 +431,8 @@ class HyPlanTrainingPolicy(AgentPolicy):
         net: the NavPPO network (shared with ``actor``; updated in place by the learner).
         actor: NavPPO's TorchRL actor (``make_navppo(...).actor``).
         config: agent settings (slot ``i`` gets seed ``config.seed + 7919 (i + 1)``).
-        confidence: optional deployment ``phi`` (default: training bounds, ``L = L_tr``).
+        calibration: the deployment statistics when ``config.calibration`` is not
+            ``"none"`` (default: training bounds, ``L = L_tr``).
         lockstep: with a batched env, plan the slots' decisions in threads whose critic
             calls share forward passes (:mod:`hyplan.agents.lockstep`); else one after
             the other. The searches' budgets then count each other's time: use a trial cap.
@@ -484,18 +444,18 @@ class HyPlanTrainingPolicy(AgentPolicy):
         actor: Any,
         config: HyPlanConfig | None = None,
         sim_config: SimConfig = DEFAULT_CONFIG,
-        confidence: ConfidenceFn | None = None,
+        calibration: Calibration | None = None,
         lockstep: bool = False,
     ) -> None:
         cfg = config or HyPlanConfig()
         evaluator = LockstepEvaluator(net) if lockstep else None
-        make = _SlotAgents(net, cfg, sim_config, confidence, evaluator)
+        make = _SlotAgents(net, cfg, sim_config, calibration, evaluator)
         super().__init__(make, planner=True, sim_config=sim_config)
         self.lockstep = LockstepRunner(evaluator) if evaluator is not None else None
         self.config = cfg
         self.net = net
         self.actor = actor
-        self.confidence = confidence
+        self.calibration = calibration
         self.rng = np.random.default_rng(cfg.seed)
         self.in_keys = list(dict.fromkeys([*actor.in_keys, *self.in_keys, PLANNED_STEER_KEY]))
         self.out_keys = list(dict.fromkeys([*actor.out_keys, *self.out_keys, LOG_PROB_KEY,

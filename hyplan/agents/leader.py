@@ -38,9 +38,9 @@ from hyplan.agents.isdespotp import isdespotp_config
 from hyplan.agents.overrides import apply_overrides
 from hyplan.checkpoint import CheckpointError, config_from_dict, load_checkpoint
 from hyplan.models.leader import LeaderInputs, LeaderNet, LeaderNetConfig, observation_features
-from planners.driving_model import DrivingModel
+from planners.driving.model import DrivingModel
 from planners.model import BoundFn
-from planners.prediction import TrajectoryPredictor
+from planners.path.prediction import TrajectoryPredictor
 
 __all__ = [
     "LEADER_CHECKPOINT",

@@ -1,14 +1,16 @@
 """The one registry of agents: name -> factory, read by the CLI, the evaluation and the demo.
 
 A factory takes the evaluation's :class:`envs.Simulator` and returns an
-:class:`~hyplan.agents.base.Agent`. Factories are named by ``"module:function"`` and
-imported on first use, so listing the names imports no method (and no torch), and the
-registry imports nothing that imports it. Adding a method is one module under
+:class:`~hyplan.agents.base.Agent`. Factories are named by ``"module:function"`` (or
+``"module:function:argument"``, the factory's first argument bound: HyPlan's variants
+share one factory) and imported on first use, so listing the names imports no method (and
+no torch), and the registry imports nothing that imports it. Adding a method is one module under
 ``hyplan/agents/`` and one line here (``docs/adding-an-agent.md``).
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
 from collections.abc import Callable, Mapping
@@ -20,13 +22,13 @@ __all__ = ["AGENTS", "HYPLAN_VARIANT_AGENTS", "UnknownAgentError", "agent_factor
            "make_agent", "takes_settings"]
 
 AGENTS: dict[str, str] = {
-    "hyplan": "hyplan.agents.hyplan:make_hyplan",
-    "hyplan_no_pruning": "hyplan.agents.hyplan:make_no_pruning",
-    "hyplan_no_calibration": "hyplan.agents.hyplan:make_no_calibration",
-    "hyplan_no_prediction": "hyplan.agents.hyplan:make_no_prediction",
-    "hyplan_training_planner": "hyplan.agents.hyplan:make_training_planner",
-    "hyplan_settled": "hyplan.agents.hyplan:make_settled",
-    "hyplan_minmax": "hyplan.agents.hyplan:make_minmax_confidence",
+    "hyplan": "hyplan.agents.hyplan:make_variant:full",
+    "hyplan_no_pruning": "hyplan.agents.hyplan:make_variant:no-pruning",
+    "hyplan_no_calibration": "hyplan.agents.hyplan:make_variant:no-calibration",
+    "hyplan_no_prediction": "hyplan.agents.hyplan:make_variant:no-prediction",
+    "hyplan_training_planner": "hyplan.agents.hyplan:make_variant:training-planner",
+    "hyplan_settled": "hyplan.agents.hyplan:make_variant:settled",
+    "hyplan_minmax": "hyplan.agents.hyplan:make_variant:minmax-confidence",
     "isdespotp": "hyplan.agents.isdespotp:make_isdespotp",
     "navppo": "hyplan.agents.learners:make_navppo",
     "nava2c": "hyplan.agents.learners:make_nava2c",
@@ -68,8 +70,9 @@ def agent_factory(name: str) -> Callable[[Simulator], Agent]:
         raise UnknownAgentError(
             f"unknown agent {name!r}; allowed: {', '.join(AGENTS)}"
         ) from None
-    module, attr = target.split(":")
-    return getattr(importlib.import_module(module), attr)
+    module, attr, *bound = target.split(":", 2)
+    factory = getattr(importlib.import_module(module), attr)
+    return functools.partial(factory, *bound) if bound else factory
 
 
 def takes_settings(name: str) -> bool:

@@ -2,7 +2,8 @@
 
 - :mod:`.config`: :class:`DespotConfig`, :class:`PiRule` and :class:`StopReason`;
 - :mod:`.rules`: WEU, R-DESPOT blocking, IS-DESPOT weights, vertical pruning's lower
-  bound and the planner policy pi with its sampling-error temperature, as pure functions;
+  bound and the nodes it closed, and the planner policy pi with its sampling-error
+  temperature, as pure functions;
 - :mod:`.tree`: the preallocated tree (node = row): :class:`TreeStorage`, allocated once
   per planner and reused by its searches, :class:`TreeArrays` and the sentinels;
 - :mod:`.loop`: :func:`search`, a few functions over the tree, and its results;
@@ -11,12 +12,15 @@
   per search by :func:`envs.backend.get_backend`; both build the same tree bit for bit.
 
 The search plans over any :class:`planners.model.DespotModel`; the bounds are callbacks
-that see all new nodes of one expansion at once (:class:`planners.model.BoundQuery`).
+that see all new nodes of one expansion at once (:class:`planners.model.BoundQuery`); an
+upper bound that brings a confidence (:class:`planners.model.UpperBound`) switches
+vertical pruning on, which the search applies and records itself.
 """
 
 from planners.search.config import DespotConfig, PiRule, StopReason
 from planners.search.loop import SearchResult, SearchStats, search
 from planners.search.rules import (
+    closed_by_confidence,
     deficit_standard_errors,
     entropy,
     is_blocked,
@@ -49,6 +53,7 @@ __all__ = [
     "StopReason",
     "TreeArrays",
     "TreeStorage",
+    "closed_by_confidence",
     "deficit_standard_errors",
     "entropy",
     "is_blocked",

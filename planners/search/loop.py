@@ -15,9 +15,12 @@ III-B) is a softmax of the same Q lower bounds tempered by their scenario-sampli
 (:mod:`planners.search.policy`).
 
 IS-DESPOT (Luo et al. 2018) weights scenarios by p/q; IS-DESPOT* (HyPlan) takes both
-bounds from callbacks that see all new nodes of an expansion at once (one network batch);
-in deployment the lower one is the confidence-blended L of vertical pruning. The rules are
-in :mod:`planners.search.rules`, the storage in :mod:`planners.search.tree`.
+bounds from callbacks that see all new nodes of an expansion at once (one network batch).
+Vertical pruning (HyPlan's deployment, Alg. 4) is the search's own: an upper bound that
+comes with its learner's confidence phi (:class:`planners.model.UpperBound`) turns the new
+nodes' lower bound into ``(1 - phi) L + phi U``, and the returned tree marks the nodes the
+blend closed. The rules are in :mod:`planners.search.rules`, the storage in
+:mod:`planners.search.tree`.
 
 As in mctx, the search is a few functions over preallocated arrays: :func:`search` starts
 a :class:`_Run` (the tree, the random numbers, the counters), runs :func:`_trial` until
@@ -43,11 +46,11 @@ from types import ModuleType
 import numpy as np
 
 from envs.backend import resolve_backend
-from planners.model import BoundFn, BoundQuery, DespotModel, StepBatch
+from planners.model import BoundFn, BoundQuery, DespotModel, StepBatch, UpperBound, UpperBoundFn
 from planners.search import _kernels, _reference
 from planners.search.config import DespotConfig, SearchConstants, StopReason
 from planners.search.policy import RootStep, search_policy
-from planners.search.rules import entropy
+from planners.search.rules import closed_by_confidence, entropy, vertical_pruning_lower
 from planners.search.tree import (
     NO_ACTION,
     NO_OBS_KEY,
@@ -195,7 +198,7 @@ class _Run:
 
     model: DespotModel
     lower_fn: BoundFn
-    upper_fn: BoundFn
+    upper_fn: UpperBoundFn
     cfg: DespotConfig
     consts: SearchConstants
     ops: ModuleType
@@ -240,7 +243,7 @@ def _check_root(states: np.ndarray, weights: np.ndarray) -> None:
 def _start(
     model: DespotModel,
     lower_bound: BoundFn,
-    upper_bound: BoundFn,
+    upper_bound: UpperBoundFn,
     config: DespotConfig,
     rng: np.random.Generator,
     t_start: float,
@@ -331,7 +334,9 @@ def _as_values(values: object, num_nodes: int, name: str) -> np.ndarray:
 
 
 def _evaluate(run: _Run, new: Expansion) -> None:
-    """Call the upper, then the lower bound callback once for the new nodes; store them."""
+    """Call the lower, then the upper bound callback once for the new nodes (the upper one
+    sees the lower values); blend the lower bound where the upper one brought a
+    confidence (vertical pruning); store the bounds."""
     t = run.tree
     m = new.num_nodes
     ents = slice(new.first_entry, new.first_entry + int(new.scenario_offsets[-1]))
@@ -339,20 +344,31 @@ def _evaluate(run: _Run, new: Expansion) -> None:
     weights = _read_only(t.weight_buf[ents])
     scenario_ids = _read_only(t.sid_buf[ents])
 
-    def query(upper: np.ndarray | None) -> BoundQuery:
+    def query(lower: np.ndarray | None) -> BoundQuery:
         return BoundQuery(
             states, weights, scenario_ids, new.node_of_scenario, new.scenario_offsets,
             new.node_ids, new.parent_ids, new.actions, new.obs_keys, new.depth,
-            new.node_weights, upper,
+            new.node_weights, lower,
         )  # fmt: skip
 
     t0 = run.clock()
-    # Upper first: a pruning lower bound L = (1 - phi) L_tr + phi U reuses it.
-    upper_raw = _as_values(run.upper_fn(query(None)), m, "upper_bound")
-    lower_raw = _as_values(run.lower_fn(query(upper_raw.copy())), m, "lower_bound")
+    lower_raw = _as_values(run.lower_fn(query(None)), m, "lower_bound")
+    out = run.upper_fn(query(_read_only(lower_raw)))
+    phi = None
+    if isinstance(out, UpperBound):
+        upper_raw = _as_values(out.values, m, "upper_bound")
+        phi = _as_values(out.confidence, m, "upper_bound's confidence")
+        phi = np.clip(np.where(np.isfinite(phi), phi, 0.0), 0.0, 1.0)
+    else:
+        upper_raw = _as_values(out, m, "upper_bound")
     run.nnet_s += run.clock() - t0
     run.bound_calls += 1
-    run.ops.store_bounds(t, new.first_row, m, lower_raw, upper_raw, run.consts, run.counts)
+    lower = lower_raw if phi is None else vertical_pruning_lower(lower_raw, upper_raw, phi)
+    run.ops.store_bounds(t, new.first_row, m, lower, upper_raw, run.consts, run.counts)
+    rows = slice(new.first_row, new.first_row + m)
+    t.unblended_lower[rows] = lower_raw
+    if phi is not None:  # a new row's confidence is 0
+        t.confidence[rows] = phi
 
 
 # --------------------------------------------------------------------------- expansion
@@ -480,6 +496,24 @@ def _stop_reason(run: _Run, trials: int, last_changed: bool) -> StopReason | Non
     return None
 
 
+def _closed_nodes(t: TreeStorage, c: SearchConstants) -> tuple[np.ndarray, np.ndarray]:
+    """``[n]`` flags of the finished tree's unexpanded nodes below the root and above the
+    depth cap: ``pruned``, a closed gap (``U - L <= prune_gap``: a trial ends there), and
+    ``closed_by_confidence``, closed by the confidence blend with the final root gap
+    (:func:`~planners.search.rules.closed_by_confidence`)."""
+    n = t.size
+    depth = t.depth[:n]
+    leaf = ~t.expanded[:n] & (depth > 0) & (depth < c.max_depth)
+    upper = t.upper[:n]
+    gap = upper - t.lower[:n]
+    root_gap = float(t.upper[ROOT_INDEX] - t.lower[ROOT_INDEX])
+    closed = closed_by_confidence(
+        gap, upper - t.unblended_lower[:n], t.confidence[:n], t.weight[:n], depth,
+        root_gap, ROOT_WEIGHT, c.xi, c.gamma,
+    )  # fmt: skip
+    return leaf & (gap <= c.prune_gap), leaf & closed
+
+
 def _greedy_path(t: TreeStorage) -> tuple[np.ndarray, np.ndarray]:
     """From the root: the argmax-Q-lower action, then its heaviest observation child."""
     nodes = [ROOT_INDEX]
@@ -499,7 +533,7 @@ def _greedy_path(t: TreeStorage) -> tuple[np.ndarray, np.ndarray]:
 def search(
     model: DespotModel,
     lower_bound: BoundFn,
-    upper_bound: BoundFn,
+    upper_bound: UpperBoundFn,
     config: DespotConfig,
     rng: np.random.Generator,
     storage: TreeStorage | None = None,
@@ -510,11 +544,12 @@ def search(
     Args:
         model: the POMDP (scenario sampling and batched steps).
         lower_bound: callback ``lower_bound(query) -> [m]`` for the m new nodes of one
-            expansion; ``query.upper`` holds the upper callback's raw values for the same
-            nodes. Pass L_tr in training, :func:`~planners.search.rules.vertical_pruning_lower`
-            of it in deployment.
-        upper_bound: callback ``upper_bound(query) -> [m]`` (called first; ``query.upper``
-            is None).
+            expansion (called first; ``query.lower`` is None): L_tr.
+        upper_bound: callback ``upper_bound(query) -> [m]``, or an
+            :class:`~planners.model.UpperBound` of values and confidences phi, which
+            switches vertical pruning on for these nodes: their lower bound becomes
+            ``(1 - phi) L + phi U`` (:func:`~planners.search.rules.vertical_pruning_lower`).
+            ``query.lower`` holds the lower callback's values for the same nodes.
         config: search parameters.
         rng: generator for the scenarios and their random streams; the same seed,
             model and ``max_trials`` (with a budget that does not bind) give the same tree,
@@ -546,7 +581,7 @@ def search(
 def _search(
     model: DespotModel,
     lower_bound: BoundFn,
-    upper_bound: BoundFn,
+    upper_bound: UpperBoundFn,
     config: DespotConfig,
     rng: np.random.Generator,
     storage: TreeStorage | None,
@@ -601,6 +636,6 @@ def _search(
         root_upper=float(t.upper[root]),
         path_nodes=path_nodes,
         path_actions=path_actions,
-        tree=t.trimmed(),
+        tree=t.trimmed(*_closed_nodes(t, run.consts)),
         stats=stats,
     )

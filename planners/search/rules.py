@@ -4,7 +4,8 @@ DESPOT (Somani et al. 2013; Ye et al. 2017) descends by weighted excess uncertai
 (:func:`weu`); R-DESPOT blocks nodes that cannot beat their default value
 (:func:`is_blocked`); IS-DESPOT (Luo et al. 2018) reweights scenarios by p/q
 (:func:`propagate_weights`); HyPlan's deployment blends the lower bound with the upper one
-by the learner's confidence (:func:`vertical_pruning_lower`); the planner policy pi is a
+by the learner's confidence (:func:`vertical_pruning_lower`), which closes nodes
+(:func:`closed_by_confidence`); the planner policy pi is a
 tempered softmax of the root's Q lower bounds (:func:`planner_policy`), its temperature
 following the scenario-sampling error of the Q values (:func:`deficit_standard_errors`,
 :func:`sampling_error_temperature`).
@@ -20,6 +21,7 @@ import numpy as np
 
 __all__ = [
     "CLIP_TOLERANCE",
+    "closed_by_confidence",
     "deficit_standard_errors",
     "entropy",
     "is_blocked",
@@ -203,15 +205,45 @@ def vertical_pruning_lower(
     """Confidence-blended lower bound of HyPlan's deployment (paper Sec. III-C).
 
     L(b) = (1 - phi_b) L_tr(b) + phi_b U(b), phi clipped to [0, 1]: a confident learner
-    shrinks the bound gap, so trials end early at familiar nodes.
+    shrinks the bound gap, so trials end early at familiar nodes. The search applies it
+    to the new nodes whose upper bound came with a confidence
+    (:class:`planners.model.UpperBound`).
 
     Args:
-        lower_tr: ``[m]`` training lower bounds L_tr.
+        lower_tr: ``[m]`` training lower bounds L_tr (the lower callback's values).
         upper: ``[m]`` upper bounds U (calibrated NavPPO mean).
         confidence: ``[m]`` confidences phi.
     """
     phi = np.clip(confidence, 0.0, 1.0)
     return (1.0 - phi) * lower_tr + phi * upper
+
+
+def closed_by_confidence(
+    gap: np.ndarray,
+    unblended_gap: np.ndarray,
+    confidence: np.ndarray,
+    weight: np.ndarray,
+    depth: np.ndarray,
+    root_gap: float,
+    root_weight: float,
+    xi: float,
+    discount: float,
+) -> np.ndarray:
+    """True where the confidence blend closed a node: with its blended gap a trial that
+    reaches it stops there (:func:`weu` <= 0), with the gap of the unblended lower bound
+    it would not (WEU > 0), and phi > 0.
+
+    Args:
+        gap: ``[m]`` local gaps U - L, L the blended lower bound.
+        unblended_gap: ``[m]`` local gaps U - L_tr, L_tr the lower callback's value (NaN
+            where that was not finite: never closed).
+        confidence: ``[m]`` phi of the blend (0 without one).
+        weight, depth, root_gap, root_weight, xi, discount: as :func:`weu` takes them.
+    """
+    args = (weight, depth, root_gap, root_weight, xi, discount)
+    with np.errstate(invalid="ignore"):
+        closed = (weu(gap, *args) <= 0.0) & (weu(unblended_gap, *args) > 0.0)
+    return closed & (np.asarray(confidence) > 0.0)
 
 
 def real_violation(lower: np.ndarray | float, upper: np.ndarray | float) -> np.ndarray:

@@ -61,6 +61,8 @@ class NodeFloat(IntEnum):
     DEFAULT_LOWER = 4  # the lower bound at creation (R-DESPOT's default value)
     INITIAL_UPPER = 5  # the upper bound at creation (after repair and clipping)
     PENALTY = 6  # lambda in local units: lambda / (w(b) gamma**depth)
+    CONFIDENCE = 7  # phi of the vertical-pruning blend at creation (0: none)
+    UNBLENDED_LOWER = 8  # the lower callback's value at creation, before the blend
 
 
 class NodeInt(IntEnum):
@@ -140,6 +142,8 @@ _NODE_FIELDS: dict[str, tuple[str, int, float]] = {
     "default_lower": ("node_float", NodeFloat.DEFAULT_LOWER, 0.0),
     "initial_upper": ("node_float", NodeFloat.INITIAL_UPPER, 0.0),
     "penalty": ("node_float", NodeFloat.PENALTY, 0.0),
+    "confidence": ("node_float", NodeFloat.CONFIDENCE, 0.0),
+    "unblended_lower": ("node_float", NodeFloat.UNBLENDED_LOWER, 0.0),
     "visits": ("node_int", NodeInt.VISITS, 0),
     "blocked": ("node_bool", NodeBool.BLOCKED, False),
     "expanded": ("node_bool", NodeBool.EXPANDED, False),
@@ -183,9 +187,19 @@ class TreeArrays:
         default_lower: ``[n]`` float lower bound given by the callback at creation (the
             default value of R-DESPOT).
         initial_upper: ``[n]`` float upper bound at creation (after repair and clipping).
+        confidence: ``[n]`` float phi of the vertical-pruning blend at creation, in
+            ``[0, 1]`` (0 where the upper bound came without a confidence).
+        unblended_lower: ``[n]`` float the lower callback's value at creation, before the
+            blend (as returned: may be non-finite where ``default_lower`` is the fallback).
         visits: ``[n]`` int64 trials that passed through the node.
-        blocked: ``[n]`` bool, pruned by regularisation (bounds set to the default value).
+        blocked: ``[n]`` bool, blocked by regularisation (bounds set to the default value).
         expanded: ``[n]`` bool, the node has been expanded.
+        pruned: ``[n]`` bool, an unexpanded node below the root and above the depth cap
+            whose bound gap is closed (U - L <= ``DespotConfig.prune_gap``): a trial ends
+            there (at the cap the search closes every gap, so those are left out).
+        closed_by_confidence: ``[n]`` bool, an unexpanded node below the root and above
+            the depth cap that the confidence blend closed at the end of the search
+            (:func:`~planners.search.rules.closed_by_confidence` with the final root gap).
         child_start: ``[n]`` int64 first child row (:data:`NO_CHILDREN` = -1 if not
             expanded).
         child_end: ``[n]`` int64 one past the last child row (-1 if not expanded).
@@ -205,9 +219,13 @@ class TreeArrays:
     upper: np.ndarray
     default_lower: np.ndarray
     initial_upper: np.ndarray
+    confidence: np.ndarray
+    unblended_lower: np.ndarray
     visits: np.ndarray
     blocked: np.ndarray
     expanded: np.ndarray
+    pruned: np.ndarray
+    closed_by_confidence: np.ndarray
     child_start: np.ndarray
     child_end: np.ndarray
     q_lower: np.ndarray
@@ -365,8 +383,9 @@ class TreeStorage:
         """Scenario-buffer rows."""
         return int(self.weight_buf.shape[0])
 
-    def trimmed(self) -> TreeArrays:
-        """Copies of the used rows, as the search returns them."""
+    def trimmed(self, pruned: np.ndarray, closed_by_confidence: np.ndarray) -> TreeArrays:
+        """Copies of the used rows, as the search returns them, with the search's ``[n]``
+        flags of its pruned nodes and of those the confidence closed."""
         n = self.size
         a = self.arrays
         return TreeArrays(
@@ -380,9 +399,13 @@ class TreeStorage:
             upper=a["upper"][:n].copy(),
             default_lower=a["default_lower"][:n].copy(),
             initial_upper=a["initial_upper"][:n].copy(),
+            confidence=a["confidence"][:n].copy(),
+            unblended_lower=a["unblended_lower"][:n].copy(),
             visits=a["visits"][:n].copy(),
             blocked=a["blocked"][:n].copy(),
             expanded=a["expanded"][:n].copy(),
+            pruned=np.asarray(pruned, dtype=bool),
+            closed_by_confidence=np.asarray(closed_by_confidence, dtype=bool),
             child_start=a["child_start"][:n].copy(),
             child_end=a["child_end"][:n].copy(),
             q_lower=a["q_lower"][:n].copy(),
@@ -404,6 +427,8 @@ class TreeStorage:
     default_lower: np.ndarray
     initial_upper: np.ndarray
     penalty: np.ndarray
+    confidence: np.ndarray
+    unblended_lower: np.ndarray
     visits: np.ndarray
     blocked: np.ndarray
     expanded: np.ndarray

@@ -17,6 +17,7 @@ from hyplan.agents import AgentObservation
 from hyplan.agents.hyplan import VARIANTS, HyPlanAgent, HyPlanConfig
 from hyplan.models.navppo import make_navppo
 from hyplan.perception import family_of
+from planners.model import UpperBound
 
 
 def _observation(family: str = "S1", steps: int = 4) -> AgentObservation:
@@ -41,11 +42,13 @@ def _calibration() -> Calibration:
 
 
 class _Spy:
-    """Records the calibration's inputs and outputs, and the critic's bounds."""
+    """Records the calibration's inputs and outputs, and the critic's upper bounds: per
+    query the node ids, ``L_tr`` (the search's lower bound, ``query.lower``), U and the
+    confidence the critic handed the search (None: a plain upper bound)."""
 
     def __init__(self, agent: HyPlanAgent) -> None:
         self.stats: list[tuple[np.ndarray, ...]] = []
-        self.bounds: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.uppers: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
         fn = agent.critic.value_stats
         assert fn is not None
 
@@ -55,14 +58,22 @@ class _Spy:
             return out
 
         agent.critic.value_stats = stats
-        lower, critic = agent.critic.lower, agent.critic
+        upper = agent.critic.upper
 
-        def spy_lower(query):
-            lo = lower(query)
-            self.bounds.append((lo, critic._cache_ltr.copy(), critic._cache_upper.copy()))
-            return lo
+        def spy_upper(query):
+            out = upper(query)
+            u, phi = (out.values, out.confidence) if isinstance(out, UpperBound) else (out, None)
+            assert query.lower is not None
+            self.uppers.append((np.array(query.node_ids), np.array(query.lower), np.array(u),
+                                None if phi is None else np.array(phi)))  # fmt: skip
+            return out
 
-        agent.critic.lower = spy_lower  # type: ignore[method-assign]
+        agent.critic.upper = spy_upper  # type: ignore[method-assign]
+
+    def bounds(self, dec) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]]:
+        """Per query: the search's stored lower bound at creation, L_tr, U and phi."""
+        lower = np.asarray(dec.info["tree"]["default_lower"])
+        return [(lower[ids], ltr, up, phi) for ids, ltr, up, phi in self.uppers]
 
 
 def _agent(prune: bool = True, calibration: str = "crude", visible: bool = False,
@@ -81,15 +92,17 @@ def test_deployment_bounds_are_calibrated_and_blended() -> None:
     agent = _agent(prune=True)
     spy = _Spy(agent)
     dec = agent.act(_observation())
-    assert spy.stats and spy.bounds
-    for (mean, var, mu, v, phi), (lo, ltr, up) in zip(spy.stats, spy.bounds, strict=True):
+    bounds = spy.bounds(dec)
+    assert spy.stats and bounds
+    for (mean, var, mu, v, phi), (lo, ltr, up, given) in zip(spy.stats, bounds, strict=True):
         sd = np.sqrt(var)
         assert (var > 0).any()  # F = 10 MC-dropout passes, not one deterministic pass
         np.testing.assert_allclose(mu, mean - sd)  # mu + sigma mean(z), mean(z) = -1
         np.testing.assert_allclose(v, 4.0 * var)
         np.testing.assert_allclose(phi, np.clip(1.0 - 4.0 * var / 0.05, 0.0, 1.0))
         np.testing.assert_allclose(up, np.maximum(mu, ltr))  # U = max(mu~, L_tr)
-        np.testing.assert_allclose(lo, (1.0 - phi) * ltr + phi * up)
+        np.testing.assert_array_equal(given, phi)  # the search got phi with U
+        np.testing.assert_allclose(lo, (1.0 - phi) * ltr + phi * up)  # the search's blend
     tree = dec.planner.tree
     n = len(tree["parent"])
     for key in ("L_tr", "phi", "mu_cal", "sd_cal", "closed_by_confidence"):
@@ -105,10 +118,13 @@ def test_deployment_bounds_are_calibrated_and_blended() -> None:
 def test_no_pruning_keeps_the_training_lower_bound() -> None:
     agent = _agent(prune=False)
     spy = _Spy(agent)
-    agent.act(_observation())
-    for (_, _, mu, _, _), (lo, ltr, up) in zip(spy.stats, spy.bounds, strict=True):
+    dec = agent.act(_observation())
+    for (_, _, mu, _, _), (lo, ltr, up, phi) in zip(spy.stats, spy.bounds(dec), strict=True):
+        assert phi is None  # a plain upper bound: the search does not blend
         np.testing.assert_array_equal(lo, ltr)
         np.testing.assert_allclose(up, np.maximum(mu, ltr))
+    assert not dec.info["tree"]["confidence"].any()
+    assert np.isfinite(dec.planner.tree["phi"]).all()  # still recorded
 
 
 def test_no_calibration_uses_the_raw_statistics() -> None:
@@ -130,6 +146,17 @@ def test_full_confidence_closes_nodes_and_they_are_marked() -> None:
     assert tree["closed_by_confidence"].any()
     closed = tree["closed_by_confidence"]
     assert not tree["pruned"][0] and (tree["depth"][closed] > 0).all()
+    # the search's rule, by hand: phi = 1 closes every unexpanded node's blended gap (L = U)
+    # that L_tr leaves open by WEU with the final root gap
+    cfg = agent.config.search
+    searched = dec.info["tree"]
+    depth, upper = tree["depth"], np.asarray(tree["U"])
+    root_gap = upper[0] - tree["L"][0]
+    scale = cfg.discount ** depth.astype(float)
+    leaf = ~searched["expanded"] & (depth > 0) & (depth < cfg.max_depth)
+    want = leaf & (scale * (upper - tree["L"]) <= cfg.xi * root_gap)
+    want &= scale * (upper - tree["L_tr"]) > cfg.xi * root_gap
+    np.testing.assert_array_equal(closed, want)
 
 
 def test_deployment_needs_a_calibration() -> None:
@@ -174,10 +201,31 @@ def test_variants_are_registered_with_their_settings() -> None:
         assert HYPLAN_VARIANT_AGENTS[v] in AGENTS
     assert HYPLAN_VARIANT_AGENTS["full"] == "hyplan"
     assert HYPLAN_VARIANT_AGENTS["minmax-confidence"] == "hyplan_minmax"
-    assert VARIANTS["no-pruning"]["prune"] == "false"
-    assert VARIANTS["no-calibration"]["calibration"] == "raw"
-    assert VARIANTS["no-prediction"]["agent.pipeline.predictor"] == "cv"
-    assert VARIANTS["training-planner"] == {"frozen_critic": "true"}
+    full = VARIANTS["full"]
+    assert (full.calibration, full.prune, full.sample_action) == ("crude", True, True)
+    assert full.agent.pipeline.predictor == "autobots" and full.visible_only_nodes
+    assert VARIANTS["no-pruning"] == dataclasses.replace(full, prune=False)
+    assert VARIANTS["no-calibration"] == dataclasses.replace(full, calibration="raw")
+    assert VARIANTS["no-prediction"].agent.pipeline.predictor == "cv"
+    train = VARIANTS["training-planner"]
+    assert train.frozen_critic and not (train.prune or train.sample_action)
+    assert train.calibration == "none" and train.agent.search.num_scenarios == 100
+    with pytest.raises(TypeError):
+        VARIANTS["full"] = train  # type: ignore[index]
+
+
+def test_set_overrides_apply_on_top_of_a_variant() -> None:
+    """One factory per variant name; ``--set`` values, parsed against the declared field
+    types, replace the variant's own (``prune``) and reach the search (``prune_gap``)."""
+    from envs import Simulator
+    from hyplan.agents import make_agent
+
+    agent = make_agent("hyplan_no_pruning", Simulator(),
+                       {"prune": "true", "search.prune_gap": "0.001", "search.max_trials": "3"})
+    cfg = agent.hyplan_config
+    assert agent.name == "hyplan_no_pruning" and cfg.prune and agent.critic.prune
+    assert cfg.agent.search.prune_gap == 0.001 and cfg.agent.search.max_trials == 3
+    assert dataclasses.replace(cfg, agent=VARIANTS["no-pruning"].agent) == VARIANTS["full"]
 
 
 def test_batched_node_images_equal_the_per_node_images() -> None:

@@ -12,9 +12,9 @@ from hyplan.agents import AgentObservation, run_episode
 from hyplan.agents.despot import DespotAgent, DespotAgentConfig
 from hyplan.agents.policy import AgentPolicy
 from hyplan.keys import PLANNER_STATS
-from planners.hybrid_astar import HybridAStarConfig
 from planners.model import BoundQuery
-from planners.path_planner import PathPlannerConfig
+from planners.path.hybrid_astar import HybridAStarConfig
+from planners.path.planner import PathPlannerConfig
 from planners.pipeline import PipelineConfig
 from planners.search import DespotConfig, StopReason
 from tests.envs.helpers import open_road_state, place_pedestrian

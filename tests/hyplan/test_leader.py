@@ -36,8 +36,8 @@ from hyplan.models.leader import (
     SlotFeature,
     observation_features,
 )
-from planners.belief import BeliefConfig, IntentionBelief
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.driving.belief import BeliefConfig, IntentionBelief
+from planners.driving.model import DrivingModel, DrivingModelConfig, DrivingWorld
 
 GAMMA = 0.98
 

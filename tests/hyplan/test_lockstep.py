@@ -8,6 +8,7 @@ policy planning the slots one after the other (the same actions and trees).
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 import threading
 
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 
+from calibration import Calibration, Crude, VarianceConfidence
 from hyplan.agents.hyplan import HyPlanTrainingPolicy
 from hyplan.agents.lockstep import LockstepEvaluator, LockstepRunner
 from hyplan.learning import TrainConfig, make_policy, scene_order
@@ -154,16 +156,17 @@ def test_lockstep_needs_a_trial_cap() -> None:
 
 def _rollout(cfg: TrainConfig, steps: int, mc: bool = False) -> tuple[list, object]:
     """``steps`` steps of 3 scenes; with ``mc`` the critic's F = 10 MC-dropout passes give
-    phi = 1 - 20 var (clipped), which prunes: the masks then shape every tree."""
+    phi = 1 - 20 var (clipped; the raw statistics), which prunes: the masks then shape
+    every tree."""
     torch.manual_seed(0)
     modules = make_navppo(cfg.net)
     policy = make_policy(cfg, modules)
     if mc:
-        def phi(mean: np.ndarray, var: np.ndarray) -> np.ndarray:
-            return np.clip(1.0 - 20.0 * var, 0.0, 1.0)
-
-        policy = HyPlanTrainingPolicy(modules.net, modules.actor, policy.config,
-                                      confidence=phi, lockstep=cfg.planner_envs > 1)  # fmt: skip
+        conf = VarianceConfidence(0.0, 0.05)  # phi = (0.05 - var) / 0.05
+        cal = Calibration(Crude(np.array([-3.0, 1.0, -3.0, 1.0])), conf, conf, "test", "0" * 64)
+        deployed = dataclasses.replace(policy.config, calibration="raw", prune=True)
+        policy = HyPlanTrainingPolicy(modules.net, modules.actor, deployed, calibration=cal,
+                                      lockstep=cfg.planner_envs > 1)  # fmt: skip
         torch.manual_seed(123 if cfg.planner_envs > 1 else 0)  # the global RNG plays no part
     env = make_env(modules, scene_order(cfg), cfg.seed, 3, sim_config=cfg.sim_config())
     with torch.no_grad():

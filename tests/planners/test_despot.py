@@ -13,13 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from planners.model import BoundQuery, DespotModel, ScenarioBatch, StepBatch
+from planners.model import BoundQuery, DespotModel, ScenarioBatch, StepBatch, UpperBound
 from planners.search import (
     DespotConfig,
     PiRule,
     SearchResult,
     StopReason,
     TreeStorage,
+    closed_by_confidence,
     is_blocked,
     planner_policy,
     propagate_weights,
@@ -397,16 +398,75 @@ def test_vertical_pruning_with_full_confidence_ends_at_first_layer() -> None:
     params = TigerParams(horizon=10, reset_on_open=True)
     model = TigerModel(params)
 
-    def lower(q: BoundQuery) -> np.ndarray:
-        assert q.upper is not None
-        return vertical_pruning_lower(model.lower_bound(q), q.upper, np.ones(q.num_nodes))
+    def upper(q: BoundQuery) -> UpperBound:
+        return UpperBound(model.upper_bound(q), np.ones(q.num_nodes))
 
     cfg = _config(num_scenarios=200, max_depth=10, discount=0.95)
-    result = search(model, lower, model.upper_bound, cfg, np.random.default_rng(0))
+    result = search(model, model.lower_bound, upper, cfg, np.random.default_rng(0))
     assert result.stats.ptn == 1
     assert result.stats.num_expansions == 1
     assert result.stats.stop_reason == StopReason.TARGET_GAP
     assert result.root_upper - result.root_lower <= 1e-9
+
+
+def test_the_search_blends_the_lower_bound_by_the_upper_bounds_confidence() -> None:
+    """An upper bound that brings phi: the upper callback sees the lower one's values, each
+    new node's lower bound is (1 - phi) L + phi U (phi clipped, a NaN phi = 0), and the tree
+    keeps phi and the unblended L; a plain upper bound leaves L and phi = 0."""
+    model = TigerModel(TigerParams(horizon=4, reset_on_open=True))
+    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    raw_phi = np.array([0.5, 2.0, -1.0, np.nan, 0.25])
+
+    def upper(q: BoundQuery) -> UpperBound:
+        assert q.lower is not None and not q.lower.flags.writeable
+        np.testing.assert_array_equal(q.lower, model.lower_bound(q))
+        u = model.upper_bound(q)
+        phi = raw_phi[q.node_ids % raw_phi.size]
+        seen.append((q.node_ids.copy(), q.lower.copy(), u, phi))
+        return UpperBound(u, phi)
+
+    cfg = _config(num_scenarios=50, max_depth=4, discount=0.95, max_trials=3, target_gap=0.0)
+    tree = search(model, model.lower_bound, upper, cfg, np.random.default_rng(0)).tree
+    assert sum(len(s[0]) for s in seen) == tree.num_nodes
+    for ids, lo, u, phi in seen:
+        used = np.clip(np.nan_to_num(phi, nan=0.0), 0.0, 1.0)  # 0.5, 1, 0, 0, 0.25
+        np.testing.assert_array_equal(tree.confidence[ids], used)
+        np.testing.assert_array_equal(tree.unblended_lower[ids], lo)
+        np.testing.assert_allclose(tree.default_lower[ids], (1.0 - used) * lo + used * u)
+    plain = search(model, model.lower_bound, model.upper_bound, cfg, np.random.default_rng(0))
+    assert not plain.tree.confidence.any() and not plain.tree.closed_by_confidence.any()
+    np.testing.assert_array_equal(plain.tree.unblended_lower, plain.tree.default_lower)
+
+
+def test_closed_by_confidence_hand_numbers() -> None:
+    """Root gap 1, xi 0.5, gamma 0.5: a node at depth 1 stops a trial when 0.5 gap <= 0.5."""
+    out = closed_by_confidence(
+        gap=np.array([0.5, 1.5, 0.5, 0.5, 0.5]),
+        unblended_gap=np.array([3.0, 3.0, 1.0, 3.0, np.nan]),
+        confidence=np.array([0.5, 0.5, 0.5, 0.0, 0.5]),
+        weight=np.full(5, 0.2),
+        depth=np.ones(5, dtype=np.int64),
+        root_gap=1.0,
+        root_weight=1.0,
+        xi=0.5,
+        discount=0.5,
+    )
+    # closed; blended gap too wide; open without the blend anyway; no phi; no L_tr
+    np.testing.assert_array_equal(out, [True, False, False, False, False])
+
+
+def test_pruned_nodes_follow_the_configs_prune_gap() -> None:
+    """``TreeArrays.pruned``: unexpanded nodes below the root and above the cap whose gap
+    is at most ``DespotConfig.prune_gap`` (at the default, closed gaps only)."""
+    model = TigerModel(TigerParams(horizon=6, reset_on_open=True))
+    for prune_gap in (1e-9, 45.0):  # Tiger's leaf gaps here: 31.4, 40.8, 49.8
+        cfg = _config(num_scenarios=50, max_depth=6, discount=0.95, max_trials=4,
+                      prune_gap=prune_gap)  # fmt: skip
+        t = search(model, model.lower_bound, model.upper_bound, cfg, np.random.default_rng(0)).tree
+        leaf = ~t.expanded & (t.depth > 0) & (t.depth < 6)
+        np.testing.assert_array_equal(t.pruned, leaf & (t.upper - t.lower <= prune_gap))
+        if prune_gap > 1:
+            assert t.pruned.sum() > 0
 
 
 def test_time_budget_kept_with_slow_callback() -> None:

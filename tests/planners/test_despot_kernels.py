@@ -21,9 +21,9 @@ import pytest
 from envs import Simulator, parse_scene_id, use_backend
 from envs.control import pure_pursuit
 from envs.scenarios import layout
-from planners.belief import IntentionBelief
-from planners.driving_model import DrivingModel, DrivingModelConfig, DrivingWorld
-from planners.model import BoundQuery, ScenarioBatch, StepBatch
+from planners.driving.belief import IntentionBelief
+from planners.driving.model import DrivingModel, DrivingModelConfig, DrivingWorld
+from planners.model import BoundQuery, ScenarioBatch, StepBatch, UpperBound
 from planners.search import (
     DespotConfig,
     SearchResult,
@@ -34,7 +34,6 @@ from planners.search import (
     loop,
     propagate_weights,
     search,
-    vertical_pruning_lower,
     weu,
 )
 from planners.search import _kernels as kern
@@ -315,10 +314,8 @@ def _tiger(params: TigerParams, seed: int = 0, bounds: str = "plain", **override
 
     elif bounds == "pruning":
 
-        def lower(q: BoundQuery) -> np.ndarray:
-            assert q.upper is not None
-            phi = np.where(q.obs_keys == 0, 0.7, 0.2)
-            return vertical_pruning_lower(model.lower_bound(q), q.upper, phi)
+        def upper(q: BoundQuery) -> UpperBound:
+            return UpperBound(model.upper_bound(q), np.where(q.obs_keys == 0, 0.7, 0.2))
 
     return lambda: search(model, lower, upper, cfg, np.random.default_rng(seed))
 
