@@ -1,7 +1,7 @@
 """CRUDE calibration of the NavPPO critic and HyPlan's confidence (paper Sec. III-B, III-C).
 
 ``hyplan calibrate`` collects the critic's MC-dropout statistics on the calibration split
-(:mod:`calibration.calibrate`), fits CRUDE (:mod:`calibration.crude`) and the confidence
+(:mod:`hyplan.calibrate`), fits CRUDE (:mod:`calibration.crude`) and the confidence
 mapping ``getConfidence`` (:mod:`calibration.confidence`), measures the reliability before
 and after (:mod:`calibration.reliability`) and stores the result beside the critic's
 checkpoint (:mod:`calibration.store`); HyPlan's deployment planner reads it back.

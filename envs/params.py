@@ -51,7 +51,7 @@ class StepParams(NamedTuple):
 
 
 class RewardParams(NamedTuple):
-    """The timeout and reward weights for the step kernel (see :class:`RewardConfig`);
+    """The timeout and reward weights for the step kernel (see :class:`~envs.config.RewardConfig`);
     passed as a plain tuple like :class:`StepParams`."""
 
     timeout_s: float
