@@ -700,14 +700,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """The main job: every method on the demo scenes into one run folder (an evaluation:
     every agent is built before any episode runs, the folder is locked, and the same
     command resumes a stopped demo), then Table I/II from the files."""
-    from hyplan.agents import agent_names, default_run_dir
-    from hyplan.agents.registry import HYPLAN_VARIANT_AGENTS
+    from hyplan.agents import default_run_dir
+    from hyplan.agents.registry import AGENTS, HYPLAN_VARIANT_AGENTS
     from hyplan.evaluation import EvaluationSettings
     from hyplan.metrics import metrics_from_run
 
     # default: every method once (HyPlan's ablation variants only when named)
     ablations = set(HYPLAN_VARIANT_AGENTS.values()) - {"hyplan"}
-    methods = ([m for m in agent_names() if m not in ablations] if args.agents is None
+    # (the built-in methods only: an installed package's agents join when named)
+    methods = ([m for m in AGENTS if m not in ablations] if args.agents is None
                else list(dict.fromkeys(_agent_list(args.agents))))  # fmt: skip
     _check_agents(methods)
     run_dir = Path(args.out or default_run_dir("demo"))

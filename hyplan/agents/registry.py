@@ -18,8 +18,17 @@ from collections.abc import Callable, Mapping
 from envs.sim import Simulator
 from hyplan.agents.base import Agent
 
-__all__ = ["AGENTS", "HYPLAN_VARIANT_AGENTS", "UnknownAgentError", "agent_factory", "agent_names",
-           "make_agent", "takes_settings"]
+__all__ = [
+    "AGENTS",
+    "ENTRY_POINT_GROUP",
+    "HYPLAN_VARIANT_AGENTS",
+    "UnknownAgentError",
+    "agent_factory",
+    "agent_names",
+    "make_agent",
+    "plugin_agents",
+    "takes_settings",
+]
 
 AGENTS: dict[str, str] = {
     "hyplan": "hyplan.agents.hyplan:make_variant:full",
@@ -57,18 +66,32 @@ class UnknownAgentError(ValueError):
     """An agent name that is not in the registry; the message lists the allowed names."""
 
 
+ENTRY_POINT_GROUP = "hyplan.agents"
+"""Installed packages add agents under this entry-point group, name -> ``module:function``
+(``[project.entry-points."hyplan.agents"] my_ppo = "mypkg.agent:make_agent"`` in their
+``pyproject.toml``): every ``hyplan`` command then knows ``--agent my_ppo``, in any process
+(the evaluation's workers too). A name already in :data:`AGENTS` keeps the built-in one."""
+
+
+def plugin_agents() -> dict[str, str]:
+    """The agents of installed packages (:data:`ENTRY_POINT_GROUP`), name -> target."""
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)
+            if ep.name not in AGENTS}
+
+
 def agent_names() -> list[str]:
-    """The registered names, in table order."""
-    return list(AGENTS)
+    """The registered names, in table order (then the installed packages' agents)."""
+    return [*AGENTS, *plugin_agents()]
 
 
 def agent_factory(name: str) -> Callable[[Simulator], Agent]:
     """The factory of ``name``; raises :class:`UnknownAgentError` naming the allowed ones."""
-    try:
-        target = AGENTS[name]
-    except KeyError:
+    target = AGENTS.get(name) or plugin_agents().get(name)
+    if target is None:
         raise UnknownAgentError(
-            f"unknown agent {name!r}; allowed: {', '.join(AGENTS)}"
+            f"unknown agent {name!r}; allowed: {', '.join(agent_names())}"
         ) from None
     module, attr, *bound = target.split(":", 2)
     factory = getattr(importlib.import_module(module), attr)

@@ -294,3 +294,28 @@ def test_an_evaluation_in_this_process_builds_each_agent_once(tmp_path, monkeypa
     BUILDS.clear()
     assert main(["evaluate", "--agent", "counted", "--scene", SCENES[0], "--no-record"]) == 0
     assert BUILDS == ["counted"]
+
+
+def test_an_installed_package_adds_an_agent_by_entry_point(tmp_path, monkeypatch, capsys):
+    """A package's ``[project.entry-points."hyplan.agents"]`` entry is an agent of every
+    command (here the counting reactive agent above, as an installed package would add it)."""
+    import importlib.metadata as md
+
+    from hyplan.agents import registry
+
+    real = md.entry_points
+
+    def entry_points(**kw):
+        if kw.get("group") == registry.ENTRY_POINT_GROUP:
+            return md.EntryPoints([md.EntryPoint(
+                "counted", f"{__name__}:_counted_reactive", registry.ENTRY_POINT_GROUP)])
+        return real(**kw)
+
+    monkeypatch.setattr(md, "entry_points", entry_points)
+    assert registry.agent_names()[-1] == "counted" and "counted" not in registry.AGENTS
+    BUILDS.clear()
+    out = tmp_path / "run"
+    assert main(["evaluate", "--agent", "counted", "--scene", SCENES[0], "--out", str(out)]) == 0
+    assert BUILDS == ["counted"] and len(list(out.glob("counted__*.mcap"))) == 1
+    assert main(["evaluate", "--agent", "countd", "--scene", SCENES[0], "--no-record"]) == 2
+    assert "allowed: hyplan," in capsys.readouterr().err
