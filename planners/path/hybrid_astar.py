@@ -38,7 +38,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -424,174 +424,148 @@ class HybridAStarPlanner:
         """
         t0 = time.perf_counter()
         cfg = self.config
-        prims = self._prims
         s_rear = self._to_rear(np.asarray(start, dtype=np.float64))
         g_rear = self._to_rear(np.asarray(goal, dtype=np.float64))
-
-        def finish(
-            status: PlanStatus, rear_path: np.ndarray, cost: float, expansions: int
-        ) -> PlanResult:
-            path = self._centre_path(rear_path)
-            return PlanResult(
-                path=path,
-                success=status is PlanStatus.SUCCESS,
-                status=status,
-                cost=cost if status is PlanStatus.SUCCESS else math.inf,
-                expansions=expansions,
-                time_ms=1e3 * (time.perf_counter() - t0),
-            )
-
         start_only = np.asarray([s_rear], dtype=np.float64)
         start_strict = self._all_clear(costmap, start_only)
         if not start_strict and not self._all_clear(costmap, start_only, loose=True):
-            return finish(PlanStatus.START_IN_COLLISION, start_only, math.inf, 0)
+            return self._result(t0, PlanStatus.START_IN_COLLISION, start_only, math.inf, 0)
         grace_m = 0.0 if start_strict else cfg.start_grace_m
         if not self._all_clear(costmap, np.asarray([g_rear], dtype=np.float64)):
-            return finish(PlanStatus.GOAL_IN_COLLISION, start_only, math.inf, 0)
+            return self._result(t0, PlanStatus.GOAL_IN_COLLISION, start_only, math.inf, 0)
         h_grid = self._heuristic_for(costmap, (g_rear[0], g_rear[1]))
         gx, gy, gyaw = g_rear
         h0 = max(math.hypot(gx - s_rear[0], gy - s_rear[1]), h_grid.at(s_rear[0], s_rear[1]))
         if not math.isfinite(h0):
-            return finish(PlanStatus.NO_PATH, start_only, math.inf, 0)
+            return self._result(t0, PlanStatus.NO_PATH, start_only, math.inf, 0)
         if (
             math.hypot(gx - s_rear[0], gy - s_rear[1]) <= cfg.goal_tolerance_m
             and abs(float(wrap_angle(gyaw - s_rear[2]))) <= cfg.goal_yaw_tolerance_rad
         ):
-            return finish(PlanStatus.SUCCESS, start_only, 0.0, 0)
-
+            return self._result(t0, PlanStatus.SUCCESS, start_only, 0.0, 0)
         # Closed-set grid over the costmap's extent.
         grid = self._search_grid(costmap, h_grid, g_rear)
         best_g, closed = _search_buffers(grid.nx * grid.ny * grid.n_yaw)
+        start_cell = int(_cells_numpy(grid, np.asarray(s_rear[0]), np.asarray(s_rear[1]),
+                                      np.asarray(s_rear[2])))  # fmt: skip
+        nodes = _Nodes(s_rear, int(np.argmin(np.abs(cfg.steer_angles_rad - start_steer_rad))),
+                       start_cell)  # fmt: skip
+        best_g[start_cell] = 0.0
+        try:
+            status, node, cost, expansions = self._search(
+                costmap, nodes, g_rear, h_grid, h0, grid, best_g, closed, grace_m, t0)
+            if status is _SHOT:
+                shot_cost, shot_poses = cost
+                rear_path = np.concatenate([self._trace_nodes(node, nodes), shot_poses])
+                return self._result(t0, PlanStatus.SUCCESS, rear_path,
+                                    nodes.gs[node] + shot_cost, expansions)  # fmt: skip
+            return self._result(t0, status, self._trace_nodes(node, nodes), cost, expansions)
+        finally:  # leave the shared buffers as found: every touched cell is in ``cells``
+            touched = np.asarray(nodes.cells, dtype=np.intp)
+            best_g[touched] = np.inf
+            closed[touched] = False
 
-        def cell_of(x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-            return _cells_numpy(grid, x, y, yaw)
+    def _result(self, t0: float, status: PlanStatus, rear_path: np.ndarray, cost: float,
+                expansions: int) -> PlanResult:
+        """The :class:`PlanResult` of a search that started at ``t0`` (perf counter)."""
+        return PlanResult(
+            path=self._centre_path(rear_path),
+            success=status is PlanStatus.SUCCESS,
+            status=status,
+            cost=cost if status is PlanStatus.SUCCESS else math.inf,
+            expansions=expansions,
+            time_ms=1e3 * (time.perf_counter() - t0),
+        )
 
-        # Node storage as parallel lists: node = index.
-        xs: list[float] = [s_rear[0]]
-        ys: list[float] = [s_rear[1]]
-        yaws: list[float] = [s_rear[2]]
-        gs: list[float] = [0.0]
-        parents: list[int] = [-1]
-        steer_idx: list[int] = [int(np.argmin(np.abs(cfg.steer_angles_rad - start_steer_rad)))]
-        cells: list[int] = [
-            int(cell_of(np.asarray(s_rear[0]), np.asarray(s_rear[1]), np.asarray(s_rear[2])))
-        ]
+    def _trace_nodes(self, node: int, nodes: _Nodes) -> np.ndarray:
+        return self._trace(node, nodes.xs, nodes.ys, nodes.yaws, nodes.parents, nodes.steer_idx)
+
+    def _search(
+        self, costmap: Costmap, nodes: _Nodes, g_rear: tuple[float, float, float],
+        h_grid: Heuristic, h0: float, grid: _SearchGrid, best_g: np.ndarray,
+        closed: np.ndarray, grace_m: float, t0: float,
+    ) -> tuple[Any, int, Any, int]:
+        """The weighted A* loop from ``nodes``' root: ``(status, node, cost, expansions)``,
+        with status :data:`_SHOT` (the analytic shot from ``node`` reached the goal; cost is
+        ``(shot cost, shot poses)``) or a :class:`PlanStatus` whose path ends at ``node``."""
+        cfg = self.config
+        gx, gy, _ = g_rear
         w = cfg.heuristic_weight
         heap: list[tuple[float, int]] = [(w * h0, 0)]
         closest, closest_h = 0, h0
-
-        end = prims.end
-        check_local = prims.check_points
         strict_clear = self._min_clearance(loose=False)
         loose_clear = self._min_clearance(loose=True)
-        sx0, sy0 = s_rear[0], s_rear[1]
+        sx0, sy0 = nodes.xs[0], nodes.ys[0]
         expansions = 0
         deadline = t0 + cfg.max_time_ms * 1e-3
-        compiled = get_backend() == "numba"
-        grid_record = tuple(grid)  # numba dispatches a plain tuple fastest
-        out = np.empty((6, end.shape[0]))  # the kernel's children: x, y, yaw, g, h, reached
-        out_cells = np.empty(end.shape[0], np.int64)
-        out_order = np.empty(end.shape[0], np.int64)
+        scratch = _ExpandScratch(self._prims.end.shape[0], tuple(grid))
+        while heap:
+            _, node = heapq.heappop(heap)
+            if closed[nodes.cells[node]]:
+                continue
+            closed[nodes.cells[node]] = True
+            x, y, yaw = nodes.xs[node], nodes.ys[node], nodes.yaws[node]
+            near_goal = math.hypot(gx - x, gy - y) < cfg.shot_always_within_m
+            if expansions % cfg.shot_interval == 0 or near_goal:
+                limited = not near_goal and expansions < cfg.shot_cost_limit_expansions
+                shot = self._try_shot(costmap, (x, y, yaw), g_rear, cost_limited=limited)
+                if shot is not None:
+                    return _SHOT, node, shot, expansions
+            expansions += 1
+            if expansions > cfg.max_expansions:
+                return PlanStatus.EXPANSION_CAP, closest, math.inf, expansions - 1
+            if (expansions & 15) == 0 and time.perf_counter() > deadline:
+                return PlanStatus.TIME_CAP, closest, math.inf, expansions
+            in_grace = grace_m > 0.0 and math.hypot(x - sx0, y - sy0) < grace_m
+            found = self._children(costmap, node, nodes, loose_clear if in_grace else strict_clear,
+                                   best_g, closed, h_grid, grid, scratch)  # fmt: skip
+            if found is None:
+                continue
+            cx, cy, cyaw, g_new, h_new, cell_new, reached, order = found
+            for k in order:
+                child = nodes.add(float(cx[k]), float(cy[k]), float(cyaw[k]), float(g_new[k]),
+                                  node, k, int(cell_new[k]))  # fmt: skip
+                best_g[nodes.cells[child]] = g_new[k]
+                hk = float(h_new[k])
+                if hk < closest_h:
+                    closest, closest_h = child, hk
+                if reached[k]:
+                    return PlanStatus.SUCCESS, child, float(g_new[k]), expansions
+                heapq.heappush(heap, (float(g_new[k]) + w * hk, child))
+        return PlanStatus.NO_PATH, closest, math.inf, expansions
 
-        best_g[cells[0]] = 0.0
-        try:
-            while heap:
-                _, node = heapq.heappop(heap)
-                if closed[cells[node]]:
-                    continue
-                closed[cells[node]] = True
-                x, y, yaw, g = xs[node], ys[node], yaws[node], gs[node]
-                dist_goal = math.hypot(gx - x, gy - y)
-
-                near_goal = dist_goal < cfg.shot_always_within_m
-                if expansions % cfg.shot_interval == 0 or near_goal:
-                    limited = not near_goal and expansions < cfg.shot_cost_limit_expansions
-                    shot = self._try_shot(costmap, (x, y, yaw), g_rear, cost_limited=limited)
-                    if shot is not None:
-                        shot_cost, shot_poses = shot
-                        rear_path = np.concatenate(
-                            [self._trace(node, xs, ys, yaws, parents, steer_idx), shot_poses]
-                        )
-                        return finish(PlanStatus.SUCCESS, rear_path, g + shot_cost, expansions)
-
-                expansions += 1
-                if expansions > cfg.max_expansions:
-                    return finish(
-                        PlanStatus.EXPANSION_CAP,
-                        self._trace(closest, xs, ys, yaws, parents, steer_idx),
-                        math.inf,
-                        expansions - 1,
-                    )
-                if (expansions & 15) == 0 and time.perf_counter() > deadline:
-                    return finish(
-                        PlanStatus.TIME_CAP,
-                        self._trace(closest, xs, ys, yaws, parents, steer_idx),
-                        math.inf,
-                        expansions,
-                    )
-
-                in_grace = grace_m > 0.0 and math.hypot(x - sx0, y - sy0) < grace_m
-                min_clear = loose_clear if in_grace else strict_clear
-                c, s = math.cos(yaw), math.sin(yaw)
-                rot = np.array([[c, s], [-s, c]])  # row vectors: p_world = p_local @ rot + t
-                # The rotation stays numpy's product (BLAS, which may fuse multiply-adds)
-                # under both backends, so that the kernel starts from the same circles.
-                rotated = check_local @ rot
-                n_kept = -1  # the reference's turn (it raises for a non-finite point)
-                if compiled:
-                    n_kept = _expand_kernel(
-                        rotated, x, y, yaw, c, s, g, steer_idx[node], min_clear,
-                        costmap.distance_m, costmap.cost, end, prims.base_cost,
-                        prims.change_cost, best_g, closed, h_grid.distance_m, grid_record,
-                        out, out_cells, out_order,
-                    )  # fmt: skip
-                if n_kept == 0:
-                    continue
-                if n_kept > 0:
-                    cx, cy, cyaw, g_new, h_new, reached = out.tolist()
-                    cell_new = out_cells.tolist()
-                    order = out_order[:n_kept].tolist()
-                else:
-                    found = self._expand_numpy(
-                        costmap, rotated, (x, y, yaw, c, s, g), steer_idx[node], min_clear,
-                        best_g, closed, h_grid, grid,
-                    )  # fmt: skip
-                    if found is None:
-                        continue
-                    cx, cy, cyaw, g_new, h_new, cell_new, reached, order = found
-                for k in order:
-                    child = len(xs)
-                    xs.append(float(cx[k]))
-                    ys.append(float(cy[k]))
-                    yaws.append(float(cyaw[k]))
-                    gs.append(float(g_new[k]))
-                    parents.append(node)
-                    steer_idx.append(k)
-                    cell = int(cell_new[k])
-                    cells.append(cell)
-                    best_g[cell] = g_new[k]
-                    hk = float(h_new[k])
-                    if hk < closest_h:
-                        closest, closest_h = child, hk
-                    if reached[k]:
-                        return finish(
-                            PlanStatus.SUCCESS,
-                            self._trace(child, xs, ys, yaws, parents, steer_idx),
-                            float(g_new[k]),
-                            expansions,
-                        )
-                    heapq.heappush(heap, (float(g_new[k]) + w * hk, child))
-
-            return finish(
-                PlanStatus.NO_PATH,
-                self._trace(closest, xs, ys, yaws, parents, steer_idx),
-                math.inf,
-                expansions,
-            )
-        finally:  # leave the shared buffers as found: every touched cell is in ``cells``
-            touched = np.asarray(cells, dtype=np.intp)
-            best_g[touched] = np.inf
-            closed[touched] = False
+    def _children(
+        self, costmap: Costmap, node: int, nodes: _Nodes, min_clear: float,
+        best_g: np.ndarray, closed: np.ndarray, h_grid: Heuristic, grid: _SearchGrid,
+        scratch: _ExpandScratch,
+    ) -> tuple[Any, ...] | None:
+        """The kept children of ``node`` (x, y, yaw, g, h, cell, reached, order), by the
+        compiled kernel or the numpy reference; None when none is kept."""
+        prims = self._prims
+        x, y, yaw, g = nodes.xs[node], nodes.ys[node], nodes.yaws[node], nodes.gs[node]
+        c, s = math.cos(yaw), math.sin(yaw)
+        rot = np.array([[c, s], [-s, c]])  # row vectors: p_world = p_local @ rot + t
+        # The rotation stays numpy's product (BLAS, which may fuse multiply-adds)
+        # under both backends, so that the kernel starts from the same circles.
+        rotated = prims.check_points @ rot
+        n_kept = -1  # the reference's turn (it raises for a non-finite point)
+        if get_backend() == "numba":
+            n_kept = _expand_kernel(
+                rotated, x, y, yaw, c, s, g, nodes.steer_idx[node], min_clear,
+                costmap.distance_m, costmap.cost, prims.end, prims.base_cost,
+                prims.change_cost, best_g, closed, h_grid.distance_m, scratch.grid,
+                scratch.out, scratch.cells, scratch.order,
+            )  # fmt: skip
+        if n_kept == 0:
+            return None
+        if n_kept > 0:
+            cx, cy, cyaw, g_new, h_new, reached = scratch.out.tolist()
+            return (cx, cy, cyaw, g_new, h_new, scratch.cells.tolist(), reached,
+                    scratch.order[:n_kept].tolist())  # fmt: skip
+        return self._expand_numpy(
+            costmap, rotated, (x, y, yaw, c, s, g), nodes.steer_idx[node], min_clear,
+            best_g, closed, h_grid, grid,
+        )  # fmt: skip
 
     def _search_grid(
         self, costmap: Costmap, h_grid: Heuristic, goal: tuple[float, float, float]
@@ -783,6 +757,48 @@ def _cells_numpy(grid: _SearchGrid, x: np.ndarray, y: np.ndarray, yaw: np.ndarra
 
 
 _BUFFERS = threading.local()
+
+
+_SHOT = object()
+"""The search's status when an analytic shot reached the goal (:meth:`HybridAStar._search`)."""
+
+
+class _Nodes:
+    """The search's nodes as parallel lists (node = index), from the root."""
+
+    __slots__ = ("cells", "gs", "parents", "steer_idx", "xs", "yaws", "ys")
+
+    def __init__(self, root: tuple[float, float, float], steer: int, cell: int) -> None:
+        self.xs: list[float] = [root[0]]
+        self.ys: list[float] = [root[1]]
+        self.yaws: list[float] = [root[2]]
+        self.gs: list[float] = [0.0]
+        self.parents: list[int] = [-1]
+        self.steer_idx: list[int] = [steer]
+        self.cells: list[int] = [cell]
+
+    def add(self, x: float, y: float, yaw: float, g: float, parent: int, steer: int,
+            cell: int) -> int:
+        """Append a node; its index."""
+        self.xs.append(x)
+        self.ys.append(y)
+        self.yaws.append(yaw)
+        self.gs.append(g)
+        self.parents.append(parent)
+        self.steer_idx.append(steer)
+        self.cells.append(cell)
+        return len(self.xs) - 1
+
+
+class _ExpandScratch:
+    """The expansion kernel's output buffers (x, y, yaw, g, h, reached; cells; order) and
+    the search grid as the plain tuple numba dispatches fastest, for one search."""
+
+    def __init__(self, n_prims: int, grid: tuple[Any, ...]) -> None:
+        self.out = np.empty((6, n_prims))
+        self.cells = np.empty(n_prims, np.int64)
+        self.order = np.empty(n_prims, np.int64)
+        self.grid = grid
 
 
 def _search_buffers(n: int) -> tuple[np.ndarray, np.ndarray]:
