@@ -223,7 +223,17 @@ def _envs_stamp() -> str:
 
 
 def _make_model_step_kernel(envs_stamp: str) -> Any:
-    """The compiled transition kernel, closing over ``envs_stamp`` (see _envs_stamp)."""
+    """The compiled transition kernel, closing over ``envs_stamp`` (see _envs_stamp).
+
+    The factory's body is the kernel, and the kernel stays one function: it is the hot loop
+    of every planner's search (one call per expansion, every particle), and handing arrays
+    to phase kernels costs numba a reference-count pair each (measured on the simulator's
+    step kernel, ``docs/results/kernel-split-equivalence/``: 45 % slower when split); a
+    helper cached on its own would also escape the ``envs_stamp`` cache key and keep
+    running stale simulator code. Its phases, in order: speed failures, pedestrian
+    headings, pure-pursuit steering, the simulator's step, the local-goal check, the
+    observation keys.
+    """
 
     @njit(cache=True)
     def model_step_kernel(

@@ -169,6 +169,11 @@ def _expand_children(
         do not fit), ``BAD_REWARDS`` / ``BAD_IMPORTANCE`` (a model error); ``query``
         ``[QueryRow, m]`` the new nodes' ids, parents, actions, keys and depths; the other
         arrays as in :class:`~planners.search.tree.Expansion`.
+
+    One kernel on purpose: it is bit-exact with the numpy reference
+    (``_reference.expand_children``, held equal by tests/planners/test_despot_kernels.py)
+    phase by phase, weights, rewards, the sort, the row writes, and runs once per expansion
+    on arrays a split would hand from phase to phase (a reference-count pair each in numba).
     """
     na = num_actions
     s0 = it[I_SCEN_START, b]
