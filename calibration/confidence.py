@@ -17,6 +17,9 @@ with constants from the calibration data, not hand-picked:
   ``q_hi`` quantiles (default the minimum and maximum) of the variances it is applied to.
   Min-max scaling is blind to CRUDE's constant rescaling of the variance, so under it
   calibration changes only the mean.
+
+phi reaches the search with the upper bound (:class:`planners.model.UpperBound`); the
+search does the rest of vertical pruning (the blend, the closed nodes).
 """
 
 from __future__ import annotations
