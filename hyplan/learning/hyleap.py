@@ -12,7 +12,8 @@ Per episode (Pusse and Klusch 2019, as the reference coded it):
    ``softmax(Q_lower(root) / 0.1)`` plus the critic's squared error to the discounted
    Monte-Carlo return (coefficient 1 each).
 
-Run folder, checkpoint, log and resumption follow :mod:`hyplan.learning.loop`:
+Run folder, checkpoint, log and resumption follow :mod:`hyplan.learning.loop` (through
+:mod:`hyplan.learning.baseline_run`):
 ``checkpoint.pt`` (weights, RMSprop state, counters; kind ``navppo/hyleap``) every
 ``checkpoint_every`` episodes, at the end and when ``max_wall_s`` is spent; ``log.jsonl``
 (one :class:`hyplan.learning.loop.EpisodeLog` per episode, the losses and the planner's
@@ -46,8 +47,6 @@ HyPlan's agent.
 
 from __future__ import annotations
 
-import math
-import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,24 +61,24 @@ from hyplan.agents import EpisodeOutcome, run_episode, warm_up
 from hyplan.agents.base import Decision, StepRecord
 from hyplan.agents.hyleap import NAME, ROOT_X_IN_KEY, HyLEAPAgent, hyleap_config
 from hyplan.checkpoint import config_to_dict
+from hyplan.learning.baseline_run import (
+    finish_run,
+    open_run,
+    print_lines,
+    print_summary,
+    run_baseline_cli,
+)
 from hyplan.learning.config import TrainConfig
-from hyplan.learning.episode_pool import EpisodePool, checkpoint_due, pool_workers
+from hyplan.learning.episode_pool import EpisodePool, checkpoint_due
 from hyplan.learning.factories import scene_order, torch_threads
 from hyplan.learning.loop import (
-    CHECKPOINT_NAME,
     EPISODES_DIR,
-    LOG_NAME,
-    PLOT_NAME,
-    TRAIN_ERRORS,
     EpisodeLog,
     TrainingRun,
     TrainResult,
     init_weights,
     load_run,
-    prepare_run_dir,
-    report_train_error,
 )
-from hyplan.learning.plots import plot_curves, read_log
 from hyplan.models.navppo import NavPPO, make_navppo
 from hyplan.recording import EpisodeWriter, RunWriter
 from hyplan.version import code_version
@@ -296,15 +295,6 @@ def update_episode(
 # --------------------------------------------------------------------------- the run
 
 
-def _check_config(config: TrainConfig) -> int:
-    """The run's episode workers (:func:`~hyplan.learning.episode_pool.pool_workers`)."""
-    if config.method != NAME:
-        raise ValueError(f"train_hyleap trains method 'hyleap', got {config.method!r}")
-    if config.max_trials is not None and config.max_trials < 1:
-        raise ValueError(f"max_trials must be >= 1, got {config.max_trials}")
-    return pool_workers(config.num_collectors, config.backend, NAME, config.record)
-
-
 class HyLEAPEpisodes:
     """An :class:`~hyplan.learning.episode_pool.EpisodeJob`: HyLEAP's planner drives
     episode ``e`` (scene ``order[e % len]``, search seed :func:`episode_seed`) with the
@@ -379,9 +369,9 @@ def train_hyleap(
         CheckpointMismatchError: resuming another config's run, or ``init_from`` a
             checkpoint of another network config or kind.
     """
-    workers = _check_config(config)
-    run_dir = Path(config.out_dir)
-    prepare_run_dir(run_dir, resume, overwrite)
+    if config.max_trials is not None and config.max_trials < 1:
+        raise ValueError(f"max_trials must be >= 1, got {config.max_trials}")
+    run_dir, workers = open_run(config, NAME, resume, overwrite, record=config.record)
     with torch_threads(config.threads):
         return _train(config, run_dir, progress, resume, max_steps, workers, processes)
 
@@ -441,9 +431,7 @@ def _train(
             done = counters["episodes"] >= config.episodes or run.out_of_time()
             if done or checkpoint_due(e0, counters["episodes"], config.checkpoint_every):
                 run.save()
-    if (run_dir / LOG_NAME).exists():
-        plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
-    return TrainResult(run_dir, run_dir / CHECKPOINT_NAME, run_dir / LOG_NAME, counters, run.logs)
+    return finish_run(run_dir, counters, run.logs)
 
 
 def run_from_cli(
@@ -453,30 +441,18 @@ def run_from_cli(
     overrides: Mapping[str, str] | None = None,
 ) -> int:
     """``hyplan train --method hyleap``: train, print a summary; 2 on a refused run folder,
-    an unusable checkpoint or a bad config, 1 on a non-finite return, else 0. HyLEAP has
-    no settings beyond :class:`TrainConfig` (``overrides`` must be empty: the command
-    refuses ``--set`` for it first)."""
-    if overrides:
-        raise ValueError(f"HyLEAP has no settings to override: {sorted(overrides)}")
+    an unusable checkpoint or a bad config, 1 on a non-finite return, else 0
+    (:func:`~hyplan.learning.baseline_run.run_baseline_cli`). HyLEAP has no settings
+    beyond :class:`TrainConfig` (``overrides`` must be empty: the command refuses ``--set``
+    for it first)."""
 
-    def progress(log: EpisodeLog) -> None:
-        print(f"episode {log.episode} {log.scene_id}: return {log.ret:.3f}, {log.length} "
-              f"steps, crash {int(log.crash)}, goal {int(log.goal)}, "
-              f"{log.wall_s:.1f} s, losses {log.losses}", file=sys.stderr, flush=True)  # fmt: skip
+    def line(log: EpisodeLog) -> str:
+        return (f"episode {log.episode} {log.scene_id}: return {log.ret:.3f}, {log.length} "
+                f"steps, crash {int(log.crash)}, goal {int(log.goal)}, "
+                f"{log.wall_s:.1f} s, losses {log.losses}")  # fmt: skip
 
-    try:
-        result = train_hyleap(config, progress=progress, resume=resume, overwrite=overwrite)
-    except TRAIN_ERRORS as e:
-        return report_train_error(e)
-    c = result.counters
-    last = read_log(result.log)[-50:] if result.log.exists() else []
-
-    def mean(k: str) -> float:
-        return sum(float(r[k]) for r in last) / max(len(last), 1)
-
-    print(f"hyleap: {c['episodes']} episodes, {c['frames']} decisions, {c['updates']} updates, "
-          f"{c['wall_ms'] / 1e3:.0f} s; last {len(last)} episodes: return {mean('ret'):.3f}, "
-          f"crash {100 * mean('crash'):.0f}%, goal {100 * mean('goal'):.0f}%")  # fmt: skip
-    print(f"checkpoint: {result.checkpoint}\nlog: {result.log}")
-    print(f"curves: {result.run_dir / PLOT_NAME}")
-    return 0 if math.isfinite(mean("ret")) else 1
+    return run_baseline_cli(
+        config, resume, overwrite, overrides, None,
+        lambda _, show: train_hyleap(config, progress=show, resume=resume, overwrite=overwrite),
+        print_lines(line), lambda result: print_summary(NAME, result),
+    )  # fmt: skip

@@ -32,7 +32,8 @@ samples enter the buffer and the updates follow in episode order). Not read: the
 PPO fields, ``reward`` (the planner's model reward is its own), ``record`` (training
 episodes are not written to MCAP).
 
-The run folder follows :mod:`hyplan.learning.loop`: ``checkpoint.pt`` (both networks, the
+The run folder follows :mod:`hyplan.learning.loop` (the plumbing shared with the other
+baselines: :mod:`hyplan.learning.baseline_run`): ``checkpoint.pt`` (both networks, the
 optimizer, counters, the identity of the config), ``log.jsonl`` (one
 :class:`~hyplan.learning.loop.EpisodeLog` per episode), ``curves.png`` and
 ``replay.pt`` (the buffer, so a resumed run keeps its data). Resuming continues at episode
@@ -43,8 +44,6 @@ is repeated.
 from __future__ import annotations
 
 import dataclasses
-import json
-import sys
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -58,27 +57,18 @@ from envs.sim import Simulator
 from hyplan.agents.despot import DespotAgentConfig
 from hyplan.agents.leader import LEADER_KIND, LeaderAgent, LeaderSample, leader_config
 from hyplan.agents.loop import EpisodeOutcome, run_episode
-from hyplan.agents.overrides import apply_overrides
-from hyplan.checkpoint import (
-    CheckpointMismatchError,
-    config_to_dict,
-    load_checkpoint,
-    save_checkpoint,
+from hyplan.checkpoint import config_to_dict
+from hyplan.learning.baseline_run import (
+    BaselineRun,
+    finish_run,
+    open_run,
+    print_lines,
+    run_baseline_cli,
 )
 from hyplan.learning.config import TrainConfig
-from hyplan.learning.episode_pool import EpisodePool, checkpoint_due, pool_workers
+from hyplan.learning.episode_pool import EpisodePool, checkpoint_due
 from hyplan.learning.factories import scene_order, torch_threads
-from hyplan.learning.loop import (
-    CHECKPOINT_NAME,
-    LOG_NAME,
-    PLOT_NAME,
-    TRAIN_ERRORS,
-    EpisodeLog,
-    TrainResult,
-    prepare_run_dir,
-    report_train_error,
-)
-from hyplan.learning.plots import plot_curves
+from hyplan.learning.loop import EpisodeLog, TrainResult
 from hyplan.models.leader import LeaderInputs, LeaderNet, LeaderNetConfig
 
 __all__ = [
@@ -277,12 +267,8 @@ def train_leader(
         ValueError: ``config.method`` is not ``"leader"``; both ``resume`` and ``overwrite``;
             Ray, or ``direct`` with several collectors.
     """
-    if config.method != "leader":
-        raise ValueError(f"train_leader trains method 'leader', got {config.method!r}")
-    workers = pool_workers(config.num_collectors, config.backend, "leader", record=False)
+    run_dir, workers = open_run(config, "leader", resume, overwrite, extra_files=(REPLAY_NAME,))
     settings = settings or LeaderSettings()
-    run_dir = Path(config.out_dir)
-    prepare_run_dir(run_dir, resume, overwrite, extra_files=(REPLAY_NAME,))
     with torch_threads(config.threads):
         return _train(config, settings, run_dir, resume, progress, workers, processes)
 
@@ -323,42 +309,23 @@ def _train(
     workers: int = 1,
     processes: bool = True,
 ) -> LeaderResult:
-    t_run = time.perf_counter()
     torch.manual_seed(config.seed)
     net = LeaderNet(settings.net)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     counters = {"episodes": 0, "decisions": 0, "samples": 0, "updates": 0, "wall_ms": 0}
     buffer = ReplayBuffer(settings.buffer_size)
-    ckpt_path = run_dir / CHECKPOINT_NAME
+    run = BaselineRun(config, run_dir, net, settings.net, LEADER_KIND, optimizer, counters,
+                      "identity", _identity(config, settings), "leader_settings", settings,
+                      progress)  # fmt: skip
     if resume:
-        ckpt = load_checkpoint(
-            ckpt_path, config=settings.net, kind=LEADER_KIND, model=net, optimizer=optimizer
-        )
-        saved, expected = ckpt.extra.get("identity"), _identity(config, settings)
-        if saved != expected:
-            raise CheckpointMismatchError(ckpt_path, [("identity", saved, expected)])
-        counters.update(ckpt.counters)
-        if "torch" in ckpt.extra.get("rng", {}):
-            torch.set_rng_state(ckpt.extra["rng"]["torch"])
+        run.resume()
         if (run_dir / REPLAY_NAME).exists():
             buffer.load(torch.load(run_dir / REPLAY_NAME, weights_only=True))
-    wall0 = counters["wall_ms"]
-    logs: list[EpisodeLog] = []
 
     def save() -> None:
-        counters["wall_ms"] = wall0 + int(1e3 * (time.perf_counter() - t_run))
         torch.save(buffer.state(), run_dir / (REPLAY_NAME + ".tmp"))
         (run_dir / (REPLAY_NAME + ".tmp")).replace(run_dir / REPLAY_NAME)
-        save_checkpoint(
-            ckpt_path, net, settings.net, kind=LEADER_KIND, optimizer=optimizer,
-            counters=counters,
-            extra={
-                "identity": _identity(config, settings),
-                "train_config": config_to_dict(config),
-                "leader_settings": config_to_dict(settings),
-                "rng": {"torch": torch.get_rng_state()},
-            },
-        )  # fmt: skip
+        run.save()
 
     done = counters["episodes"] >= config.episodes
     with EpisodePool(LeaderEpisodes(config, settings), workers, processes and not done,
@@ -375,29 +342,19 @@ def _train(
                 counters["samples"] += len(samples)
                 counters["updates"] += settings.steps_per_episode if losses else 0
                 values = [smp.value for smp in samples]
-                log = EpisodeLog(
+                run.log(EpisodeLog(
                     episode=counters["episodes"], scene_id=scene_id, ret=out.ret,
                     length=out.steps, crash=out.crash, near_miss=out.near_miss, goal=out.goal,
                     wall_s=share + time.perf_counter() - t_up, losses=losses,
                     planner={**out.effort, "fallbacks": float(out.fallbacks)},
                     value_mean=float(np.mean(values)) if values else None,
-                )  # fmt: skip
-                logs.append(log)
-                with (run_dir / LOG_NAME).open("a") as fh:
-                    fh.write(json.dumps(dataclasses.asdict(log)) + "\n")
-                if progress is not None:
-                    progress(log)
-            out_of_time = (
-                config.max_wall_s is not None and time.perf_counter() - t_run >= config.max_wall_s
-            )
-            done = counters["episodes"] >= config.episodes or out_of_time
+                ))  # fmt: skip
+            done = counters["episodes"] >= config.episodes or run.out_of_time()
             if done or checkpoint_due(e0, counters["episodes"], config.checkpoint_every):
                 save()
-    if not ckpt_path.exists():  # episodes == 0: still leave a loadable checkpoint
+    if not run.checkpoint.exists():  # episodes == 0: still leave a loadable checkpoint
         save()
-    if (run_dir / LOG_NAME).exists():
-        plot_curves(run_dir / LOG_NAME, run_dir / PLOT_NAME)
-    return LeaderResult(run_dir, ckpt_path, run_dir / LOG_NAME, dict(counters), logs)
+    return finish_run(run_dir, counters, run.logs)
 
 
 def _update(
@@ -436,33 +393,29 @@ def run_from_cli(
 ) -> int:
     """``hyplan train --method leader [--set FIELD=VALUE ...]``: train with
     :class:`LeaderSettings` (the defaults, ``overrides`` applied), print a summary; 0, or 2
-    with a message."""
-    done = [0]
+    with a message (:func:`~hyplan.learning.baseline_run.run_baseline_cli`)."""
 
-    def progress(log: EpisodeLog) -> None:
-        done[0] += 1
+    def line(log: EpisodeLog) -> str:
         loss = log.losses.get("loss_critic")
-        print(
-            f"leader episode {log.episode}/{config.episodes} {log.scene_id}: ret {log.ret:.2f} "
-            f"crash {int(log.crash)} goal {int(log.goal)} critic loss "
-            f"{'-' if loss is None else f'{loss:.4f}'} ({log.wall_s:.1f} s)",
-            file=sys.stderr,
-        )
+        return (f"leader episode {log.episode}/{config.episodes} {log.scene_id}: ret "
+                f"{log.ret:.2f} crash {int(log.crash)} goal {int(log.goal)} critic loss "
+                f"{'-' if loss is None else f'{loss:.4f}'} ({log.wall_s:.1f} s)")  # fmt: skip
 
-    try:
-        # an OverrideError or a value the settings' own checks refuse: both ValueErrors
-        settings = apply_overrides(LeaderSettings(), overrides or {})
-        res = train_leader(config, settings, resume=resume, overwrite=overwrite,
-                           progress=progress)  # fmt: skip
-    except TRAIN_ERRORS as e:
-        return report_train_error(e)
-    eps = res.episodes
-    n = max(len(eps), 1)
-    print(
-        f"leader: {res.counters['episodes']} episodes in total ({len(eps)} this call), "
-        f"{res.counters['samples']} recorded decisions, {res.counters['updates']} min-max "
-        f"steps; this call: crash {100 * sum(e.crash for e in eps) / n:.0f} %, goal "
-        f"{100 * sum(e.goal for e in eps) / n:.0f} %, {sum(e.wall_s for e in eps):.0f} s\n"
-        f"checkpoint {res.checkpoint}\nlog {res.log}"
-    )
-    return 0
+    def summary(res: TrainResult) -> int:
+        eps = res.episodes
+        n = max(len(eps), 1)
+        print(
+            f"leader: {res.counters['episodes']} episodes in total ({len(eps)} this call), "
+            f"{res.counters['samples']} recorded decisions, {res.counters['updates']} min-max "
+            f"steps; this call: crash {100 * sum(e.crash for e in eps) / n:.0f} %, goal "
+            f"{100 * sum(e.goal for e in eps) / n:.0f} %, {sum(e.wall_s for e in eps):.0f} s\n"
+            f"checkpoint {res.checkpoint}\nlog {res.log}"
+        )
+        return 0
+
+    return run_baseline_cli(
+        config, resume, overwrite, overrides, LeaderSettings,
+        lambda settings, show: train_leader(config, settings, resume=resume,
+                                            overwrite=overwrite, progress=show),
+        print_lines(line), summary,
+    )  # fmt: skip

@@ -33,11 +33,11 @@ from hyplan.learning.hylear import (
     SOURCE_KEY,
     HyLEARSettings,
     Source,
-    _make_planner,
     collect_episode,
     export_checkpoint,
     guided_action,
     make_loss,
+    make_planner,
     train_hylear,
 )
 from hyplan.learning.loop import RunExistsError
@@ -220,7 +220,7 @@ def test_collection_records_who_chose_each_action(tmp_path: Path) -> None:
     s = HyLEARSettings(warmup_steps=5, guide_prob=1.0, batch_size=8, buffer_size=400)
     stored: list[TensorDict] = []
     ep = collect_episode(Simulator(cfg.sim_config()), scene("S4", "train", 0),
-                         _make_planner(cfg, s), make_actor(), s, np.random.default_rng(0), 0,
+                         make_planner(cfg, s), make_actor(), s, np.random.default_rng(0), 0,
                          stored.append, seed=0)  # fmt: skip
     src = [int(t[SOURCE_KEY]) for t in stored]
     assert src[:5] == [Source.WARMUP] * 5
@@ -239,7 +239,7 @@ def test_collection_records_who_chose_each_action(tmp_path: Path) -> None:
     gamma = 0.9
     nstep: list[TensorDict] = []
     ep3 = collect_episode(Simulator(cfg.sim_config()), scene("S4", "train", 0),
-                          _make_planner(cfg, s3), make_actor(), s3, np.random.default_rng(0),
+                          make_planner(cfg, s3), make_actor(), s3, np.random.default_rng(0),
                           0, nstep.append, seed=0, gamma=gamma)  # fmt: skip
     assert ep3.length == ep.length and len(nstep) == len(stored)
     r1 = [float(t["next", "reward"]) for t in stored]
@@ -262,7 +262,7 @@ def test_unobserved_accelerate_guides_with_accelerate_while_no_exo_agent_is_visi
     visible and ACCELERATE otherwise (guide_prob 1: every executed action is the guide's)."""
     cfg = _config(tmp_path)
     s = HyLEARSettings(warmup_steps=0, guide_prob=1.0, unobserved="accelerate")
-    planner = _make_planner(cfg, s)
+    planner = make_planner(cfg, s)
     seen: list[tuple[bool, int]] = []
     plan = planner.plan
 
