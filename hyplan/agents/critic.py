@@ -159,6 +159,21 @@ class NodeCritic:
         """Restart the MC-dropout masks' generator (an episode's start)."""
         self.generator.manual_seed(int(seed))
 
+    def __getstate__(self) -> dict:
+        # A torch.Generator does not survive torch.multiprocessing's pickler (its state
+        # tensor goes through shared memory, which fails: "unable to resize file"), so a
+        # critic sent to a collector's worker process carries its generator's state as
+        # bytes (the worker's episodes re-seed it anyway, at every reset).
+        state = dict(self.__dict__)
+        state["generator"] = bytes(self.generator.get_state().numpy())
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        gen_state = state.pop("generator")
+        self.__dict__.update(state)
+        self.generator = torch.Generator()
+        self.generator.set_state(torch.frombuffer(bytearray(gen_state), dtype=torch.uint8))
+
     # -- per decision ------------------------------------------------------------------
     def begin(self, ctx: CriticContext) -> None:
         """Start a decision: forget the node states of the previous search."""

@@ -77,15 +77,23 @@ from hyplan.learning.config import TrainConfig
 from hyplan.learning.episode_pool import EpisodePool
 from hyplan.learning.factories import scene_order, torch_threads
 from hyplan.learning.hylear_collect import (
-    SOURCE_KEY,
-    STEPS_KEY,
+    SOURCE_KEY as SOURCE_KEY,
+)
+from hyplan.learning.hylear_collect import (
+    STEPS_KEY as STEPS_KEY,
+)
+from hyplan.learning.hylear_collect import (
     CollectedEpisode,
     HyLEAREpisodes,
-    Source,
     collect_episode,
     episode_log,
-    guided_action,
     make_planner,
+)
+from hyplan.learning.hylear_collect import (
+    Source as Source,
+)
+from hyplan.learning.hylear_collect import (
+    guided_action as guided_action,
 )
 from hyplan.learning.hylear_loss import make_loss, sac_update
 from hyplan.learning.hylear_settings import HyLEARSettings
@@ -93,23 +101,13 @@ from hyplan.learning.loop import EpisodeLog, TrainResult, merge_phases
 from hyplan.models.hylear import ACTOR_KIND, RUN_KIND, actor_net
 
 __all__ = [
-    "ACTOR_KIND",
-    "RUN_KIND",
-    "SOURCE_KEY",
-    "STEPS_KEY",
-    "HyLEAREpisodes",
     "HyLEARResult",
-    "HyLEARSettings",
-    "Source",
-    "collect_episode",
     "export_checkpoint",
-    "guided_action",
-    "make_loss",
-    "make_planner",
     "run_from_cli",
-    "sac_update",
     "train_hylear",
 ]
+# The settings, the SAC update and the collection live in hylear_settings, hylear_loss and
+# hylear_collect; their names stay importable from here (they are not re-documented here).
 
 _make_planner = make_planner  # the name earlier scripts import (docs/results/learned-baselines)
 

@@ -760,7 +760,7 @@ _BUFFERS = threading.local()
 
 
 _SHOT = object()
-"""The search's status when an analytic shot reached the goal (:meth:`HybridAStar._search`)."""
+"""The search's status when an analytic shot reached the goal (the search loop's return)."""
 
 
 class _Nodes:

@@ -276,7 +276,8 @@ def test_run_evaluation_refuses_a_file_as_run_folder(tmp_path):
 def test_ctrl_c_says_how_to_resume_and_the_rerun_goes_on(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "hyplan.cli", "evaluate", "--agent", "isdespotp",
-           "--scenario", "S1", "--limit", "6", "--max-trials", "3", "--out", str(out)]
+           "--scenario", "S1", "--scenario", "S3", "--limit", "12", "--max-trials", "3",
+           "--out", str(out)]  # 24 episodes: Ctrl-C comes long before the last one
     # SIGINT's default action in the child even if this test runs in a background job
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
@@ -291,9 +292,9 @@ def test_ctrl_c_says_how_to_resume_and_the_rerun_goes_on(tmp_path):
         f"hyplan evaluate: interrupted; the finished episodes in {out} are kept: run the "
         "same command again to resume")
     done = [f for f in out.glob("*.mcap") if episode_complete(f)]
-    assert 1 <= len(done) < 6
+    assert 1 <= len(done) < 24
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
-    assert f"{len(done)} of 6 episodes already recorded" in rerun.stderr
-    assert len([f for f in out.glob("*.mcap") if episode_complete(f)]) == 6
+    assert f"{len(done)} of 24 episodes already recorded" in rerun.stderr
+    assert len([f for f in out.glob("*.mcap") if episode_complete(f)]) == 24
     assert not list(out.glob(".*.part"))

@@ -211,3 +211,33 @@ def test_a_training_run_in_lockstep_logs_whole_episodes_of_the_pool(tmp_path) ->
     more = train(dataclasses.replace(cfg, episodes=4, planner_envs=1), resume=True)
     assert more.counters["episodes"] == 4
     assert len((tmp_path / LOG_NAME).read_text().splitlines()) == 4
+
+
+def _draw_in_child(crit, queue) -> None:
+    import torch
+
+    queue.put(torch.rand(4, generator=crit.generator).tolist())
+
+
+def test_a_critic_crosses_to_a_spawned_process_with_its_generator_state():
+    """torch.multiprocessing cannot send a torch.Generator to a spawned process (its state
+    goes through shared memory: "unable to resize file"), which broke HyPlan's training
+    collectors; the critic sends its generator's state as bytes, so the child draws the
+    same masks as the parent would."""
+    import torch
+    import torch.multiprocessing as tmp
+
+    from hyplan.agents.critic import NodeCritic
+
+    gen = torch.Generator().manual_seed(11)
+    torch.rand(3, generator=gen)
+    crit = NodeCritic.__new__(NodeCritic)
+    crit.__dict__.update({"generator": gen, "other": 5})
+    ctx = tmp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_draw_in_child, args=(crit, queue))
+    proc.start()
+    drawn = queue.get(timeout=120)
+    proc.join(60)
+    assert proc.exitcode == 0
+    assert drawn == torch.rand(4, generator=gen).tolist()
