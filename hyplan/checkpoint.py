@@ -26,6 +26,7 @@ import dataclasses
 import math
 import os
 import typing
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,7 +225,12 @@ def _read(path: Path, map_location: str | torch.device) -> dict[str, Any]:
     """
     with path.open("rb") as fh:  # a missing or unreadable file raises here, as OSError
         try:
-            raw = torch.load(fh, map_location=map_location, weights_only=True)
+            with warnings.catch_warnings():
+                # torch warns on a pickle protocol it did not write before it refuses such
+                # a file: the refusal below names the file; the warning adds nothing.
+                warnings.filterwarnings("ignore", message="Detected pickle protocol",
+                                        category=UserWarning)
+                raw = torch.load(fh, map_location=map_location, weights_only=True)
         except Exception as e:  # UnpicklingError, RuntimeError, OSError, EOFError, ...
             raise CheckpointError(
                 f"{path} is not a readable HyPlan checkpoint ({type(e).__name__}); the file "

@@ -497,6 +497,10 @@ def _train(
         list(modules.net.parameters()), policy, collector, counters, progress,
     )  # fmt: skip
     try:
+        if config.backend == "ray":
+            # Ray's remote collectors start from the policy's weights only once they are
+            # sent (TorchRL warns when iteration starts before the first sync).
+            collector.update_policy_weights_()
         if counters["episodes"] < config.episodes:
             if config.batched:
                 _batch_loop(run, pool, starts)

@@ -40,6 +40,8 @@ def _check_backend(backend: str, tmp_path) -> None:
     if backend == "process":
         assert collector.num_sub_threads == cfg.threads == 1  # one torch thread per worker
     try:
+        if backend == "ray":  # as the training loop does: the remote workers' first weights
+            collector.update_policy_weights_()
         it = iter(collector)
         first = next(it)
         assert first.batch_size == torch.Size([2, 16])  # one worker's [num_envs, T] batch
