@@ -272,19 +272,34 @@ def test_run_evaluation_refuses_a_file_as_run_folder(tmp_path):
 
 
 # -- Ctrl-C -------------------------------------------------------------------------------
+def _deliverable_sigint() -> None:
+    """In the child before exec: SIGINT with its default action and not blocked, whatever
+    this process inherited (a background job starts with SIGINT ignored; a thread of an
+    earlier test may have left it blocked in the signal mask, which exec keeps)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 @pytest.mark.slow
 def test_ctrl_c_says_how_to_resume_and_the_rerun_goes_on(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "hyplan.cli", "evaluate", "--agent", "isdespotp",
            "--scenario", "S1", "--scenario", "S3", "--limit", "12", "--max-trials", "3",
            "--out", str(out)]  # 24 episodes: Ctrl-C comes long before the last one
-    # SIGINT's default action in the child even if this test runs in a background job
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=_deliverable_sigint)
     deadline = time.monotonic() + 240
     while not list(out.glob("*.mcap")) and time.monotonic() < deadline:
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    # Ctrl-C; again after 8 s if the run goes on (as a user would: the first one was seen
+    # to be lost now and then in this suite; a second one during the exit would kill it)
+    for _ in range(5):
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(8)
+            break
+        except subprocess.TimeoutExpired:
+            continue
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "Traceback" not in err

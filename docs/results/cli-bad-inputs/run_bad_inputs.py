@@ -84,6 +84,7 @@ def _run(case: Case, work: Path) -> tuple[subprocess.CompletedProcess, bool]:
 
 def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def _hyplan(work: Path, *args: str) -> None:
