@@ -53,7 +53,10 @@ def _force_no_wall_clock(cls: type, **fields: object) -> None:
 def _force_trial_cap(trials: int) -> None:
     """Every ``DespotConfig`` made from now on stops at ``trials`` trials, never on time,
     and every hybrid A* search runs to its expansion cap, not to its wall-clock cap."""
-    from planners.path.hybrid_astar import HybridAStarConfig
+    try:
+        from planners.path.hybrid_astar import HybridAStarConfig
+    except ImportError:  # the layout before planners/path/
+        from planners.hybrid_astar import HybridAStarConfig
 
     _force_no_wall_clock(HybridAStarConfig, max_time_ms=1e7)
     for mod in ("planners.search", "planners.search.config", "planners.despot"):
